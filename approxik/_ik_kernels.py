@@ -1,0 +1,363 @@
+"""Compiled IK kernels: weighted Levenberg-Marquardt (approximate IK) and KDL-style Newton-Raphson (exact IK).
+
+Both operate on the chain arrays of :mod:`approxik._kinematics` and are allocation-light so that they can run
+inside the compiled episode loops of the policy spaces.
+"""
+import math
+
+import numpy as np
+from numba import njit
+
+from ._kinematics import forward_jacobian
+from .rotations import left_jacobian_inverse, log_map, matrix_from_quaternion, rotvec_from_matrix
+
+#: Damping floor w-bar of the LM damping lambda = mu * (E + w-bar).
+DAMPING_FLOOR = 1e-6
+#: Stall rule: stop when E fell by less than STALL_FRACTION over the last STALL_WINDOW accepted steps.
+STALL_WINDOW = 8
+STALL_FRACTION = 0.1
+
+
+@njit(cache=True)
+def weighted_residual(q, fixed, axes, kinds, Rd, pd, sw, R, p, J, r, f, A):
+    """Weighted pose residual and its Jacobian at ``q``.
+
+    ``f = sw * [p - p_des; log(R_des^T R)]`` (position in base axes, rotation vector in target axes) and
+    ``A = d f / d q`` (6, n). Also leaves the tip pose in ``R``, ``p``, the geometric Jacobian in ``J`` and the
+    unweighted rotation error vector in ``r``. Returns ``E = |f|^2 / 2``.
+    """
+    n = q.shape[0]
+    forward_jacobian(q, fixed, axes, kinds, R, p, J)
+    E3 = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            E3[i, j] = Rd[0, i] * R[0, j] + Rd[1, i] * R[1, j] + Rd[2, i] * R[2, j]
+    log_map(E3, r)
+    Jl = np.empty((3, 3))
+    left_jacobian_inverse(r, Jl)
+    # M = Jl @ Rd^T maps a base-frame angular velocity to the rate of the target-frame rotation vector
+    M = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            M[i, j] = Jl[i, 0] * Rd[j, 0] + Jl[i, 1] * Rd[j, 1] + Jl[i, 2] * Rd[j, 2]
+    E = 0.0
+    for k in range(3):
+        f[k] = sw[k] * (p[k] - pd[k])
+        f[3 + k] = sw[3 + k] * r[k]
+        E += f[k] * f[k] + f[3 + k] * f[3 + k]
+    for i in range(n):
+        for k in range(3):
+            A[k, i] = sw[k] * J[k, i]
+            A[3 + k, i] = sw[3 + k] * (M[k, 0] * J[3, i] + M[k, 1] * J[4, i] + M[k, 2] * J[5, i])
+    return 0.5 * E
+
+
+@njit(cache=True)
+def _cholesky_solve(H, g, out):
+    """Solve H out = g for a symmetric positive definite H (overwrites H with its factor)."""
+    n = g.shape[0]
+    for j in range(n):
+        s = H[j, j]
+        for k in range(j):
+            s -= H[j, k] * H[j, k]
+        if s <= 0.0:
+            return False
+        d = math.sqrt(s)
+        H[j, j] = d
+        for i in range(j + 1, n):
+            s = H[i, j]
+            for k in range(j):
+                s -= H[i, k] * H[j, k]
+            H[i, j] = s / d
+    for i in range(n):
+        s = g[i]
+        for k in range(i):
+            s -= H[i, k] * out[k]
+        out[i] = s / H[i, i]
+    for i in range(n - 1, -1, -1):
+        s = out[i]
+        for k in range(i + 1, n):
+            s -= H[k, i] * out[k]
+        out[i] = s / H[i, i]
+    return True
+
+
+@njit(cache=True)
+def _reached(f, sw, tol_p, tol_r):
+    for k in range(3):
+        if sw[k] > 0.0 and abs(f[k]) >= tol_p * sw[k]:
+            return False
+        if sw[3 + k] > 0.0 and abs(f[3 + k]) >= tol_r * sw[3 + k]:
+            return False
+    return True
+
+
+@njit(cache=True)
+def lm_solve(q, lo, hi, Rd, pd, sw, fixed, axes, kinds, tol_p, tol_r, max_iter):
+    """Weighted damped least squares with joint limits kept active-set style; ``q`` is updated in place.
+
+    Minimises ``E(q) = |f(q)|^2 / 2`` (see :func:`weighted_residual`) over the box ``lo <= q <= hi``. The start
+    must lie inside the box. Each iteration solves ``(A^T A + lambda I) dq = -A^T f`` with
+    ``lambda = mu (E + w)``, freezes joints sitting at a bound whose step points outward and solves again, then
+    clamps the step into the box, so every iterate is feasible. A step that does not decrease E is rejected and
+    ``mu`` grows. Stops when the target is reached within ``tol_p`` [m] / ``tol_r`` [rad] per component, when E
+    stalls, when no step decreases E any more, or after ``max_iter`` iterations.
+
+    Returns
+    -------
+    (iterations, E, reached) : (int, float, bool)
+    """
+    n = q.shape[0]
+    R = np.empty((3, 3))
+    p = np.empty(3)
+    J = np.empty((6, n))
+    r = np.empty(3)
+    f = np.empty(6)
+    A = np.empty((6, n))
+    R2 = np.empty((3, 3))
+    p2 = np.empty(3)
+    J2 = np.empty((6, n))
+    r2 = np.empty(3)
+    f2 = np.empty(6)
+    A2 = np.empty((6, n))
+    H = np.empty((n, n))
+    g = np.empty(n)
+    dq = np.empty(n)
+    qn = np.empty(n)
+    free = np.empty(n, dtype=np.bool_)
+    hist = np.empty(STALL_WINDOW)
+
+    E = weighted_residual(q, fixed, axes, kinds, Rd, pd, sw, R, p, J, r, f, A)
+    mu = 1.0
+    n_acc = 0
+    it = 0
+    reached = _reached(f, sw, tol_p, tol_r)
+    while not reached and it < max_iter:
+        it += 1
+        lam = mu * (E + DAMPING_FLOOR)
+        for i in range(n):
+            free[i] = True
+        for _ in range(n + 1):
+            for i in range(n):
+                gi = 0.0
+                for k in range(6):
+                    gi += A[k, i] * f[k]
+                g[i] = -gi if free[i] else 0.0
+                for j in range(n):
+                    if free[i] and free[j]:
+                        h = 0.0
+                        for k in range(6):
+                            h += A[k, i] * A[k, j]
+                        H[i, j] = h
+                    else:
+                        H[i, j] = 0.0
+                H[i, i] += lam if free[i] else 1.0
+            _cholesky_solve(H, g, dq)
+            changed = False
+            for i in range(n):
+                if free[i] and ((q[i] <= lo[i] and dq[i] < 0.0) or (q[i] >= hi[i] and dq[i] > 0.0)):
+                    free[i] = False
+                    changed = True
+            if not changed:
+                break
+        step = 0.0
+        for i in range(n):
+            v = q[i] + dq[i]
+            if v < lo[i]:
+                v = lo[i]
+            elif v > hi[i]:
+                v = hi[i]
+            qn[i] = v
+            step = max(step, abs(v - q[i]))
+        if step < 1e-15:
+            break  # stationary within the box
+        En = weighted_residual(qn, fixed, axes, kinds, Rd, pd, sw, R2, p2, J2, r2, f2, A2)
+        if En < E:
+            q[:] = qn
+            E = En
+            f[:] = f2
+            A[:, :] = A2
+            mu = max(1.0, 0.5 * mu)
+            reached = _reached(f, sw, tol_p, tol_r)
+            # ring buffer: before the write, the slot holds E of STALL_WINDOW accepted steps ago
+            slot = n_acc % STALL_WINDOW
+            stalled = n_acc >= STALL_WINDOW and E > (1.0 - STALL_FRACTION) * hist[slot]
+            hist[slot] = E
+            n_acc += 1
+            if stalled and not reached:
+                break
+        else:
+            mu *= 4.0
+            if mu > 1e12:
+                break
+    return it, E, reached
+
+
+@njit(cache=True)
+def lm_solve_restarts(q, lo, hi, Rd, pd, sw, fixed, axes, kinds, tol_p, tol_r, max_iter, seeds):
+    """:func:`lm_solve` from ``q``; if the target is not reached, again from each row of ``seeds`` (clipped into
+    the box) until it is. ``q`` receives the best solution (smallest E). Returns (total iterations, E, reached)."""
+    it, E, reached = lm_solve(q, lo, hi, Rd, pd, sw, fixed, axes, kinds, tol_p, tol_r, max_iter)
+    total = it
+    trial = np.empty_like(q)
+    for s in range(seeds.shape[0]):
+        if reached:
+            break
+        for i in range(q.shape[0]):
+            trial[i] = min(max(seeds[s, i], lo[i]), hi[i])
+        it2, E2, reached2 = lm_solve(trial, lo, hi, Rd, pd, sw, fixed, axes, kinds, tol_p, tol_r, max_iter)
+        total += it2
+        if reached2 or E2 < E:
+            q[:] = trial
+            E = E2
+            reached = reached2
+    return total, E, reached
+
+
+@njit(cache=True)
+def weighted_distance(q, Rd, pd, sw, fixed, axes, kinds):
+    """Weighted squared pose distance ``d = |f|^2`` and its gradient ``2 A^T f`` at ``q`` (for L-BFGS-B)."""
+    n = q.shape[0]
+    R = np.empty((3, 3))
+    p = np.empty(3)
+    J = np.empty((6, n))
+    r = np.empty(3)
+    f = np.empty(6)
+    A = np.empty((6, n))
+    E = weighted_residual(q, fixed, axes, kinds, Rd, pd, sw, R, p, J, r, f, A)
+    grad = np.empty(n)
+    for i in range(n):
+        s = 0.0
+        for k in range(6):
+            s += A[k, i] * f[k]
+        grad[i] = 2.0 * s
+    return 2.0 * E, grad
+
+
+@njit(cache=True)
+def kdl_twist(R, p, Rd, pd, tw):
+    """KDL ``diff(F, F_des)``: linear part ``p_des - p``, angular part ``R rotvec(R^T R_des)`` (base axes)."""
+    E3 = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            E3[i, j] = R[0, i] * Rd[0, j] + R[1, i] * Rd[1, j] + R[2, i] * Rd[2, j]
+    w = np.empty(3)
+    rotvec_from_matrix(E3, w)
+    for k in range(3):
+        tw[k] = pd[k] - p[k]
+        tw[3 + k] = R[k, 0] * w[0] + R[k, 1] * w[1] + R[k, 2] * w[2]
+
+
+@njit(cache=True)
+def nr_solve(q, lo, hi, Rd, pd, fixed, axes, kinds, eps, max_iter):
+    """KDL ``ChainIkSolverPos_NR_JL`` with the ``ChainIkSolverVel_pinv`` velocity solver; ``q`` updated in place.
+
+    Newton-Raphson on the 6-D twist error: full step ``dq = J^+ twist`` with a truncated-SVD pseudo-inverse
+    (singular values below ``eps`` dropped), then each joint clamped to [lo, hi]. Success when every twist
+    component is below ``eps`` in magnitude. On failure ``q`` holds the last iterate.
+
+    Returns
+    -------
+    (iterations, success) : (int, bool)
+        ``iterations`` is the number of Newton steps taken.
+    """
+    n = q.shape[0]
+    R = np.empty((3, 3))
+    p = np.empty(3)
+    J = np.empty((6, n))
+    tw = np.empty(6)
+    for it in range(max_iter):
+        forward_jacobian(q, fixed, axes, kinds, R, p, J)
+        kdl_twist(R, p, Rd, pd, tw)
+        done = True
+        for k in range(6):
+            if not (tw[k] + eps > 0.0 and eps > tw[k]):
+                done = False
+                break
+        if done:
+            return it, True
+        U, S, Vt = np.linalg.svd(J, full_matrices=False)
+        tmp = np.zeros(S.shape[0])
+        for i in range(S.shape[0]):
+            s = 0.0
+            for j in range(6):
+                s += U[j, i] * tw[j]
+            tmp[i] = 0.0 if abs(S[i]) < eps else s / S[i]
+        for i in range(n):
+            s = 0.0
+            for j in range(S.shape[0]):
+                s += Vt[j, i] * tmp[j]
+            v = q[i] + s
+            if v < lo[i]:
+                v = lo[i]
+            if v > hi[i]:
+                v = hi[i]
+            q[i] = v
+    return max_iter, False
+
+
+@njit(cache=True)
+def pose_target(pose, Rd, pd):
+    """Split a pose (x, y, z, qw, qx, qy, qz) into ``Rd`` (3, 3) and ``pd`` (3,), normalising the quaternion."""
+    qn = np.empty(4)
+    s = math.sqrt(pose[3] ** 2 + pose[4] ** 2 + pose[5] ** 2 + pose[6] ** 2)
+    for k in range(4):
+        qn[k] = pose[3 + k] / s
+    matrix_from_quaternion(qn, Rd)
+    for k in range(3):
+        pd[k] = pose[k]
+
+
+@njit(cache=True)
+def pose_errors(q, Rd, pd, fixed, axes, kinds):
+    """Position error [m] and rotation angle error [rad] of the tip at ``q`` w.r.t. (Rd, pd)."""
+    n = q.shape[0]
+    R = np.empty((3, 3))
+    p = np.empty(3)
+    J = np.empty((6, n))
+    forward_jacobian(q, fixed, axes, kinds, R, p, J)
+    dp = math.sqrt((p[0] - pd[0]) ** 2 + (p[1] - pd[1]) ** 2 + (p[2] - pd[2]) ** 2)
+    tr = 0.0
+    for i in range(3):
+        for k in range(3):
+            tr += Rd[k, i] * R[k, i]
+    c = min(1.0, max(-1.0, (tr - 1.0) / 2.0))
+    return dp, math.acos(c)
+
+
+@njit(cache=True)
+def approximate_ik(pose, q_seed, lower, upper, max_step, sw, fixed, axes, kinds, tol_p, tol_r, max_iter, seeds):
+    """One approximate-IK call: clip the seed, build the search box (limits, optionally +-max_step around the
+    seed; ``max_step <= 0`` means no step limit), solve with restarts, measure the errors.
+
+    Returns (q, iterations, E, reached, position_error, rotation_error).
+    """
+    n = q_seed.shape[0]
+    Rd = np.empty((3, 3))
+    pd = np.empty(3)
+    pose_target(pose, Rd, pd)
+    q = np.empty(n)
+    lo = np.empty(n)
+    hi = np.empty(n)
+    for i in range(n):
+        q[i] = min(max(q_seed[i], lower[i]), upper[i])
+        lo[i] = lower[i]
+        hi[i] = upper[i]
+        if max_step > 0.0:
+            lo[i] = max(lo[i], q[i] - max_step)
+            hi[i] = min(hi[i], q[i] + max_step)
+    it, E, reached = lm_solve_restarts(q, lo, hi, Rd, pd, sw, fixed, axes, kinds, tol_p, tol_r, max_iter, seeds)
+    dp, dr = pose_errors(q, Rd, pd, fixed, axes, kinds)
+    return q, it, E, reached, dp, dr
+
+
+@njit(cache=True)
+def exact_ik(pose, q_seed, lower, upper, fixed, axes, kinds, eps, max_iter):
+    """One exact-IK call from ``q_seed`` (not clipped). Returns (q, iterations, success, pos. error, rot. error)."""
+    Rd = np.empty((3, 3))
+    pd = np.empty(3)
+    pose_target(pose, Rd, pd)
+    q = q_seed.copy()
+    it, ok = nr_solve(q, lower, upper, Rd, pd, fixed, axes, kinds, eps, max_iter)
+    dp, dr = pose_errors(q, Rd, pd, fixed, axes, kinds)
+    return q, it, ok, dp, dr

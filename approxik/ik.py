@@ -1,0 +1,312 @@
+"""Inverse kinematics: the approximate (weighted, closest-pose) IK and the exact (pseudo-inverse) baseline.
+
+:class:`ApproximateIK` minimises the weighted pose distance of the paper,
+
+.. math:: d(q) = w_{pos} \\lVert p(q) - p_{des} \\rVert^2 + w_{rot} \\, \\theta(q)^2,
+
+where :math:`\\theta \\in [0, \\pi]` is the angle between the achieved and the desired orientation
+(:math:`\\min(\\theta', 2\\pi - \\theta')` with :math:`\\theta' = 2 \\arccos \\langle q_{cur}, q_{des} \\rangle`),
+subject to the joint limits. It never fails: for an unreachable target it returns the closest reachable pose in
+this metric. :class:`ExactIK` is the "exact" IK of the reference experiments (KDL's Newton-Raphson with a
+truncated-SVD pseudo-inverse and joint clamping); it reports failure and leaves the decision to the caller.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import _ik_kernels
+from ._validation import check_pose, check_positive, check_vector
+from .rotations import matrix_from_quaternion
+
+__all__ = ["IKResult", "ApproximateIK", "ExactIK"]
+
+
+@dataclass(frozen=True)
+class IKResult:
+    """Outcome of one IK solve.
+
+    Attributes
+    ----------
+    q : array, shape (n_joints,)
+        Joint angles [rad], always within the joint limits.
+    success : bool
+        The target was reached within the solver's tolerance. The approximate IK returns its closest pose
+        either way; the exact IK returns its last Newton iterate on failure.
+    position_error : float
+        Distance between achieved and desired position [m].
+    rotation_error : float
+        Angle between achieved and desired orientation [rad], in [0, pi].
+    iterations : int
+        Iterations spent (summed over restarts).
+    distance : float
+        Weighted pose distance d (the approximate IK's objective; w_pos = w_rot = 1 for the exact IK).
+    """
+
+    q: np.ndarray
+    success: bool
+    position_error: float
+    rotation_error: float
+    iterations: int
+    distance: float
+
+    @property
+    def converged(self):
+        """Alias of :attr:`success`."""
+        return self.success
+
+
+def _target(pose):
+    pose = check_pose(pose)
+    Rd = np.empty((3, 3))
+    matrix_from_quaternion(pose[3:], Rd)
+    return Rd, np.ascontiguousarray(pose[:3])
+
+
+def _check_pose_fast(pose):
+    """Like :func:`check_pose` but cheap on the common path (normalisation happens in the kernel)."""
+    if type(pose) is np.ndarray and pose.dtype == np.float64 and pose.shape == (7,):
+        s = pose[3] * pose[3] + pose[4] * pose[4] + pose[5] * pose[5] + pose[6] * pose[6]
+        if np.isfinite(pose).all() and s > 1e-24:
+            return pose
+    return check_pose(pose)
+
+
+def _check_joints_fast(q, n, name):
+    if type(q) is np.ndarray and q.dtype == np.float64 and q.shape == (n,) and np.isfinite(q).all():
+        return q
+    return check_vector(q, n, name)
+
+
+class ApproximateIK:
+    """Approximate IK: minimise the weighted pose distance within the joint limits.
+
+    Parameters
+    ----------
+    robot : Robot
+        The kinematic chain.
+    position_weight : float, optional (default: 1.0)
+        w_pos [1/m^2].
+    rotation_weight : float, optional (default: 0.001)
+        w_rot [1/rad^2]. With the defaults (those of the reference experiments) 1 rad^2 of squared rotation error
+        costs as much as (0.0316 m)^2 of position error.
+    dof_weights : array-like, shape (6,), optional
+        Per-axis weights replacing ``position_weight`` and ``rotation_weight``: x, y, z position error in base
+        axes and the rotation error about the x, y, z axes of the *target* frame. A zero weight leaves that axis
+        free (for example rotation about the tool axis of a symmetric tool).
+    method : {"lm", "lbfgsb"}, optional (default: "lm")
+        "lm": damped least squares / Levenberg-Marquardt with an active set for the joint limits (compiled).
+        "lbfgsb": scipy's bounded L-BFGS-B on d(q) with the analytic gradient, stopping as the reference's
+        optimiser does (projected gradient < ``gradient_tolerance`` or decrease < ``function_tolerance``).
+    max_iter : int, optional (default: 100)
+        Iteration cap per start.
+    position_tolerance : float, optional (default: 1e-5)
+        Per-component position tolerance [m] at which a target counts as reached (LM stops there).
+    rotation_tolerance : float, optional (default: 1e-5)
+        Per-component rotation-vector tolerance [rad].
+    max_step : float, optional
+        Largest change of any joint in one call [rad] (the reference's "local" variant). The search box is the
+        joint limits intersected with ``q_seed +- max_step``.
+    restarts : int, optional (default: 0)
+        Extra starts tried when the target is not reached from ``q_seed``: the middle of the joint range, then
+        uniform random configurations drawn once from ``seed``. Keep 0 along trajectories (a restart mid-path
+        makes the arm jump); use a few for cold starts.
+    seed : int, optional (default: 0)
+        Seed of the restart configurations. The solver stays deterministic: the same call gives the same result.
+    gradient_tolerance, function_tolerance : float, optional (default: 1e-4, 1e-8)
+        Stopping rules of ``method="lbfgsb"``.
+    """
+
+    def __init__(
+        self,
+        robot,
+        position_weight=1.0,
+        rotation_weight=0.001,
+        dof_weights=None,
+        method="lm",
+        max_iter=100,
+        position_tolerance=1e-5,
+        rotation_tolerance=1e-5,
+        max_step=None,
+        restarts=0,
+        seed=0,
+        gradient_tolerance=1e-4,
+        function_tolerance=1e-8,
+    ):
+        self.robot = robot
+        if dof_weights is None:
+            wp = check_positive(position_weight, "position_weight", allow_zero=True)
+            wr = check_positive(rotation_weight, "rotation_weight", allow_zero=True)
+            weights = np.array([wp, wp, wp, wr, wr, wr])
+        else:
+            weights = check_vector(dof_weights, 6, "dof_weights")
+            if np.any(weights < 0):
+                raise ValueError(f"Expected non-negative dof_weights, got {weights}")
+        if not np.any(weights > 0):
+            raise ValueError("Expected at least one positive weight; all position and rotation weights are zero")
+        if method not in ("lm", "lbfgsb"):
+            raise ValueError(f"Expected method 'lm' or 'lbfgsb', got {method!r}")
+        self.weights = weights
+        self.position_weight = float(weights[0]) if dof_weights is None else None
+        self.rotation_weight = float(weights[3]) if dof_weights is None else None
+        self._sw = np.sqrt(weights)
+        self.method = method
+        self.max_iter = int(max_iter)
+        if self.max_iter < 1:
+            raise ValueError(f"Expected max_iter >= 1, got {max_iter!r}")
+        self.position_tolerance = check_positive(position_tolerance, "position_tolerance")
+        self.rotation_tolerance = check_positive(rotation_tolerance, "rotation_tolerance")
+        self.max_step = None if max_step is None else check_positive(max_step, "max_step")
+        self._max_step = -1.0 if self.max_step is None else self.max_step
+        if int(restarts) < 0:
+            raise ValueError(f"Expected restarts >= 0, got {restarts!r}")
+        self.restarts = int(restarts)
+        self.gradient_tolerance = check_positive(gradient_tolerance, "gradient_tolerance")
+        self.function_tolerance = check_positive(function_tolerance, "function_tolerance")
+        rng = np.random.default_rng(seed)
+        seeds = [0.5 * (robot.lower + robot.upper)]
+        seeds += list(rng.uniform(robot.lower, robot.upper, size=(max(self.restarts - 1, 0), robot.n_joints)))
+        self._seeds = np.ascontiguousarray(np.array(seeds)[: self.restarts].reshape(self.restarts, robot.n_joints))
+
+    def _box(self, q):
+        lo, hi = self.robot.lower, self.robot.upper
+        if self.max_step is not None:
+            lo = np.maximum(lo, q - self.max_step)
+            hi = np.minimum(hi, q + self.max_step)
+        return np.ascontiguousarray(lo), np.ascontiguousarray(hi)
+
+    def solve(self, pose, q_seed):
+        """Joint angles whose tip pose is closest to ``pose`` in the weighted metric.
+
+        Parameters
+        ----------
+        pose : array-like, shape (7,)
+            Target (x, y, z, qw, qx, qy, qz) [m]; the quaternion is normalised.
+        q_seed : array-like, shape (n_joints,)
+            Warm start [rad]; clipped into the joint limits first.
+
+        Returns
+        -------
+        IKResult
+        """
+        pose = _check_pose_fast(pose)
+        q_seed = _check_joints_fast(q_seed, self.robot.n_joints, "q_seed")
+        r = self.robot
+        if self.method == "lm":
+            q, it, E, reached, dp, dr = _ik_kernels.approximate_ik(
+                pose, q_seed, r.lower, r.upper, self._max_step, self._sw, r._fixed, r._axes, r._axis_kind,
+                self.position_tolerance, self.rotation_tolerance, self.max_iter, self._seeds,
+            )
+            return IKResult(q, bool(reached), dp, dr, int(it), 2.0 * E)
+        Rd, pd = _target(pose)
+        q = r.clip(q_seed)
+        lo, hi = self._box(q)
+        q, it, d, reached = self._solve_lbfgsb(q, lo, hi, Rd, pd)
+        dp, dr = _ik_kernels.pose_errors(q, Rd, pd, r._fixed, r._axes, r._axis_kind)
+        return IKResult(q, bool(reached), dp, dr, int(it), float(d))
+
+    def _reached(self, q, Rd, pd):
+        r = self.robot
+        n = r.n_joints
+        R, p, J, rv, f, A = np.empty((3, 3)), np.empty(3), np.empty((6, n)), np.empty(3), np.empty(6), np.empty((6, n))
+        _ik_kernels.weighted_residual(q, r._fixed, r._axes, r._axis_kind, Rd, pd, self._sw, R, p, J, rv, f, A)
+        return bool(_ik_kernels._reached(f, self._sw, self.position_tolerance, self.rotation_tolerance))
+
+    def _solve_lbfgsb(self, q0, lo, hi, Rd, pd):
+        from scipy.optimize import minimize
+
+        r = self.robot
+        args = (Rd, pd, self._sw, r._fixed, r._axes, r._axis_kind)
+        starts = [q0] + [np.clip(s, lo, hi) for s in self._seeds]
+        best = None
+        total = 0
+        for start in starts:
+            res = minimize(
+                lambda x: _ik_kernels.weighted_distance(np.ascontiguousarray(x), *args),
+                start, jac=True, method="L-BFGS-B", bounds=list(zip(lo, hi)),
+                options={"maxcor": 10, "maxiter": self.max_iter * 10, "gtol": self.gradient_tolerance,
+                         "ftol": self.function_tolerance},
+            )
+            total += int(res.nit)
+            q = np.clip(res.x, lo, hi)  # L-BFGS-B iterates are feasible; this only removes rounding dust
+            reached = self._reached(q, Rd, pd)
+            if best is None or reached or res.fun < best[2]:
+                best = (q, total, float(res.fun), reached)
+            if reached:
+                break
+        return best[0], total, best[2], best[3]
+
+    def solve_trajectory(self, poses, q_seed):
+        """Solve along a path, each waypoint warm-started from the previous solution.
+
+        Parameters
+        ----------
+        poses : array-like, shape (n_steps, 7)
+            Target poses.
+        q_seed : array-like, shape (n_joints,)
+            Start for the first waypoint [rad].
+
+        Returns
+        -------
+        list of IKResult, one per waypoint
+        """
+        poses = np.asarray(poses, dtype=np.float64)
+        if poses.ndim != 2 or poses.shape[1] != 7:
+            raise ValueError(f"Expected poses with shape (n_steps, 7), got shape {poses.shape}")
+        results = []
+        q = q_seed
+        for pose in poses:
+            res = self.solve(pose, q)
+            results.append(res)
+            q = res.q
+        return results
+
+
+class ExactIK:
+    """The "exact" IK of the reference experiments (KDL ``ChainIkSolverPos_NR_JL`` + ``ChainIkSolverVel_pinv``).
+
+    Newton-Raphson on the 6-D twist error with a truncated-SVD pseudo-inverse (singular values below ``eps``
+    are dropped), a full step, and each joint clamped to its limits after every step. Success when all six
+    twist components (m, rad) are below ``eps``. At exactly 180 degrees of rotation error the rotation axis
+    follows KDL's rule (+x for a half turn about x).
+
+    Parameters
+    ----------
+    robot : Robot
+        The kinematic chain.
+    eps : float, optional (default: 1e-5)
+        Twist tolerance and singular-value threshold.
+    max_iter : int, optional (default: 150)
+        Newton iterations.
+    """
+
+    def __init__(self, robot, eps=1e-5, max_iter=150):
+        self.robot = robot
+        self.eps = check_positive(eps, "eps")
+        self.max_iter = int(max_iter)
+        if self.max_iter < 1:
+            raise ValueError(f"Expected max_iter >= 1, got {max_iter!r}")
+
+    def solve(self, pose, q_seed):
+        """Newton-Raphson from ``q_seed`` towards ``pose``.
+
+        Parameters
+        ----------
+        pose : array-like, shape (7,)
+            Target (x, y, z, qw, qx, qy, qz) [m]; the quaternion is normalised.
+        q_seed : array-like, shape (n_joints,)
+            Start [rad]. It is not clipped: like KDL, only the iterates after each step are.
+
+        Returns
+        -------
+        IKResult
+            On failure ``success`` is False and ``q`` is the last iterate (inside the limits unless no step was
+            taken).
+        """
+        pose = _check_pose_fast(pose)
+        q_seed = _check_joints_fast(q_seed, self.robot.n_joints, "q_seed")
+        r = self.robot
+        q, it, ok, dp, dr = _ik_kernels.exact_ik(pose, q_seed, r.lower, r.upper, r._fixed, r._axes, r._axis_kind,
+                                                 self.eps, self.max_iter)
+        return IKResult(q, bool(ok), dp, dr, int(it), dp * dp + dr * dr)
