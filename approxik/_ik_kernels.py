@@ -13,14 +13,23 @@ from .rotations import left_jacobian_inverse, log_map, matrix_from_quaternion, r
 
 #: Damping floor w-bar of the LM damping lambda = mu * (E + w-bar).
 DAMPING_FLOOR = 1e-6
-#: Stall rule: stop when E fell by less than STALL_FRACTION over the last STALL_WINDOW accepted steps.
+#: Smallest damping multiplier mu (mu shrinks after successful steps, towards Gauss-Newton steps).
+MU_MIN = 1e-3
+#: Stall rule: stop when E fell by less than STALL_ABS + STALL_REL * E over the last STALL_WINDOW accepted steps.
 STALL_WINDOW = 8
-STALL_FRACTION = 0.1
+STALL_ABS = 1e-15
+STALL_REL = 1e-9
 
 
 @njit(cache=True)
 def weighted_residual(q, fixed, axes, kinds, Rd, pd, sw, R, p, J, r, f, A):
-    """Weighted pose residual and its Jacobian at ``q``.
+    """Weighted pose residual and its Jacobian at ``q`` (see :func:`weighted_residual_ws`)."""
+    return weighted_residual_ws(q, fixed, axes, kinds, Rd, pd, sw, R, p, J, r, f, A, np.empty((3, 3, 3)))
+
+
+@njit(cache=True)
+def weighted_residual_ws(q, fixed, axes, kinds, Rd, pd, sw, R, p, J, r, f, A, S):
+    """Weighted pose residual and its Jacobian at ``q``, with scratch ``S`` (3, 3, 3).
 
     ``f = sw * [p - p_des; log(R_des^T R)]`` (position in base axes, rotation vector in target axes) and
     ``A = d f / d q`` (6, n). Also leaves the tip pose in ``R``, ``p``, the geometric Jacobian in ``J`` and the
@@ -28,15 +37,15 @@ def weighted_residual(q, fixed, axes, kinds, Rd, pd, sw, R, p, J, r, f, A):
     """
     n = q.shape[0]
     forward_jacobian(q, fixed, axes, kinds, R, p, J)
-    E3 = np.empty((3, 3))
+    E3 = S[0]
     for i in range(3):
         for j in range(3):
             E3[i, j] = Rd[0, i] * R[0, j] + Rd[1, i] * R[1, j] + Rd[2, i] * R[2, j]
     log_map(E3, r)
-    Jl = np.empty((3, 3))
+    Jl = S[1]
     left_jacobian_inverse(r, Jl)
     # M = Jl @ Rd^T maps a base-frame angular velocity to the rate of the target-frame rotation vector
-    M = np.empty((3, 3))
+    M = S[2]
     for i in range(3):
         for j in range(3):
             M[i, j] = Jl[i, 0] * Rd[j, 0] + Jl[i, 1] * Rd[j, 1] + Jl[i, 2] * Rd[j, 2]
@@ -105,29 +114,24 @@ def lm_solve(q, lo, hi, Rd, pd, sw, fixed, axes, kinds, tol_p, tol_r, max_iter):
 
     Returns
     -------
-    (iterations, E, reached) : (int, float, bool)
+    (iterations, E, reached, position_error, rotation_error) : (int, float, bool, float, float)
+        The errors are the unweighted distances [m] and angle [rad] at the returned ``q``.
     """
     n = q.shape[0]
-    R = np.empty((3, 3))
-    p = np.empty(3)
-    J = np.empty((6, n))
-    r = np.empty(3)
-    f = np.empty(6)
-    A = np.empty((6, n))
-    R2 = np.empty((3, 3))
-    p2 = np.empty(3)
-    J2 = np.empty((6, n))
-    r2 = np.empty(3)
-    f2 = np.empty(6)
-    A2 = np.empty((6, n))
+    # few allocations (they dominate the cost of short warm-started solves); the rest are views
+    mats = np.empty((5, 3, 3))
+    R, R2, S = mats[0], mats[1], mats[2:]
+    vecs = np.empty((6, 6))
+    p, p2, r, r2, f, f2 = vecs[0, :3], vecs[1, :3], vecs[2, :3], vecs[3, :3], vecs[4], vecs[5]
+    jacs = np.empty((4, 6, n))
+    J, J2, A, A2 = jacs[0], jacs[1], jacs[2], jacs[3]
     H = np.empty((n, n))
-    g = np.empty(n)
-    dq = np.empty(n)
-    qn = np.empty(n)
+    nvec = np.empty((3, n))
+    g, dq, qn = nvec[0], nvec[1], nvec[2]
     free = np.empty(n, dtype=np.bool_)
     hist = np.empty(STALL_WINDOW)
 
-    E = weighted_residual(q, fixed, axes, kinds, Rd, pd, sw, R, p, J, r, f, A)
+    E = weighted_residual_ws(q, fixed, axes, kinds, Rd, pd, sw, R, p, J, r, f, A, S)
     mu = 1.0
     n_acc = 0
     it = 0
@@ -171,17 +175,19 @@ def lm_solve(q, lo, hi, Rd, pd, sw, fixed, axes, kinds, tol_p, tol_r, max_iter):
             step = max(step, abs(v - q[i]))
         if step < 1e-15:
             break  # stationary within the box
-        En = weighted_residual(qn, fixed, axes, kinds, Rd, pd, sw, R2, p2, J2, r2, f2, A2)
+        En = weighted_residual_ws(qn, fixed, axes, kinds, Rd, pd, sw, R2, p2, J2, r2, f2, A2, S)
         if En < E:
             q[:] = qn
             E = En
             f[:] = f2
             A[:, :] = A2
-            mu = max(1.0, 0.5 * mu)
+            R[:, :] = R2
+            p[:] = p2
+            mu = max(MU_MIN, 0.3 * mu)
             reached = _reached(f, sw, tol_p, tol_r)
             # ring buffer: before the write, the slot holds E of STALL_WINDOW accepted steps ago
             slot = n_acc % STALL_WINDOW
-            stalled = n_acc >= STALL_WINDOW and E > (1.0 - STALL_FRACTION) * hist[slot]
+            stalled = n_acc >= STALL_WINDOW and hist[slot] - E < STALL_ABS + STALL_REL * E
             hist[slot] = E
             n_acc += 1
             if stalled and not reached:
@@ -190,14 +196,28 @@ def lm_solve(q, lo, hi, Rd, pd, sw, fixed, axes, kinds, tol_p, tol_r, max_iter):
             mu *= 4.0
             if mu > 1e12:
                 break
-    return it, E, reached
+    dp, dr = _errors_of(R, p, Rd, pd)
+    return it, E, reached, dp, dr
+
+
+@njit(cache=True)
+def _errors_of(R, p, Rd, pd):
+    dp = math.sqrt((p[0] - pd[0]) ** 2 + (p[1] - pd[1]) ** 2 + (p[2] - pd[2]) ** 2)
+    tr = 0.0
+    for i in range(3):
+        for k in range(3):
+            tr += Rd[k, i] * R[k, i]
+    return dp, math.acos(min(1.0, max(-1.0, (tr - 1.0) / 2.0)))
 
 
 @njit(cache=True)
 def lm_solve_restarts(q, lo, hi, Rd, pd, sw, fixed, axes, kinds, tol_p, tol_r, max_iter, seeds):
     """:func:`lm_solve` from ``q``; if the target is not reached, again from each row of ``seeds`` (clipped into
-    the box) until it is. ``q`` receives the best solution (smallest E). Returns (total iterations, E, reached)."""
-    it, E, reached = lm_solve(q, lo, hi, Rd, pd, sw, fixed, axes, kinds, tol_p, tol_r, max_iter)
+    the box) until it is. ``q`` receives the best solution (smallest E).
+
+    Returns (total iterations, E, reached, position_error, rotation_error).
+    """
+    it, E, reached, dp, dr = lm_solve(q, lo, hi, Rd, pd, sw, fixed, axes, kinds, tol_p, tol_r, max_iter)
     total = it
     trial = np.empty_like(q)
     for s in range(seeds.shape[0]):
@@ -205,13 +225,13 @@ def lm_solve_restarts(q, lo, hi, Rd, pd, sw, fixed, axes, kinds, tol_p, tol_r, m
             break
         for i in range(q.shape[0]):
             trial[i] = min(max(seeds[s, i], lo[i]), hi[i])
-        it2, E2, reached2 = lm_solve(trial, lo, hi, Rd, pd, sw, fixed, axes, kinds, tol_p, tol_r, max_iter)
+        it2, E2, reached2, dp2, dr2 = lm_solve(trial, lo, hi, Rd, pd, sw, fixed, axes, kinds, tol_p, tol_r,
+                                               max_iter)
         total += it2
         if reached2 or E2 < E:
             q[:] = trial
-            E = E2
-            reached = reached2
-    return total, E, reached
+            E, reached, dp, dr = E2, reached2, dp2, dr2
+    return total, E, reached, dp, dr
 
 
 @njit(cache=True)
@@ -297,6 +317,18 @@ def nr_solve(q, lo, hi, Rd, pd, fixed, axes, kinds, eps, max_iter):
 
 
 @njit(cache=True)
+def inputs_ok(pose, q):
+    """True when pose and joints are finite and the quaternion is not (numerically) zero."""
+    for k in range(7):
+        if not math.isfinite(pose[k]):
+            return False
+    for k in range(q.shape[0]):
+        if not math.isfinite(q[k]):
+            return False
+    return pose[3] ** 2 + pose[4] ** 2 + pose[5] ** 2 + pose[6] ** 2 >= 1e-24
+
+
+@njit(cache=True)
 def pose_target(pose, Rd, pd):
     """Split a pose (x, y, z, qw, qx, qy, qz) into ``Rd`` (3, 3) and ``pd`` (3,), normalising the quaternion."""
     qn = np.empty(4)
@@ -316,13 +348,7 @@ def pose_errors(q, Rd, pd, fixed, axes, kinds):
     p = np.empty(3)
     J = np.empty((6, n))
     forward_jacobian(q, fixed, axes, kinds, R, p, J)
-    dp = math.sqrt((p[0] - pd[0]) ** 2 + (p[1] - pd[1]) ** 2 + (p[2] - pd[2]) ** 2)
-    tr = 0.0
-    for i in range(3):
-        for k in range(3):
-            tr += Rd[k, i] * R[k, i]
-    c = min(1.0, max(-1.0, (tr - 1.0) / 2.0))
-    return dp, math.acos(c)
+    return _errors_of(R, p, Rd, pd)
 
 
 @njit(cache=True)
@@ -330,9 +356,12 @@ def approximate_ik(pose, q_seed, lower, upper, max_step, sw, fixed, axes, kinds,
     """One approximate-IK call: clip the seed, build the search box (limits, optionally +-max_step around the
     seed; ``max_step <= 0`` means no step limit), solve with restarts, measure the errors.
 
-    Returns (q, iterations, E, reached, position_error, rotation_error).
+    Returns (ok, q, iterations, E, reached, position_error, rotation_error); ``ok`` is False (and nothing is
+    solved) when the inputs are not finite or the quaternion is zero.
     """
     n = q_seed.shape[0]
+    if not inputs_ok(pose, q_seed):
+        return False, q_seed.copy(), 0, 0.0, False, 0.0, 0.0
     Rd = np.empty((3, 3))
     pd = np.empty(3)
     pose_target(pose, Rd, pd)
@@ -346,18 +375,23 @@ def approximate_ik(pose, q_seed, lower, upper, max_step, sw, fixed, axes, kinds,
         if max_step > 0.0:
             lo[i] = max(lo[i], q[i] - max_step)
             hi[i] = min(hi[i], q[i] + max_step)
-    it, E, reached = lm_solve_restarts(q, lo, hi, Rd, pd, sw, fixed, axes, kinds, tol_p, tol_r, max_iter, seeds)
-    dp, dr = pose_errors(q, Rd, pd, fixed, axes, kinds)
-    return q, it, E, reached, dp, dr
+    it, E, reached, dp, dr = lm_solve_restarts(q, lo, hi, Rd, pd, sw, fixed, axes, kinds, tol_p, tol_r, max_iter,
+                                               seeds)
+    return True, q, it, E, reached, dp, dr
 
 
 @njit(cache=True)
 def exact_ik(pose, q_seed, lower, upper, fixed, axes, kinds, eps, max_iter):
-    """One exact-IK call from ``q_seed`` (not clipped). Returns (q, iterations, success, pos. error, rot. error)."""
+    """One exact-IK call from ``q_seed`` (not clipped).
+
+    Returns (ok, q, iterations, success, position_error, rotation_error); ``ok`` as in :func:`approximate_ik`.
+    """
+    if not inputs_ok(pose, q_seed):
+        return False, q_seed.copy(), 0, False, 0.0, 0.0
     Rd = np.empty((3, 3))
     pd = np.empty(3)
     pose_target(pose, Rd, pd)
     q = q_seed.copy()
     it, ok = nr_solve(q, lower, upper, Rd, pd, fixed, axes, kinds, eps, max_iter)
     dp, dr = pose_errors(q, Rd, pd, fixed, axes, kinds)
-    return q, it, ok, dp, dr
+    return True, q, it, ok, dp, dr

@@ -13,85 +13,64 @@ The tip pose is ``fixed[0] @ Rot(axes[0], q[0]) @ fixed[1] @ ... @ Rot(axes[n-1]
 """
 import math
 
+import numpy as np
 from numba import njit
 
 from .rotations import quaternion_from_matrix
 
 
 @njit(cache=True)
-def _joint_rotation(kind, axis, angle, out):
+def _chain_step(R, p, kind, axis, angle, F):
+    """In place (R, p) <- (R, p) * Rot(axis, angle) * F, with ``F`` a fixed transform (4, 4)."""
     c = math.cos(angle)
     s = math.sin(angle)
+    # M = R @ Rot(axis, angle), kept in scalars
     if kind == 2:
-        out[0, 0] = c
-        out[0, 1] = -s
-        out[0, 2] = 0.0
-        out[1, 0] = s
-        out[1, 1] = c
-        out[1, 2] = 0.0
-        out[2, 0] = 0.0
-        out[2, 1] = 0.0
-        out[2, 2] = 1.0
+        m00, m01, m02 = R[0, 0] * c + R[0, 1] * s, R[0, 1] * c - R[0, 0] * s, R[0, 2]
+        m10, m11, m12 = R[1, 0] * c + R[1, 1] * s, R[1, 1] * c - R[1, 0] * s, R[1, 2]
+        m20, m21, m22 = R[2, 0] * c + R[2, 1] * s, R[2, 1] * c - R[2, 0] * s, R[2, 2]
     elif kind == 0:
-        out[0, 0] = 1.0
-        out[0, 1] = 0.0
-        out[0, 2] = 0.0
-        out[1, 0] = 0.0
-        out[1, 1] = c
-        out[1, 2] = -s
-        out[2, 0] = 0.0
-        out[2, 1] = s
-        out[2, 2] = c
+        m00, m01, m02 = R[0, 0], R[0, 1] * c + R[0, 2] * s, R[0, 2] * c - R[0, 1] * s
+        m10, m11, m12 = R[1, 0], R[1, 1] * c + R[1, 2] * s, R[1, 2] * c - R[1, 1] * s
+        m20, m21, m22 = R[2, 0], R[2, 1] * c + R[2, 2] * s, R[2, 2] * c - R[2, 1] * s
     elif kind == 1:
-        out[0, 0] = c
-        out[0, 1] = 0.0
-        out[0, 2] = s
-        out[1, 0] = 0.0
-        out[1, 1] = 1.0
-        out[1, 2] = 0.0
-        out[2, 0] = -s
-        out[2, 1] = 0.0
-        out[2, 2] = c
+        m00, m01, m02 = R[0, 0] * c - R[0, 2] * s, R[0, 1], R[0, 0] * s + R[0, 2] * c
+        m10, m11, m12 = R[1, 0] * c - R[1, 2] * s, R[1, 1], R[1, 0] * s + R[1, 2] * c
+        m20, m21, m22 = R[2, 0] * c - R[2, 2] * s, R[2, 1], R[2, 0] * s + R[2, 2] * c
     else:
         x, y, z = axis[0], axis[1], axis[2]
         t = 1.0 - c
-        out[0, 0] = c + x * x * t
-        out[0, 1] = x * y * t - z * s
-        out[0, 2] = x * z * t + y * s
-        out[1, 0] = y * x * t + z * s
-        out[1, 1] = c + y * y * t
-        out[1, 2] = y * z * t - x * s
-        out[2, 0] = z * x * t - y * s
-        out[2, 1] = z * y * t + x * s
-        out[2, 2] = c + z * z * t
-
-
-@njit(cache=True)
-def _compose(R, p, A, b, Rout, pout):
-    """(Rout, pout) = (R, p) * (A, b); outputs may not alias inputs."""
-    for i in range(3):
-        for j in range(3):
-            Rout[i, j] = R[i, 0] * A[0, j] + R[i, 1] * A[1, j] + R[i, 2] * A[2, j]
-        pout[i] = R[i, 0] * b[0] + R[i, 1] * b[1] + R[i, 2] * b[2] + p[i]
+        a00, a01, a02 = c + x * x * t, x * y * t - z * s, x * z * t + y * s
+        a10, a11, a12 = y * x * t + z * s, c + y * y * t, y * z * t - x * s
+        a20, a21, a22 = z * x * t - y * s, z * y * t + x * s, c + z * z * t
+        m00 = R[0, 0] * a00 + R[0, 1] * a10 + R[0, 2] * a20
+        m01 = R[0, 0] * a01 + R[0, 1] * a11 + R[0, 2] * a21
+        m02 = R[0, 0] * a02 + R[0, 1] * a12 + R[0, 2] * a22
+        m10 = R[1, 0] * a00 + R[1, 1] * a10 + R[1, 2] * a20
+        m11 = R[1, 0] * a01 + R[1, 1] * a11 + R[1, 2] * a21
+        m12 = R[1, 0] * a02 + R[1, 1] * a12 + R[1, 2] * a22
+        m20 = R[2, 0] * a00 + R[2, 1] * a10 + R[2, 2] * a20
+        m21 = R[2, 0] * a01 + R[2, 1] * a11 + R[2, 2] * a21
+        m22 = R[2, 0] * a02 + R[2, 1] * a12 + R[2, 2] * a22
+    p[0] += m00 * F[0, 3] + m01 * F[1, 3] + m02 * F[2, 3]
+    p[1] += m10 * F[0, 3] + m11 * F[1, 3] + m12 * F[2, 3]
+    p[2] += m20 * F[0, 3] + m21 * F[1, 3] + m22 * F[2, 3]
+    for j in range(3):
+        R[0, j] = m00 * F[0, j] + m01 * F[1, j] + m02 * F[2, j]
+        R[1, j] = m10 * F[0, j] + m11 * F[1, j] + m12 * F[2, j]
+        R[2, j] = m20 * F[0, j] + m21 * F[1, j] + m22 * F[2, j]
 
 
 @njit(cache=True)
 def forward(q, fixed, axes, axis_kind, R, p):
     """Tip pose of the chain: write rotation into ``R`` (3, 3) and position [m] into ``p`` (3,)."""
     n = q.shape[0]
-    Ra = fixed[0, :3, :3].copy()
-    pa = fixed[0, :3, 3].copy()
-    Rb = Ra.copy()
-    pb = pa.copy()
-    Rj = Ra.copy()
-    zero = pa.copy()
-    zero[:] = 0.0
+    for i in range(3):
+        for j in range(3):
+            R[i, j] = fixed[0, i, j]
+        p[i] = fixed[0, i, 3]
     for i in range(n):
-        _joint_rotation(axis_kind[i], axes[i], q[i], Rj)
-        _compose(Ra, pa, Rj, zero, Rb, pb)
-        _compose(Rb, pb, fixed[i + 1, :3, :3], fixed[i + 1, :3, 3], Ra, pa)
-    R[:, :] = Ra
-    p[:] = pa
+        _chain_step(R, p, axis_kind[i], axes[i], q[i], fixed[i + 1])
 
 
 @njit(cache=True)
@@ -102,27 +81,20 @@ def forward_jacobian(q, fixed, axes, axis_kind, R, p, J):
     both in base coordinates (pinocchio's LOCAL_WORLD_ALIGNED, KDL's base-frame Jacobian at the tip).
     """
     n = q.shape[0]
-    Ra = fixed[0, :3, :3].copy()
-    pa = fixed[0, :3, 3].copy()
-    Rb = Ra.copy()
-    pb = pa.copy()
-    Rj = Ra.copy()
-    zero = pa.copy()
-    zero[:] = 0.0
+    for i in range(3):
+        for j in range(3):
+            R[i, j] = fixed[0, i, j]
+        p[i] = fixed[0, i, 3]
     for i in range(n):
-        # joint i frame origin and world axis (before its own rotation; the axis is invariant under it)
+        # joint i origin and world axis (the axis is invariant under the joint's own rotation)
         for k in range(3):
-            J[3 + k, i] = Ra[k, 0] * axes[i, 0] + Ra[k, 1] * axes[i, 1] + Ra[k, 2] * axes[i, 2]
-            J[k, i] = pa[k]
-        _joint_rotation(axis_kind[i], axes[i], q[i], Rj)
-        _compose(Ra, pa, Rj, zero, Rb, pb)
-        _compose(Rb, pb, fixed[i + 1, :3, :3], fixed[i + 1, :3, 3], Ra, pa)
-    R[:, :] = Ra
-    p[:] = pa
+            J[3 + k, i] = R[k, 0] * axes[i, 0] + R[k, 1] * axes[i, 1] + R[k, 2] * axes[i, 2]
+            J[k, i] = p[k]
+        _chain_step(R, p, axis_kind[i], axes[i], q[i], fixed[i + 1])
     for i in range(n):
-        dx = pa[0] - J[0, i]
-        dy = pa[1] - J[1, i]
-        dz = pa[2] - J[2, i]
+        dx = p[0] - J[0, i]
+        dy = p[1] - J[1, i]
+        dz = p[2] - J[2, i]
         wx, wy, wz = J[3, i], J[4, i], J[5, i]
         J[0, i] = wy * dz - wz * dy
         J[1, i] = wz * dx - wx * dz
@@ -132,8 +104,8 @@ def forward_jacobian(q, fixed, axes, axis_kind, R, p, J):
 @njit(cache=True)
 def forward_pose(q, fixed, axes, axis_kind, pose):
     """Tip pose as (x, y, z, qw, qx, qy, qz) written into ``pose`` (7,)."""
-    R = fixed[0, :3, :3].copy()
-    p = fixed[0, :3, 3].copy()
+    R = np.empty((3, 3))
+    p = np.empty(3)
     forward(q, fixed, axes, axis_kind, R, p)
     pose[:3] = p
     quaternion_from_matrix(R, pose[3:])

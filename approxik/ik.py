@@ -23,7 +23,7 @@ from .rotations import matrix_from_quaternion
 __all__ = ["IKResult", "ApproximateIK", "ExactIK"]
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class IKResult:
     """Outcome of one IK solve.
 
@@ -64,19 +64,21 @@ def _target(pose):
     return Rd, np.ascontiguousarray(pose[:3])
 
 
-def _check_pose_fast(pose):
-    """Like :func:`check_pose` but cheap on the common path (normalisation happens in the kernel)."""
-    if type(pose) is np.ndarray and pose.dtype == np.float64 and pose.shape == (7,):
-        s = pose[3] * pose[3] + pose[4] * pose[4] + pose[5] * pose[5] + pose[6] * pose[6]
-        if np.isfinite(pose).all() and s > 1e-24:
-            return pose
-    return check_pose(pose)
+def _as_inputs(pose, q, n):
+    """Cheap shape/type check on the common path; values are checked in the kernel (see ``_raise_bad``)."""
+    if not (type(pose) is np.ndarray and pose.dtype == np.float64 and pose.shape == (7,)
+            and pose.flags.c_contiguous):
+        pose = check_pose(pose)
+    if not (type(q) is np.ndarray and q.dtype == np.float64 and q.shape == (n,) and q.flags.c_contiguous):
+        q = check_vector(q, n, "q_seed")
+    return pose, q
 
 
-def _check_joints_fast(q, n, name):
-    if type(q) is np.ndarray and q.dtype == np.float64 and q.shape == (n,) and np.isfinite(q).all():
-        return q
-    return check_vector(q, n, name)
+def _raise_bad(pose, q, n):
+    """Raise the ValueError describing why the kernel refused ``pose`` or ``q``."""
+    check_pose(pose)
+    check_vector(q, n, "q_seed")
+    raise AssertionError("inputs were refused but pass the checks")  # pragma: no cover
 
 
 class ApproximateIK:
@@ -190,15 +192,18 @@ class ApproximateIK:
         -------
         IKResult
         """
-        pose = _check_pose_fast(pose)
-        q_seed = _check_joints_fast(q_seed, self.robot.n_joints, "q_seed")
         r = self.robot
+        pose, q_seed = _as_inputs(pose, q_seed, r.n_joints)
         if self.method == "lm":
-            q, it, E, reached, dp, dr = _ik_kernels.approximate_ik(
+            ok, q, it, E, reached, dp, dr = _ik_kernels.approximate_ik(
                 pose, q_seed, r.lower, r.upper, self._max_step, self._sw, r._fixed, r._axes, r._axis_kind,
                 self.position_tolerance, self.rotation_tolerance, self.max_iter, self._seeds,
             )
-            return IKResult(q, bool(reached), dp, dr, int(it), 2.0 * E)
+            if not ok:
+                _raise_bad(pose, q_seed, r.n_joints)
+            return IKResult(q, reached, dp, dr, it, 2.0 * E)
+        pose = check_pose(pose)
+        q_seed = check_vector(q_seed, r.n_joints, "q_seed")
         Rd, pd = _target(pose)
         q = r.clip(q_seed)
         lo, hi = self._box(q)
@@ -304,9 +309,10 @@ class ExactIK:
             On failure ``success`` is False and ``q`` is the last iterate (inside the limits unless no step was
             taken).
         """
-        pose = _check_pose_fast(pose)
-        q_seed = _check_joints_fast(q_seed, self.robot.n_joints, "q_seed")
         r = self.robot
-        q, it, ok, dp, dr = _ik_kernels.exact_ik(pose, q_seed, r.lower, r.upper, r._fixed, r._axes, r._axis_kind,
-                                                 self.eps, self.max_iter)
-        return IKResult(q, bool(ok), dp, dr, int(it), dp * dp + dr * dr)
+        pose, q_seed = _as_inputs(pose, q_seed, r.n_joints)
+        valid, q, it, ok, dp, dr = _ik_kernels.exact_ik(pose, q_seed, r.lower, r.upper, r._fixed, r._axes,
+                                                        r._axis_kind, self.eps, self.max_iter)
+        if not valid:
+            _raise_bad(pose, q_seed, r.n_joints)
+        return IKResult(q, ok, dp, dr, it, dp * dp + dr * dr)

@@ -148,21 +148,44 @@ def log_map(R, out):
     Unlike :func:`rotvec_from_matrix` (KDL's, which returns 0 below 1e-6 rad) this goes through the quaternion
     and keeps full precision for tiny angles, as a least-squares residual needs.
     """
-    q = np.empty(4)
-    quaternion_from_matrix(R, q)
-    if q[0] < 0.0:
-        for k in range(4):
-            q[k] = -q[k]
-    nv = math.sqrt(q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    # Shepperd's method in scalars (same branches as quaternion_from_matrix), then the sign with w >= 0
+    trace = R[0, 0] + R[1, 1] + R[2, 2]
+    if trace > 1e-12:
+        s = 0.5 / math.sqrt(trace + 1.0)
+        w = 0.25 / s
+        x = (R[2, 1] - R[1, 2]) * s
+        y = (R[0, 2] - R[2, 0]) * s
+        z = (R[1, 0] - R[0, 1]) * s
+    elif R[0, 0] > R[1, 1] and R[0, 0] > R[2, 2]:
+        s = 2.0 * math.sqrt(1.0 + R[0, 0] - R[1, 1] - R[2, 2])
+        w = (R[2, 1] - R[1, 2]) / s
+        x = 0.25 * s
+        y = (R[0, 1] + R[1, 0]) / s
+        z = (R[0, 2] + R[2, 0]) / s
+    elif R[1, 1] > R[2, 2]:
+        s = 2.0 * math.sqrt(1.0 + R[1, 1] - R[0, 0] - R[2, 2])
+        w = (R[0, 2] - R[2, 0]) / s
+        x = (R[0, 1] + R[1, 0]) / s
+        y = 0.25 * s
+        z = (R[1, 2] + R[2, 1]) / s
+    else:
+        s = 2.0 * math.sqrt(1.0 + R[2, 2] - R[0, 0] - R[1, 1])
+        w = (R[1, 0] - R[0, 1]) / s
+        x = (R[0, 2] + R[2, 0]) / s
+        y = (R[1, 2] + R[2, 1]) / s
+        z = 0.25 * s
+    if w < 0.0:
+        w, x, y, z = -w, -x, -y, -z
+    nv = math.sqrt(x * x + y * y + z * z)
     if nv < 1e-300:
         out[0] = 0.0
         out[1] = 0.0
         out[2] = 0.0
         return
-    s = 2.0 * math.atan2(nv, q[0]) / nv
-    out[0] = q[1] * s
-    out[1] = q[2] * s
-    out[2] = q[3] * s
+    k = 2.0 * math.atan2(nv, w) / nv
+    out[0] = x * k
+    out[1] = y * k
+    out[2] = z * k
 
 
 @njit(cache=True)
