@@ -1,0 +1,464 @@
+"""Dynamical movement primitives in the formulation of the reference experiments (bolero's C++ DMP before
+October 2016), in joint space and in Cartesian space (3-D position DMP + quaternion DMP after Ude et al. 2014).
+
+Notation: T is the execution time [s], dt the step [s], s the phase, y the position, z = T * yd the scaled
+velocity, g the goal, y0 the start.
+
+* Canonical system: n_phases = int(T / dt + 0.5) + 1 (101 for T = 1 s, dt = 0.01 s);
+  alpha_cs = (1 - 0.01 ** (1 / (n_phases - 1))) * (n_phases - 1); b = 1 - alpha_cs * dt / T;
+  s(t) = b ** (t / dt) = 0.01 ** (t / T), and t(s) = dt * ln(s) / ln(b).
+* Forcing term: 50 normalised RBFs per dimension with centres c_i = s(i T / 49), widths
+  h_i = -ln(0.8) / (c_{i+1} - c_i)^2 (h_49 = h_48), f(s) = s * sum_i w_i psi_i(s) / sum_i psi_i(s),
+  psi_i(s) = exp(-h_i (s - c_i)^2).
+* Moving goal: a fifth-order polynomial from (y0, 0, 0) at t = 0 to (g, 0, 0) at t = T, constant afterwards.
+* Transformation system (alpha = 25, beta = 6.25):
+  zd = [alpha (beta (g_t - y) + T gd_t - z) + T^2 gdd_t + f(s)] / T, integrated with explicit Euler in 4
+  sub-steps of dt / 4 (z <- z + zd h, y <- y + z_old / T * h); the phase and the polynomial time of a sub-step
+  are those at its start.
+* Quaternion DMP (one Euler step of dt per step, eta the scaled angular velocity):
+  etad = [alpha (beta * 2 log(q_g * conj(q)) - eta) + f_rot(s)] / T; q <- exp(dt / 2 * eta / T) * q;
+  eta <- eta + etad * dt, with log(q) = acos(w) * v / |v| (so 2 log is the rotation vector).
+* Step schedule: the first step after a reset returns its input unchanged; then n_phases - 1 = 100 real steps
+  follow, so an episode has 101 outputs.
+* Closed loop: the measured position (and orientation) replaces the DMP's y (and q) before every step; z and eta
+  are internal.
+* Weights are dimension-major: ``weights[d * 50 + i]`` is RBF i of dimension d. Cartesian: dimensions x, y, z,
+  then the three rotation dimensions (150 position + 150 rotation weights).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from ._validation import check_positive
+from .rotations import quaternion_conjugate, quaternion_exp, quaternion_log, quaternion_multiply
+
+__all__ = ["DMPConstants", "dmp_constants", "DMP", "CartesianDMP", "ALPHA", "BETA", "N_FEATURES"]
+
+ALPHA = 25.0
+BETA = 6.25
+N_FEATURES = 50
+OVERLAP = 0.8
+FINAL_PHASE = 0.01
+SUB_STEPS = 4
+
+
+class DMPConstants:
+    """Phase and RBF constants for one (execution_time, dt, n_features).
+
+    Attributes
+    ----------
+    execution_time, dt : float
+        T and the step [s].
+    n_phases : int
+        Number of outputs of an episode (first output = start).
+    b : float
+        Phase decay per step.
+    centers, widths : array, shape (n_features,)
+        RBF centres (in phase) and widths.
+    """
+
+    def __init__(self, execution_time, dt, n_features=N_FEATURES):
+        self.execution_time = check_positive(execution_time, "execution_time")
+        self.dt = check_positive(dt, "dt")
+        if self.dt > self.execution_time:
+            raise ValueError(f"Expected dt <= execution_time, got dt={dt}, execution_time={execution_time}")
+        n_features = int(n_features)
+        if n_features < 2:
+            raise ValueError(f"Expected n_features >= 2, got {n_features}")
+        self.n_features = n_features
+        self.n_phases = int(self.execution_time / self.dt + 0.5) + 1
+        alpha_cs = (1.0 - FINAL_PHASE ** (1.0 / (self.n_phases - 1))) * (self.n_phases - 1)
+        self.b = 1.0 - alpha_cs * self.dt / self.execution_time
+        times = np.arange(n_features) * self.execution_time / (n_features - 1)
+        self.centers = self.b ** (times / self.dt)
+        widths = np.empty(n_features)
+        widths[:-1] = -np.log(OVERLAP) / np.diff(self.centers) ** 2
+        widths[-1] = widths[-2]
+        self.widths = widths
+
+    def phase(self, t):
+        """Phase s at time t [s]."""
+        return self.b ** (np.asarray(t) / self.dt)
+
+    def activations(self, s):
+        """Normalised activations times phase, ``s * psi(s) / sum psi(s)``: shape (len(s), n_features)."""
+        s = np.atleast_1d(np.asarray(s, dtype=np.float64))
+        psi = np.exp(-self.widths * (s[:, None] - self.centers) ** 2)
+        return s[:, None] * psi / psi.sum(axis=1, keepdims=True)
+
+
+_CONSTANTS = {}
+
+
+def dmp_constants(execution_time, dt, n_features=N_FEATURES):
+    """Cached :class:`DMPConstants`."""
+    key = (float(execution_time), float(dt), int(n_features))
+    if key not in _CONSTANTS:
+        _CONSTANTS[key] = DMPConstants(*key)
+    return _CONSTANTS[key]
+
+
+# --- compiled kernels --------------------------------------------------------------------------------------------
+@njit(cache=True)
+def forcing_term(s, weights, centers, widths, out):
+    """``out[d] = s * sum_i w[d, i] psi_i(s) / sum_i psi_i(s)`` for weights (n_dims, n_features)."""
+    n_dims, n_features = weights.shape
+    total = 0.0
+    for d in range(n_dims):
+        out[d] = 0.0
+    for i in range(n_features):
+        psi = math.exp(-widths[i] * (s - centers[i]) ** 2)
+        total += psi
+        for d in range(n_dims):
+            out[d] += weights[d, i] * psi
+    for d in range(n_dims):
+        out[d] = s * out[d] / total
+
+
+@njit(cache=True)
+def _min_jerk(y0, g, t, T):
+    """Fifth-order polynomial with zero boundary velocities and accelerations: (g_t, gd_t, gdd_t)."""
+    if t >= T:
+        return g, 0.0, 0.0
+    tau = t / T
+    a = g - y0
+    pos = y0 + a * tau**3 * (10.0 - 15.0 * tau + 6.0 * tau**2)
+    vel = a * tau**2 * (30.0 - 60.0 * tau + 30.0 * tau**2) / T
+    acc = a * tau * (60.0 - 180.0 * tau + 120.0 * tau**2) / (T * T)
+    return pos, vel, acc
+
+
+@njit(cache=True)
+def position_step(y, z, s, y0, g, weights, centers, widths, T, dt, b, f):
+    """One DMP step (4 explicit-Euler sub-steps) in place on ``y`` and ``z``; returns the new phase.
+
+    Parameters
+    ----------
+    y, z : array, shape (n_dims,)
+        Position (replaced by the measurement before the call) and scaled velocity.
+    s : float
+        Phase at the start of the step.
+    y0, g : array, shape (n_dims,)
+        Start and goal of the moving goal.
+    weights : array, shape (n_dims, n_features)
+    f : array, shape (n_dims,)
+        Scratch for the forcing term.
+    """
+    n_dims = y.shape[0]
+    h = dt / SUB_STEPS
+    log_b = math.log(b)
+    for _ in range(SUB_STEPS):
+        t = dt * math.log(s) / log_b
+        forcing_term(s, weights, centers, widths, f)
+        for d in range(n_dims):
+            gt, gdt, gddt = _min_jerk(y0[d], g[d], t, T)
+            zd = (ALPHA * (BETA * (gt - y[d]) + T * gdt - z[d]) + T * T * gddt + f[d]) / T
+            z_old = z[d]
+            z[d] = z_old + zd * h
+            y[d] = y[d] + z_old / T * h
+        s = b ** ((t + h) / dt)
+    return s
+
+
+@njit(cache=True)
+def quaternion_step(q, eta, s, q_goal, weights, centers, widths, T, dt, out):
+    """One quaternion-DMP Euler step from the (measured, unit) quaternion ``q``; ``eta`` updated in place.
+
+    ``q`` is first flipped into the goal's hemisphere (the log error is sign sensitive). The new orientation is
+    written into ``out`` (4,).
+    """
+    qc = np.empty(4)
+    if q[0] * q_goal[0] + q[1] * q_goal[1] + q[2] * q_goal[2] + q[3] * q_goal[3] < 0.0:
+        for k in range(4):
+            qc[k] = -q[k]
+    else:
+        for k in range(4):
+            qc[k] = q[k]
+    conj = np.empty(4)
+    quaternion_conjugate(qc, conj)
+    err = np.empty(4)
+    quaternion_multiply(q_goal, conj, err)
+    log = np.empty(3)
+    quaternion_log(err, log)
+    f = np.empty(3)
+    forcing_term(s, weights, centers, widths, f)
+    v = np.empty(3)
+    for k in range(3):
+        v[k] = dt / 2.0 * eta[k] / T
+    rot = np.empty(4)
+    quaternion_exp(v, rot)
+    quaternion_multiply(rot, qc, out)
+    for k in range(3):
+        etad = (ALPHA * (BETA * 2.0 * log[k] - eta[k]) + f[k]) / T
+        eta[k] += etad * dt
+
+
+# --- Python API -----------------------------------------------------------------------------------------------------
+def _check_weights(weights, n_dims, n_features, name="weights"):
+    w = np.asarray(weights, dtype=np.float64)
+    if w.shape == (n_dims * n_features,):
+        w = w.reshape(n_dims, n_features)
+    if w.shape != (n_dims, n_features):
+        raise ValueError(
+            f"Expected {name} with {n_dims * n_features} values (shape ({n_dims * n_features},) or "
+            f"({n_dims}, {n_features})), got shape {np.shape(weights)}"
+        )
+    if not np.all(np.isfinite(w)):
+        raise ValueError(f"Expected finite {name}")
+    return np.ascontiguousarray(w)
+
+
+def _ridge(X, F, regularization):
+    """Weights (n_dims, n_features) minimising |X w - F|^2 + regularization |w|^2 per dimension."""
+    A = X.T @ X + regularization * np.eye(X.shape[1])
+    return np.linalg.solve(A, X.T @ F).T
+
+
+class DMP:
+    """Position DMP for n_dims dimensions (joint space, or the translation of a Cartesian DMP).
+
+    Parameters
+    ----------
+    n_dims : int
+        Number of dimensions.
+    execution_time : float, optional (default: 1.0)
+        T [s].
+    dt : float, optional (default: 0.01)
+        Step [s].
+    n_features : int, optional (default: 50)
+        RBFs per dimension.
+
+    Attributes
+    ----------
+    weights : array, shape (n_dims * n_features,)
+        Dimension-major forcing-term weights.
+    start, goal : array, shape (n_dims,)
+        Start y0 of the moving goal and goal g. ``start`` may be None: then the first measured position is used.
+    """
+
+    def __init__(self, n_dims, execution_time=1.0, dt=0.01, n_features=N_FEATURES):
+        self.n_dims = int(n_dims)
+        self.constants = dmp_constants(execution_time, dt, n_features)
+        self.weights = np.zeros(self.n_dims * self.constants.n_features)
+        self.start = None
+        self.goal = np.zeros(self.n_dims)
+        self.reset()
+
+    @property
+    def n_weights(self):
+        """Number of weights (n_dims * n_features)."""
+        return self.weights.size
+
+    def set_weights(self, weights):
+        """Set the flat, dimension-major weight vector."""
+        self.weights = _check_weights(weights, self.n_dims, self.constants.n_features).ravel().copy()
+
+    def configure(self, start=None, goal=None):
+        """Set the start (None: the first measured position) and the goal."""
+        if start is not None:
+            self.start = _check_state(start, self.n_dims, "start")
+        if goal is not None:
+            self.goal = _check_state(goal, self.n_dims, "goal")
+
+    def reset(self):
+        """Restart the schedule: the next :meth:`step` returns its input unchanged."""
+        self._n_steps = 0
+        self._s = 1.0
+        self._z = np.zeros(self.n_dims)
+        self._y0 = None
+
+    def can_step(self):
+        """True until the episode's n_phases outputs have been produced."""
+        return self._n_steps < self.constants.n_phases
+
+    def step(self, y):
+        """Advance one step from the measured position ``y`` (n_dims,) and return the desired position."""
+        y = _check_state(y, self.n_dims, "y").copy()
+        if not self.can_step():
+            raise RuntimeError("The DMP episode is over; call reset() first")
+        if self._n_steps == 0:
+            self._y0 = y.copy() if self.start is None else self.start.copy()
+        else:
+            c = self.constants
+            w = self.weights.reshape(self.n_dims, c.n_features)
+            self._s = position_step(y, self._z, self._s, self._y0, self.goal, w, c.centers, c.widths,
+                                    c.execution_time, c.dt, c.b, np.empty(self.n_dims))
+        self._n_steps += 1
+        return y
+
+    def open_loop(self, start=None):
+        """Roll the DMP out on its own output: positions of shape (n_phases, n_dims)."""
+        start = self.start if start is None else _check_state(start, self.n_dims, "start")
+        if start is None:
+            raise ValueError("Expected a start position (configure(start=...) or open_loop(start))")
+        self.reset()
+        Y = [self.step(start)]
+        while self.can_step():
+            Y.append(self.step(Y[-1]))
+        self.reset()
+        return np.array(Y)
+
+    def imitate(self, Y, regularization=1e-10):
+        """Learn weights, start and goal from a demonstration sampled every dt.
+
+        Parameters
+        ----------
+        Y : array-like, shape (n_phases, n_dims)
+            Demonstrated positions at t = 0, dt, ..., T.
+        regularization : float, optional (default: 1e-10)
+            Ridge coefficient of the least-squares fit.
+        """
+        c = self.constants
+        Y = np.asarray(Y, dtype=np.float64)
+        if Y.shape != (c.n_phases, self.n_dims) or not np.all(np.isfinite(Y)):
+            raise ValueError(f"Expected a finite demonstration with shape ({c.n_phases}, {self.n_dims}), "
+                             f"got shape {Y.shape}")
+        T = c.execution_time
+        t = np.arange(c.n_phases) * c.dt
+        Yd = np.gradient(Y, c.dt, axis=0)
+        Ydd = np.gradient(Yd, c.dt, axis=0)
+        y0, g = Y[0], Y[-1]
+        tau = np.clip(t / T, 0, 1)[:, None]
+        gt = y0 + (g - y0) * tau**3 * (10 - 15 * tau + 6 * tau**2)
+        gdt = (g - y0) * tau**2 * (30 - 60 * tau + 30 * tau**2) / T
+        gddt = (g - y0) * tau * (60 - 180 * tau + 120 * tau**2) / T**2
+        F = T * T * Ydd - ALPHA * (BETA * (gt - Y) + T * gdt - T * Yd) - T * T * gddt
+        X = c.activations(c.phase(t))
+        self.weights = _ridge(X, F, regularization).ravel()
+        self.start = y0.copy()
+        self.goal = g.copy()
+
+
+class CartesianDMP:
+    """Cartesian DMP: a 3-D position DMP and a quaternion DMP sharing one phase.
+
+    Poses are (x, y, z, qw, qx, qy, qz). The weight vector has 6 * n_features entries: x, y, z, then the three
+    rotation dimensions, each block of n_features RBFs.
+    """
+
+    def __init__(self, execution_time=1.0, dt=0.01, n_features=N_FEATURES):
+        self.constants = dmp_constants(execution_time, dt, n_features)
+        self.weights = np.zeros(6 * self.constants.n_features)
+        self.start = np.array([0, 0, 0, 1.0, 0, 0, 0])
+        self.goal = np.array([0, 0, 0, 1.0, 0, 0, 0])
+        self.reset()
+
+    @property
+    def n_weights(self):
+        """Number of weights (6 * n_features)."""
+        return self.weights.size
+
+    def set_weights(self, weights):
+        """Set the flat weight vector (position block, then rotation block)."""
+        self.weights = _check_weights(weights, 6, self.constants.n_features).ravel().copy()
+
+    def configure(self, start=None, goal=None):
+        """Set start and goal poses (x, y, z, qw, qx, qy, qz); quaternions are normalised."""
+        from ._validation import check_pose
+
+        if start is not None:
+            self.start = check_pose(start, "start")
+        if goal is not None:
+            self.goal = check_pose(goal, "goal")
+
+    def reset(self):
+        """Restart the schedule: the next :meth:`step` returns its input unchanged."""
+        self._n_steps = 0
+        self._s = 1.0
+        self._z = np.zeros(3)
+        self._eta = np.zeros(3)
+
+    def can_step(self):
+        """True until the episode's n_phases outputs have been produced."""
+        return self._n_steps < self.constants.n_phases
+
+    def step(self, pose):
+        """Advance one step from the measured pose (7,) and return the desired pose."""
+        from ._validation import check_pose
+
+        pose = check_pose(pose, "pose")
+        if not self.can_step():
+            raise RuntimeError("The DMP episode is over; call reset() first")
+        out = pose.copy()
+        if self._n_steps > 0:
+            c = self.constants
+            w = self.weights.reshape(6, c.n_features)
+            y = pose[:3].copy()
+            s = self._s
+            self._s = position_step(y, self._z, s, self.start[:3], self.goal[:3], w[:3], c.centers, c.widths,
+                                    c.execution_time, c.dt, c.b, np.empty(3))
+            out[:3] = y
+            quaternion_step(pose[3:], self._eta, s, self.goal[3:], np.ascontiguousarray(w[3:]), c.centers,
+                            c.widths, c.execution_time, c.dt, out[3:])
+        self._n_steps += 1
+        return out
+
+    def open_loop(self):
+        """Roll out on its own output from ``start``: poses of shape (n_phases, 7)."""
+        self.reset()
+        P = [self.step(self.start)]
+        while self.can_step():
+            P.append(self.step(P[-1]))
+        self.reset()
+        return np.array(P)
+
+    def imitate(self, P, regularization=1e-10):
+        """Learn weights, start and goal from a demonstrated pose trajectory sampled every dt.
+
+        Parameters
+        ----------
+        P : array-like, shape (n_phases, 7)
+            Demonstrated poses (x, y, z, qw, qx, qy, qz) at t = 0, dt, ..., T.
+        regularization : float, optional (default: 1e-10)
+            Ridge coefficient.
+        """
+        c = self.constants
+        P = np.asarray(P, dtype=np.float64)
+        if P.shape != (c.n_phases, 7) or not np.all(np.isfinite(P)):
+            raise ValueError(f"Expected a finite pose demonstration with shape ({c.n_phases}, 7), "
+                             f"got shape {P.shape}")
+        pos = DMP(3, c.execution_time, c.dt, c.n_features)
+        pos.imitate(P[:, :3], regularization)
+        Q = P[:, 3:] / np.linalg.norm(P[:, 3:], axis=1, keepdims=True)
+        for i in range(1, len(Q)):  # make the demonstration sign-continuous
+            if Q[i] @ Q[i - 1] < 0:
+                Q[i] = -Q[i]
+        g = Q[-1]
+        T, dt = c.execution_time, c.dt
+        omega = np.empty((len(Q), 3))
+        for i in range(len(Q)):
+            a, b_ = Q[max(i - 1, 0)], Q[min(i + 1, len(Q) - 1)]
+            omega[i] = 2 * _qlog(_qmul(b_, _qconj(a))) / ((min(i + 1, len(Q) - 1) - max(i - 1, 0)) * dt)
+        omegad = np.gradient(omega, dt, axis=0)
+        err = np.array([2 * _qlog(_qmul(g, _qconj(q))) for q in Q])
+        F = T * T * omegad - ALPHA * (BETA * err - T * omega)
+        X = c.activations(c.phase(np.arange(c.n_phases) * dt))
+        rot = _ridge(X, F, regularization)
+        self.weights = np.concatenate([pos.weights, rot.ravel()])
+        self.start = np.r_[P[0, :3], Q[0]]
+        self.goal = np.r_[P[-1, :3], g]
+
+
+def _qmul(a, b):
+    out = np.empty(4)
+    quaternion_multiply(np.ascontiguousarray(a), np.ascontiguousarray(b), out)
+    return out
+
+
+def _qconj(q):
+    return np.array([q[0], -q[1], -q[2], -q[3]])
+
+
+def _qlog(q):
+    out = np.empty(3)
+    quaternion_log(np.ascontiguousarray(q), out)
+    return out
+
+
+def _check_state(y, n, name):
+    from ._validation import check_vector
+
+    return check_vector(y, n, name)

@@ -1,0 +1,241 @@
+"""The three policy spaces: a weight vector -> an executed joint trajectory, in the closed loop of the reference.
+
+* ``joint``: a joint-space DMP (7 x 50 = 350 weights) commands joint angles directly.
+* ``cartesian-approx``: a Cartesian DMP (6 x 50 = 300 weights) commands poses; the approximate IK
+  (w_pos = 1.0, w_rot = 0.001 by default) turns each into joint angles, warm-started from the measured joints.
+* ``cartesian-exact``: the same Cartesian DMP through the exact IK (eps 1e-5, 150 iterations); when the exact IK
+  fails the command is dropped and the robot holds its previous joints.
+
+Every step of an episode (101 for T = 1 s, dt = 0.01 s):
+
+1. the measured state is fed to the DMP (joint angles, or the flange pose FK(q));
+2. the DMP steps (the first step returns its input unchanged);
+3. Cartesian spaces: q_cmd = IK(desired pose, warm start = measured joints);
+4. the environment takes a finite command, clipped to the joint limits when the problem clips, and records q.
+
+The whole episode runs in one compiled kernel.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+
+from ._ik_kernels import _errors_of, lm_solve, nr_solve, pose_target
+from ._kinematics import forward_jacobian, forward_pose
+from .dmp import position_step, quaternion_step
+
+__all__ = ["SPACES", "EpisodeTrace", "run_joint_episode", "run_cartesian_episode", "run_cartesian_episode_python"]
+
+#: Names of the policy spaces, as used in the CLI, files and recordings.
+SPACES = ("joint", "cartesian-approx", "cartesian-exact")
+
+IK_APPROX = 0
+IK_EXACT = 1
+
+
+@dataclass
+class EpisodeTrace:
+    """What one episode executed.
+
+    Attributes
+    ----------
+    joints : array, shape (n_steps, n_joints)
+        Executed (measured) joint angles [rad].
+    poses : array, shape (n_steps, 7)
+        Flange poses FK(joints) (x, y, z, qw, qx, qy, qz).
+    desired : array, shape (n_steps, 7) or (n_steps, n_joints)
+        The policy's commands before the IK: poses (Cartesian spaces) or joint angles (joint space).
+    ik_position_error, ik_rotation_error : array, shape (n_steps,)
+        Distance [m] / angle [rad] between the desired pose and the IK solution's pose (zeros for ``joint``).
+    ik_failed : array of bool, shape (n_steps,)
+        Steps whose command was dropped (exact IK failed; the robot held its joints).
+    """
+
+    joints: np.ndarray
+    poses: np.ndarray
+    desired: np.ndarray
+    ik_position_error: np.ndarray
+    ik_rotation_error: np.ndarray
+    ik_failed: np.ndarray
+
+
+@njit(cache=True)
+def _env_apply(q, cmd, lower, upper, clip):
+    for k in range(q.shape[0]):
+        if not np.isfinite(cmd[k]):
+            return  # the environment ignores non-finite commands
+    for k in range(q.shape[0]):
+        v = cmd[k]
+        if clip:
+            v = min(max(v, lower[k]), upper[k])
+        q[k] = v
+
+
+@njit(cache=True)
+def joint_episode(W, q_start, goal, lower, upper, clip, centers, widths, T, dt, b, n_steps,
+                  fixed, axes, kinds, Q, P, D):
+    """Joint-space episode; fills Q (n_steps, n) joints, P (n_steps, 7) poses, D (n_steps, n) commands."""
+    n = q_start.shape[0]
+    q = q_start.copy()
+    y0 = q_start.copy()
+    z = np.zeros(n)
+    y = np.empty(n)
+    f = np.empty(n)
+    s = 1.0
+    for t in range(n_steps):
+        for k in range(n):
+            y[k] = q[k]
+        if t > 0:
+            s = position_step(y, z, s, y0, goal, W, centers, widths, T, dt, b, f)
+        D[t] = y
+        _env_apply(q, y, lower, upper, clip)
+        Q[t] = q
+        forward_pose(q, fixed, axes, kinds, P[t])
+
+
+@njit(cache=True)
+def cartesian_episode(W, x0, goal, q_init, lower, upper, clip, ik_kind, sw, tol_p, tol_r, max_iter, eps,
+                      nr_max_iter, centers, widths, T, dt, b, n_steps, fixed, axes, kinds,
+                      Q, P, D, err_p, err_r, failed):
+    """Cartesian episode through the approximate (``ik_kind`` 0) or exact (1) IK; fills the output arrays."""
+    n = q_init.shape[0]
+    q = q_init.copy()
+    z = np.zeros(3)
+    eta = np.zeros(3)
+    y = np.empty(3)
+    f = np.empty(3)
+    pose = np.empty(7)
+    Wp = W[:3].copy()
+    Wr = W[3:].copy()
+    Rd = np.empty((3, 3))
+    pd = np.empty(3)
+    cmd = np.empty(n)
+    R = np.empty((3, 3))
+    p = np.empty(3)
+    J = np.empty((6, n))
+    s = 1.0
+    for t in range(n_steps):
+        forward_pose(q, fixed, axes, kinds, pose)
+        des = D[t]
+        for k in range(7):
+            des[k] = pose[k]
+        if t > 0:
+            for k in range(3):
+                y[k] = pose[k]
+            s_start = s
+            s = position_step(y, z, s, x0[:3], goal[:3], Wp, centers, widths, T, dt, b, f)
+            quaternion_step(pose[3:], eta, s_start, goal[3:], Wr, centers, widths, T, dt, des[3:])
+            for k in range(3):
+                des[k] = y[k]
+        pose_target(des, Rd, pd)
+        ok = True
+        if ik_kind == IK_APPROX:
+            for k in range(n):
+                cmd[k] = min(max(q[k], lower[k]), upper[k])
+            lm_solve(cmd, lower, upper, Rd, pd, sw, fixed, axes, kinds, tol_p, tol_r, max_iter)
+        else:
+            for k in range(n):
+                cmd[k] = q[k]
+            it, ok = nr_solve(cmd, lower, upper, Rd, pd, fixed, axes, kinds, eps, nr_max_iter)
+        forward_jacobian(cmd, fixed, axes, kinds, R, p, J)
+        err_p[t], err_r[t] = _errors_of(R, p, Rd, pd)
+        failed[t] = not ok
+        if ok:
+            _env_apply(q, cmd, lower, upper, clip)
+        Q[t] = q
+        forward_pose(q, fixed, axes, kinds, P[t])
+
+
+def run_joint_episode(robot, constants, weights, q_start, goal, clip=True):
+    """Execute a joint-space DMP episode.
+
+    Parameters
+    ----------
+    robot : Robot
+    constants : DMPConstants
+    weights : array, shape (n_joints, n_features)
+    q_start, goal : array, shape (n_joints,)
+        Start (the robot's joints at reset) and goal joint angles [rad].
+    clip : bool, optional (default: True)
+        Clip commands to the joint limits.
+
+    Returns
+    -------
+    EpisodeTrace
+    """
+    c = constants
+    n = robot.n_joints
+    N = c.n_phases
+    Q, P, D = np.empty((N, n)), np.empty((N, 7)), np.empty((N, n))
+    joint_episode(weights, q_start, goal, robot.lower, robot.upper, clip, c.centers, c.widths, c.execution_time,
+                  c.dt, c.b, N, robot._fixed, robot._axes, robot._axis_kind, Q, P, D)
+    zeros = np.zeros(N)
+    return EpisodeTrace(Q, P, D, zeros, zeros.copy(), np.zeros(N, dtype=bool))
+
+
+def run_cartesian_episode(robot, constants, weights, x0, goal, q_init, ik, clip=True):
+    """Execute a Cartesian DMP episode through an IK.
+
+    Parameters
+    ----------
+    robot : Robot
+    constants : DMPConstants
+    weights : array, shape (6, n_features)
+    x0, goal : array, shape (7,)
+        Start and goal poses of the DMP.
+    q_init : array, shape (n_joints,)
+        The robot's joints at reset [rad].
+    ik : ApproximateIK or ExactIK
+        The solver and its settings (``restarts`` and ``max_step`` are not used along the trajectory).
+    clip : bool, optional (default: True)
+
+    Returns
+    -------
+    EpisodeTrace
+    """
+    from .ik import ApproximateIK
+
+    c = constants
+    n = robot.n_joints
+    N = c.n_phases
+    Q, P, D = np.empty((N, n)), np.empty((N, 7)), np.empty((N, 7))
+    err_p, err_r, failed = np.empty(N), np.empty(N), np.empty(N, dtype=bool)
+    if isinstance(ik, ApproximateIK):
+        kind, sw, tol_p, tol_r, max_iter, eps, nr_iter = (IK_APPROX, ik._sw, ik.position_tolerance,
+                                                          ik.rotation_tolerance, ik.max_iter, 1e-5, 1)
+    else:
+        kind, sw, tol_p, tol_r, max_iter, eps, nr_iter = IK_EXACT, np.ones(6), 1e-5, 1e-5, 1, ik.eps, ik.max_iter
+    x0 = np.ascontiguousarray(x0, dtype=np.float64)
+    goal = np.ascontiguousarray(goal, dtype=np.float64)
+    cartesian_episode(weights, x0, goal, q_init, robot.lower, robot.upper, clip, kind, sw, tol_p, tol_r, max_iter,
+                      eps, nr_iter, c.centers, c.widths, c.execution_time, c.dt, c.b, N, robot._fixed,
+                      robot._axes, robot._axis_kind, Q, P, D, err_p, err_r, failed)
+    return EpisodeTrace(Q, P, D, err_p, err_r, failed)
+
+
+def run_cartesian_episode_python(robot, constants, weights, x0, goal, q_init, ik, clip=True):
+    """The same episode as :func:`run_cartesian_episode`, stepped from Python with :class:`CartesianDMP` and the
+    solver's own ``solve`` (any method, e.g. ``"lbfgsb"``). Slow; the reference path for tests and baselines."""
+    from .dmp import CartesianDMP
+
+    c = constants
+    dmp = CartesianDMP(c.execution_time, c.dt, c.n_features)
+    dmp.set_weights(weights)
+    dmp.configure(start=x0, goal=goal)
+    N = c.n_phases
+    n = robot.n_joints
+    Q, P, D = np.empty((N, n)), np.empty((N, 7)), np.empty((N, 7))
+    err_p, err_r, failed = np.empty(N), np.empty(N), np.empty(N, dtype=bool)
+    q = np.array(q_init, dtype=np.float64)
+    for t in range(N):
+        D[t] = dmp.step(robot.forward(q))
+        res = ik.solve(D[t], q)
+        err_p[t], err_r[t], failed[t] = res.position_error, res.rotation_error, not res.success
+        if res.success or not hasattr(ik, "eps"):  # the approximate IK never fails
+            failed[t] = False
+            q = np.clip(res.q, robot.lower, robot.upper) if clip else res.q
+        Q[t] = q
+        P[t] = robot.forward(q)
+    return EpisodeTrace(Q, P, D, err_p, err_r, failed)
