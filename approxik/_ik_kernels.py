@@ -269,6 +269,140 @@ def kdl_twist(R, p, Rd, pd, tw):
 
 
 @njit(cache=True)
+def _jacobi_pinv_solve(J, v, eps, W, V, out):
+    """``out = J^+ v`` by a one-sided (Hestenes) Jacobi SVD of ``J^T``.
+
+    Plane rotations V (m x m) orthogonalise the m columns of W = J^T V (n x m); then sigma_j = |W_j|, the left
+    singular vectors of J are the columns of V and J^+ v = sum over sigma_j >= eps of W_j (V_j . v) / sigma_j^2.
+    Singular values come out to high relative accuracy.
+    """
+    m, n = J.shape
+    for i in range(n):
+        for j in range(m):
+            W[i, j] = J[j, i]
+    for i in range(m):
+        for j in range(m):
+            V[i, j] = 1.0 if i == j else 0.0
+    fro2 = 0.0
+    for i in range(n):
+        for j in range(m):
+            fro2 += W[i, j] * W[i, j]
+    tiny = 1e-30 * fro2  # columns below 1e-15 of |J|_F are numerically zero
+    for _ in range(60):
+        rotated = False
+        for i in range(m - 1):
+            for j in range(i + 1, m):
+                a = 0.0
+                b = 0.0
+                c = 0.0
+                for k in range(n):
+                    a += W[k, i] * W[k, i]
+                    b += W[k, j] * W[k, j]
+                    c += W[k, i] * W[k, j]
+                if a <= tiny or b <= tiny or abs(c) <= 1e-14 * math.sqrt(a * b):
+                    continue
+                rotated = True
+                zeta = (b - a) / (2.0 * c)
+                t = (1.0 if zeta >= 0.0 else -1.0) / (abs(zeta) + math.sqrt(1.0 + zeta * zeta))
+                cs = 1.0 / math.sqrt(1.0 + t * t)
+                sn = cs * t
+                for k in range(n):
+                    wi = W[k, i]
+                    wj = W[k, j]
+                    W[k, i] = cs * wi - sn * wj
+                    W[k, j] = sn * wi + cs * wj
+                for k in range(m):
+                    vi = V[k, i]
+                    vj = V[k, j]
+                    V[k, i] = cs * vi - sn * vj
+                    V[k, j] = sn * vi + cs * vj
+        if not rotated:
+            break
+    for i in range(n):
+        out[i] = 0.0
+    for j in range(m):
+        s2 = 0.0
+        for k in range(n):
+            s2 += W[k, j] * W[k, j]
+        if math.sqrt(s2) < eps:
+            continue
+        uv = 0.0
+        for k in range(m):
+            uv += V[k, j] * v[k]
+        coef = uv / s2
+        for i in range(n):
+            out[i] += coef * W[i, j]
+
+
+#: The Cholesky path of :func:`truncated_pinv_solve` is taken when sigma_min(J) is provably above this.
+CHOLESKY_SIGMA_MIN = 1e-2
+
+
+@njit(cache=True)
+def truncated_pinv_solve(J, v, eps, W, V, out):
+    """``out = J^+ v`` with the singular values of J (m x n, m <= n) below ``eps`` treated as zero.
+
+    When J is well conditioned the answer is the minimum-norm solution ``J^T (J J^T)^{-1} v``, computed with a
+    Cholesky factor L of J J^T. ``1 / |L^{-1}|_F^2`` is a lower bound of lambda_min(J J^T); when it proves
+    sigma_min(J) >= CHOLESKY_SIGMA_MIN (>= eps) no singular value is truncated and this path is exact up to
+    rounding of a matrix with condition number below 4e4. Otherwise (near singularities) a one-sided Jacobi SVD
+    is used. ``W`` (n, m) and ``V`` (m, m) are scratch.
+    """
+    m, n = J.shape
+    L = V  # reuse the m x m scratch for the factor
+    ok = True
+    for i in range(m):
+        for j in range(i + 1):
+            s = 0.0
+            for k in range(n):
+                s += J[i, k] * J[j, k]
+            for k in range(j):
+                s -= L[i, k] * L[j, k]
+            if i == j:
+                if s <= 0.0:
+                    ok = False
+                    break
+                L[i, i] = math.sqrt(s)
+            else:
+                L[i, j] = s / L[j, j]
+        if not ok:
+            break
+    if ok and eps <= CHOLESKY_SIGMA_MIN:
+        # |L^{-1}|_F^2 by forward substitution on the identity (L^{-1} kept in W[:m, :m])
+        inv_fro2 = 0.0
+        for c in range(m):
+            for i in range(m):
+                if i < c:
+                    W[i, c] = 0.0
+                    continue
+                s = 1.0 if i == c else 0.0
+                for k in range(c, i):
+                    s -= L[i, k] * W[k, c]
+                W[i, c] = s / L[i, i]
+                inv_fro2 += W[i, c] * W[i, c]
+        if inv_fro2 * CHOLESKY_SIGMA_MIN * CHOLESKY_SIGMA_MIN < 1.0:
+            # y = (L L^T)^{-1} v, then out = J^T y
+            y = np.empty(m)
+            for i in range(m):
+                s = v[i]
+                for k in range(i):
+                    s -= L[i, k] * y[k]
+                y[i] = s / L[i, i]
+            for i in range(m - 1, -1, -1):
+                s = y[i]
+                for k in range(i + 1, m):
+                    s -= L[k, i] * y[k]
+                y[i] = s / L[i, i]
+            for i in range(n):
+                s = 0.0
+                for k in range(m):
+                    s += J[k, i] * y[k]
+                out[i] = s
+            return
+    _jacobi_pinv_solve(J, v, eps, W, V, out)
+
+
+@njit(cache=True)
 def nr_solve(q, lo, hi, Rd, pd, fixed, axes, kinds, eps, max_iter):
     """KDL ``ChainIkSolverPos_NR_JL`` with the ``ChainIkSolverVel_pinv`` velocity solver; ``q`` updated in place.
 
@@ -286,6 +420,9 @@ def nr_solve(q, lo, hi, Rd, pd, fixed, axes, kinds, eps, max_iter):
     p = np.empty(3)
     J = np.empty((6, n))
     tw = np.empty(6)
+    W = np.empty((n, 6))
+    V = np.empty((6, 6))
+    dq = np.empty(n)
     for it in range(max_iter):
         forward_jacobian(q, fixed, axes, kinds, R, p, J)
         kdl_twist(R, p, Rd, pd, tw)
@@ -296,18 +433,9 @@ def nr_solve(q, lo, hi, Rd, pd, fixed, axes, kinds, eps, max_iter):
                 break
         if done:
             return it, True
-        U, S, Vt = np.linalg.svd(J, full_matrices=False)
-        tmp = np.zeros(S.shape[0])
-        for i in range(S.shape[0]):
-            s = 0.0
-            for j in range(6):
-                s += U[j, i] * tw[j]
-            tmp[i] = 0.0 if abs(S[i]) < eps else s / S[i]
+        truncated_pinv_solve(J, tw, eps, W, V, dq)
         for i in range(n):
-            s = 0.0
-            for j in range(S.shape[0]):
-                s += Vt[j, i] * tmp[j]
-            v = q[i] + s
+            v = q[i] + dq[i]
             if v < lo[i]:
                 v = lo[i]
             if v > hi[i]:

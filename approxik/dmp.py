@@ -58,6 +58,13 @@ class DMPConstants:
         Phase decay per step.
     centers, widths : array, shape (n_features,)
         RBF centres (in phase) and widths.
+    substep_phases, substep_times : array, shape (n_phases - 1, 4)
+        Phase and time at the start of each integration sub-step of each real step.
+    activations : array, shape (n_phases - 1, 4, n_features)
+        ``s * psi(s) / sum psi(s)`` at those phases.
+    goal_basis : array, shape (n_phases - 1, 4, 3)
+        Fifth-order moving-goal factors at those times: ``g_t = y0 + (g - y0) * B[..., 0]``,
+        ``gd_t = (g - y0) * B[..., 1]``, ``gdd_t = (g - y0) * B[..., 2]``.
     """
 
     def __init__(self, execution_time, dt, n_features=N_FEATURES):
@@ -78,12 +85,36 @@ class DMPConstants:
         widths[:-1] = -np.log(OVERLAP) / np.diff(self.centers) ** 2
         widths[-1] = widths[-2]
         self.widths = widths
+        # The phase does not depend on the state, so every sub-step's phase, time, activations and moving-goal
+        # basis are computed once. Sub-step j of step k starts at phase s; its time is t(s) and the next phase
+        # is s(t + h), as in the reference integrator.
+        h = self.dt / SUB_STEPS
+        log_b = math.log(self.b)
+        n = self.n_phases - 1
+        self.substep_phases = np.empty((n, SUB_STEPS))
+        self.substep_times = np.empty((n, SUB_STEPS))
+        s = 1.0
+        for k in range(n):
+            for j in range(SUB_STEPS):
+                t = self.dt * math.log(s) / log_b
+                self.substep_phases[k, j] = s
+                self.substep_times[k, j] = t
+                s = self.b ** ((t + h) / self.dt)
+        self.activations = self.activations_at(self.substep_phases.ravel()).reshape(n, SUB_STEPS, n_features)
+        T = self.execution_time
+        tau = self.substep_times / T
+        basis = np.empty((n, SUB_STEPS, 3))
+        basis[..., 0] = tau**3 * (10.0 - 15.0 * tau + 6.0 * tau**2)
+        basis[..., 1] = tau**2 * (30.0 - 60.0 * tau + 30.0 * tau**2) / T
+        basis[..., 2] = tau * (60.0 - 180.0 * tau + 120.0 * tau**2) / (T * T)
+        basis[self.substep_times >= T] = (1.0, 0.0, 0.0)  # the moving goal rests at g after T
+        self.goal_basis = basis
 
     def phase(self, t):
         """Phase s at time t [s]."""
         return self.b ** (np.asarray(t) / self.dt)
 
-    def activations(self, s):
+    def activations_at(self, s):
         """Normalised activations times phase, ``s * psi(s) / sum psi(s)``: shape (len(s), n_features)."""
         s = np.atleast_1d(np.asarray(s, dtype=np.float64))
         psi = np.exp(-self.widths * (s[:, None] - self.centers) ** 2)
@@ -103,88 +134,74 @@ def dmp_constants(execution_time, dt, n_features=N_FEATURES):
 
 # --- compiled kernels --------------------------------------------------------------------------------------------
 @njit(cache=True)
-def forcing_term(s, weights, centers, widths, out):
-    """``out[d] = s * sum_i w[d, i] psi_i(s) / sum_i psi_i(s)`` for weights (n_dims, n_features)."""
+def forcing_term(activation, weights, out):
+    """``out[d] = sum_i w[d, i] * activation[i]`` with ``activation = s * psi(s) / sum psi(s)`` (n_features,)."""
     n_dims, n_features = weights.shape
-    total = 0.0
     for d in range(n_dims):
-        out[d] = 0.0
-    for i in range(n_features):
-        psi = math.exp(-widths[i] * (s - centers[i]) ** 2)
-        total += psi
-        for d in range(n_dims):
-            out[d] += weights[d, i] * psi
-    for d in range(n_dims):
-        out[d] = s * out[d] / total
+        acc = 0.0
+        for i in range(n_features):
+            acc += weights[d, i] * activation[i]
+        out[d] = acc
 
 
 @njit(cache=True)
-def _min_jerk(y0, g, t, T):
-    """Fifth-order polynomial with zero boundary velocities and accelerations: (g_t, gd_t, gdd_t)."""
-    if t >= T:
-        return g, 0.0, 0.0
-    tau = t / T
-    a = g - y0
-    pos = y0 + a * tau**3 * (10.0 - 15.0 * tau + 6.0 * tau**2)
-    vel = a * tau**2 * (30.0 - 60.0 * tau + 30.0 * tau**2) / T
-    acc = a * tau * (60.0 - 180.0 * tau + 120.0 * tau**2) / (T * T)
-    return pos, vel, acc
-
-
-@njit(cache=True)
-def position_step(y, z, s, y0, g, weights, centers, widths, T, dt, b, f):
-    """One DMP step (4 explicit-Euler sub-steps) in place on ``y`` and ``z``; returns the new phase.
+def position_step(y, z, k, y0, g, weights, activations, goal_basis, T, dt, f):
+    """Real step ``k`` (1-based) of a position DMP: 4 explicit-Euler sub-steps in place on ``y`` and ``z``.
 
     Parameters
     ----------
     y, z : array, shape (n_dims,)
-        Position (replaced by the measurement before the call) and scaled velocity.
-    s : float
-        Phase at the start of the step.
+        Position (replaced by the measurement before the call) and scaled velocity T * yd.
+    k : int
+        Step index, 1 <= k < n_phases.
     y0, g : array, shape (n_dims,)
         Start and goal of the moving goal.
     weights : array, shape (n_dims, n_features)
+    activations : array, shape (n_phases - 1, 4, n_features)
+        Pre-computed ``s * psi(s) / sum psi(s)`` at the start of every sub-step
+        (:attr:`DMPConstants.activations`).
+    goal_basis : array, shape (n_phases - 1, 4, 3)
+        Pre-computed moving-goal basis (position, velocity, acceleration factors of g - y0).
     f : array, shape (n_dims,)
-        Scratch for the forcing term.
+        Scratch.
     """
     n_dims = y.shape[0]
     h = dt / SUB_STEPS
-    log_b = math.log(b)
-    for _ in range(SUB_STEPS):
-        t = dt * math.log(s) / log_b
-        forcing_term(s, weights, centers, widths, f)
+    for j in range(SUB_STEPS):
+        forcing_term(activations[k - 1, j], weights, f)
+        b0 = goal_basis[k - 1, j, 0]
+        b1 = goal_basis[k - 1, j, 1]
+        b2 = goal_basis[k - 1, j, 2]
         for d in range(n_dims):
-            gt, gdt, gddt = _min_jerk(y0[d], g[d], t, T)
-            zd = (ALPHA * (BETA * (gt - y[d]) + T * gdt - z[d]) + T * T * gddt + f[d]) / T
+            a = g[d] - y0[d]
+            gt = y0[d] + a * b0
+            zd = (ALPHA * (BETA * (gt - y[d]) + T * (a * b1) - z[d]) + T * T * (a * b2) + f[d]) / T
             z_old = z[d]
             z[d] = z_old + zd * h
             y[d] = y[d] + z_old / T * h
-        s = b ** ((t + h) / dt)
-    return s
 
 
 @njit(cache=True)
-def quaternion_step(q, eta, s, q_goal, weights, centers, widths, T, dt, out):
+def quaternion_step(q, eta, activation, q_goal, weights, T, dt, out):
     """One quaternion-DMP Euler step from the (measured, unit) quaternion ``q``; ``eta`` updated in place.
 
-    ``q`` is first flipped into the goal's hemisphere (the log error is sign sensitive). The new orientation is
-    written into ``out`` (4,).
+    ``activation`` (n_features,) is that of the phase at the start of the step. ``q`` is first flipped into the
+    goal's hemisphere (the log error is sign sensitive). The new orientation is written into ``out`` (4,).
     """
-    qc = np.empty(4)
+    sign = 1.0
     if q[0] * q_goal[0] + q[1] * q_goal[1] + q[2] * q_goal[2] + q[3] * q_goal[3] < 0.0:
-        for k in range(4):
-            qc[k] = -q[k]
-    else:
-        for k in range(4):
-            qc[k] = q[k]
+        sign = -1.0
+    qc = np.empty(4)
     conj = np.empty(4)
-    quaternion_conjugate(qc, conj)
+    for k in range(4):
+        qc[k] = sign * q[k]
+        conj[k] = -qc[k] if k > 0 else qc[k]
     err = np.empty(4)
     quaternion_multiply(q_goal, conj, err)
     log = np.empty(3)
     quaternion_log(err, log)
     f = np.empty(3)
-    forcing_term(s, weights, centers, widths, f)
+    forcing_term(activation, weights, f)
     v = np.empty(3)
     for k in range(3):
         v[k] = dt / 2.0 * eta[k] / T
@@ -209,12 +226,6 @@ def _check_weights(weights, n_dims, n_features, name="weights"):
     if not np.all(np.isfinite(w)):
         raise ValueError(f"Expected finite {name}")
     return np.ascontiguousarray(w)
-
-
-def _ridge(X, F, regularization):
-    """Weights (n_dims, n_features) minimising |X w - F|^2 + regularization |w|^2 per dimension."""
-    A = X.T @ X + regularization * np.eye(X.shape[1])
-    return np.linalg.solve(A, X.T @ F).T
 
 
 class DMP:
@@ -266,7 +277,6 @@ class DMP:
     def reset(self):
         """Restart the schedule: the next :meth:`step` returns its input unchanged."""
         self._n_steps = 0
-        self._s = 1.0
         self._z = np.zeros(self.n_dims)
         self._y0 = None
 
@@ -284,8 +294,8 @@ class DMP:
         else:
             c = self.constants
             w = self.weights.reshape(self.n_dims, c.n_features)
-            self._s = position_step(y, self._z, self._s, self._y0, self.goal, w, c.centers, c.widths,
-                                    c.execution_time, c.dt, c.b, np.empty(self.n_dims))
+            position_step(y, self._z, self._n_steps, self._y0, self.goal, w, c.activations, c.goal_basis,
+                          c.execution_time, c.dt, np.empty(self.n_dims))
         self._n_steps += 1
         return y
 
@@ -301,35 +311,64 @@ class DMP:
         self.reset()
         return np.array(Y)
 
-    def imitate(self, Y, regularization=1e-10):
+    def imitate(self, Y, regularization=1e-8):
         """Learn weights, start and goal from a demonstration sampled every dt.
+
+        The rollout of a position DMP on its own output is affine in the weights, ``Y(w) = Y(0) + M w`` per
+        dimension, with the same (n_phases, n_features) matrix M for every dimension. The weights are the
+        regularised least-squares fit of the demonstration through exactly this discrete integrator (not of
+        forces estimated by finite differences), so the reproduction error is what 50 RBFs can express.
 
         Parameters
         ----------
         Y : array-like, shape (n_phases, n_dims)
             Demonstrated positions at t = 0, dt, ..., T.
-        regularization : float, optional (default: 1e-10)
-            Ridge coefficient of the least-squares fit.
+        regularization : float, optional (default: 1e-8)
+            Ridge coefficient, relative to the mean diagonal of M^T M.
         """
         c = self.constants
         Y = np.asarray(Y, dtype=np.float64)
         if Y.shape != (c.n_phases, self.n_dims) or not np.all(np.isfinite(Y)):
             raise ValueError(f"Expected a finite demonstration with shape ({c.n_phases}, {self.n_dims}), "
                              f"got shape {Y.shape}")
-        T = c.execution_time
-        t = np.arange(c.n_phases) * c.dt
-        Yd = np.gradient(Y, c.dt, axis=0)
-        Ydd = np.gradient(Yd, c.dt, axis=0)
-        y0, g = Y[0], Y[-1]
-        tau = np.clip(t / T, 0, 1)[:, None]
-        gt = y0 + (g - y0) * tau**3 * (10 - 15 * tau + 6 * tau**2)
-        gdt = (g - y0) * tau**2 * (30 - 60 * tau + 30 * tau**2) / T
-        gddt = (g - y0) * tau * (60 - 180 * tau + 120 * tau**2) / T**2
-        F = T * T * Ydd - ALPHA * (BETA * (gt - Y) + T * gdt - T * Yd) - T * T * gddt
-        X = c.activations(c.phase(t))
-        self.weights = _ridge(X, F, regularization).ravel()
-        self.start = y0.copy()
-        self.goal = g.copy()
+        regularization = check_positive(regularization, "regularization", allow_zero=True)
+        M = _weight_response(c)
+        base = _open_loop_kernel(Y[0], Y[-1], np.zeros((self.n_dims, c.n_features)), c)
+        A = M.T @ M
+        A += regularization * np.mean(np.diag(A)) * np.eye(c.n_features)
+        self.weights = np.linalg.solve(A, M.T @ (Y - base)).T.ravel()
+        self.start = Y[0].copy()
+        self.goal = Y[-1].copy()
+
+
+def _open_loop_kernel(y0, g, W, c):
+    """Open-loop positions (n_phases, n_dims) of a position DMP with weights W (n_dims, n_features)."""
+    n_dims = W.shape[0]
+    y = np.array(y0, dtype=np.float64)
+    z = np.zeros(n_dims)
+    f = np.empty(n_dims)
+    Y = np.empty((c.n_phases, n_dims))
+    Y[0] = y
+    y0 = np.asarray(y0, dtype=np.float64)
+    g = np.asarray(g, dtype=np.float64)
+    W = np.ascontiguousarray(W)
+    for t in range(1, c.n_phases):
+        position_step(y, z, t, y0, g, W, c.activations, c.goal_basis, c.execution_time, c.dt, f)
+        Y[t] = y
+    return Y
+
+
+_RESPONSES = {}
+
+
+def _weight_response(c):
+    """M (n_phases, n_features): the open-loop trajectory of a 1-D DMP (y0 = g = 0) per unit weight."""
+    key = (c.execution_time, c.dt, c.n_features)
+    if key not in _RESPONSES:
+        # weights = identity: dimension j of this n_features-dimensional DMP responds to unit weight j alone
+        zeros = np.zeros(c.n_features)
+        _RESPONSES[key] = _open_loop_kernel(zeros, zeros, np.eye(c.n_features), c)
+    return _RESPONSES[key]
 
 
 class CartesianDMP:
@@ -367,7 +406,6 @@ class CartesianDMP:
     def reset(self):
         """Restart the schedule: the next :meth:`step` returns its input unchanged."""
         self._n_steps = 0
-        self._s = 1.0
         self._z = np.zeros(3)
         self._eta = np.zeros(3)
 
@@ -387,12 +425,12 @@ class CartesianDMP:
             c = self.constants
             w = self.weights.reshape(6, c.n_features)
             y = pose[:3].copy()
-            s = self._s
-            self._s = position_step(y, self._z, s, self.start[:3], self.goal[:3], w[:3], c.centers, c.widths,
-                                    c.execution_time, c.dt, c.b, np.empty(3))
+            k = self._n_steps
+            position_step(y, self._z, k, self.start[:3], self.goal[:3], w[:3], c.activations, c.goal_basis,
+                          c.execution_time, c.dt, np.empty(3))
             out[:3] = y
-            quaternion_step(pose[3:], self._eta, s, self.goal[3:], np.ascontiguousarray(w[3:]), c.centers,
-                            c.widths, c.execution_time, c.dt, out[3:])
+            quaternion_step(pose[3:], self._eta, c.activations[k - 1, 0], self.goal[3:],
+                            np.ascontiguousarray(w[3:]), c.execution_time, c.dt, out[3:])
         self._n_steps += 1
         return out
 
@@ -405,15 +443,18 @@ class CartesianDMP:
         self.reset()
         return np.array(P)
 
-    def imitate(self, P, regularization=1e-10):
+    def imitate(self, P, regularization=1e-8):
         """Learn weights, start and goal from a demonstrated pose trajectory sampled every dt.
+
+        The position part is fitted as in :meth:`DMP.imitate`; the rotation part inverts the discrete quaternion
+        step on the demonstration to get the forces, then fits them by regularised least squares.
 
         Parameters
         ----------
         P : array-like, shape (n_phases, 7)
             Demonstrated poses (x, y, z, qw, qx, qy, qz) at t = 0, dt, ..., T.
-        regularization : float, optional (default: 1e-10)
-            Ridge coefficient.
+        regularization : float, optional (default: 1e-8)
+            Ridge coefficient, relative to the mean diagonal of the normal equations.
         """
         c = self.constants
         P = np.asarray(P, dtype=np.float64)
@@ -427,16 +468,21 @@ class CartesianDMP:
             if Q[i] @ Q[i - 1] < 0:
                 Q[i] = -Q[i]
         g = Q[-1]
-        T, dt = c.execution_time, c.dt
-        omega = np.empty((len(Q), 3))
-        for i in range(len(Q)):
-            a, b_ = Q[max(i - 1, 0)], Q[min(i + 1, len(Q) - 1)]
-            omega[i] = 2 * _qlog(_qmul(b_, _qconj(a))) / ((min(i + 1, len(Q) - 1) - max(i - 1, 0)) * dt)
-        omegad = np.gradient(omega, dt, axis=0)
-        err = np.array([2 * _qlog(_qmul(g, _qconj(q))) for q in Q])
-        F = T * T * omegad - ALPHA * (BETA * err - T * omega)
-        X = c.activations(c.phase(np.arange(c.n_phases) * dt))
-        rot = _ridge(X, F, regularization)
+        T, dt, N = c.execution_time, c.dt, c.n_phases
+        # Invert the discrete rotation step on the demonstration: step k (1..N-1) maps Q[k-1] to
+        # exp(dt / 2 * eta_k / T) * Q[k-1] with eta_1 = 0, so eta_k = 2 T log(Q[k] conj(Q[k-1])) / dt for k >= 2;
+        # the force of step k (phase s((k-1) dt)) makes eta_{k+1} follow, and the demonstration ends at rest.
+        eta = np.zeros((N + 1, 3))
+        for k in range(2, N):
+            eta[k] = 2.0 * T * _qlog(_qmul(Q[k], _qconj(Q[k - 1]))) / dt
+        F = np.empty((N - 1, 3))
+        for k in range(1, N):
+            err = 2.0 * _qlog(_qmul(g, _qconj(Q[k - 1])))
+            F[k - 1] = T * (eta[k + 1] - eta[k]) / dt - ALPHA * (BETA * err - eta[k])
+        X = c.activations[:, 0, :]  # phase at the start of each step
+        A = X.T @ X
+        A += regularization * np.mean(np.diag(A)) * np.eye(c.n_features)
+        rot = np.linalg.solve(A, X.T @ F).T
         self.weights = np.concatenate([pos.weights, rot.ravel()])
         self.start = np.r_[P[0, :3], Q[0]]
         self.goal = np.r_[P[-1, :3], g]

@@ -74,7 +74,7 @@ def _env_apply(q, cmd, lower, upper, clip):
 
 
 @njit(cache=True)
-def joint_episode(W, q_start, goal, lower, upper, clip, centers, widths, T, dt, b, n_steps,
+def joint_episode(W, q_start, goal, lower, upper, clip, activations, goal_basis, T, dt, n_steps,
                   fixed, axes, kinds, Q, P, D):
     """Joint-space episode; fills Q (n_steps, n) joints, P (n_steps, 7) poses, D (n_steps, n) commands."""
     n = q_start.shape[0]
@@ -83,12 +83,11 @@ def joint_episode(W, q_start, goal, lower, upper, clip, centers, widths, T, dt, 
     z = np.zeros(n)
     y = np.empty(n)
     f = np.empty(n)
-    s = 1.0
     for t in range(n_steps):
         for k in range(n):
             y[k] = q[k]
         if t > 0:
-            s = position_step(y, z, s, y0, goal, W, centers, widths, T, dt, b, f)
+            position_step(y, z, t, y0, goal, W, activations, goal_basis, T, dt, f)
         D[t] = y
         _env_apply(q, y, lower, upper, clip)
         Q[t] = q
@@ -97,7 +96,7 @@ def joint_episode(W, q_start, goal, lower, upper, clip, centers, widths, T, dt, 
 
 @njit(cache=True)
 def cartesian_episode(W, x0, goal, q_init, lower, upper, clip, ik_kind, sw, tol_p, tol_r, max_iter, eps,
-                      nr_max_iter, centers, widths, T, dt, b, n_steps, fixed, axes, kinds,
+                      nr_max_iter, activations, goal_basis, T, dt, n_steps, fixed, axes, kinds,
                       Q, P, D, err_p, err_r, failed):
     """Cartesian episode through the approximate (``ik_kind`` 0) or exact (1) IK; fills the output arrays."""
     n = q_init.shape[0]
@@ -115,18 +114,16 @@ def cartesian_episode(W, x0, goal, q_init, lower, upper, clip, ik_kind, sw, tol_
     R = np.empty((3, 3))
     p = np.empty(3)
     J = np.empty((6, n))
-    s = 1.0
+    forward_pose(q, fixed, axes, kinds, pose)
     for t in range(n_steps):
-        forward_pose(q, fixed, axes, kinds, pose)
         des = D[t]
         for k in range(7):
             des[k] = pose[k]
         if t > 0:
             for k in range(3):
                 y[k] = pose[k]
-            s_start = s
-            s = position_step(y, z, s, x0[:3], goal[:3], Wp, centers, widths, T, dt, b, f)
-            quaternion_step(pose[3:], eta, s_start, goal[3:], Wr, centers, widths, T, dt, des[3:])
+            position_step(y, z, t, x0[:3], goal[:3], Wp, activations, goal_basis, T, dt, f)
+            quaternion_step(pose[3:], eta, activations[t - 1, 0], goal[3:], Wr, T, dt, des[3:])
             for k in range(3):
                 des[k] = y[k]
         pose_target(des, Rd, pd)
@@ -134,18 +131,21 @@ def cartesian_episode(W, x0, goal, q_init, lower, upper, clip, ik_kind, sw, tol_
         if ik_kind == IK_APPROX:
             for k in range(n):
                 cmd[k] = min(max(q[k], lower[k]), upper[k])
-            lm_solve(cmd, lower, upper, Rd, pd, sw, fixed, axes, kinds, tol_p, tol_r, max_iter)
+            it, E, reached, err_p[t], err_r[t] = lm_solve(cmd, lower, upper, Rd, pd, sw, fixed, axes, kinds,
+                                                          tol_p, tol_r, max_iter)
         else:
             for k in range(n):
                 cmd[k] = q[k]
             it, ok = nr_solve(cmd, lower, upper, Rd, pd, fixed, axes, kinds, eps, nr_max_iter)
-        forward_jacobian(cmd, fixed, axes, kinds, R, p, J)
-        err_p[t], err_r[t] = _errors_of(R, p, Rd, pd)
+            forward_jacobian(cmd, fixed, axes, kinds, R, p, J)
+            err_p[t], err_r[t] = _errors_of(R, p, Rd, pd)
         failed[t] = not ok
         if ok:
             _env_apply(q, cmd, lower, upper, clip)
+            forward_pose(q, fixed, axes, kinds, pose)  # the measurement of the next step
         Q[t] = q
-        forward_pose(q, fixed, axes, kinds, P[t])
+        for k in range(7):
+            P[t, k] = pose[k]
 
 
 def run_joint_episode(robot, constants, weights, q_start, goal, clip=True):
@@ -169,8 +169,8 @@ def run_joint_episode(robot, constants, weights, q_start, goal, clip=True):
     n = robot.n_joints
     N = c.n_phases
     Q, P, D = np.empty((N, n)), np.empty((N, 7)), np.empty((N, n))
-    joint_episode(weights, q_start, goal, robot.lower, robot.upper, clip, c.centers, c.widths, c.execution_time,
-                  c.dt, c.b, N, robot._fixed, robot._axes, robot._axis_kind, Q, P, D)
+    joint_episode(weights, q_start, goal, robot.lower, robot.upper, clip, c.activations, c.goal_basis,
+                  c.execution_time, c.dt, N, robot._fixed, robot._axes, robot._axis_kind, Q, P, D)
     zeros = np.zeros(N)
     return EpisodeTrace(Q, P, D, zeros, zeros.copy(), np.zeros(N, dtype=bool))
 
@@ -210,7 +210,7 @@ def run_cartesian_episode(robot, constants, weights, x0, goal, q_init, ik, clip=
     x0 = np.ascontiguousarray(x0, dtype=np.float64)
     goal = np.ascontiguousarray(goal, dtype=np.float64)
     cartesian_episode(weights, x0, goal, q_init, robot.lower, robot.upper, clip, kind, sw, tol_p, tol_r, max_iter,
-                      eps, nr_iter, c.centers, c.widths, c.execution_time, c.dt, c.b, N, robot._fixed,
+                      eps, nr_iter, c.activations, c.goal_basis, c.execution_time, c.dt, N, robot._fixed,
                       robot._axes, robot._axis_kind, Q, P, D, err_p, err_r, failed)
     return EpisodeTrace(Q, P, D, err_p, err_r, failed)
 

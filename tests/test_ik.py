@@ -267,3 +267,20 @@ def test_solves_are_deterministic():
         a = ik.solve(target, np.zeros(7))
         b = ik.solve(target, np.zeros(7))
         np.testing.assert_array_equal(a.q, b.q)
+
+
+def test_truncated_pseudo_inverse_matches_numpy_svd():
+    rng = np.random.default_rng(7)
+    W, V, out = np.empty((7, 6)), np.empty((6, 6)), np.empty(7)
+    cases = [ROBOT.jacobian(np.zeros(7)), ROBOT.jacobian(0.3 * np.ones(7))]
+    cases += [ROBOT.jacobian(rng.uniform(ROBOT.lower, ROBOT.upper)) for _ in range(30)]
+    for s_small in (3e-6, 2e-5, 5e-3, 0.5):  # singular values around and far from eps = 1e-5
+        U, _, Vt = np.linalg.svd(rng.normal(size=(6, 7)))
+        S = np.array([2.0, 1.0, 0.5, 0.1, 0.05, s_small])
+        cases.append((U * S) @ Vt[:6])
+    for J in cases:
+        v = rng.normal(size=6)
+        U, S, Vt = np.linalg.svd(J, full_matrices=False)
+        expected = Vt.T @ (np.where(S < 1e-5, 0.0, 1.0 / np.where(S == 0, 1, S)) * (U.T @ v))
+        _ik_kernels.truncated_pinv_solve(np.ascontiguousarray(J), v, 1e-5, W, V, out)
+        np.testing.assert_allclose(out, expected, atol=1e-9 * max(1.0, np.abs(expected).max()))

@@ -1,0 +1,180 @@
+import json
+import multiprocessing as mp
+import os
+
+import numpy as np
+import pytest
+
+import approxik
+from approxik import make_problem, problem_from_spec
+from approxik.problems import _kinematic
+
+FIXTURE = os.path.join(os.path.dirname(__file__), "fixtures", "reference_first_generation.json")
+SPACE_OF = {"joint": "joint", "exactik": "cartesian-exact", "approxik": "cartesian-approx"}
+
+
+def _reference_cases():
+    with open(FIXTURE) as f:
+        data = json.load(f)
+    for key, case in data["cases"].items():
+        problem, space = key.split("/")
+        yield key, problem, SPACE_OF[space], case
+
+
+def _candidates(case):
+    n, sigma = case["n_weights"], case["sigma"]
+    return np.random.RandomState(case["run"]).multivariate_normal(np.zeros(n), sigma**2 * np.eye(n), size=21)
+
+
+@pytest.mark.parametrize("key,problem,space,case", list(_reference_cases()), ids=lambda v: v if isinstance(v, str) else "")
+def test_first_generation_of_the_reference(key, problem, space, case):
+    p = make_problem(problem, space)
+    assert p.n_weights == case["n_weights"] and p.initial_sigma == case["sigma"]
+    rewards = np.array([p.evaluate(theta) for theta in _candidates(case)])
+    reference = np.array(case["rewards"])
+    if space == "cartesian-approx":
+        # depends on the optimiser's local solutions: within 3 % on at least 19 of 21
+        relative = np.abs(rewards - reference) / np.abs(reference)
+        assert np.sum(relative <= 0.03) >= 19, relative
+    else:
+        np.testing.assert_allclose(rewards, reference, rtol=0, atol=1e-6)
+
+
+def test_api_shapes_and_rollout_contents():
+    for name in approxik.PROBLEMS:
+        for space in approxik.SPACES:
+            p = make_problem(name, space)
+            assert p.n_weights == (350 if space == "joint" else 300)
+            np.testing.assert_array_equal(p.initial_weights, 0)
+            w = np.random.default_rng(0).normal(0, p.initial_sigma, p.n_weights)
+            r = p.rollout(w)
+            assert r.joints.shape == (101, 7) and r.poses.shape == (101, 7)
+            assert r.ik_position_error.shape == (101,) and r.ik_failed.dtype == bool
+            assert r.reward == p.evaluate(w)
+            np.testing.assert_allclose(r.poses, p.robot.forward_batch(r.joints), atol=1e-15)
+            if p.spec["clip"]:
+                assert p.robot.within_limits(r.joints)
+            if space == "joint":
+                assert not r.ik_failed.any() and not r.ik_position_error.any()
+            if space == "cartesian-approx":
+                assert not r.ik_failed.any()
+
+
+def test_exact_ik_failures_hold_the_joints():
+    p = make_problem("viapoint", "cartesian-exact")
+    w = np.random.default_rng(3).normal(0, 300, 300)
+    r = p.rollout(w)
+    assert r.ik_failed.any()
+    for t in np.nonzero(r.ik_failed)[0]:
+        if t > 0:
+            np.testing.assert_array_equal(r.joints[t], r.joints[t - 1])
+
+
+def test_zero_weights_follow_the_straight_line():
+    p = make_problem("viapoint", "cartesian-exact")
+    r = p.rollout(np.zeros(300))
+    np.testing.assert_allclose(r.poses[0, :3], [-0.2, -0.5, 0.8], atol=1e-5)
+    np.testing.assert_allclose(r.poses[-1, :3], [0.2, -0.5, 0.8], atol=2e-3)
+    assert np.abs(r.poses[:, 1] + 0.5).max() < 1e-3 and np.abs(r.poses[:, 2] - 0.8).max() < 1e-3
+    joint = make_problem("viapoint", "joint").rollout(np.zeros(350))
+    np.testing.assert_allclose(joint.joints[0], p.joint_start, atol=0)
+    np.testing.assert_allclose(joint.joints[-1], p.joint_goal, atol=2e-3)
+
+
+def _evaluate_in_child(spec, weights, queue):
+    queue.put(approxik.problem_from_spec(spec).evaluate(weights))
+
+
+def test_deterministic_across_calls_specs_and_processes():
+    rng = np.random.default_rng(4)
+    ctx = mp.get_context("spawn")
+    for space in approxik.SPACES:
+        p = make_problem("obstacle", space)
+        w = rng.normal(0, p.initial_sigma, p.n_weights)
+        a = p.evaluate(w)
+        assert p.evaluate(w) == a
+        assert problem_from_spec(json.dumps(p.spec)).evaluate(w) == a
+        queue = ctx.Queue()
+        proc = ctx.Process(target=_evaluate_in_child, args=(p.spec, w, queue))
+        proc.start()
+        b = queue.get(timeout=120)
+        proc.join(timeout=30)
+        assert b == a  # bit for bit in a fresh process
+
+
+def test_spec_is_plain_data_and_variants_need_no_code():
+    p = make_problem("viapoint", "joint")
+    text = json.dumps(p.spec)  # serialisable
+    assert json.loads(text) == p.spec
+    w = np.random.default_rng(5).normal(0, 200, 350)
+    base = p.evaluate(w)
+    # one via point only, no velocity penalty: the reward is exactly -100 * distance
+    v = make_problem("viapoint", "joint", viapoints=[[0.5, 0.0, -0.5, 0.6]], penalty_vel=0.0, penalty_acc=0.0)
+    r = v.rollout(w)
+    assert r.reward != base
+    assert r.reward == pytest.approx(-100 * np.linalg.norm(r.poses[50, :3] - [0.0, -0.5, 0.6]), rel=1e-12)
+    o = make_problem("obstacle", "cartesian-approx", obstacles=[[0.0, -0.5, 0.8]], obstacle_dist=0.3)
+    assert o.spec["obstacles"] == [[0.0, -0.5, 0.8]]
+
+
+def test_reward_functions_as_coded():
+    spec = make_problem("viapoint", "joint").spec
+    Q = np.zeros((101, 7))
+    Q[50:, 0] = 0.01  # one jump of 0.01 rad at step 50
+    P = np.tile([0.0, -0.5, 0.8, 1, 0, 0, 0], (101, 1))
+    vel, acc = _kinematic.joint_velocity_penalties(Q, 0.01)
+    assert vel[50] == pytest.approx(1.0) and vel.sum() == pytest.approx(1.0)
+    assert acc[50] == pytest.approx(100.0) and acc[51] == pytest.approx(100.0)
+    via = np.array(spec["viapoints"])[:, 1:]
+    expected = -1e-4 * 1.0 - 1e-5 * 200.0 - 100 * np.linalg.norm(via - [0.0, -0.5, 0.8], axis=1).sum()
+    assert _kinematic.viapoint_reward(spec, Q, P) == pytest.approx(expected, rel=1e-12)
+    ospec = make_problem("obstacle", "joint").spec
+    # resting on the centre obstacle for all 101 steps: 10 * 101 * (1 + overlap with neighbours at 0.2 m: none)
+    expected = -0.01 * 1.0 - 1e-5 * 200.0 - 10 * 101 * 1.0 - 100 * np.linalg.norm([0.2, 0.0, 0.0])
+    assert _kinematic.obstacle_reward(ospec, Q, P) == pytest.approx(expected, rel=1e-12)
+    pspec = make_problem("pendulum", "joint").spec
+    assert abs(_kinematic.pendulum_reward(pspec, Q, P) + 0.5) < 1e-12  # no hit: -0.5
+    # a perfect hit: xy speed 1.618 m/s in direction 108 degrees lifts the bob to the target
+    direction = np.array([np.cos(0.6 * np.pi), np.sin(0.6 * np.pi), 0.0])
+    speed = np.sqrt(2 * 9.81 * 0.5) * 31 / 60
+    P2 = np.tile([0.6, 0.0, 1.0, 1, 0, 0, 0], (101, 1)).astype(float)
+    P2[:, :3] -= 0.5 * direction
+    for t in range(101):
+        P2[t, :3] += direction * speed * 0.01 * t
+    assert _kinematic.pendulum_reward(pspec, Q, P2) > -1e-6
+
+
+def test_bad_inputs():
+    p = make_problem("viapoint", "cartesian-approx")
+    with pytest.raises(ValueError, match="length 300"):
+        p.evaluate(np.zeros(350))
+    with pytest.raises(ValueError, match="finite"):
+        p.evaluate(np.r_[np.nan, np.zeros(299)])
+    with pytest.raises(ValueError, match="finite"):
+        p.rollout(np.r_[np.inf, np.zeros(299)])
+    with pytest.raises(ValueError, match="Unknown problem"):
+        make_problem("juggling", "joint")
+    with pytest.raises(ValueError, match="Unknown policy space"):
+        make_problem("viapoint", "task-space")
+    with pytest.raises(ValueError, match="Unknown viapoint setting"):
+        make_problem("viapoint", "joint", obstacles=[[0, 0, 0]])
+    with pytest.raises(ValueError, match="viapoints"):
+        make_problem("viapoint", "joint", viapoints=[[0.5, 0.0, 0.0]])
+    with pytest.raises(ValueError, match="dt"):
+        make_problem("viapoint", "joint", dt=-0.01)
+    with pytest.raises(ValueError, match="dt <= execution_time"):
+        make_problem("viapoint", "joint", dt=2.0)
+    with pytest.raises(ValueError, match="clip"):
+        make_problem("viapoint", "joint", clip="yes")
+    with pytest.raises(ValueError, match="approx_method"):
+        make_problem("viapoint", "joint", approx_method="newton")
+    with pytest.raises(ValueError, match="n_features"):
+        make_problem("viapoint", "joint", n_features=2.5)
+    spec = dict(p.spec)
+    del spec["goal"]
+    with pytest.raises(ValueError, match="missing keys \\['goal'\\]"):
+        problem_from_spec(spec)
+    with pytest.raises(ValueError, match="Malformed problem spec"):
+        problem_from_spec("{not json")
+    with pytest.raises(ValueError, match="dict"):
+        problem_from_spec([1, 2, 3])
