@@ -1,9 +1,8 @@
 """Rollout benchmark: median milliseconds per episode for every (problem, space), single process, after warm-up.
 
-Each compiled episode is timed side by side with the straightforward path for the same weights: the Cartesian DMP
-stepped from Python with scipy's L-BFGS-B approximate IK (``approx_method="lbfgsb"``) on pinocchio-free
-compiled FK. Weights are drawn like the first CMA-ES generation (sigma of the space); episodes alternate between
-the two paths so machine drift affects both alike.
+Every space runs as one compiled episode kernel. The ratio baseline, measured in the same run, is the
+straightforward path: ``cartesian-approx`` with the Cartesian DMP stepped from Python and scipy's L-BFGS-B
+approximate IK (``approx_method="lbfgsb"``). Weights are drawn like the first CMA-ES generation (the space's sigma).
 
 Run: ``python benchmarks/rollout.py [--episodes 50] [--baseline-episodes 5]``.
 """
@@ -28,7 +27,7 @@ def timed(fn, w):
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--episodes", type=int, default=50, help="episodes per (problem, space)")
+    parser.add_argument("--episodes", type=int, default=100, help="episodes per (problem, space)")
     parser.add_argument("--baseline-episodes", type=int, default=5, help="episodes of the slow baseline")
     parser.add_argument("--problems", nargs="*", default=list(approxik.PROBLEMS))
     args = parser.parse_args()
@@ -36,26 +35,25 @@ def main():
     rows = []
     for name in args.problems:
         baseline = approxik.make_problem(name, "cartesian-approx", approx_method="lbfgsb")
+        approx = approxik.make_problem(name, "cartesian-approx")
+        rng = np.random.default_rng(0)
+        Wb = rng.normal(0.0, approx.initial_sigma, (args.baseline_episodes, approx.n_weights))
+        baseline.evaluate(Wb[0])
+        slow = []
+        for w in Wb:  # interleaved with the compiled path on the same weights
+            slow.append(timed(baseline.evaluate, w))
+            timed(approx.evaluate, w)
+        slow_ms = 1e3 * np.median(slow)
         for space in approxik.SPACES:
             p = approxik.make_problem(name, space)
-            rng = np.random.default_rng(0)
             W = rng.normal(0.0, p.initial_sigma, (args.episodes, p.n_weights))
             p.evaluate(W[0])  # warm-up (numba compilation, caches)
-            fast = []
-            slow = []
-            for i, w in enumerate(W):
-                fast.append(timed(p.evaluate, w))
-                if p.n_weights == baseline.n_weights and i < args.baseline_episodes:
-                    slow.append(timed(baseline.evaluate, w))
-            fast_ms = 1e3 * np.median(fast)
-            if slow:
-                slow_ms = 1e3 * np.median(slow)
-                rows.append([name, space, f"{fast_ms:.3f}", f"{slow_ms:.1f}", f"{slow_ms / fast_ms:.0f} x"])
-            else:
-                rows.append([name, space, f"{fast_ms:.3f}", "-", "-"])
-    print_table(["problem", "space", "median ms / episode", "baseline ms (lbfgsb, Python loop)", "speed-up"],
+            fast_ms = 1e3 * np.median([timed(p.evaluate, w) for w in W])
+            rows.append([name, space, f"{fast_ms:.3f}", f"{slow_ms:.1f}", f"{slow_ms / fast_ms:.0f} x"])
+    print_table(["problem", "space", "median ms / episode", "baseline ms / episode", "baseline / this"],
                 rows, title=f"Rollout benchmark ({args.episodes} episodes each, one process)")
-    print("\nBaseline: Cartesian DMP stepped from Python + scipy L-BFGS-B approximate IK, same weights.")
+    print("\nBaseline: the straightforward path, cartesian-approx with the Cartesian DMP stepped from Python and "
+          "scipy's L-BFGS-B approximate IK (approx_method='lbfgsb'), measured in the same run.")
 
 
 if __name__ == "__main__":
