@@ -78,17 +78,24 @@ def _cholesky_solve(H, g, out):
             for k in range(j):
                 s -= H[i, k] * H[j, k]
             H[i, j] = s / d
+    _cholesky_substitute(H, g, out)
+    return True
+
+
+@njit(cache=True)
+def _cholesky_substitute(L, b, out):
+    """Solve (L L^T) out = b given the lower-triangular factor L (only its lower triangle is read)."""
+    n = b.shape[0]
     for i in range(n):
-        s = g[i]
+        s = b[i]
         for k in range(i):
-            s -= H[i, k] * out[k]
-        out[i] = s / H[i, i]
+            s -= L[i, k] * out[k]
+        out[i] = s / L[i, i]
     for i in range(n - 1, -1, -1):
         s = out[i]
         for k in range(i + 1, n):
-            s -= H[k, i] * out[k]
-        out[i] = s / H[i, i]
-    return True
+            s -= L[k, i] * out[k]
+        out[i] = s / L[i, i]
 
 
 @njit(cache=True)
@@ -383,16 +390,7 @@ def truncated_pinv_solve(J, v, eps, W, V, out):
         if inv_fro2 * CHOLESKY_SIGMA_MIN * CHOLESKY_SIGMA_MIN < 1.0:
             # y = (L L^T)^{-1} v, then out = J^T y
             y = np.empty(m)
-            for i in range(m):
-                s = v[i]
-                for k in range(i):
-                    s -= L[i, k] * y[k]
-                y[i] = s / L[i, i]
-            for i in range(m - 1, -1, -1):
-                s = y[i]
-                for k in range(i + 1, m):
-                    s -= L[k, i] * y[k]
-                y[i] = s / L[i, i]
+            _cholesky_substitute(L, v, y)
             for i in range(n):
                 s = 0.0
                 for k in range(m):

@@ -126,34 +126,21 @@ def _validate(spec):
 
 
 @dataclass
-class Rollout:
-    """One executed episode.
+class Rollout(policies.EpisodeTrace):
+    """One executed episode: the :class:`approxik.policies.EpisodeTrace` plus its reward.
 
     Attributes
     ----------
     reward : float
         The episode return.
-    joints : array, shape (n_steps, 7)
-        Executed joint angles [rad].
-    poses : array, shape (n_steps, 7)
-        Flange poses (x, y, z, qw, qx, qy, qz) of the executed joints.
-    desired : array, shape (n_steps, 7)
-        The policy's commands before the IK (poses; joint angles for ``joint``).
-    ik_position_error, ik_rotation_error : array, shape (n_steps,)
-        Per-step IK error w.r.t. the desired pose [m], [rad] (zeros for ``joint``).
-    ik_failed : array of bool, shape (n_steps,)
-        Steps where the exact IK failed and the robot held its joints.
     info : dict
         Problem-specific extras (e.g. the pendulum bob's final position).
+    joints, poses, desired, ik_position_error, ik_rotation_error, ik_failed
+        See :class:`approxik.policies.EpisodeTrace`: executed joints (101, 7) [rad], their flange poses (101, 7),
+        the commands before the IK, the per-step IK errors [m], [rad] and the steps where the exact IK failed.
     """
 
-    reward: float
-    joints: np.ndarray
-    poses: np.ndarray
-    desired: np.ndarray
-    ik_position_error: np.ndarray
-    ik_rotation_error: np.ndarray
-    ik_failed: np.ndarray
+    reward: float = 0.0
     info: dict = field(default_factory=dict)
 
 
@@ -252,8 +239,7 @@ class Problem:
         info = {}
         if self.name == "pendulum":
             info["bob"] = _kinematic.pendulum_bob(self.spec, tr.poses)
-        return Rollout(reward, tr.joints, tr.poses, tr.desired, tr.ik_position_error, tr.ik_rotation_error,
-                       tr.ik_failed, info)
+        return Rollout(**vars(tr), reward=reward, info=info)
 
     def evaluate(self, weights):
         """The episode return for these weights (deterministic: same weights, same float, in any process)."""
