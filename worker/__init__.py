@@ -1,0 +1,1 @@
+"""Stateless rollout workers of the distributed evaluation service (``approxik-worker``)."""

@@ -24,7 +24,8 @@ from ..ik import ApproximateIK, ExactIK
 from ..robot import iiwa14
 from . import _kinematic
 
-__all__ = ["PROBLEMS", "SPACES", "Problem", "Rollout", "make_problem", "problem_from_spec", "default_spec"]
+__all__ = ["PROBLEMS", "SPACES", "Problem", "Rollout", "default_spec", "make_problem", "problem_from_spec",
+           "spec_n_weights"]
 
 SPACES = policies.SPACES
 
@@ -248,6 +249,23 @@ class Problem:
 
     def __repr__(self):
         return f"Problem({self.name!r}, {self.space!r}, n_weights={self.n_weights})"
+
+
+def spec_n_weights(spec):
+    """Length of the weight vector a spec's policy needs, checking only its problem, space and n_features.
+
+    Cheap (no problem is built): used to validate messages before running anything.
+    """
+    if not isinstance(spec, dict):
+        raise ValueError(f"Expected a problem spec as a dict, got {type(spec).__name__}")
+    name, space, nf = spec.get("problem"), spec.get("space"), spec.get("n_features")
+    if name not in PROBLEMS:
+        raise ValueError(f"Unknown problem {name!r}; expected one of {', '.join(PROBLEMS)}")
+    if space not in SPACES:
+        raise ValueError(f"Unknown policy space {space!r}; expected one of {', '.join(SPACES)}")
+    if isinstance(nf, bool) or not isinstance(nf, int) or nf < 2:
+        raise ValueError(f"Expected n_features as an integer >= 2, got {nf!r}")
+    return (7 if space == "joint" else 6) * nf
 
 
 def make_problem(name, space, **overrides):

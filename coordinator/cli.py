@@ -1,0 +1,235 @@
+"""Command line: ``approxik run`` (embedded router + workers + coordinator), ``approxik-coordinator``,
+``approxik-router``.
+
+Exit codes: 0 done, 2 bad input (nothing written), 130 interrupted by SIGINT/SIGTERM (checkpoint written, resume
+with ``--resume``), 1 other errors.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import socket
+import subprocess
+import sys
+import threading
+import time
+import uuid
+
+from protocol import Keys, check_namespace
+from protocol.session import add_zenoh_arguments, open_session, zenoh_config
+
+from .experiment import DEFAULT_EPISODES, ExperimentConfig
+from .scheduler import Scheduler
+from .service import Coordinator, OutputFolderError, install_signal_handlers
+
+__all__ = ["main", "coordinator_main", "router_main"]
+
+log = logging.getLogger("approxik")
+
+EXIT_OK, EXIT_ERROR, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
+
+
+def _override(text):
+    if "=" not in text:
+        raise argparse.ArgumentTypeError(f"expected KEY=VALUE (VALUE as JSON), got {text!r}")
+    key, value = text.split("=", 1)
+    try:
+        return key.strip(), json.loads(value)
+    except json.JSONDecodeError:
+        return key.strip(), value  # a bare string
+
+
+def add_experiment_arguments(parser):
+    """The experiment options shared by ``approxik run`` and ``approxik-coordinator``."""
+    g = parser.add_argument_group("experiment")
+    g.add_argument("--problem", required=True, help="viapoint, obstacle or pendulum")
+    g.add_argument("--space", action="append", dest="spaces", metavar="SPACE",
+                   help="policy space (repeatable; default: joint, cartesian-approx, cartesian-exact)")
+    g.add_argument("--runs", type=int, default=30, help="runs 0..R-1 per space, run r seeded with r (default: 30)")
+    g.add_argument("--episodes", type=int, default=None,
+                   help="episodes per run (default: the reference budget, 2000 / 2000 / 600)")
+    g.add_argument("--popsize", type=int, default=21, help="CMA-ES population size (default: 21)")
+    g.add_argument("--set", action="append", type=_override, default=[], metavar="KEY=VALUE",
+                   help="override a problem setting, VALUE as JSON (e.g. --set penalty_vel=0)")
+    g.add_argument("--out", default=None, help="output folder (default: out/<problem>)")
+    g.add_argument("--resume", action="store_true", help="continue the experiment in --out")
+    g.add_argument("--failure-reward", type=float, default=-1e6,
+                   help="reward of an episode that failed --max-attempts times (default: -1e6)")
+    g.add_argument("--max-attempts", type=int, default=3, help="attempts per episode (default: 3)")
+    s = parser.add_argument_group("scheduling")
+    s.add_argument("--lease-timeout", type=float, default=60.0,
+                   help="seconds before a silent worker's lease is re-queued (default: 60)")
+    s.add_argument("--batch", type=int, default=None,
+                   help="tasks per lease (default: adaptive, about 0.2 s of work per lease)")
+    s.add_argument("--no-progress", action="store_true", help="no progress bar")
+    s.add_argument("--log-level", default=os.environ.get("APPROXIK_LOG", "WARNING"))
+
+
+def experiment_config(args):
+    """ExperimentConfig from parsed arguments; raises ValueError on bad input."""
+    episodes = args.episodes if args.episodes is not None else DEFAULT_EPISODES.get(args.problem, 2000)
+    cfg = ExperimentConfig(problem=args.problem, spaces=args.spaces or ["joint", "cartesian-approx", "cartesian-exact"],
+                           runs=args.runs, episodes=episodes, popsize=args.popsize, overrides=dict(args.set),
+                           failure_reward=args.failure_reward, max_attempts=args.max_attempts)
+    cfg.validate()
+    if args.lease_timeout <= 0:
+        raise ValueError(f"Expected --lease-timeout > 0, got {args.lease_timeout}")
+    if args.batch is not None and args.batch < 1:
+        raise ValueError(f"Expected --batch >= 1, got {args.batch}")
+    return cfg
+
+
+def _make_coordinator(args, cfg):
+    out = args.out or os.path.join("out", cfg.problem)
+    scheduler = Scheduler(max_attempts=cfg.max_attempts, lease_timeout=args.lease_timeout, batch_size=args.batch)
+    return Coordinator(cfg, out, resume=args.resume, scheduler=scheduler, progress=not args.no_progress)
+
+
+def _finish(coord, status, out=sys.stdout):
+    data = coord.finish(status)
+    lines = [f"{status}: {data['episodes']} episodes in {data['wall_seconds']:.1f} s "
+             f"({data['episodes_per_second']:.0f} episodes/s) -> {coord.out_dir}"]
+    for space, s in data["spaces"].items():
+        last = s["best_so_far"].get(str(coord.config.episodes)) or (list(s["best_so_far"].values()) or [None])[-1]
+        if last:
+            lines.append(f"  {space:17s} best-so-far {last['mean']:.4g} +- {last['sem']:.2g} (mean +- s.e.m. over "
+                         f"{s['runs']} runs)")
+    print("\n".join(lines), file=out, flush=True)
+    return EXIT_OK if status == "done" else EXIT_INTERRUPTED
+
+
+def _prepare(parser, args):
+    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    try:
+        cfg = experiment_config(args)
+        return cfg, _make_coordinator(args, cfg)
+    except (ValueError, OutputFolderError) as exc:
+        print(f"{parser.prog}: error: {exc}", file=sys.stderr)
+        raise SystemExit(EXIT_USAGE)
+
+
+# --- approxik-coordinator ----------------------------------------------------------------------------------------------
+def coordinator_main(argv=None):
+    """Run an experiment whose rollouts are done by ``approxik-worker`` processes connected to a router."""
+    parser = argparse.ArgumentParser(prog="approxik-coordinator", description=coordinator_main.__doc__)
+    add_zenoh_arguments(parser, "client", "tcp/127.0.0.1:7447")
+    add_experiment_arguments(parser)
+    args = parser.parse_args(argv)
+    try:
+        keys = Keys(args.namespace)
+    except ValueError as exc:
+        parser.error(str(exc))
+    cfg, coord = _prepare(parser, args)
+    install_signal_handlers(coord.stop_requested)
+    try:
+        session = open_session("client", args, wait_for_router=True)
+    except FileNotFoundError as exc:
+        print(f"{parser.prog}: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    with session:
+        status = coord.serve(session, keys)
+    return _finish(coord, status)
+
+
+# --- approxik run ------------------------------------------------------------------------------------------------------
+def free_port():
+    """A TCP port on 127.0.0.1 that was free a moment ago."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _start_router(port, timeout=20.0):
+    cmd = [sys.executable, "-m", "coordinator.router", "--listen", f"tcp/127.0.0.1:{port}"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True, text=True)
+    line = []
+    reader = threading.Thread(target=lambda: line.append(proc.stdout.readline()), daemon=True)
+    reader.start()
+    reader.join(timeout)
+    if not line or "listening" not in line[0]:
+        proc.kill()
+        err = proc.stderr.read() if proc.poll() is not None else ""
+        raise RuntimeError(f"the Zenoh router did not start on port {port}: {err.strip()}")
+    return proc
+
+
+def _start_workers(n, endpoint, namespace, log_level):
+    procs = []
+    for i in range(n):
+        cmd = [sys.executable, "-m", "worker", "--connect", endpoint, "--namespace", namespace,
+               "--id", f"{namespace}-w{i}", "--log-level", log_level]
+        procs.append(subprocess.Popen(cmd, start_new_session=True))
+    return procs
+
+
+def _stop(procs, timeout=10.0):
+    for p in procs:
+        if p.poll() is None:
+            p.terminate()
+    deadline = time.monotonic() + timeout
+    for p in procs:
+        try:
+            p.wait(max(0.1, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
+
+
+def run_main(args, parser):
+    cfg, coord = _prepare(parser, args)
+    install_signal_handlers(coord.stop_requested)
+    if args.workers == 0:
+        return _finish(coord, coord.run_in_process())
+    namespace = check_namespace(f"run-{uuid.uuid4().hex[:8]}")
+    router = None
+    workers = []
+    try:
+        for attempt in range(3):
+            port = free_port()
+            try:
+                router = _start_router(port)
+                break
+            except RuntimeError:
+                if attempt == 2:
+                    raise
+        endpoint = f"tcp/127.0.0.1:{port}"
+        workers = _start_workers(args.workers, endpoint, namespace, args.log_level)
+        import zenoh
+
+        with zenoh.open(zenoh_config("client", [endpoint])) as session:
+            status = coord.serve(session, Keys(namespace))
+    finally:
+        _stop(workers)
+        if router is not None:
+            _stop([router])
+    return _finish(coord, status)
+
+
+def main(argv=None):
+    """approxik: experiments, recordings and analysis."""
+    parser = argparse.ArgumentParser(prog="approxik", description=main.__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+    run = sub.add_parser("run", help="run an experiment on this machine (router and workers started for you)",
+                         description="Run an experiment: a Zenoh router on a free loopback port, N worker "
+                                     "processes and the coordinator; everything is shut down at the end.")
+    add_experiment_arguments(run)
+    run.add_argument("--workers", type=int, default=os.cpu_count() or 1,
+                     help="worker processes (default: one per core; 0 evaluates in this process)")
+    args = parser.parse_args(argv)
+    if args.command == "run":
+        if args.workers < 0:
+            run.error(f"--workers must be >= 0, got {args.workers}")
+        return run_main(args, run)
+    return EXIT_USAGE  # pragma: no cover
+
+
+def router_main(argv=None):
+    from .router import main as _router
+
+    return _router(argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

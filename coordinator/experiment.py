@@ -1,0 +1,262 @@
+"""An experiment: one problem, several policy spaces, R independent CMA-ES runs per space, E episodes per run.
+
+Each run is a pycma CMA-ES with mean = the problem's ``initial_weights``, step size = its ``initial_sigma`` and a
+private sampling stream ``numpy.random.RandomState(run).randn``, so run r's first generation equals the reference
+implementation's run r (up to pycma's ~1e-4 perturbation of the initial covariance). CMA-ES is told -reward in
+candidate order. With E episodes a run has ceil(E / popsize) generations; the last one is evaluated only up to
+episode E and never told, like the reference's budget.
+
+The state of every run is a pure function of the rewards it has been told, so an experiment is resumed by
+replaying its journal: the same asks, the same tells, bit-identical CMA-ES states, without pickling megabytes of
+covariance per generation.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+import approxik
+from protocol import Task
+
+__all__ = ["ExperimentConfig", "RunState", "Experiment", "DEFAULT_EPISODES"]
+
+#: Episodes per run of the reference experiments.
+DEFAULT_EPISODES = {"viapoint": 2000, "obstacle": 2000, "pendulum": 600}
+
+
+@dataclass
+class ExperimentConfig:
+    """Everything that defines an experiment's results (not how fast or where it runs).
+
+    Attributes
+    ----------
+    problem : str
+    spaces : list of str
+    runs : int
+        Runs 0 .. runs - 1 per space; run r samples from RandomState(r).
+    episodes : int
+        Episodes per run.
+    popsize : int
+        CMA-ES population size (21 in the reference for 300 and 350 weights).
+    overrides : dict
+        Problem-spec overrides (see :func:`approxik.make_problem`).
+    failure_reward : float
+        Reward given to a task that failed ``max_attempts`` times (finite, never NaN).
+    max_attempts : int
+    """
+
+    problem: str
+    spaces: list = field(default_factory=lambda: list(approxik.SPACES))
+    runs: int = 30
+    episodes: int = 2000
+    popsize: int = 21
+    overrides: dict = field(default_factory=dict)
+    failure_reward: float = -1e6
+    max_attempts: int = 3
+
+    def validate(self):
+        """Raise ValueError naming the first bad option."""
+        if self.problem not in approxik.PROBLEMS:
+            raise ValueError(f"Unknown problem {self.problem!r}; expected one of {', '.join(approxik.PROBLEMS)}")
+        if not self.spaces:
+            raise ValueError("Expected at least one policy space")
+        for s in self.spaces:
+            if s not in approxik.SPACES:
+                raise ValueError(f"Unknown policy space {s!r}; expected one of {', '.join(approxik.SPACES)}")
+        if len(set(self.spaces)) != len(self.spaces):
+            raise ValueError(f"Policy spaces given twice: {self.spaces}")
+        for name in ("runs", "episodes", "popsize", "max_attempts"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v <= 0:
+                raise ValueError(f"Expected a positive integer for {name}, got {v!r}")
+        if self.popsize < 2:
+            raise ValueError(f"Expected popsize >= 2, got {self.popsize}")
+        if not math.isfinite(self.failure_reward):
+            raise ValueError(f"Expected a finite failure_reward, got {self.failure_reward}")
+        for s in self.spaces:
+            approxik.make_problem(self.problem, s, **self.overrides)  # raises on bad overrides
+        return self
+
+    def to_dict(self):
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d):
+        return cls(**d)
+
+    @property
+    def experiment_id(self):
+        """A digest of the options that determine the results."""
+        text = json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"))
+        return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def _import_cma():
+    import warnings
+
+    with warnings.catch_warnings():  # pycma warns when matplotlib is missing; plotting is not used here
+        warnings.simplefilter("ignore", UserWarning)
+        import cma
+    return cma
+
+
+def spec_key(spec):
+    """Short digest of a problem spec, used by workers to cache built problems."""
+    return hashlib.sha256(json.dumps(spec, sort_keys=True, separators=(",", ":")).encode()).hexdigest()[:16]
+
+
+def candidates_digest(X):
+    """Digest of a generation's candidate matrix (checks that a replay reproduces the recorded asks)."""
+    return hashlib.sha256(np.ascontiguousarray(X, dtype="<f8").tobytes()).hexdigest()[:16]
+
+
+class RunState:
+    """One CMA-ES run: its optimizer, the current generation's candidates and the rewards received so far."""
+
+    def __init__(self, experiment_id, config, space, run, problem):
+        cma = _import_cma()
+
+        self.experiment_id = experiment_id
+        self.space = space
+        self.run = run
+        self.popsize = config.popsize
+        self.episodes = config.episodes
+        self.problem = problem
+        self.spec_key = spec_key(problem.spec)
+        opts = {
+            "popsize": config.popsize,
+            "seed": run + 1,  # pycma treats 0 as "seed from the clock"; sampling uses randn below anyway
+            "randn": np.random.RandomState(run).randn,
+            "verbose": -9,
+            "verb_log": 0,
+            "verb_disp": 0,
+            "tolfun": 0,
+            "tolfunhist": 0,
+            "tolx": 0,
+            "tolstagnation": 10**9,
+        }
+        self.es = cma.CMAEvolutionStrategy(problem.initial_weights, problem.initial_sigma, opts)
+        self.generation = -1
+        self.X = None
+        self.rewards = None
+        self.records = None
+        self.history = []  # per-episode rewards of this run, in episode order
+        self.done = False
+        self._next_generation()
+
+    @property
+    def n_generations(self):
+        return math.ceil(self.episodes / self.popsize)
+
+    def _size(self, generation):
+        return min(self.popsize, self.episodes - generation * self.popsize)
+
+    def _next_generation(self):
+        self.generation += 1
+        if self.generation >= self.n_generations:
+            self.done = True
+            self.X = None
+            return
+        self.X = np.array(self.es.ask())
+        n = self._size(self.generation)
+        self.rewards = [None] * n
+        self.records = [None] * n
+
+    def tasks(self):
+        """Tasks for the candidates of the current generation that have no reward yet."""
+        if self.done:
+            return []
+        return [
+            Task(self.experiment_id, self.space, self.run, self.generation, i, 0, self.problem.spec, self.spec_key,
+                 self.X[i])
+            for i in range(len(self.rewards)) if self.rewards[i] is None
+        ]
+
+    def record(self, index, reward, info):
+        """Store candidate ``index``'s reward; returns the generation record when the generation is complete."""
+        if self.rewards[index] is not None:
+            raise ValueError(f"Reward for {self.space}/{self.run}/{self.generation}/{index} recorded twice")
+        self.rewards[index] = float(reward)
+        self.records[index] = info
+        if any(r is None for r in self.rewards):
+            return None
+        return self.finish_generation()
+
+    def finish_generation(self):
+        """Tell CMA-ES (when another generation follows) and move on; returns the journal record."""
+        rec = {
+            "space": self.space, "run": self.run, "generation": self.generation,
+            "digest": candidates_digest(self.X), "rewards": list(self.rewards), "info": list(self.records),
+        }
+        self.history.extend(self.rewards)
+        if self.generation + 1 < self.n_generations:
+            self.es.tell(list(self.X), [-r for r in self.rewards])
+        self._next_generation()
+        return rec
+
+    def replay(self, rec):
+        """Re-apply a journal record of the current generation (resume)."""
+        if rec["generation"] != self.generation or len(rec["rewards"]) != len(self.rewards):
+            raise ValueError(f"Journal record {rec['space']}/{rec['run']}/{rec['generation']} does not follow "
+                             f"generation {self.generation}")
+        if rec["digest"] != candidates_digest(self.X):
+            raise ValueError(f"Replaying {self.space}/{self.run} generation {self.generation} asked other candidates "
+                             "than recorded (different library versions?); cannot resume")
+        self.rewards = list(rec["rewards"])
+        self.records = list(rec["info"])
+        return self.finish_generation()
+
+
+class Experiment:
+    """All runs of an experiment and the rewards they received."""
+
+    def __init__(self, config):
+        self.config = config.validate()
+        self.id = config.experiment_id
+        self.problems = {s: approxik.make_problem(config.problem, s, **config.overrides) for s in config.spaces}
+        self.runs = {(s, r): RunState(self.id, config, s, r, self.problems[s])
+                     for s in config.spaces for r in range(config.runs)}
+        self.generation_records = []
+
+    @property
+    def total_episodes(self):
+        return len(self.runs) * self.config.episodes
+
+    @property
+    def done(self):
+        return all(r.done for r in self.runs.values())
+
+    def pending_tasks(self):
+        """Tasks of every run's current generation (in run order)."""
+        tasks = []
+        for state in self.runs.values():
+            tasks.extend(state.tasks())
+        return tasks
+
+    def record(self, space, run, generation, index, reward, info):
+        """Store one episode's reward; returns (journal record or None, new tasks)."""
+        state = self.runs[(space, run)]
+        if generation != state.generation or state.done:
+            raise ValueError(f"Result for {space}/{run}/{generation}/{index} does not belong to the current "
+                             f"generation {state.generation}")
+        rec = state.record(index, reward, info)
+        if rec is None:
+            return None, []
+        self.generation_records.append(rec)
+        return rec, state.tasks()
+
+    def replay(self, records):
+        """Apply journal records (in their written order) to rebuild every run's state."""
+        for rec in records:
+            state = self.runs.get((rec["space"], rec["run"]))
+            if state is None:
+                raise ValueError(f"Journal record for unknown run {rec['space']}/{rec['run']}")
+            state.replay(rec)
+            self.generation_records.append(rec)
+
+    def episodes_done(self):
+        return sum(len(r.history) for r in self.runs.values())

@@ -1,0 +1,80 @@
+"""Crash-safe files: an append-only journal of completed generations and atomic whole-file writes.
+
+The journal starts with a header record (the experiment's configuration and id) followed by one record per
+completed generation. Every record is framed as ``magic (4 bytes) | length (4 bytes, LE) | crc32 (4 bytes, LE) |
+msgpack payload`` and flushed with fsync, so a crash can only leave a torn last record, which reading ignores and
+appending truncates.
+"""
+import os
+import struct
+import tempfile
+import zlib
+
+import msgpack
+
+__all__ = ["Journal", "atomic_write", "read_journal"]
+
+_MAGIC = b"AXJ1"
+_HEADER = struct.Struct("<4sII")
+
+
+def atomic_write(path, data):
+    """Write ``data`` (bytes or str) to ``path`` atomically: a temporary file in the same folder, fsync, rename."""
+    if isinstance(data, str):
+        data = data.encode()
+    folder = os.path.dirname(os.path.abspath(path))
+    fd, tmp = tempfile.mkstemp(prefix=".tmp-", dir=folder)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def read_journal(path):
+    """Records of a journal file and the byte offset where the valid part ends."""
+    records = []
+    with open(path, "rb") as f:
+        data = f.read()
+    pos = 0
+    while pos + _HEADER.size <= len(data):
+        magic, length, crc = _HEADER.unpack_from(data, pos)
+        start = pos + _HEADER.size
+        payload = data[start:start + length]
+        if magic != _MAGIC or len(payload) != length or zlib.crc32(payload) != crc:
+            break
+        records.append(msgpack.unpackb(payload, raw=False, strict_map_key=False))
+        pos = start + length
+    return records, pos
+
+
+class Journal:
+    """Append-only record file (see the module docstring)."""
+
+    def __init__(self, path, valid_length=None):
+        self.path = path
+        if valid_length is not None and os.path.exists(path) and os.path.getsize(path) > valid_length:
+            with open(path, "r+b") as f:  # drop a torn last record before appending
+                f.truncate(valid_length)
+        self._f = open(path, "ab")
+
+    def append(self, record):
+        payload = msgpack.packb(record, use_bin_type=True)
+        self._f.write(_HEADER.pack(_MAGIC, len(payload), zlib.crc32(payload)) + payload)
+        self._f.flush()
+        os.fsync(self._f.fileno())
+
+    def close(self):
+        if not self._f.closed:
+            self._f.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()

@@ -1,0 +1,133 @@
+"""Result files of an experiment: ``episodes.parquet`` (one row per episode) and ``summary.json``."""
+from __future__ import annotations
+
+import json
+import platform
+
+import numpy as np
+
+from .journal import atomic_write
+
+__all__ = ["episode_table", "write_episodes", "summary", "write_summary", "SUMMARY_EPISODES", "sem"]
+
+#: Episodes at which the summary reports the mean and standard error of the best-so-far reward.
+SUMMARY_EPISODES = (21, 100, 200, 500, 1000, 2000, 5000)
+
+COLUMNS = ("problem", "space", "run", "generation", "candidate", "episode", "reward", "best_so_far", "status",
+           "worker", "eval_seconds", "attempts")
+
+
+def episode_table(config, records):
+    """Columns (dict of lists) of all episodes in journal ``records``, sorted by space, run and episode."""
+    rows = []
+    for rec in records:
+        for i, (reward, info) in enumerate(zip(rec["rewards"], rec["info"])):
+            info = info or {}
+            rows.append((rec["space"], rec["run"], rec["generation"], i, rec["generation"] * config.popsize + i + 1,
+                         float(reward), info.get("status", "ok"), info.get("worker", ""),
+                         float(info.get("eval_seconds", 0.0)), int(info.get("attempts", 1))))
+    order = {s: k for k, s in enumerate(config.spaces)}
+    rows.sort(key=lambda r: (order.get(r[0], 99), r[1], r[4]))
+    cols = {c: [] for c in COLUMNS}
+    best = None
+    last = None
+    for space, run, gen, cand, ep, reward, status, worker, secs, attempts in rows:
+        if (space, run) != last:
+            best, last = -np.inf, (space, run)
+        best = max(best, reward)
+        for c, v in zip(COLUMNS, (config.problem, space, run, gen, cand, ep, reward, best, status, worker, secs,
+                                  attempts)):
+            cols[c].append(v)
+    return cols
+
+
+def write_episodes(path, config, records):
+    """Write ``episodes.parquet`` atomically."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    cols = episode_table(config, records)
+    types = {"run": pa.int32(), "generation": pa.int32(), "candidate": pa.int32(), "episode": pa.int32(),
+             "reward": pa.float64(), "best_so_far": pa.float64(), "eval_seconds": pa.float64(),
+             "attempts": pa.int32()}
+    table = pa.table({c: pa.array(v, type=types.get(c, pa.string())) for c, v in cols.items()})
+    sink = pa.BufferOutputStream()
+    pq.write_table(table, sink)
+    atomic_write(path, sink.getvalue().to_pybytes())
+    return cols
+
+
+def sem(values):
+    """Standard error of the mean (std with ddof = 1 over sqrt(n)); 0 for a single value."""
+    values = np.asarray(values, dtype=np.float64)
+    if len(values) < 2:
+        return 0.0
+    return float(np.std(values, ddof=1) / np.sqrt(len(values)))
+
+
+def best_so_far_curves(cols, space):
+    """Best-so-far reward per run of one space: array (n_runs, n_episodes) (runs of unequal length cut)."""
+    runs = {}
+    for s, run, ep, b in zip(cols["space"], cols["run"], cols["episode"], cols["best_so_far"]):
+        if s == space:
+            runs.setdefault(run, []).append((ep, b))
+    if not runs:
+        return np.zeros((0, 0))
+    curves = [np.array([b for _, b in sorted(v)]) for _, v in sorted(runs.items())]
+    n = min(len(c) for c in curves)
+    return np.array([c[:n] for c in curves])
+
+
+def summary(config, cols, wall_seconds, status, counters, versions=None):
+    """The summary dict: options, versions, per-space statistics, timing and fault counters."""
+    import approxik
+
+    spaces = {}
+    for space in config.spaces:
+        curves = best_so_far_curves(cols, space)
+        at = {}
+        if curves.size:
+            for e in sorted(set(SUMMARY_EPISODES) | {config.episodes}):
+                if e <= curves.shape[1]:
+                    v = curves[:, e - 1]
+                    at[str(e)] = {"mean": float(np.mean(v)), "sem": sem(v)}
+        n_failed = sum(1 for s, st in zip(cols["space"], cols["status"]) if s == space and st != "ok")
+        spaces[space] = {"runs": int(curves.shape[0]), "episodes": int(curves.shape[1]) if curves.size else 0,
+                         "best_so_far": at, "failed_episodes": n_failed}
+    n = len(cols["reward"])
+    out = {
+        "experiment": config.experiment_id,
+        "status": status,
+        "options": config.to_dict(),
+        "versions": versions or _versions(),
+        "spaces": spaces,
+        "episodes": n,
+        "wall_seconds": wall_seconds,
+        "episodes_per_second": n / wall_seconds if wall_seconds > 0 else 0.0,
+        "counters": counters,
+        "approxik": approxik.__version__,
+    }
+    return out
+
+
+def _versions():
+    import msgpack
+
+    from .experiment import _import_cma
+
+    cma = _import_cma()
+    import approxik
+
+    v = {"python": platform.python_version(), "approxik": approxik.__version__, "numpy": np.__version__,
+         "cma": cma.__version__, "msgpack": ".".join(map(str, msgpack.version))}
+    try:
+        import zenoh
+
+        v["eclipse-zenoh"] = getattr(zenoh, "__version__", "unknown")
+    except ImportError:  # pragma: no cover
+        pass
+    return v
+
+
+def write_summary(path, data):
+    atomic_write(path, json.dumps(data, indent=2, sort_keys=True) + "\n")

@@ -1,0 +1,33 @@
+"""``approxik-router``: a Zenoh router (a Python session in router mode) that coordinator and workers connect to."""
+import argparse
+import signal
+import sys
+import threading
+
+from protocol.session import add_zenoh_arguments, open_session
+
+
+def main(argv=None):
+    """Run a Zenoh router until SIGINT/SIGTERM."""
+    parser = argparse.ArgumentParser(prog="approxik-router", description=main.__doc__)
+    add_zenoh_arguments(parser, "router", "tcp/0.0.0.0:7447")
+    args = parser.parse_args(argv)
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    try:
+        session = open_session("router", args)
+    except FileNotFoundError as exc:
+        print(f"approxik-router: {exc}", file=sys.stderr)
+        return 2
+    except Exception as exc:  # zenoh.ZError: e.g. the port is taken
+        print(f"approxik-router: cannot listen: {exc}", file=sys.stderr)
+        return 1
+    with session:
+        print("approxik-router: listening on " + ", ".join(args.endpoints or [args._default_endpoint]), flush=True)
+        stop.wait()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,348 @@
+"""The coordinator: CMA-ES runs, the lease scheduler, the journal and the output files, served over Zenoh.
+
+One thread owns all state. Zenoh callbacks only put queries and liveliness samples into an inbox; the main loop
+answers them. A lease request that finds the queue empty is held (long poll) until work appears or ``hold_s``
+passes, then answered with a Wait. Malformed messages get an error reply and a log line; nothing crashes the loop.
+"""
+from __future__ import annotations
+
+import logging
+import os
+import queue
+import signal
+import threading
+import time
+
+import numpy as np
+
+import protocol
+from protocol import STATUS_OK, Ack, Keys, Lease, ProtocolError, ResultBatch, Wait, WorkRequest
+
+from .experiment import Experiment, ExperimentConfig
+from .journal import Journal, read_journal
+from .outputs import summary, write_episodes, write_summary
+from .scheduler import Scheduler
+
+__all__ = ["Coordinator", "OutputFolderError"]
+
+log = logging.getLogger("approxik.coordinator")
+
+JOURNAL = "checkpoint.journal"
+EPISODES = "episodes.parquet"
+SUMMARY = "summary.json"
+
+
+class OutputFolderError(ValueError):
+    """The output folder holds another experiment, or a finished one, or resume was asked without a journal."""
+
+
+class Coordinator:
+    """Runs an experiment to completion, evaluating tasks in-process or through Zenoh workers.
+
+    Parameters
+    ----------
+    config : ExperimentConfig
+    out_dir : str
+        Output folder (created when missing).
+    resume : bool
+        Continue the experiment whose journal is in ``out_dir``.
+    scheduler : Scheduler, optional
+    progress : bool
+        Show a progress bar on stderr.
+    """
+
+    def __init__(self, config: ExperimentConfig, out_dir, resume=False, scheduler=None, progress=True):
+        self.config = config
+        self.out_dir = out_dir
+        self.experiment = Experiment(config)
+        self.scheduler = scheduler or Scheduler(max_attempts=config.max_attempts)
+        self.journal_path = os.path.join(out_dir, JOURNAL)
+        records = self._prepare_folder(resume)
+        self.experiment.replay(records)
+        self.journal = Journal(self.journal_path, self._valid_length)
+        if not records and self._valid_length == 0:
+            self.journal.append({"header": True, "experiment": self.experiment.id, "config": config.to_dict()})
+        self.scheduler.add(self.experiment.pending_tasks())
+        self.live_workers = set()
+        self.counters = {"accepted": 0, "duplicates": 0, "retries": 0, "failed": 0, "malformed": 0,
+                         "lost_leases": 0, "stale": 0}
+        self._best = {key: (max(st.history) if st.history else -np.inf) for key, st in self.experiment.runs.items()}
+        self._done_results = self.experiment.episodes_done()
+        self._progress = None
+        if progress:
+            try:
+                from tqdm import tqdm
+
+                self._progress = tqdm(total=self.experiment.total_episodes, initial=self._done_results,
+                                      unit="ep", dynamic_ncols=True, desc=config.problem)
+            except ImportError:  # pragma: no cover
+                self._progress = None
+        self._t0 = time.perf_counter()
+        self._last_postfix = 0.0
+        self.stop_requested = threading.Event()
+
+    # -- output folder --------------------------------------------------------------------------------------------
+    def _prepare_folder(self, resume):
+        os.makedirs(self.out_dir, exist_ok=True)
+        self._valid_length = 0
+        if not os.path.exists(self.journal_path):
+            if resume:
+                raise OutputFolderError(f"--resume: no experiment journal in {self.out_dir}")
+            if os.path.exists(os.path.join(self.out_dir, EPISODES)):
+                raise OutputFolderError(f"{self.out_dir} holds results of another experiment; choose another --out")
+            return []
+        records, self._valid_length = read_journal(self.journal_path)
+        header = records[0] if records and records[0].get("header") else None
+        if header is None:
+            raise OutputFolderError(f"{self.journal_path} is not an approxik experiment journal")
+        if header["experiment"] != self.experiment.id:
+            raise OutputFolderError(
+                f"{self.out_dir} holds experiment {header['experiment']} ({header['config']['problem']}, "
+                f"{header['config']['runs']} runs x {header['config']['episodes']} episodes), not this one "
+                f"({self.experiment.id}); choose another --out")
+        if not resume:
+            raise OutputFolderError(f"{self.out_dir} already holds this experiment; pass --resume to continue it "
+                                    "or choose another --out")
+        return records[1:]
+
+    # -- results --------------------------------------------------------------------------------------------------
+    def _record(self, key, reward, info):
+        space, run, generation, index = key
+        rec, new_tasks = self.experiment.record(space, run, generation, index, reward, info)
+        self._best[(space, run)] = max(self._best[(space, run)], reward)
+        self._done_results += 1
+        if rec is not None:
+            self.journal.append(rec)
+            if new_tasks:
+                self.scheduler.add(new_tasks)
+        if self._progress is not None:
+            self._progress.update(1)
+            now = time.perf_counter()
+            if now - self._last_postfix > 0.5:
+                self._last_postfix = now
+                self._progress.set_postfix_str(self._postfix(), refresh=False)
+
+    def _postfix(self):
+        parts = []
+        for space in self.config.spaces:
+            vals = [b for (s, _), b in self._best.items() if s == space and np.isfinite(b)]
+            if vals:
+                parts.append(f"{space} {np.mean(vals):.3g}")
+        parts.append(f"workers {len(self.live_workers)}")
+        return ", ".join(parts)
+
+    def _apply(self, outcome):
+        if outcome.status == "accepted":
+            r = outcome.result
+            self.counters["accepted"] += 1
+            self._record(outcome.key, r.reward, {"status": "ok", "worker": r.worker,
+                                                 "eval_seconds": r.eval_seconds, "attempts": r.attempt})
+        elif outcome.status == "duplicate":
+            self.counters["duplicates"] += 1
+        elif outcome.status == "retry":
+            self.counters["retries"] += 1
+            log.warning("task %s will be retried: %s", "/".join(map(str, outcome.key)), outcome.errors[-1])
+        elif outcome.status == "failed":
+            self.counters["failed"] += 1
+            log.error("task %s failed %d times (%s); recorded with reward %g", "/".join(map(str, outcome.key)),
+                      len(outcome.errors), outcome.errors[-1], self.config.failure_reward)
+            self._record(outcome.key, self.config.failure_reward,
+                         {"status": "failed", "worker": "", "eval_seconds": 0.0, "attempts": len(outcome.errors),
+                          "error": outcome.errors[-1][:500]})
+
+    def handle_result(self, result):
+        """Apply one worker result (a :class:`protocol.Result`); returns the outcome status."""
+        if result.experiment != self.experiment.id:
+            self.counters["stale"] += 1
+            return "stale"
+        outcome = self.scheduler.complete(result, result.status == STATUS_OK)
+        if outcome.status == "retry" and result.status != STATUS_OK:
+            log.warning("worker %s: %s", result.worker, result.error)
+        self._apply(outcome)
+        return outcome.status
+
+    def _handle_lost(self, outcomes):
+        if outcomes:
+            self.counters["lost_leases"] += 1
+        for outcome in outcomes:
+            self._apply(outcome)
+
+    @property
+    def done(self):
+        return self.experiment.done
+
+    # -- in-process evaluation ------------------------------------------------------------------------------------
+    def run_in_process(self):
+        """Evaluate every task in this process (no Zenoh); returns "done" or "interrupted"."""
+        while not self.done:
+            if self.stop_requested.is_set():
+                return "interrupted"
+            lease = self.scheduler.lease("in-process", 1 << 30, 0.0, 1, time.monotonic())
+            if lease is None:
+                raise RuntimeError("No tasks queued but the experiment is not done")  # pragma: no cover
+            _, _, tasks = lease
+            for task in tasks:
+                t0 = time.perf_counter()
+                reward = self.experiment.problems[task.space].evaluate(task.weights)
+                result = protocol.Result(task.experiment, task.space, task.run, task.generation, task.index,
+                                         task.attempt, STATUS_OK, reward, "", "in-process",
+                                         time.perf_counter() - t0)
+                self.handle_result(result)
+        return "done"
+
+    # -- Zenoh service --------------------------------------------------------------------------------------------
+    def serve(self, session, keys: Keys, hold_s=1.0, poll_s=0.05):
+        """Serve leases and collect results over ``session`` until the experiment is done or a stop is requested.
+
+        Returns "done" or "interrupted".
+        """
+        inbox = queue.Queue()
+        lease_q = session.declare_queryable(keys.lease, lambda q: inbox.put(("lease", q)))
+        result_q = session.declare_queryable(keys.results, lambda q: inbox.put(("results", q)))
+        alive_sub = session.liveliness().declare_subscriber(keys.workers_alive, lambda s: inbox.put(("alive", s)),
+                                                            history=True)
+        token = session.liveliness().declare_token(keys.coordinator_alive)
+        held = []  # (arrival time, query, request)
+        try:
+            while not self.done and not self.stop_requested.is_set():
+                try:
+                    kind, item = inbox.get(timeout=poll_s)
+                except queue.Empty:
+                    kind, item = None, None
+                now = time.monotonic()
+                if kind == "lease":
+                    self._on_lease(item, held, now)
+                elif kind == "results":
+                    self._on_results(item)
+                elif kind == "alive":
+                    self._on_alive(item)
+                self._handle_lost(self.scheduler.expire(now))
+                held = self._serve_held(held, now, hold_s)
+            status = "done" if self.done else "interrupted"
+            for _, q, _ in held:  # release workers waiting for work
+                self._reply(q, keys.lease, Wait(1.0))
+            # answer what is still in the inbox so late result batches are not lost
+            while True:
+                try:
+                    kind, item = inbox.get_nowait()
+                except queue.Empty:
+                    break
+                if kind == "results":
+                    self._on_results(item)
+                elif kind == "lease":
+                    self._reply(item, keys.lease, Wait(1.0))
+            return status
+        finally:
+            for entity in (lease_q, result_q, alive_sub, token):
+                try:
+                    entity.undeclare()
+                except Exception:  # already gone with the session
+                    pass
+
+    @staticmethod
+    def _reply(query, key, message):
+        try:
+            query.reply(key, protocol.encode(message))
+        except Exception as exc:  # the querier may have gone; never let that stop the loop
+            log.debug("reply failed: %s", exc)
+        finally:
+            try:
+                query.drop()
+            except Exception:
+                pass
+
+    @staticmethod
+    def _reply_err(query, text):
+        try:
+            query.reply_err(text.encode())
+        except Exception as exc:
+            log.debug("error reply failed: %s", exc)
+        finally:
+            try:
+                query.drop()
+            except Exception:
+                pass
+
+    def _on_lease(self, query, held, now):
+        try:
+            payload = query.payload.to_bytes() if query.payload is not None else b""
+            request = protocol.decode(payload, expect=WorkRequest)
+        except ProtocolError as exc:
+            self.counters["malformed"] += 1
+            log.warning("malformed lease request: %s", exc)
+            self._reply_err(query, f"malformed request: {exc}")
+            return
+        self.live_workers.add(request.worker)
+        held.append((now, query, request))
+
+    def _serve_held(self, held, now, hold_s):
+        remaining = []
+        for arrived, q, req in held:
+            if self.scheduler.queued:
+                n_workers = max(1, len(self.live_workers))
+                lease_id, deadline_s, tasks = self.scheduler.lease(req.worker, req.max_tasks, req.seconds_per_task,
+                                                                   n_workers, now)
+                self._reply(q, str(q.key_expr), Lease(lease_id, deadline_s, tasks))
+            elif now - arrived >= hold_s or self.done:
+                self._reply(q, str(q.key_expr), Wait(0.0))
+            else:
+                remaining.append((arrived, q, req))
+        return remaining
+
+    def _on_results(self, query):
+        try:
+            payload = query.payload.to_bytes() if query.payload is not None else b""
+            batch = protocol.decode(payload, expect=ResultBatch)
+        except ProtocolError as exc:
+            self.counters["malformed"] += 1
+            log.warning("malformed result batch: %s", exc)
+            self._reply_err(query, f"malformed results: {exc}")
+            return
+        accepted = duplicates = 0
+        for result in batch.results:
+            try:
+                status = self.handle_result(result)
+            except (KeyError, ValueError) as exc:  # a result naming a run or candidate that does not exist
+                self.counters["malformed"] += 1
+                log.warning("result %s rejected: %s", result.key, exc)
+                continue
+            accepted += status == "accepted"
+            duplicates += status in ("duplicate", "stale")
+        self._reply(query, str(query.key_expr), Ack(accepted, duplicates))
+
+    def _on_alive(self, sample):
+        import zenoh
+
+        worker = Keys.worker_of(sample.key_expr)
+        if sample.kind == zenoh.SampleKind.PUT:
+            self.live_workers.add(worker)
+        else:
+            self.live_workers.discard(worker)
+            lost = self.scheduler.worker_gone(worker)
+            if lost:
+                log.warning("worker %s disappeared; %d leased tasks re-queued", worker, len(lost))
+            self._handle_lost(lost)
+
+    # -- end ------------------------------------------------------------------------------------------------------
+    def finish(self, status):
+        """Close the journal and write ``episodes.parquet`` and ``summary.json`` (also after an interruption)."""
+        self.journal.close()
+        if self._progress is not None:
+            self._progress.set_postfix_str(self._postfix(), refresh=False)
+            self._progress.close()
+        wall = time.perf_counter() - self._t0
+        records = self.experiment.generation_records
+        cols = write_episodes(os.path.join(self.out_dir, EPISODES), self.config, records)
+        counters = dict(self.counters, requeued=self.scheduler.requeued)
+        data = summary(self.config, cols, wall, status, counters)
+        write_summary(os.path.join(self.out_dir, SUMMARY), data)
+        return data
+
+
+def install_signal_handlers(stop_event):
+    """SIGINT and SIGTERM set ``stop_event`` (the loops then checkpoint and exit cleanly)."""
+    def handler(signum, frame):
+        stop_event.set()
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, handler)

@@ -1,0 +1,42 @@
+"""Zenoh key expressions, all under ``approxik/<namespace>/`` so several experiments can share one router.
+
+* ``approxik/<ns>/lease``: the coordinator's queryable; a worker's get with a WorkRequest receives a Lease or a Wait.
+* ``approxik/<ns>/results``: the coordinator's queryable; a worker's get with a ResultBatch receives an Ack.
+* ``approxik/<ns>/alive/worker/<worker id>``: a worker's liveliness token (its disappearance re-queues its leases).
+* ``approxik/<ns>/alive/coordinator``: the coordinator's liveliness token.
+"""
+import re
+
+__all__ = ["DEFAULT_NAMESPACE", "Keys", "check_namespace"]
+
+DEFAULT_NAMESPACE = "default"
+ROOT = "approxik"
+_NAME = re.compile(r"^[A-Za-z0-9_.\-]+$")
+
+
+def check_namespace(namespace):
+    """Return ``namespace`` if it is a valid single key chunk (letters, digits, ``_ . -``), else raise ValueError."""
+    if not isinstance(namespace, str) or not _NAME.match(namespace):
+        raise ValueError(f"Expected a namespace of letters, digits, '_', '.' or '-', got {namespace!r}")
+    return namespace
+
+
+class Keys:
+    """The key expressions of one namespace."""
+
+    def __init__(self, namespace=DEFAULT_NAMESPACE):
+        self.namespace = check_namespace(namespace)
+        base = f"{ROOT}/{self.namespace}"
+        self.lease = f"{base}/lease"
+        self.results = f"{base}/results"
+        self.workers_alive = f"{base}/alive/worker/*"
+        self.coordinator_alive = f"{base}/alive/coordinator"
+
+    def worker_alive(self, worker_id):
+        """The liveliness key of one worker."""
+        return f"{ROOT}/{self.namespace}/alive/worker/{check_namespace(worker_id)}"
+
+    @staticmethod
+    def worker_of(key_expr):
+        """The worker id at the end of a worker liveliness key."""
+        return str(key_expr).rsplit("/", 1)[-1]

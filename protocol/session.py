@@ -1,0 +1,64 @@
+"""One way to open a Zenoh session for every approxik process, and the command-line options that configure it.
+
+Coordinator and workers are clients of a router; the router listens. Multicast scouting is always off and every
+endpoint is explicit; ``--zenoh-config FILE`` passes a complete Zenoh JSON5 configuration (TLS, authentication,
+other endpoints) on top of which the explicit options are applied.
+"""
+import json
+import os
+
+__all__ = ["add_zenoh_arguments", "zenoh_config", "open_session"]
+
+
+def add_zenoh_arguments(parser, mode, default_endpoint=None):
+    """Add ``--connect`` (clients) or ``--listen`` (router), ``--zenoh-config`` and ``--namespace`` to a parser."""
+    flag = "--listen" if mode == "router" else "--connect"
+    env = "APPROXIK_LISTEN" if mode == "router" else "APPROXIK_CONNECT"
+    default = os.environ.get(env, default_endpoint)
+    parser.add_argument(flag, dest="endpoints", action="append", metavar="ENDPOINT",
+                        help=f"Zenoh endpoint, e.g. tcp/127.0.0.1:7447 (repeatable; default: ${env} or {default})")
+    parser.add_argument("--zenoh-config", metavar="FILE", help="a Zenoh JSON5 configuration file")
+    parser.add_argument("--namespace", default=os.environ.get("APPROXIK_NAMESPACE", "default"),
+                        help="key-expression namespace shared by one coordinator and its workers (default: default)")
+    parser.set_defaults(_default_endpoint=default)
+
+
+def zenoh_config(mode, endpoints=None, config_file=None, wait_for_router=False):
+    """A ``zenoh.Config`` for ``mode`` ("client" or "router").
+
+    Parameters
+    ----------
+    mode : {"client", "router"}
+    endpoints : list of str, optional
+        Connect endpoints (client) or listen endpoints (router).
+    config_file : str, optional
+        A Zenoh JSON5 configuration to start from.
+    wait_for_router : bool, optional (default: False)
+        Clients only: keep trying to connect for ever (``connect/timeout_ms = -1``) instead of failing at once.
+    """
+    import zenoh
+
+    if mode not in ("client", "router"):
+        raise ValueError(f"Expected mode 'client' or 'router', got {mode!r}")
+    if config_file is not None:
+        if not os.path.isfile(config_file):
+            raise FileNotFoundError(f"Zenoh configuration file not found: {config_file}")
+        config = zenoh.Config.from_file(config_file)
+    else:
+        config = zenoh.Config()
+    config.insert_json5("mode", json.dumps(mode))
+    config.insert_json5("scouting/multicast/enabled", "false")
+    if endpoints:
+        key = "listen/endpoints" if mode == "router" else "connect/endpoints"
+        config.insert_json5(key, json.dumps(list(endpoints)))
+    if mode == "client" and wait_for_router:
+        config.insert_json5("connect/timeout_ms", "-1")
+    return config
+
+
+def open_session(mode, args, wait_for_router=False):
+    """Open a session from parsed command-line ``args`` (see :func:`add_zenoh_arguments`)."""
+    import zenoh
+
+    endpoints = args.endpoints or ([args._default_endpoint] if args._default_endpoint else None)
+    return zenoh.open(zenoh_config(mode, endpoints, args.zenoh_config, wait_for_router))

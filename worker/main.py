@@ -1,0 +1,198 @@
+"""A stateless rollout worker: ask the coordinator for a lease, evaluate its tasks, return the results.
+
+The worker announces itself with a Zenoh liveliness token, so the coordinator re-queues its leases at once if it
+dies. It rebuilds problems from the specs in the tasks (caching the built problems by spec digest), can join or
+leave at any time and serves one experiment after another. A malformed or invalid task is answered with an error
+result and the worker keeps serving. SIGINT/SIGTERM finish the current task, hand back nothing half-done (the
+coordinator re-queues the rest when the token disappears) and close the session.
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import re
+import signal
+import socket
+import sys
+import threading
+import time
+from collections import OrderedDict
+
+import protocol
+from protocol import STATUS_ERROR, STATUS_OK, Keys, Lease, ProtocolError, Result, ResultBatch, Wait, WorkRequest
+from protocol.session import add_zenoh_arguments, open_session
+
+__all__ = ["Worker", "main"]
+
+log = logging.getLogger("approxik.worker")
+
+
+def default_worker_id():
+    """``<hostname>-<pid>`` reduced to the characters allowed in a key chunk."""
+    return re.sub(r"[^A-Za-z0-9_.\-]", "-", f"{socket.gethostname()}-{os.getpid()}")
+
+
+class Worker:
+    """The worker loop on an open Zenoh session.
+
+    Parameters
+    ----------
+    session : zenoh.Session
+    keys : protocol.Keys
+    worker_id : str
+    max_tasks : int
+        Largest lease to accept.
+    cache_size : int
+        Built problems kept (by spec digest).
+    """
+
+    def __init__(self, session, keys, worker_id, max_tasks=256, cache_size=16):
+        self.session = session
+        self.keys = keys
+        self.worker_id = protocol.check_namespace(worker_id)
+        self.max_tasks = max_tasks
+        self.cache_size = cache_size
+        self._problems = OrderedDict()
+        self.stop = threading.Event()
+        self.seconds_per_task = 0.0
+        self.evaluated = 0
+
+    # -- evaluation -----------------------------------------------------------------------------------------------
+    def _problem(self, task):
+        import approxik
+
+        p = self._problems.get(task.spec_key)
+        if p is None:
+            p = approxik.problem_from_spec(task.spec)
+            self._problems[task.spec_key] = p
+            while len(self._problems) > self.cache_size:
+                self._problems.popitem(last=False)
+        else:
+            self._problems.move_to_end(task.spec_key)
+        return p
+
+    def evaluate(self, task):
+        """Run one task; never raises (errors become error results)."""
+        t0 = time.perf_counter()
+        try:
+            reward = float(self._problem(task).evaluate(task.weights))
+            status, error = STATUS_OK, ""
+        except Exception as exc:  # a bad spec or a crash inside the rollout: report it, keep serving
+            reward, status, error = 0.0, STATUS_ERROR, f"{type(exc).__name__}: {exc}"
+            log.warning("task %s failed: %s", task.key, error)
+        dt = time.perf_counter() - t0
+        self.evaluated += 1
+        # running average of the evaluation time, for the coordinator's batch sizes
+        self.seconds_per_task = dt if self.seconds_per_task == 0 else 0.8 * self.seconds_per_task + 0.2 * dt
+        return Result(task.experiment, task.space, task.run, task.generation, task.index, task.attempt, status,
+                      reward, error, self.worker_id, dt)
+
+    def _error_result(self, exc, key):
+        experiment, space, run, generation, index, attempt = (list(key) + [None] * 6)[:6] if key else [None] * 6
+        try:
+            return Result(str(experiment), str(space), int(run), int(generation), int(index), int(attempt or 0),
+                          STATUS_ERROR, 0.0, f"{type(exc).__name__}: {exc}", self.worker_id, 0.0)
+        except (TypeError, ValueError):
+            return None  # not even the task's identity is readable; the lease will expire
+
+    # -- messaging ------------------------------------------------------------------------------------------------
+    def _get(self, key, payload, timeout):
+        for reply in self.session.get(key, payload=payload, timeout=timeout):
+            if reply.ok is not None:
+                return reply.ok.payload.to_bytes(), None
+            return None, reply.err.payload.to_bytes().decode(errors="replace")
+        return None, "no coordinator"
+
+    def _sleep(self, seconds):
+        self.stop.wait(seconds)
+
+    def _send_results(self, lease_id, results):
+        payload = protocol.encode(ResultBatch(self.worker_id, lease_id, results))
+        for attempt in range(5):
+            data, err = self._get(self.keys.results, payload, timeout=10.0)
+            if data is not None:
+                try:
+                    protocol.decode(data, expect=protocol.Ack)
+                    return True
+                except ProtocolError as exc:
+                    log.warning("bad ack: %s", exc)
+                    return False
+            log.warning("results of lease %d not acknowledged (%s); retrying", lease_id, err)
+            self._sleep(min(2.0, 0.2 * 2**attempt))
+        return False
+
+    def run(self):
+        """Serve until :attr:`stop` is set."""
+        token = self.session.liveliness().declare_token(self.keys.worker_alive(self.worker_id))
+        backoff = 0.05
+        try:
+            while not self.stop.is_set():
+                request = protocol.encode(WorkRequest(self.worker_id, self.max_tasks, self.seconds_per_task))
+                data, err = self._get(self.keys.lease, request, timeout=5.0)
+                if data is None:
+                    if err != "no coordinator":
+                        log.warning("lease request refused: %s", err)
+                    self._sleep(backoff)
+                    backoff = min(1.0, backoff * 2)
+                    continue
+                backoff = 0.05
+                try:
+                    message, bad = protocol.decode_lease_tolerant(data)
+                except ProtocolError as exc:
+                    log.warning("unreadable lease: %s", exc)
+                    self._sleep(0.1)
+                    continue
+                if isinstance(message, Wait):
+                    self._sleep(message.retry_s)
+                    continue
+                if not isinstance(message, Lease):
+                    log.warning("unexpected reply %s to a lease request", type(message).__name__)
+                    continue
+                results = [r for r in (self._error_result(exc, key) for exc, key in bad) if r is not None]
+                for exc, key in bad:
+                    log.warning("invalid task %s: %s", key, exc)
+                for task in message.tasks:
+                    if self.stop.is_set():
+                        break  # the rest is re-queued when the token goes
+                    results.append(self.evaluate(task))
+                if results:
+                    self._send_results(message.lease_id, results)
+        finally:
+            token.undeclare()
+
+
+def main(argv=None):
+    """``approxik-worker``: serve rollouts for a coordinator."""
+    parser = argparse.ArgumentParser(prog="approxik-worker", description=main.__doc__)
+    add_zenoh_arguments(parser, "client", "tcp/127.0.0.1:7447")
+    parser.add_argument("--id", default=None, help="worker id (default: hostname-pid)")
+    parser.add_argument("--max-tasks", type=int, default=256, help="largest lease to accept (default: 256)")
+    parser.add_argument("--log-level", default=os.environ.get("APPROXIK_LOG", "WARNING"))
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    try:
+        keys = Keys(args.namespace)
+        worker_id = protocol.check_namespace(args.id or default_worker_id())
+        if args.max_tasks < 1:
+            raise ValueError(f"Expected --max-tasks >= 1, got {args.max_tasks}")
+    except ValueError as exc:
+        parser.error(str(exc))
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    try:
+        session = open_session("client", args, wait_for_router=True)
+    except FileNotFoundError as exc:
+        print(f"approxik-worker: {exc}", file=sys.stderr)
+        return 2
+    with session:
+        worker = Worker(session, keys, worker_id, max_tasks=args.max_tasks)
+        worker.stop = stop
+        log.info("worker %s serving namespace %s", worker_id, keys.namespace)
+        worker.run()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
