@@ -217,6 +217,13 @@ def main(argv=None):
     add_experiment_arguments(run)
     run.add_argument("--workers", type=int, default=os.cpu_count() or 1,
                      help="worker processes (default: one per core; 0 evaluates in this process)")
+    sub.add_parser("coordinator", help="the coordinator alone (same as approxik-coordinator)", add_help=False)
+    sub.add_parser("router", help="a Zenoh router (same as approxik-router)", add_help=False)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv and argv[0] == "coordinator":
+        return coordinator_main(argv[1:])
+    if argv and argv[0] == "router":
+        return router_main(argv[1:])
     args = parser.parse_args(argv)
     if args.command == "run":
         if args.workers < 0:

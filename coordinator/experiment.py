@@ -8,7 +8,8 @@ episode E and never told, like the reference's budget.
 
 The state of every run is a pure function of the rewards it has been told, so an experiment is resumed by
 replaying its journal: the same asks, the same tells, bit-identical CMA-ES states, without pickling megabytes of
-covariance per generation.
+covariance per generation. CMA-ES's linear algebra runs with single-threaded BLAS so that the results do not
+depend on the process's thread settings (they can still differ in the last bits between BLAS builds).
 """
 from __future__ import annotations
 
@@ -95,6 +96,17 @@ class ExperimentConfig:
         return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
+def single_threaded_blas():
+    """Context in which BLAS/LAPACK use one thread.
+
+    CMA-ES's eigendecompositions give results that differ in the last bits with the number of BLAS threads, which
+    would make runs depend on the environment (OPENBLAS_NUM_THREADS) of the coordinator process.
+    """
+    from threadpoolctl import threadpool_limits
+
+    return threadpool_limits(limits=1, user_api="blas")
+
+
 def _import_cma():
     import warnings
 
@@ -139,7 +151,8 @@ class RunState:
             "tolx": 0,
             "tolstagnation": 10**9,
         }
-        self.es = cma.CMAEvolutionStrategy(problem.initial_weights, problem.initial_sigma, opts)
+        with single_threaded_blas():
+            self.es = cma.CMAEvolutionStrategy(problem.initial_weights, problem.initial_sigma, opts)
         self.generation = -1
         self.X = None
         self.rewards = None
@@ -161,7 +174,8 @@ class RunState:
             self.done = True
             self.X = None
             return
-        self.X = np.array(self.es.ask())
+        with single_threaded_blas():
+            self.X = np.array(self.es.ask())
         n = self._size(self.generation)
         self.rewards = [None] * n
         self.records = [None] * n
@@ -194,7 +208,8 @@ class RunState:
         }
         self.history.extend(self.rewards)
         if self.generation + 1 < self.n_generations:
-            self.es.tell(list(self.X), [-r for r in self.rewards])
+            with single_threaded_blas():
+                self.es.tell(list(self.X), [-r for r in self.rewards])
         self._next_generation()
         return rec
 

@@ -193,12 +193,14 @@ class Scheduler:
             rec = self._leases.get(lid)
             if rec is None:
                 continue
-            for key in list(rec.keys):
+            lease_outcomes = []
+            for key in list(reversed(rec.keys)):  # re-queued at the front, in their original order
                 st = self._tasks.get(key)
                 if st is None or st.lease_id != lid:
                     continue
                 st.errors.append(reason)
-                outcomes.append(self._retry_or_fail(key))
+                lease_outcomes.append(self._retry_or_fail(key))
+            outcomes.extend(reversed(lease_outcomes))
             self._leases.pop(lid, None)
         return outcomes
 

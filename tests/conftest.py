@@ -1,0 +1,82 @@
+"""Helpers for tests that need a real Zenoh router and worker processes (loopback only, multicast off)."""
+import os
+import socket
+import subprocess
+import sys
+import time
+
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _env():
+    env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    env.setdefault("OPENBLAS_NUM_THREADS", "1")
+    return env
+
+
+def spawn(args, **kw):
+    """Start ``python -m ...`` from the project root as a fresh process (its own session for signals)."""
+    return subprocess.Popen([sys.executable, *args], cwd=ROOT, env=_env(), start_new_session=True, **kw)
+
+
+def stop(procs, timeout=10.0):
+    for p in procs:
+        if p.poll() is None:
+            p.terminate()
+    for p in procs:
+        try:
+            p.wait(timeout)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
+
+
+@pytest.fixture
+def router():
+    """A router subprocess on a free loopback port; yields its endpoint."""
+    port = free_port()
+    proc = spawn(["-m", "coordinator.router", "--listen", f"tcp/127.0.0.1:{port}"], stdout=subprocess.PIPE,
+                 text=True)
+    line = proc.stdout.readline()
+    assert "listening" in line, line
+    yield f"tcp/127.0.0.1:{port}"
+    stop([proc])
+
+
+@pytest.fixture
+def processes():
+    """Collects started processes and stops them at the end of the test."""
+    procs = []
+    yield procs
+    stop(procs)
+
+
+def start_worker(endpoint, namespace, worker_id, procs):
+    p = spawn(["-m", "worker", "--connect", endpoint, "--namespace", namespace, "--id", worker_id])
+    procs.append(p)
+    return p
+
+
+def client_session(endpoint):
+    import zenoh
+
+    from protocol.session import zenoh_config
+
+    return zenoh.open(zenoh_config("client", [endpoint]))
+
+
+def wait_for(predicate, timeout=60.0, interval=0.05):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(interval)
+    return False

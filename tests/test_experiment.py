@@ -1,0 +1,144 @@
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+from conftest import ROOT
+from coordinator.experiment import Experiment, ExperimentConfig
+from coordinator.outputs import sem
+from coordinator.service import Coordinator, OutputFolderError
+
+FIXTURE = os.path.join(os.path.dirname(__file__), "fixtures", "reference_first_generation.json")
+
+
+def small(**kw):
+    d = dict(problem="viapoint", spaces=["joint", "cartesian-approx"], runs=2, episodes=50, popsize=21)
+    d.update(kw)
+    return ExperimentConfig(**d)
+
+
+def run_in_process(cfg, out, resume=False, stop_after=None):
+    coord = Coordinator(cfg, str(out), resume=resume, progress=False)
+    if stop_after is not None:
+        original = coord.handle_result
+        count = [0]
+
+        def counting(result):
+            count[0] += 1
+            if count[0] >= stop_after:
+                coord.stop_requested.set()
+            return original(result)
+
+        coord.handle_result = counting
+    status = coord.run_in_process()
+    return coord.finish(status), coord
+
+
+def table(out):
+    return pq.read_table(os.path.join(out, "episodes.parquet")).to_pydict()
+
+
+def test_in_process_experiment_outputs(tmp_path):
+    data, coord = run_in_process(small(), tmp_path)
+    assert data["status"] == "done" and data["episodes"] == 2 * 2 * 50
+    t = table(tmp_path)
+    assert set(t) >= {"problem", "space", "run", "generation", "candidate", "episode", "reward", "best_so_far",
+                      "status", "worker", "eval_seconds"}
+    for space in ("joint", "cartesian-approx"):
+        for run in (0, 1):
+            rows = [i for i in range(len(t["reward"])) if t["space"][i] == space and t["run"][i] == run]
+            episodes = [t["episode"][i] for i in rows]
+            assert episodes == list(range(1, 51))
+            # 21 + 21 + 8: the last generation stops at the budget
+            assert [t["generation"][i] for i in rows].count(2) == 8
+            rewards = np.array([t["reward"][i] for i in rows])
+            np.testing.assert_array_equal([t["best_so_far"][i] for i in rows], np.maximum.accumulate(rewards))
+    # the summary's statistics are those of the table
+    best50 = [t["best_so_far"][i] for i in range(len(t["reward"])) if t["space"][i] == "joint" and
+              t["episode"][i] == 50]
+    s = json.load(open(tmp_path / "summary.json"))
+    assert s["spaces"]["joint"]["best_so_far"]["50"]["mean"] == pytest.approx(np.mean(best50), rel=1e-12)
+    assert s["spaces"]["joint"]["best_so_far"]["50"]["sem"] == pytest.approx(sem(best50), rel=1e-12)
+    assert s["options"]["runs"] == 2 and "numpy" in s["versions"]
+
+
+def test_first_generation_matches_the_reference():
+    cases = json.load(open(FIXTURE))["cases"]
+    for problem in ("viapoint", "obstacle"):
+        cfg = ExperimentConfig(problem=problem, spaces=["joint"], runs=1, episodes=21)
+        exp = Experiment(cfg)
+        (state,) = exp.runs.values()
+        rewards = [exp.problems["joint"].evaluate(x) for x in state.X]
+        np.testing.assert_allclose(rewards, cases[f"{problem}/joint"]["rewards"], rtol=1e-4)
+
+
+def test_resume_gives_identical_results(tmp_path):
+    cfg = small(runs=2, episodes=63)
+    full, _ = run_in_process(cfg, tmp_path / "full")
+    part, coord = run_in_process(cfg, tmp_path / "part", stop_after=100)
+    assert part["status"] == "interrupted" and part["episodes"] < full["episodes"]
+    resumed, _ = run_in_process(cfg, tmp_path / "part", resume=True)
+    assert resumed["status"] == "done"
+    a, b = table(tmp_path / "full"), table(tmp_path / "part")
+    assert a["reward"] == b["reward"] and a["episode"] == b["episode"]
+
+
+def test_torn_journal_tail_is_ignored(tmp_path):
+    cfg = small(runs=1, episodes=42, spaces=["joint"])
+    full, _ = run_in_process(cfg, tmp_path / "full")
+    run_in_process(cfg, tmp_path / "part", stop_after=30)
+    with open(tmp_path / "part" / "checkpoint.journal", "ab") as f:
+        f.write(b"AXJ1\x10\x00\x00\x00garbage")  # a record cut off by a crash
+    run_in_process(cfg, tmp_path / "part", resume=True)
+    assert table(tmp_path / "full")["reward"] == table(tmp_path / "part")["reward"]
+
+
+def test_output_folder_protection(tmp_path):
+    cfg = small(runs=1, episodes=21, spaces=["joint"])
+    run_in_process(cfg, tmp_path)
+    before = (tmp_path / "checkpoint.journal").read_bytes()
+    with pytest.raises(OutputFolderError, match="already holds this experiment"):
+        Coordinator(cfg, str(tmp_path), progress=False)
+    with pytest.raises(OutputFolderError, match="not this one"):
+        Coordinator(small(runs=2, episodes=21, spaces=["joint"]), str(tmp_path), resume=True, progress=False)
+    with pytest.raises(OutputFolderError, match="no experiment journal"):
+        Coordinator(cfg, str(tmp_path / "empty"), resume=True, progress=False)
+    assert (tmp_path / "checkpoint.journal").read_bytes() == before
+
+
+def test_bad_options():
+    for kw, match in [(dict(problem="juggling"), "Unknown problem"), (dict(spaces=["task"]), "Unknown policy space"),
+                      (dict(runs=0), "runs"), (dict(episodes=-5), "episodes"), (dict(popsize=1), "popsize"),
+                      (dict(overrides={"nonsense": 1}), "Unknown viapoint setting"),
+                      (dict(spaces=["joint", "joint"]), "twice")]:
+        with pytest.raises(ValueError, match=match):
+            small(**kw).validate()
+
+
+@pytest.mark.parametrize("args,message", [
+    (["--problem", "juggling"], "Unknown problem"),
+    (["--problem", "viapoint", "--episodes", "0"], "episodes"),
+    (["--problem", "viapoint", "--space", "task-space"], "Unknown policy space"),
+    (["--problem", "viapoint", "--runs", "-1"], "runs"),
+])
+def test_cli_bad_input_exits_with_2(tmp_path, args, message):
+    proc = subprocess.run([sys.executable, "-m", "coordinator", "run", *args, "--workers", "0", "--out",
+                           str(tmp_path / "o")], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2, proc.stderr
+    assert message in proc.stderr
+    assert not (tmp_path / "o").exists()
+
+
+def test_cli_refuses_a_folder_with_another_experiment(tmp_path):
+    out = str(tmp_path / "o")
+    base = [sys.executable, "-m", "coordinator", "run", "--problem", "viapoint", "--space", "joint", "--runs", "1",
+            "--workers", "0", "--no-progress", "--out", out]
+    assert subprocess.run(base + ["--episodes", "21"], cwd=ROOT, capture_output=True, timeout=120).returncode == 0
+    before = open(os.path.join(out, "episodes.parquet"), "rb").read()
+    proc = subprocess.run(base + ["--episodes", "42"], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and "not this one" in proc.stderr
+    assert open(os.path.join(out, "episodes.parquet"), "rb").read() == before

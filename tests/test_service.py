@@ -1,0 +1,217 @@
+"""End to end: a real Zenoh router, one coordinator and (at most) two worker processes on loopback."""
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+import protocol
+from conftest import ROOT, client_session, spawn, start_worker, stop, wait_for
+from coordinator.experiment import ExperimentConfig
+from coordinator.scheduler import Scheduler
+from coordinator.service import Coordinator
+from protocol import Keys
+
+FIXTURE = os.path.join(os.path.dirname(__file__), "fixtures", "reference_first_generation.json")
+
+
+def rewards_in_process(cfg, out):
+    coord = Coordinator(cfg, str(out), progress=False)
+    coord.finish(coord.run_in_process())
+    return table(out)
+
+
+def table(out):
+    return pq.read_table(os.path.join(str(out), "episodes.parquet")).to_pydict()
+
+
+class Served:
+    """A coordinator serving in a background thread."""
+
+    def __init__(self, cfg, out, endpoint, namespace, **sched):
+        self.coord = Coordinator(cfg, str(out), progress=False,
+                                 scheduler=Scheduler(max_attempts=cfg.max_attempts, **sched))
+        self.session = client_session(endpoint)
+        self.keys = Keys(namespace)
+        self.status = None
+        self.thread = threading.Thread(target=self._serve, daemon=True)
+        self.thread.start()
+
+    def _serve(self):
+        self.status = self.coord.serve(self.session, self.keys)
+
+    def wait(self, timeout=240):
+        self.thread.join(timeout)
+        assert not self.thread.is_alive(), "the experiment did not finish"
+        self.session.close()
+        return self.coord.finish(self.status)
+
+    @property
+    def accepted(self):
+        return self.coord.counters["accepted"]
+
+
+def test_two_workers_equal_in_process_and_the_reference(tmp_path, router, processes):
+    cfg = ExperimentConfig(problem="viapoint", spaces=["joint", "cartesian-exact"], runs=2, episodes=42)
+    expected = rewards_in_process(cfg, tmp_path / "local")
+    for i in range(2):
+        start_worker(router, "t1", f"w{i}", processes)
+    served = Served(cfg, tmp_path / "dist", router, "t1")
+    data = served.wait()
+    assert data["status"] == "done"
+    got = table(tmp_path / "dist")
+    assert got["reward"] == expected["reward"]  # bit for bit
+    assert set(got["worker"]) == {"w0", "w1"}
+    # the reference's first generation, through the whole service
+    ref = json.load(open(FIXTURE))["cases"]["viapoint/joint"]["rewards"]
+    first = [r for r, s, run, g in zip(got["reward"], got["space"], got["run"], got["generation"])
+             if s == "joint" and run == 0 and g == 0]
+    np.testing.assert_allclose(first, ref, rtol=1e-4)
+    stop(processes)
+    assert all(p.returncode == 0 for p in processes)  # SIGTERM: clean exit
+
+
+def test_killed_worker_frozen_worker_and_late_joiner(tmp_path, router, processes):
+    cfg = ExperimentConfig(problem="viapoint", spaces=["cartesian-exact"], runs=3, episodes=105)
+    expected = rewards_in_process(cfg, tmp_path / "local")
+    w0 = start_worker(router, "t2", "w0", processes)
+    w1 = start_worker(router, "t2", "w1", processes)
+    served = Served(cfg, tmp_path / "dist", router, "t2", lease_timeout=1.5, batch_size=4)
+    assert wait_for(lambda: served.accepted >= 40)
+    w0.send_signal(signal.SIGKILL)  # dies holding a lease: re-queued through liveliness
+    assert wait_for(lambda: served.accepted >= 120)
+    w1.send_signal(signal.SIGSTOP)  # frozen: its lease expires after 1.5 s
+    frozen_at = served.accepted
+    time.sleep(0.5)
+    start_worker(router, "t2", "late", processes)  # joins mid-run
+    data = served.wait()
+    w1.send_signal(signal.SIGCONT)
+    assert data["status"] == "done"
+    got = table(tmp_path / "dist")
+    assert got["reward"] == expected["reward"]
+    assert {"w0", "w1", "late"} <= set(got["worker"])
+    assert served.coord.counters["lost_leases"] >= 2
+    assert served.accepted == 3 * 105 and frozen_at < served.accepted
+
+
+def test_malformed_messages_do_not_crash_anything(tmp_path, router, processes):
+    cfg = ExperimentConfig(problem="viapoint", spaces=["joint"], runs=2, episodes=63)
+    expected = rewards_in_process(cfg, tmp_path / "local")
+    start_worker(router, "t3", "w0", processes)
+    served = Served(cfg, tmp_path / "dist", router, "t3")
+    keys = Keys("t3")
+    junk = [b"", b"\xc1\xc1", protocol.encode(protocol.Wait(1.0)),
+            protocol.encode(protocol.WorkRequest("intruder", 1, 0.0))[:-3]]
+    # a well-formed result batch for an episode that does not exist, and one from another experiment
+    bogus = protocol.Result(served.coord.experiment.id, "joint", 7, 0, 0, 1, "ok", 1.0, "", "intruder", 0.0)
+    stale = protocol.Result("another-experiment", "joint", 0, 0, 0, 1, "ok", 1e9, "", "intruder", 0.0)
+    with client_session(router) as s:
+        errors = 0
+        for key in (keys.lease, keys.results):
+            for payload in junk:
+                for rep in s.get(key, payload=payload, timeout=5.0):
+                    errors += rep.err is not None
+        for res in (bogus, stale):
+            for rep in s.get(keys.results, payload=protocol.encode(protocol.ResultBatch("intruder", 1, [res])),
+                             timeout=5.0):
+                ack = protocol.decode(rep.ok.payload.to_bytes(), expect=protocol.Ack)
+                assert ack.accepted == 0
+        s.put(keys.lease, b"\x00garbage")  # a put on a queryable's key is simply ignored
+    assert errors == 2 * len(junk)
+    data = served.wait()
+    assert data["status"] == "done"
+    assert table(tmp_path / "dist")["reward"] == expected["reward"]
+    assert served.coord.counters["malformed"] >= 2 * len(junk)
+    assert processes[0].poll() is None  # the worker kept serving
+
+
+def test_worker_answers_invalid_tasks_with_errors_and_keeps_serving(router, processes):
+    import approxik
+
+    keys = Keys("t4")
+    spec = approxik.make_problem("viapoint", "joint").spec
+    good = protocol.Task("e", "joint", 0, 0, 0, 0, spec, "s", np.zeros(350))
+    short = protocol.Task("e", "joint", 0, 0, 1, 0, spec, "s", np.zeros(349))
+    unknown = protocol.Task("e", "joint", 0, 0, 2, 0, dict(spec, problem="juggling"), "u", np.zeros(350))
+    leases = [protocol.Lease(1, 30.0, [good, short, unknown]), protocol.Lease(2, 30.0, [good])]
+    batches = []
+    with client_session(router) as s:
+        def on_lease(q):
+            msg = leases.pop(0) if leases else protocol.Wait(0.2)
+            q.reply(q.key_expr, protocol.encode(msg))
+
+        def on_results(q):
+            batches.append(protocol.decode(q.payload.to_bytes(), expect=protocol.ResultBatch))
+            q.reply(q.key_expr, protocol.encode(protocol.Ack(1, 0)))
+
+        ql = s.declare_queryable(keys.lease, on_lease)
+        qr = s.declare_queryable(keys.results, on_results)
+        try:
+            start_worker(router, "t4", "w0", processes)
+            assert wait_for(lambda: len(batches) >= 2, timeout=60)
+        finally:
+            ql.undeclare()
+            qr.undeclare()
+    first = {r.index: r for r in batches[0].results}
+    assert first[0].status == "ok" and np.isfinite(first[0].reward)
+    assert first[1].status == "error" and "does not match the problem" in first[1].error
+    assert first[2].status == "error" and "Unknown problem" in first[2].error
+    assert batches[1].results[0].status == "ok" and batches[1].results[0].reward == first[0].reward
+
+
+def test_resume_after_killing_the_coordinator(tmp_path, router, processes):
+    args = ["--problem", "obstacle", "--space", "joint", "--space", "cartesian-approx", "--runs", "2",
+            "--episodes", "105", "--no-progress"]
+    cfg = ExperimentConfig(problem="obstacle", spaces=["joint", "cartesian-approx"], runs=2, episodes=105)
+    expected = rewards_in_process(cfg, tmp_path / "local")
+    start_worker(router, "t5", "w0", processes)
+    out = str(tmp_path / "dist")
+    cmd = ["-m", "coordinator", "coordinator", "--connect", router, "--namespace", "t5", "--out", out, *args]
+    coord = spawn(cmd)
+    processes.append(coord)
+    journal = os.path.join(out, "checkpoint.journal")
+    from coordinator.journal import read_journal
+
+    assert wait_for(lambda: os.path.exists(journal) and len(read_journal(journal)[0]) >= 6, timeout=120)
+    coord.send_signal(signal.SIGKILL)
+    coord.wait()
+    assert not os.path.exists(os.path.join(out, "summary.json"))
+    resumed = spawn(cmd + ["--resume"])
+    processes.append(resumed)
+    assert resumed.wait(240) == 0
+    assert table(out)["reward"] == expected["reward"]
+    # SIGTERM stops cleanly with a checkpoint and exit code 130; --resume finishes the job
+    out2 = str(tmp_path / "dist2")
+    cmd2 = ["-m", "coordinator", "coordinator", "--connect", router, "--namespace", "t5", "--out", out2, *args]
+    c2 = spawn(cmd2)
+    processes.append(c2)
+    journal2 = os.path.join(out2, "checkpoint.journal")
+    assert wait_for(lambda: os.path.exists(journal2) and len(read_journal(journal2)[0]) >= 3, timeout=120)
+    c2.send_signal(signal.SIGTERM)
+    assert c2.wait(60) == 130
+    summary = json.load(open(os.path.join(out2, "summary.json")))
+    assert summary["status"] == "interrupted"
+    c3 = spawn(cmd2 + ["--resume"])
+    processes.append(c3)
+    assert c3.wait(240) == 0
+    assert table(out2)["reward"] == expected["reward"]
+
+
+def test_embedded_run_command(tmp_path):
+    out = str(tmp_path / "o")
+    proc = subprocess.run([sys.executable, "-m", "coordinator", "run", "--problem", "pendulum", "--runs", "1",
+                           "--episodes", "42", "--workers", "2", "--no-progress", "--out", out], cwd=ROOT,
+                          capture_output=True, text=True, timeout=240)
+    assert proc.returncode == 0, proc.stderr
+    assert "done: 126 episodes" in proc.stdout
+    t = table(out)
+    assert len(t["reward"]) == 126 and len(set(t["worker"])) >= 1
+    summary = json.load(open(os.path.join(out, "summary.json")))
+    assert summary["status"] == "done" and set(summary["spaces"]) == {"joint", "cartesian-approx",
+                                                                        "cartesian-exact"}
