@@ -22,7 +22,7 @@ from protocol.session import add_zenoh_arguments, open_session, zenoh_config
 
 from .experiment import DEFAULT_EPISODES, ExperimentConfig
 from .scheduler import Scheduler
-from .service import Coordinator, OutputFolderError, install_signal_handlers
+from .service import JOURNAL, Coordinator, OutputFolderError, install_signal_handlers
 
 __all__ = ["main", "coordinator_main", "router_main"]
 
@@ -55,6 +55,8 @@ def add_experiment_arguments(parser):
                    help="override a problem setting, VALUE as JSON (e.g. --set penalty_vel=0)")
     g.add_argument("--out", default=None, help="output folder (default: out/<problem>)")
     g.add_argument("--resume", action="store_true", help="continue the experiment in --out")
+    g.add_argument("--resume-if-present", action="store_true",
+                   help="continue the experiment in --out if it has one, else start it (for restarting services)")
     g.add_argument("--failure-reward", type=float, default=-1e6,
                    help="reward of an episode that failed --max-attempts times (default: -1e6)")
     g.add_argument("--max-attempts", type=int, default=3, help="attempts per episode (default: 3)")
@@ -62,7 +64,7 @@ def add_experiment_arguments(parser):
     s.add_argument("--lease-timeout", type=float, default=60.0,
                    help="seconds before a silent worker's lease is re-queued (default: 60)")
     s.add_argument("--batch", type=int, default=None,
-                   help="tasks per lease (default: adaptive, about 0.2 s of work per lease)")
+                   help="tasks per lease (default: adaptive, about 0.1 s of work per lease)")
     s.add_argument("--no-progress", action="store_true", help="no progress bar")
     s.add_argument("--log-level", default=os.environ.get("APPROXIK_LOG", "WARNING"))
 
@@ -84,7 +86,8 @@ def experiment_config(args):
 def _make_coordinator(args, cfg):
     out = args.out or os.path.join("out", cfg.problem)
     scheduler = Scheduler(max_attempts=cfg.max_attempts, lease_timeout=args.lease_timeout, batch_size=args.batch)
-    return Coordinator(cfg, out, resume=args.resume, scheduler=scheduler, progress=not args.no_progress)
+    resume = args.resume or (args.resume_if_present and os.path.exists(os.path.join(out, JOURNAL)))
+    return Coordinator(cfg, out, resume=resume, scheduler=scheduler, progress=not args.no_progress)
 
 
 def _finish(coord, status, out=sys.stdout):

@@ -48,6 +48,11 @@ class ExperimentConfig:
     failure_reward : float
         Reward given to a task that failed ``max_attempts`` times (finite, never NaN).
     max_attempts : int
+    cma_options : dict
+        Extra pycma options. By default the eigendecomposition of C is refreshed every
+        ``1 / ((c_1 + c_mu) n 10)`` generations with the reference CMA-ES's learning rates (about 10 generations
+        for 300 and 350 weights) instead of pycma's 3 to 4; this is the reference's schedule and a third of the
+        coordinator's CPU time.
     """
 
     problem: str
@@ -58,6 +63,7 @@ class ExperimentConfig:
     overrides: dict = field(default_factory=dict)
     failure_reward: float = -1e6
     max_attempts: int = 3
+    cma_options: dict = field(default_factory=dict)
 
     def validate(self):
         """Raise ValueError naming the first bad option."""
@@ -102,9 +108,15 @@ def single_threaded_blas():
     CMA-ES's eigendecompositions give results that differ in the last bits with the number of BLAS threads, which
     would make runs depend on the environment (OPENBLAS_NUM_THREADS) of the coordinator process.
     """
-    from threadpoolctl import threadpool_limits
+    global _BLAS
+    if _BLAS is None:
+        from threadpoolctl import ThreadpoolController
 
-    return threadpool_limits(limits=1, user_api="blas")
+        _BLAS = ThreadpoolController()  # scanning the loaded libraries is slow: do it once
+    return _BLAS.limit(limits=1, user_api="blas")
+
+
+_BLAS = None
 
 
 def _import_cma():
@@ -114,6 +126,19 @@ def _import_cma():
         warnings.simplefilter("ignore", UserWarning)
         import cma
     return cma
+
+
+def reference_eigen_interval(n, popsize):
+    """Generations between eigendecompositions in the reference CMA-ES: 1 / ((c_1 + c_mu) n 10), with its
+    learning rates c_1 = 2 / ((n + 1.3)^2 + mu_eff) and c_mu = min(1 - c_1, 2 mu_eff - 2 + 1 / mu_eff) /
+    ((n + 2)^2 + mu_eff) (paper-experiments.md section 9.2)."""
+    mu = popsize // 2
+    w = np.log(popsize / 2 + 0.5) - np.log(np.arange(1, mu + 1))
+    w /= w.sum()
+    mu_eff = 1.0 / np.sum(w**2)
+    c1 = 2.0 / ((n + 1.3) ** 2 + mu_eff)
+    cmu = min(1 - c1, 2 * mu_eff - 2 + 1 / mu_eff) / ((n + 2) ** 2 + mu_eff)
+    return max(1, int(1.0 / ((c1 + cmu) * n * 10)))
 
 
 def spec_key(spec):
@@ -150,7 +175,9 @@ class RunState:
             "tolfunhist": 0,
             "tolx": 0,
             "tolstagnation": 10**9,
+            "updatecovwait": reference_eigen_interval(len(problem.initial_weights), config.popsize),
         }
+        opts.update(config.cma_options)
         with single_threaded_blas():
             self.es = cma.CMAEvolutionStrategy(problem.initial_weights, problem.initial_sigma, opts)
         self.generation = -1

@@ -2,11 +2,13 @@
 
 The journal starts with a header record (the experiment's configuration and id) followed by one record per
 completed generation. Every record is framed as ``magic (4 bytes) | length (4 bytes, LE) | crc32 (4 bytes, LE) |
-msgpack payload`` and flushed with fsync, so a crash can only leave a torn last record, which reading ignores and
-appending truncates.
+msgpack payload`` and flushed at once, so a crash of the process can only leave a torn last record, which reading
+ignores and appending truncates. ``fsync`` (protection against a crash of the machine) runs at most every
+``fsync_interval`` seconds and on close.
 """
 import os
 import struct
+import time
 import tempfile
 import zlib
 
@@ -56,8 +58,10 @@ def read_journal(path):
 class Journal:
     """Append-only record file (see the module docstring)."""
 
-    def __init__(self, path, valid_length=None):
+    def __init__(self, path, valid_length=None, fsync_interval=1.0):
         self.path = path
+        self.fsync_interval = fsync_interval
+        self._last_sync = 0.0
         if valid_length is not None and os.path.exists(path) and os.path.getsize(path) > valid_length:
             with open(path, "r+b") as f:  # drop a torn last record before appending
                 f.truncate(valid_length)
@@ -67,10 +71,15 @@ class Journal:
         payload = msgpack.packb(record, use_bin_type=True)
         self._f.write(_HEADER.pack(_MAGIC, len(payload), zlib.crc32(payload)) + payload)
         self._f.flush()
-        os.fsync(self._f.fileno())
+        now = time.monotonic()
+        if now - self._last_sync >= self.fsync_interval:
+            os.fsync(self._f.fileno())
+            self._last_sync = now
 
     def close(self):
         if not self._f.closed:
+            self._f.flush()
+            os.fsync(self._f.fileno())
             self._f.close()
 
     def __enter__(self):

@@ -55,13 +55,13 @@ class Scheduler:
         Attempts (hand-outs that ended in an error or a lost lease) before a task is failed.
     lease_timeout : float, optional (default: 60.0)
         Minimum lease duration [s]; leases last ``max(lease_timeout, 5 * predicted work)``.
-    target_lease_seconds : float, optional (default: 0.2)
+    target_lease_seconds : float, optional (default: 0.1)
         Adaptive batching: a lease carries about this much work for the requesting worker [s].
     batch_size : int, optional
         A fixed number of tasks per lease instead of the adaptive rule.
     """
 
-    def __init__(self, max_attempts=3, lease_timeout=60.0, target_lease_seconds=0.2, batch_size=None):
+    def __init__(self, max_attempts=3, lease_timeout=60.0, target_lease_seconds=0.1, batch_size=None):
         self.max_attempts = int(max_attempts)
         self.lease_timeout = float(lease_timeout)
         self.target_lease_seconds = float(target_lease_seconds)
@@ -101,13 +101,13 @@ class Scheduler:
     def batch_for(self, max_tasks, seconds_per_task, n_workers):
         """How many tasks to put in a lease for a worker."""
         if self.batch_size is not None:
-            n = self.batch_size
-        elif seconds_per_task > 0:
+            return max(1, min(self.batch_size, max_tasks))
+        if seconds_per_task > 0:
             n = int(self.target_lease_seconds / seconds_per_task)
         else:
             n = 1  # unknown speed: start small, the worker reports its speed with the next request
-        # leave work for the other workers: at most an even share of what is queued
-        share = math.ceil(len(self._queue) / max(1, n_workers))
+        # leave work for the others (workers prefetch one lease ahead): at most half an even share of the queue
+        share = math.ceil(len(self._queue) / (2 * max(1, n_workers)))
         return max(1, min(n, max_tasks, share))
 
     def lease(self, worker, max_tasks, seconds_per_task, n_workers, now):

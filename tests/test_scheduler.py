@@ -45,10 +45,11 @@ def test_lease_complete_and_duplicates():
 
 def test_adaptive_batch_sizes():
     s = Scheduler(target_lease_seconds=0.2)
-    s.add(tasks(100))
+    s.add(tasks(400))
     assert s.batch_for(256, 0.0, 1) == 1  # unknown speed
-    assert s.batch_for(256, 0.001, 1) == 100  # 200 fast tasks wanted, 100 queued
-    assert s.batch_for(256, 0.001, 2) == 50  # leave half for the other worker
+    assert s.batch_for(256, 0.001, 1) == 200  # 0.2 s of work
+    assert s.batch_for(256, 0.0001, 1) == 200  # 2000 wanted: half the queue (the worker prefetches a lease)
+    assert s.batch_for(256, 0.0001, 2) == 100  # and half of an even share with two workers
     assert s.batch_for(256, 0.1, 1) == 2
     assert s.batch_for(256, 1.0, 1) == 1
     assert s.batch_for(8, 0.001, 1) == 8  # the worker's own limit

@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import logging
 import os
+import queue
 import re
 import signal
 import socket
@@ -122,43 +123,75 @@ class Worker:
             self._sleep(min(2.0, 0.2 * 2**attempt))
         return False
 
+    def _request_lease(self):
+        """Ask for work once: ("lease", Lease, invalid tasks), ("wait", seconds) or ("none", seconds)."""
+        request = protocol.encode(WorkRequest(self.worker_id, self.max_tasks, self.seconds_per_task))
+        data, err = self._get(self.keys.lease, request, timeout=5.0)
+        if data is None:
+            if err != "no coordinator":
+                log.warning("lease request refused: %s", err)
+            return ("none", None)
+        try:
+            message, bad = protocol.decode_lease_tolerant(data)
+        except ProtocolError as exc:
+            log.warning("unreadable lease: %s", exc)
+            return ("wait", 0.1)
+        if isinstance(message, Wait):
+            return ("wait", message.retry_s)
+        if not isinstance(message, Lease):
+            log.warning("unexpected reply %s to a lease request", type(message).__name__)
+            return ("wait", 0.1)
+        return ("lease", message, bad)
+
+    def _send_loop(self, outbox):
+        while True:
+            item = outbox.get()
+            if item is None:
+                return
+            self._send_results(*item)
+
     def run(self):
-        """Serve until :attr:`stop` is set."""
+        """Serve until :attr:`stop` is set.
+
+        While a lease is evaluated the next one is already requested and the previous results are being sent
+        (by two helper threads), so messaging overlaps with the rollouts.
+        """
+        from concurrent.futures import ThreadPoolExecutor
+
         token = self.session.liveliness().declare_token(self.keys.worker_alive(self.worker_id))
+        outbox = queue.Queue()
+        sender = threading.Thread(target=self._send_loop, args=(outbox,), name="results", daemon=True)
+        sender.start()
+        fetcher = ThreadPoolExecutor(max_workers=1, thread_name_prefix="lease")
         backoff = 0.05
         try:
+            pending = fetcher.submit(self._request_lease)
             while not self.stop.is_set():
-                request = protocol.encode(WorkRequest(self.worker_id, self.max_tasks, self.seconds_per_task))
-                data, err = self._get(self.keys.lease, request, timeout=5.0)
-                if data is None:
-                    if err != "no coordinator":
-                        log.warning("lease request refused: %s", err)
-                    self._sleep(backoff)
-                    backoff = min(1.0, backoff * 2)
+                reply = pending.result()
+                if reply[0] != "lease":
+                    if reply[0] == "none":
+                        self._sleep(backoff)
+                        backoff = min(1.0, backoff * 2)
+                    else:
+                        self._sleep(reply[1])
+                    pending = fetcher.submit(self._request_lease)
                     continue
                 backoff = 0.05
-                try:
-                    message, bad = protocol.decode_lease_tolerant(data)
-                except ProtocolError as exc:
-                    log.warning("unreadable lease: %s", exc)
-                    self._sleep(0.1)
-                    continue
-                if isinstance(message, Wait):
-                    self._sleep(message.retry_s)
-                    continue
-                if not isinstance(message, Lease):
-                    log.warning("unexpected reply %s to a lease request", type(message).__name__)
-                    continue
+                _, lease, bad = reply
+                pending = fetcher.submit(self._request_lease)  # prefetch while this lease runs
                 results = [r for r in (self._error_result(exc, key) for exc, key in bad) if r is not None]
                 for exc, key in bad:
                     log.warning("invalid task %s: %s", key, exc)
-                for task in message.tasks:
+                for task in lease.tasks:
                     if self.stop.is_set():
                         break  # the rest is re-queued when the token goes
                     results.append(self.evaluate(task))
                 if results:
-                    self._send_results(message.lease_id, results)
+                    outbox.put((lease.lease_id, results))
         finally:
+            outbox.put(None)
+            sender.join(30.0)  # deliver what was computed
+            fetcher.shutdown(wait=True, cancel_futures=True)
             token.undeclare()
 
 
