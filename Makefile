@@ -15,9 +15,14 @@ $(VENV)/.installed: pyproject.toml | $(BIN)/python
 
 install: $(VENV)/.installed
 
-# The main job: the IK benchmark (the experiment runner replaces it once it exists).
+PROBLEM ?= viapoint
+RUNS ?= 10
+EPISODES ?= 1000
+
+# The main job: a policy-search experiment on this machine (router and one worker per core started for you).
 run: install
-	OPENBLAS_NUM_THREADS=1 $(BIN)/python benchmarks/ik.py
+	OPENBLAS_NUM_THREADS=1 $(BIN)/approxik run --problem $(PROBLEM) --runs $(RUNS) --episodes $(EPISODES) \
+		--out out/$(PROBLEM)-$(RUNS)x$(EPISODES) --resume-if-present
 
 test: install
 	OPENBLAS_NUM_THREADS=1 $(BIN)/python -m pytest -q
@@ -25,6 +30,7 @@ test: install
 bench: install
 	OPENBLAS_NUM_THREADS=1 $(BIN)/python benchmarks/ik.py
 	OPENBLAS_NUM_THREADS=1 $(BIN)/python benchmarks/rollout.py
+	OPENBLAS_NUM_THREADS=1 $(BIN)/python benchmarks/service.py
 
 clean:
 	rm -rf $(VENV) build *.egg-info
