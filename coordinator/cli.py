@@ -66,6 +66,11 @@ def add_experiment_arguments(parser):
     s.add_argument("--batch", type=int, default=None,
                    help="tasks per lease (default: adaptive, about 0.1 s of work per lease)")
     s.add_argument("--no-progress", action="store_true", help="no progress bar")
+    r = parser.add_argument_group("recording")
+    r.add_argument("--no-recording", action="store_true", help="do not write recording.rrd")
+    r.add_argument("--viewer", action="store_true", help="also stream live to a newly spawned Rerun viewer")
+    r.add_argument("--viewer-url", metavar="URL",
+                   help="also stream live to a running Rerun viewer, e.g. rerun+http://127.0.0.1:9876/proxy")
     s.add_argument("--log-level", default=os.environ.get("APPROXIK_LOG", "WARNING"))
 
 
@@ -87,7 +92,8 @@ def _make_coordinator(args, cfg):
     out = args.out or os.path.join("out", cfg.problem)
     scheduler = Scheduler(max_attempts=cfg.max_attempts, lease_timeout=args.lease_timeout, batch_size=args.batch)
     resume = args.resume or (args.resume_if_present and os.path.exists(os.path.join(out, JOURNAL)))
-    return Coordinator(cfg, out, resume=resume, scheduler=scheduler, progress=not args.no_progress)
+    return Coordinator(cfg, out, resume=resume, scheduler=scheduler, progress=not args.no_progress,
+                       record=not args.no_recording, viewer=args.viewer, viewer_url=args.viewer_url)
 
 
 def _finish(coord, status, out=sys.stdout):
@@ -180,14 +186,14 @@ def _stop(procs, timeout=10.0):
             p.wait()
 
 
-def run_main(args, parser):
-    cfg, coord = _prepare(parser, args)
-    install_signal_handlers(coord.stop_requested)
-    if args.workers == 0:
-        return _finish(coord, coord.run_in_process())
+def run_embedded(coord, workers, log_level="WARNING"):
+    """Evaluate ``coord``'s job on this machine: in-process (``workers == 0``) or through a router on a free
+    loopback port and ``workers`` worker processes, all shut down at the end. Returns the status."""
+    if workers == 0:
+        return coord.run_in_process()
     namespace = check_namespace(f"run-{uuid.uuid4().hex[:8]}")
     router = None
-    workers = []
+    procs = []
     try:
         for attempt in range(3):
             port = free_port()
@@ -198,16 +204,21 @@ def run_main(args, parser):
                 if attempt == 2:
                     raise
         endpoint = f"tcp/127.0.0.1:{port}"
-        workers = _start_workers(args.workers, endpoint, namespace, args.log_level)
+        procs = _start_workers(workers, endpoint, namespace, log_level)
         import zenoh
 
         with zenoh.open(zenoh_config("client", [endpoint])) as session:
-            status = coord.serve(session, Keys(namespace))
+            return coord.serve(session, Keys(namespace))
     finally:
-        _stop(workers)
+        _stop(procs)
         if router is not None:
             _stop([router])
-    return _finish(coord, status)
+
+
+def run_main(args, parser):
+    cfg, coord = _prepare(parser, args)
+    install_signal_handlers(coord.stop_requested)
+    return _finish(coord, run_embedded(coord, args.workers, args.log_level))
 
 
 def main(argv=None):
@@ -220,9 +231,34 @@ def main(argv=None):
     add_experiment_arguments(run)
     run.add_argument("--workers", type=int, default=os.cpu_count() or 1,
                      help="worker processes (default: one per core; 0 evaluates in this process)")
+    rep = sub.add_parser("report", help="learning-curve figure (PNG + SVG) and Markdown table of an output folder")
+    rep.add_argument("output_dir")
+    rep.add_argument("--out", help="figure path (default: OUTPUT_DIR/learning_curves.png; an SVG is written too)")
+    rep.add_argument("--threshold", type=float, action="append", dest="thresholds",
+                     help="reward threshold for 'median episodes to reach' (repeatable; default per problem)")
+    srf = sub.add_parser("surface", help="the paper's reward-surface figure (g): learn, then sweep one weight")
+    srf.add_argument("--problem", required=True)
+    srf.add_argument("--space", action="append", dest="spaces", metavar="SPACE",
+                     help="policy space (repeatable; default: all three)")
+    srf.add_argument("--weight-index", type=int, default=50, help="the swept weight (default: 50)")
+    srf.add_argument("--offsets", default="-3000:3000:101", help="START:STOP:NUM (default: -3000:3000:101)")
+    srf.add_argument("--episodes", type=int, default=1000, help="learning episodes before the sweep (default: 1000)")
+    srf.add_argument("--run", type=int, default=0, help="the CMA-ES run (seed) that learns (default: 0)")
+    srf.add_argument("--out", default=None, help="output folder (default: out/surface-<problem>)")
+    srf.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="worker processes (0: in-process)")
+    srf.add_argument("--no-progress", action="store_true")
+    srf.add_argument("--log-level", default=os.environ.get("APPROXIK_LOG", "WARNING"))
+    cik = sub.add_parser("compare-ik", help="approximate vs exact IK along a built-in trajectory (a figure)")
+    cik.add_argument("--trajectory", default="spiral", help="line, viapoint or spiral (default: spiral)")
+    cik.add_argument("--steps", type=int, default=None, help="waypoints (default: the trajectory's own)")
+    cik.add_argument("--out", default=None, help="figure path (default: out/compare-ik-<trajectory>.png)")
     sub.add_parser("coordinator", help="the coordinator alone (same as approxik-coordinator)", add_help=False)
     sub.add_parser("router", help="a Zenoh router (same as approxik-router)", add_help=False)
     argv = sys.argv[1:] if argv is None else list(argv)
+    for i in range(len(argv) - 1):  # "--offsets -3000:3000:101": a value starting with "-" is not an option
+        if argv[i] == "--offsets" and argv[i + 1].startswith("-"):
+            argv[i:i + 2] = [f"--offsets={argv[i + 1]}"]
+            break
     if argv and argv[0] == "coordinator":
         return coordinator_main(argv[1:])
     if argv and argv[0] == "router":
@@ -232,6 +268,14 @@ def main(argv=None):
         if args.workers < 0:
             run.error(f"--workers must be >= 0, got {args.workers}")
         return run_main(args, run)
+    from . import commands
+
+    if args.command == "report":
+        return commands.report_main(args, rep)
+    if args.command == "surface":
+        return commands.surface_main(args, srf)
+    if args.command == "compare-ik":
+        return commands.compare_ik_main(args, cik)
     return EXIT_USAGE  # pragma: no cover
 
 

@@ -185,6 +185,9 @@ class RunState:
         self.rewards = None
         self.records = None
         self.history = []  # per-episode rewards of this run, in episode order
+        self.best_reward = -np.inf
+        self.best_weights = None
+        self.best_episode = 0
         self.done = False
         self._next_generation()
 
@@ -233,6 +236,11 @@ class RunState:
             "space": self.space, "run": self.run, "generation": self.generation,
             "digest": candidates_digest(self.X), "rewards": list(self.rewards), "info": list(self.records),
         }
+        i = int(np.argmax(self.rewards))
+        if self.rewards[i] > self.best_reward:  # the best sample ever evaluated, as the reference reports it
+            self.best_reward = float(self.rewards[i])
+            self.best_weights = self.X[i].copy()
+            self.best_episode = len(self.history) + i + 1
         self.history.extend(self.rewards)
         if self.generation + 1 < self.n_generations:
             with single_threaded_blas():

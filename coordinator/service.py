@@ -30,6 +30,8 @@ log = logging.getLogger("approxik.coordinator")
 JOURNAL = "checkpoint.journal"
 EPISODES = "episodes.parquet"
 SUMMARY = "summary.json"
+RECORDING = "recording.rrd"
+BEST = "best.npz"
 
 
 class OutputFolderError(ValueError):
@@ -41,7 +43,7 @@ class Coordinator:
 
     Parameters
     ----------
-    config : ExperimentConfig
+    config : ExperimentConfig (or the job's config)
     out_dir : str
         Output folder (created when missing).
     resume : bool
@@ -49,12 +51,18 @@ class Coordinator:
     scheduler : Scheduler, optional
     progress : bool
         Show a progress bar on stderr.
+    record, viewer, viewer_url
+        Write ``recording.rrd`` / also stream to a spawned viewer / also stream to a viewer at this URL.
+    job : optional
+        Run this job instead of ``Experiment(config)`` (same interface, e.g. a :class:`coordinator.sweep.Sweep`).
     """
 
-    def __init__(self, config: ExperimentConfig, out_dir, resume=False, scheduler=None, progress=True):
+    def __init__(self, config: ExperimentConfig, out_dir, resume=False, scheduler=None, progress=True,
+                 record=False, viewer=False, viewer_url=None, job=None):
         self.config = config
         self.out_dir = out_dir
-        self.experiment = Experiment(config)
+        # the job: a CMA-ES experiment, or any object with its interface (e.g. coordinator.sweep.Sweep)
+        self.experiment = job if job is not None else Experiment(config)
         self.scheduler = scheduler or Scheduler(max_attempts=config.max_attempts)
         self.journal_path = os.path.join(out_dir, JOURNAL)
         records = self._prepare_folder(resume)
@@ -68,6 +76,7 @@ class Coordinator:
                          "lost_leases": 0, "stale": 0}
         self._best = {key: (max(st.history) if st.history else -np.inf) for key, st in self.experiment.runs.items()}
         self._done_results = self.experiment.episodes_done()
+        self._results_at_start = self._done_results
         self._progress = None
         if progress:
             try:
@@ -79,7 +88,16 @@ class Coordinator:
                 self._progress = None
         self._t0 = time.perf_counter()
         self._last_postfix = 0.0
+        self._last_service_log = 0.0
         self.stop_requested = threading.Event()
+        self.recorder = None
+        if record or viewer or viewer_url:
+            from .recording import Recorder
+
+            self.recorder = Recorder(os.path.join(out_dir, RECORDING), self.experiment, viewer=viewer,
+                                     connect=viewer_url)
+            for rec in records:  # a resumed experiment's recording starts with its history
+                self._record_generation(rec)
 
     # -- output folder --------------------------------------------------------------------------------------------
     def _prepare_folder(self, resume):
@@ -115,12 +133,31 @@ class Coordinator:
             self.journal.append(rec)
             if new_tasks:
                 self.scheduler.add(new_tasks)
+            if self.recorder is not None:
+                self._record_generation(rec)
         if self._progress is not None:
             self._progress.update(1)
             now = time.perf_counter()
             if now - self._last_postfix > 0.5:
                 self._last_postfix = now
                 self._progress.set_postfix_str(self._postfix(), refresh=False)
+
+    def _record_generation(self, rec):
+        space, run = rec["space"], rec["run"]
+        state = self.experiment.runs[(space, run)]
+        n = len(rec["rewards"])
+        start = rec["generation"] * self.config.popsize
+        best_so_far = np.maximum.accumulate(state.history[:start + n])[start:]
+        self.recorder.generation(space, run, rec["generation"], best_so_far)
+        if state.best_reward > self.recorder.best[space]:
+            rollout = self.experiment.problems[space].rollout(state.best_weights)
+            self.recorder.improved(space, run, state.best_episode, state.best_reward, rollout)
+        now = time.perf_counter()
+        if now - self._last_service_log > 1.0:
+            self._last_service_log = now
+            elapsed = now - self._t0
+            rate = (self._done_results - self._results_at_start) / elapsed if elapsed > 0 else 0.0
+            self.recorder.service(elapsed, rate, len(self.live_workers))
 
     def _postfix(self):
         parts = []
@@ -327,6 +364,9 @@ class Coordinator:
     def finish(self, status):
         """Close the journal and write ``episodes.parquet`` and ``summary.json`` (also after an interruption)."""
         self.journal.close()
+        if self.recorder is not None:
+            self.recorder.close()
+        self._write_best()
         if self._progress is not None:
             self._progress.set_postfix_str(self._postfix(), refresh=False)
             self._progress.close()
@@ -337,6 +377,22 @@ class Coordinator:
         data = summary(self.config, cols, wall, status, counters)
         write_summary(os.path.join(self.out_dir, SUMMARY), data)
         return data
+
+    def _write_best(self):
+        """``best.npz``: per space and run the best sample ever evaluated, its reward and episode."""
+        import io
+
+        from .journal import atomic_write
+
+        arrays = {}
+        for (space, run), st in self.experiment.runs.items():
+            if st.best_weights is not None:
+                arrays[f"{space}/{run}/weights"] = st.best_weights
+                arrays[f"{space}/{run}/reward"] = np.array(st.best_reward)
+                arrays[f"{space}/{run}/episode"] = np.array(st.best_episode)
+        buf = io.BytesIO()
+        np.savez(buf, **arrays)
+        atomic_write(os.path.join(self.out_dir, BEST), buf.getvalue())
 
 
 def install_signal_handlers(stop_event):

@@ -1,0 +1,185 @@
+"""Figures and tables: learning curves (the paper's figures a-c), reward surfaces (figure g), IK comparisons.
+
+matplotlib is an optional dependency (``pip install approxik[report]``); it is imported only here.
+"""
+from __future__ import annotations
+
+import json
+import os
+
+import numpy as np
+
+from .outputs import best_so_far_curves, sem
+
+__all__ = ["report", "report_table", "plot_learning_curves", "plot_surface", "plot_compare_ik",
+           "DEFAULT_THRESHOLDS", "TABLE_EPISODES"]
+
+SPACE_COLORS = {"joint": "#1f77b4", "cartesian-approx": "#2ca02c", "cartesian-exact": "#d62728"}
+SPACE_LABELS = {"joint": "joint space", "cartesian-approx": "Cartesian, approximate IK",
+                "cartesian-exact": "Cartesian, exact IK"}
+#: Episodes of the report table (those within the budget, plus the budget itself).
+TABLE_EPISODES = (100, 200, 500, 1000, 2000)
+#: Reward thresholds for "episodes to reach" per problem.
+DEFAULT_THRESHOLDS = {"viapoint": (-50.0, -20.0, -10.0), "obstacle": (-100.0, -50.0, -25.0),
+                      "pendulum": (-0.3, -0.1, -0.03)}
+#: The paper's axes: symlog y for viapoint and obstacle, linear for the pendulum; y limits where it set them.
+PAPER_AXES = {"viapoint": ("symlog", (-100, -5)), "obstacle": ("symlog", None), "pendulum": ("linear", (-0.5, 0))}
+
+
+def _plt():
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError as exc:  # pragma: no cover
+        raise RuntimeError("matplotlib is needed for figures: pip install 'approxik[report]'") from exc
+    return plt
+
+
+def load(out_dir):
+    """(summary dict, episode columns) of an experiment's output folder."""
+    import pyarrow.parquet as pq
+
+    path = os.path.join(out_dir, "episodes.parquet")
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"No episodes.parquet in {out_dir}: is it an approxik output folder?")
+    cols = pq.read_table(path).to_pydict()
+    with open(os.path.join(out_dir, "summary.json")) as f:
+        summary = json.load(f)
+    return summary, cols
+
+
+def episodes_to_reach(curves, threshold):
+    """Per run the first episode (1-based) whose best-so-far reward is >= threshold (inf when never)."""
+    out = []
+    for c in curves:
+        hit = np.nonzero(c >= threshold)[0]
+        out.append(float(hit[0] + 1) if len(hit) else np.inf)
+    return np.array(out)
+
+
+def report_table(summary, cols, thresholds=None):
+    """The Markdown report: mean +- s.e.m. of the best-so-far reward at selected episodes and the median
+    episodes to reach each threshold, per space."""
+    options = summary["options"]
+    spaces = options["spaces"]
+    budget = min(best_so_far_curves(cols, s).shape[1] for s in spaces)
+    episodes = [e for e in TABLE_EPISODES if e < budget] + [budget]
+    thresholds = list(thresholds or DEFAULT_THRESHOLDS.get(options["problem"], ()))
+    head = ["space"] + [f"episode {e}" for e in episodes] + [f"median episodes to {t:g}" for t in thresholds]
+    lines = [f"**{options['problem']}**: mean +- s.e.m. of the best-so-far reward over "
+             f"{best_so_far_curves(cols, spaces[0]).shape[0]} runs", "",
+             "| " + " | ".join(head) + " |", "|" + "|".join("---" for _ in head) + "|"]
+    for s in spaces:
+        curves = best_so_far_curves(cols, s)
+        row = [s]
+        for e in episodes:
+            v = curves[:, e - 1]
+            row.append(f"{np.mean(v):.4g} +- {sem(v):.2g}")
+        for t in thresholds:
+            m = np.median(episodes_to_reach(curves, t))
+            row.append(f"{m:.0f}" if np.isfinite(m) else f"> {curves.shape[1]}")
+        lines.append("| " + " | ".join(row) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def plot_learning_curves(summary, cols, path):
+    """Mean +- s.e.m. of the best-so-far reward vs episodes, one line per space; saves PNG and SVG."""
+    plt = _plt()
+    problem = summary["options"]["problem"]
+    scale, ylim = PAPER_AXES.get(problem, ("linear", None))
+    fig, ax = plt.subplots(figsize=(6.4, 4.2), dpi=120)
+    for s in summary["options"]["spaces"]:
+        curves = best_so_far_curves(cols, s)
+        x = np.arange(1, curves.shape[1] + 1)
+        mean = curves.mean(axis=0)
+        err = (curves.std(axis=0, ddof=1) / np.sqrt(len(curves))) if len(curves) > 1 else np.zeros_like(mean)
+        color = SPACE_COLORS.get(s)
+        ax.plot(x, mean, color=color, label=SPACE_LABELS.get(s, s), lw=1.6)
+        ax.fill_between(x, mean - err, mean + err, color=color, alpha=0.25, lw=0)
+    if scale == "symlog":
+        ax.set_yscale("symlog", linthresh=1.0)
+    if ylim is not None:
+        low = min(ylim[0], ax.get_ylim()[0]) if problem != "viapoint" else ylim[0]
+        ax.set_ylim(low, ylim[1])
+    ax.set_xlabel("episode")
+    ax.set_ylabel("best reward so far")
+    n = best_so_far_curves(cols, summary["options"]["spaces"][0]).shape[0]
+    ax.set_title(f"{problem}: mean +- s.e.m. over {n} runs")
+    ax.grid(True, alpha=0.3)
+    ax.legend(loc="lower right")
+    fig.tight_layout()
+    base = os.path.splitext(path)[0]
+    fig.savefig(base + ".png")
+    fig.savefig(base + ".svg")
+    plt.close(fig)
+    return base + ".png", base + ".svg"
+
+
+def report(out_dir, fig_path=None, thresholds=None):
+    """Write the learning-curve figure (PNG + SVG) and ``report.md`` for an output folder; returns the paths
+    and the Markdown text."""
+    summary, cols = load(out_dir)
+    fig_path = fig_path or os.path.join(out_dir, "learning_curves.png")
+    png, svg = plot_learning_curves(summary, cols, fig_path)
+    text = report_table(summary, cols, thresholds)
+    md = os.path.join(out_dir, "report.md")
+    from .journal import atomic_write
+
+    atomic_write(md, f"# Report\n\n![learning curves]({os.path.basename(png)})\n\n{text}")
+    return png, svg, md, text
+
+
+def plot_surface(problem, weight_index, offsets, rewards, path):
+    """Reward vs offset of one weight, one line per space (the paper's figure g); saves PNG and SVG."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(6.4, 4.2), dpi=120)
+    for s, r in rewards.items():
+        ax.plot(offsets, r, color=SPACE_COLORS.get(s), label=SPACE_LABELS.get(s, s), lw=1.4)
+    ax.set_xlabel(f"offset of weight {weight_index}")
+    ax.set_ylabel("reward")
+    ax.set_title(f"{problem}: reward surface around the best policy")
+    if PAPER_AXES.get(problem, ("linear",))[0] == "symlog":
+        ax.set_yscale("symlog", linthresh=1.0)
+    ax.grid(True, alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    base = os.path.splitext(path)[0]
+    fig.savefig(base + ".png")
+    fig.savefig(base + ".svg")
+    plt.close(fig)
+    return base + ".png", base + ".svg"
+
+
+def plot_compare_ik(name, desired, results, path):
+    """Desired vs achieved positions, joint trajectories and per-step errors of several IKs along a path."""
+    plt = _plt()
+    fig = plt.figure(figsize=(11, 7.5), dpi=110)
+    ax3 = fig.add_subplot(2, 2, 1, projection="3d")
+    ax3.plot(*desired[:, :3].T, "k--", lw=1, label="desired")
+    for label, r in results.items():
+        ax3.plot(*r["poses"][:, :3].T, lw=1.4, label=label)
+    ax3.set_title(f"{name}: flange positions [m]")
+    ax3.legend(fontsize=7)
+    axp = fig.add_subplot(2, 2, 2)
+    axr = fig.add_subplot(2, 2, 4)
+    for label, r in results.items():
+        axp.semilogy(np.maximum(r["position_error"], 1e-9), lw=1.2, label=label)
+        axr.semilogy(np.maximum(r["rotation_error"], 1e-9), lw=1.2, label=label)
+    axp.set_title("position error [m]")
+    axr.set_title("rotation error [rad]")
+    axr.set_xlabel("waypoint")
+    axp.legend(fontsize=7)
+    axj = fig.add_subplot(2, 2, 3)
+    styles = ["-", "--", ":"]
+    for k, (label, r) in enumerate(results.items()):
+        axj.plot(r["joints"], styles[k % 3], lw=1.0)
+    axj.set_title("joint angles [rad] (" + ", ".join(f"{s} {lbl}" for s, lbl in zip(styles, results)) + ")")
+    axj.set_xlabel("waypoint")
+    fig.tight_layout()
+    base = os.path.splitext(path)[0]
+    fig.savefig(base + ".png")
+    fig.savefig(base + ".svg")
+    plt.close(fig)
+    return base + ".png", base + ".svg"

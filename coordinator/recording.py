@@ -1,0 +1,228 @@
+"""The Rerun recording of an experiment (``recording.rrd`` in its output folder), written by the coordinator.
+
+Entities and timelines:
+
+* ``/learning/<space>/mean``, ``.../upper``, ``.../lower``: mean best-so-far reward over the runs and the
+  +-standard-error band, on the ``episode`` timeline, logged once every run of the space has reached the episode;
+* ``/learning/<space>/runs/<r>``: each run's best-so-far curve (hidden by default, toggle it in the viewer);
+* ``/service/episodes_per_second``, ``/service/live_workers``: on the ``elapsed`` timeline [s];
+* ``/scene/...``: the problem's geometry (via points with their times, obstacles as spheres of their penalty
+  radius, start and goal frames, the pendulum bob and its target), static;
+* ``/robot-<space>/...``: the robot (URDF with meshes), animated on the ``step`` timeline along the best episode of
+  the space so far, and ``/scene/paths/<space>``: that episode's end-effector path, in the space's colour; both are
+  logged again (at the ``episode`` of the improvement) whenever a run of the space finds a better episode;
+* ``/log``: text events (improvements, failures).
+
+The default blueprint shows the learning curves and the 3D view side by side.
+"""
+from __future__ import annotations
+
+import logging
+import os
+
+import numpy as np
+
+__all__ = ["Recorder", "SPACE_COLORS", "visual_urdf"]
+
+log = logging.getLogger("approxik.recording")
+
+SPACE_COLORS = {"joint": (31, 119, 180), "cartesian-approx": (44, 160, 44), "cartesian-exact": (214, 39, 40)}
+APP_ID = "approxik"
+
+
+def visual_urdf():
+    """A URDF with meshes for display: pybullet_data's KUKA iiwa (same kinematics as the shipped model), or the
+    shipped URDF (cylinders) when pybullet_data is missing. Returns (path, joint names in chain order)."""
+    try:
+        import pybullet_data
+
+        path = os.path.join(pybullet_data.getDataPath(), "kuka_iiwa", "model.urdf")
+        if os.path.isfile(path):
+            return path, [f"lbr_iiwa_joint_{i}" for i in range(1, 8)]
+    except ImportError:  # pragma: no cover
+        pass
+    import approxik
+
+    return approxik.IIWA14_URDF, [f"joint_{i}" for i in range(1, 8)]
+
+
+class Recorder:
+    """Writes the recording of one experiment.
+
+    Parameters
+    ----------
+    path : str
+        The ``.rrd`` file.
+    experiment : coordinator.experiment.Experiment
+    viewer : bool
+        Also spawn a Rerun viewer and stream to it.
+    connect : str, optional
+        Also stream to a running viewer at this gRPC URL (e.g. ``rerun+http://127.0.0.1:9876/proxy``).
+    """
+
+    def __init__(self, path, experiment, viewer=False, connect=None):
+        import rerun as rr
+
+        self.rr = rr
+        self.experiment = experiment
+        self.config = experiment.config
+        self.rec = rr.RecordingStream(APP_ID, recording_id=f"{experiment.id}")
+        blueprint = self.blueprint()
+        sinks = [rr.FileSink(path)]
+        if connect:
+            sinks.append(rr.GrpcSink(connect))
+        self.rec.set_sinks(*sinks, default_blueprint=blueprint)
+        if viewer:
+            self.rec.spawn(connect=False, default_blueprint=blueprint)
+            sinks.append(rr.GrpcSink())
+            self.rec.set_sinks(*sinks, default_blueprint=blueprint)
+        self.best = {s: -np.inf for s in self.config.spaces}
+        self._band_done = {s: 0 for s in self.config.spaces}
+        self._joints = {}
+        self._log_static()
+
+    # -- layout and static content --------------------------------------------------------------------------------
+    def blueprint(self):
+        import rerun.blueprint as rrb
+
+        return rrb.Blueprint(
+            rrb.Horizontal(
+                rrb.Vertical(
+                    rrb.TimeSeriesView(origin="/learning", name="Learning curves (best so far)"),
+                    rrb.TimeSeriesView(origin="/service", name="Service"),
+                    row_shares=[3, 1],
+                ),
+                rrb.Spatial3DView(origin="/", contents=["+ /scene/**", "+ /robot-*/**", "+ /tf_static"],
+                                  name="Best episodes"),
+                column_shares=[1, 1],
+            ),
+            collapse_panels=True,
+        )
+
+    def _log_static(self):
+        rr, rec = self.rr, self.rec
+        for space in self.config.spaces:
+            color = SPACE_COLORS.get(space, (128, 128, 128))
+            rec.log(f"/learning/{space}/mean", rr.SeriesLines(colors=[color], names=f"{space} mean", widths=2.5),
+                    static=True)
+            for side in ("upper", "lower"):
+                rec.log(f"/learning/{space}/{side}",
+                        rr.SeriesLines(colors=[color + (90,)], names=f"{space} {side} s.e.m.", widths=1.0),
+                        static=True)
+            for run in range(self.config.runs):
+                rec.log(f"/learning/{space}/runs/{run}",
+                        rr.SeriesLines(colors=[color + (60,)], names=f"{space} run {run}", widths=0.5,
+                                       visible_series=[False]), static=True)
+        rec.log("/service/episodes_per_second", rr.SeriesLines(names="episodes/s"), static=True)
+        rec.log("/service/live_workers", rr.SeriesLines(names="live workers"), static=True)
+        self._log_scene()
+        self._log_robots()
+
+    def _log_frame(self, path, pose, label):
+        rr = self.rr
+        axes = np.eye(3) * 0.08
+        from approxik.rotations import matrix_from_quaternion
+
+        R = np.empty((3, 3))
+        matrix_from_quaternion(np.asarray(pose[3:], dtype=np.float64) / np.linalg.norm(pose[3:]), R)
+        self.rec.log(path, rr.Arrows3D(origins=np.tile(pose[:3], (3, 1)), vectors=(R @ axes).T,
+                                       colors=[(255, 0, 0), (0, 255, 0), (0, 0, 255)],
+                                       labels=[label, "", ""]), static=True)
+
+    def _log_scene(self):
+        rr, rec = self.rr, self.rec
+        problem = next(iter(self.experiment.problems.values()))
+        spec = problem.spec
+        self._log_frame("/scene/start", problem.x0, "start")
+        self._log_frame("/scene/goal", problem.goal, "goal")
+        if "viapoints" in spec:
+            via = np.asarray(spec["viapoints"])
+            rec.log("/scene/viapoints", rr.Points3D(via[:, 1:], radii=0.015, colors=[(255, 165, 0)],
+                                                    labels=[f"t = {t:g} s" for t in via[:, 0]]), static=True)
+        if "obstacles" in spec:
+            obs = np.asarray(spec["obstacles"])
+            r = spec["obstacle_dist"]
+            rec.log("/scene/obstacles", rr.Ellipsoids3D(centers=obs, half_sizes=[[r, r, r]] * len(obs),
+                                                       colors=[(128, 128, 128, 80)], fill_mode="solid"),
+                    static=True)
+        if "sphere" in spec:
+            from approxik.problems._kinematic import pendulum_target
+
+            r = spec["contact_distance"] / 2
+            rec.log("/scene/pendulum/bob", rr.Ellipsoids3D(centers=[spec["sphere"]], half_sizes=[[r, r, r]],
+                                                           colors=[(128, 128, 128)], fill_mode="solid"),
+                    static=True)
+            rec.log("/scene/pendulum/target", rr.Points3D([pendulum_target(spec)], radii=0.03,
+                                                          colors=[(255, 165, 0)], labels=["target"]), static=True)
+
+    def _log_robots(self):
+        rr, rec = self.rr, self.rec
+        path, names = visual_urdf()
+        for space in self.config.spaces:
+            try:
+                tree = rr.urdf.UrdfTree.from_file_path(path, entity_path_prefix=f"robot-{space}",
+                                                       frame_prefix=f"{space}/")
+                tree.log_urdf_to_recording(rec)
+                joints = {j.name: j for j in tree.joints()}
+                self._joints[space] = [joints[n] for n in names]
+            except Exception as exc:  # a viewer-side nicety: never let it stop an experiment
+                log.warning("could not log the robot URDF: %s", exc)
+
+    # -- during the experiment ------------------------------------------------------------------------------------
+    def generation(self, space, run, generation, best_so_far):
+        """A run completed a generation: its best-so-far curve (one value per episode of the generation)."""
+        rr = self.rr
+        eps = generation * self.config.popsize + np.arange(1, len(best_so_far) + 1)
+        self.rec.send_columns(f"/learning/{space}/runs/{run}", indexes=[rr.TimeColumn("episode", sequence=eps)],
+                              columns=rr.Scalars.columns(scalars=np.asarray(best_so_far, dtype=np.float64)))
+        self._band(space)
+
+    def _band(self, space):
+        """Mean and standard error over the runs for the episodes every run of ``space`` has reached."""
+        from .outputs import sem
+
+        runs = [st for (s, _), st in self.experiment.runs.items() if s == space]
+        reached = min(len(st.history) for st in runs)
+        start = self._band_done[space]
+        if reached <= start:
+            return
+        curves = np.array([np.maximum.accumulate(st.history[:reached]) for st in runs])[:, start:reached]
+        mean = curves.mean(axis=0)
+        err = np.array([sem(curves[:, i]) for i in range(curves.shape[1])])
+        idx = [self.rr.TimeColumn("episode", sequence=np.arange(start + 1, reached + 1))]
+        for name, values in (("mean", mean), ("upper", mean + err), ("lower", mean - err)):
+            self.rec.send_columns(f"/learning/{space}/{name}", indexes=idx,
+                                  columns=self.rr.Scalars.columns(scalars=values))
+        self._band_done[space] = reached
+
+    def improved(self, space, run, episode, reward, rollout):
+        """A new best episode of ``space``: its end-effector path and the robot along it."""
+        rr, rec = self.rr, self.rec
+        self.best[space] = reward
+        rec.set_time("episode", sequence=int(episode))
+        color = SPACE_COLORS.get(space, (128, 128, 128))
+        rec.log(f"/scene/paths/{space}", rr.LineStrips3D([rollout.poses[:, :3]], colors=[color], radii=0.004,
+                                                          labels=[f"{space}: {reward:.4g}"]))
+        rec.log("/log", rr.TextLog(f"{space} run {run} episode {episode}: best {reward:.6g}", level="INFO"))
+        joints = self._joints.get(space)
+        if joints:
+            steps = np.arange(len(rollout.joints))
+            for k, joint in enumerate(joints):
+                rec.send_columns(f"/robot-{space}/joint_transforms",
+                                 indexes=[rr.TimeColumn("step", sequence=steps)],
+                                 columns=joint.compute_transform_columns(rollout.joints[:, k].tolist(), clamp=False))
+        rec.reset_time()
+
+    def service(self, elapsed, episodes_per_second, live_workers):
+        rr, rec = self.rr, self.rec
+        rec.set_time("elapsed", duration=float(elapsed))
+        rec.log("/service/episodes_per_second", rr.Scalars(float(episodes_per_second)))
+        rec.log("/service/live_workers", rr.Scalars(float(live_workers)))
+        rec.reset_time()
+
+    def event(self, text, level="WARN"):
+        self.rec.log("/log", self.rr.TextLog(text, level=level))
+
+    def close(self):
+        self.rec.flush()
+        self.rec.disconnect()
