@@ -127,7 +127,8 @@ def report(out_dir, fig_path=None, thresholds=None):
     md = os.path.join(out_dir, "report.md")
     from .journal import atomic_write
 
-    atomic_write(md, f"# Report\n\n![learning curves]({os.path.basename(png)})\n\n{text}")
+    link = os.path.relpath(png, os.path.dirname(os.path.abspath(md)))
+    atomic_write(md, f"# Report\n\n![learning curves]({link})\n\n{text}")
     return png, svg, md, text
 
 
