@@ -29,7 +29,8 @@ def main():
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--episodes", type=int, default=100, help="episodes per (problem, space)")
     parser.add_argument("--baseline-episodes", type=int, default=5, help="episodes of the slow baseline")
-    parser.add_argument("--problems", nargs="*", default=list(approxik.PROBLEMS))
+    parser.add_argument("--problems", nargs="*", default=["viapoint", "obstacle", "pendulum"])
+    parser.add_argument("--pouring-episodes", type=int, default=10, help="pouring episodes per space (0: skip)")
     args = parser.parse_args()
 
     rows = []
@@ -54,6 +55,17 @@ def main():
                 rows, title=f"Rollout benchmark ({args.episodes} episodes each, one process)")
     print("\nBaseline: the straightforward path, cartesian-approx with the Cartesian DMP stepped from Python and "
           "scipy's L-BFGS-B approximate IK (approx_method='lbfgsb'), measured in the same run.")
+    if args.pouring_episodes > 0:
+        rows = []
+        for space in approxik.SPACES:
+            p = approxik.make_problem("pouring", space)
+            rng = np.random.default_rng(0)
+            W = p.initial_weights + rng.normal(0.0, p.initial_sigma, (args.pouring_episodes, p.n_weights))
+            p.evaluate(W[0])  # warm-up: builds the PyBullet world once
+            times = [timed(p.evaluate, w) for w in W]
+            rows.append(["pouring", space, f"{np.median(times):.3f}", f"{np.min(times):.3f}"])
+        print_table(["problem", "space", "median s / episode", "min s / episode"], rows,
+                    title=f"Pouring (PyBullet, {args.pouring_episodes} episodes each around the demonstration)")
 
 
 if __name__ == "__main__":

@@ -37,6 +37,16 @@ def _plt():
     return plt
 
 
+def _save(plt, fig, path):
+    """Save ``fig`` as PNG and SVG next to each other (``path`` without or with any extension)."""
+    fig.tight_layout()
+    base = os.path.splitext(path)[0]
+    fig.savefig(base + ".png")
+    fig.savefig(base + ".svg")
+    plt.close(fig)
+    return base + ".png", base + ".svg"
+
+
 def load(out_dir):
     """(summary dict, episode columns) of an experiment's output folder."""
     import pyarrow.parquet as pq
@@ -90,6 +100,7 @@ def plot_learning_curves(summary, cols, path):
     problem = summary["options"]["problem"]
     scale, ylim = PAPER_AXES.get(problem, ("linear", None))
     fig, ax = plt.subplots(figsize=(6.4, 4.2), dpi=120)
+    top = -np.inf
     for s in summary["options"]["spaces"]:
         curves = best_so_far_curves(cols, s)
         x = np.arange(1, curves.shape[1] + 1)
@@ -98,23 +109,20 @@ def plot_learning_curves(summary, cols, path):
         color = SPACE_COLORS.get(s)
         ax.plot(x, mean, color=color, label=SPACE_LABELS.get(s, s), lw=1.6)
         ax.fill_between(x, mean - err, mean + err, color=color, alpha=0.25, lw=0)
+        top = max(top, float(np.max(mean + err)))
     if scale == "symlog":
         ax.set_yscale("symlog", linthresh=1.0)
-    if ylim is not None:
-        low = min(ylim[0], ax.get_ylim()[0]) if problem != "viapoint" else ylim[0]
-        ax.set_ylim(low, ylim[1])
+    if ylim is not None:  # the paper's limits, widened where the curves go beyond them
+        low = ylim[0] if problem == "viapoint" else min(ylim[0], ax.get_ylim()[0])
+        high = max(ylim[1], top * 0.7 if top < 0 else top * 1.3 + 1e-9)
+        ax.set_ylim(low, min(high, 0.0) if ylim[1] <= 0 else high)
     ax.set_xlabel("episode")
     ax.set_ylabel("best reward so far")
     n = best_so_far_curves(cols, summary["options"]["spaces"][0]).shape[0]
     ax.set_title(f"{problem}: mean +- s.e.m. over {n} runs")
     ax.grid(True, alpha=0.3)
     ax.legend(loc="lower right")
-    fig.tight_layout()
-    base = os.path.splitext(path)[0]
-    fig.savefig(base + ".png")
-    fig.savefig(base + ".svg")
-    plt.close(fig)
-    return base + ".png", base + ".svg"
+    return _save(plt, fig, path)
 
 
 def report(out_dir, fig_path=None, thresholds=None):
@@ -145,12 +153,7 @@ def plot_surface(problem, weight_index, offsets, rewards, path):
         ax.set_yscale("symlog", linthresh=1.0)
     ax.grid(True, alpha=0.3)
     ax.legend()
-    fig.tight_layout()
-    base = os.path.splitext(path)[0]
-    fig.savefig(base + ".png")
-    fig.savefig(base + ".svg")
-    plt.close(fig)
-    return base + ".png", base + ".svg"
+    return _save(plt, fig, path)
 
 
 def plot_compare_ik(name, desired, results, path):
@@ -178,9 +181,4 @@ def plot_compare_ik(name, desired, results, path):
         axj.plot(r["joints"], styles[k % 3], lw=1.0)
     axj.set_title("joint angles [rad] (" + ", ".join(f"{s} {lbl}" for s, lbl in zip(styles, results)) + ")")
     axj.set_xlabel("waypoint")
-    fig.tight_layout()
-    base = os.path.splitext(path)[0]
-    fig.savefig(base + ".png")
-    fig.savefig(base + ".svg")
-    plt.close(fig)
-    return base + ".png", base + ".svg"
+    return _save(plt, fig, path)

@@ -35,6 +35,14 @@ def _coordinator(cfg, out, job=None, progress=True, record=False):
     return Coordinator(cfg, out, resume=resume, progress=progress, record=record, job=job)
 
 
+def _run(coord, args):
+    """Run a coordinator's job on this machine and write its outputs; True when it finished."""
+    install_signal_handlers(coord.stop_requested)
+    status = run_embedded(coord, args.workers, args.log_level)
+    coord.finish(status)
+    return status == "done"
+
+
 def surface_main(args, parser):
     """Learn ``--episodes`` episodes (run ``--run``), keep the best policy of every space, sweep one weight."""
     from .analysis import plot_surface
@@ -56,10 +64,7 @@ def surface_main(args, parser):
         learn = _coordinator(learn_cfg, os.path.join(out, "learn"), progress=not args.no_progress)
     except (ValueError, OutputFolderError) as exc:
         return _fail(parser, exc)
-    install_signal_handlers(learn.stop_requested)
-    status = run_embedded(learn, args.workers, args.log_level)
-    learn.finish(status)
-    if status != "done":
+    if not _run(learn, args):
         return EXIT_INTERRUPTED
     base = {s: learn.experiment.runs[(s, args.run)].best_weights.tolist() for s in spaces}
     try:
@@ -69,10 +74,7 @@ def surface_main(args, parser):
         coord = _coordinator(sweep_cfg, os.path.join(out, "sweep"), job=sweep, progress=not args.no_progress)
     except (ValueError, OutputFolderError) as exc:
         return _fail(parser, exc)
-    install_signal_handlers(coord.stop_requested)
-    status = run_embedded(coord, args.workers, args.log_level)
-    coord.finish(status)
-    if status != "done":
+    if not _run(coord, args):
         return EXIT_INTERRUPTED
     rewards = {s: np.array(sweep.runs[(s, 0)].rewards) for s in spaces}
     png, svg = plot_surface(args.problem, args.weight_index, offsets, rewards, os.path.join(out, "surface.png"))

@@ -26,7 +26,7 @@ from protocol import Task
 __all__ = ["ExperimentConfig", "RunState", "Experiment", "DEFAULT_EPISODES"]
 
 #: Episodes per run of the reference experiments.
-DEFAULT_EPISODES = {"viapoint": 2000, "obstacle": 2000, "pendulum": 600}
+DEFAULT_EPISODES = {"viapoint": 2000, "obstacle": 2000, "pendulum": 600, "pouring": 300}
 
 
 @dataclass

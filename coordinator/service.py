@@ -300,14 +300,20 @@ class Coordinator:
             except Exception:
                 pass
 
-    def _on_lease(self, query, held, now):
+    def _decode_query(self, query, expect, what):
+        """The query's message, or None after answering a malformed one with an error reply."""
         try:
             payload = query.payload.to_bytes() if query.payload is not None else b""
-            request = protocol.decode(payload, expect=WorkRequest)
+            return protocol.decode(payload, expect=expect)
         except ProtocolError as exc:
             self.counters["malformed"] += 1
-            log.warning("malformed lease request: %s", exc)
-            self._reply_err(query, f"malformed request: {exc}")
+            log.warning("malformed %s: %s", what, exc)
+            self._reply_err(query, f"malformed {what}: {exc}")
+            return None
+
+    def _on_lease(self, query, held, now):
+        request = self._decode_query(query, WorkRequest, "lease request")
+        if request is None:
             return
         self.live_workers.add(request.worker)
         held.append((now, query, request))
@@ -327,13 +333,8 @@ class Coordinator:
         return remaining
 
     def _on_results(self, query):
-        try:
-            payload = query.payload.to_bytes() if query.payload is not None else b""
-            batch = protocol.decode(payload, expect=ResultBatch)
-        except ProtocolError as exc:
-            self.counters["malformed"] += 1
-            log.warning("malformed result batch: %s", exc)
-            self._reply_err(query, f"malformed results: {exc}")
+        batch = self._decode_query(query, ResultBatch, "result batch")
+        if batch is None:
             return
         accepted = duplicates = 0
         for result in batch.results:

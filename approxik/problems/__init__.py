@@ -22,7 +22,7 @@ from .. import policies
 from ..dmp import DMPConstants, dmp_constants
 from ..ik import ApproximateIK, ExactIK
 from ..robot import iiwa14
-from . import _kinematic
+from . import _kinematic, pouring
 
 __all__ = ["PROBLEMS", "SPACES", "Problem", "Rollout", "default_spec", "make_problem", "problem_from_spec",
            "spec_n_weights"]
@@ -46,23 +46,29 @@ COMMON = {
 _SHAPES = {
     "start": (7,), "goal": (7,), "viapoints": (-1, 4), "obstacles": (-1, 3),
     "start_joints": (7,), "goal_joints": (7,), "sphere": (3,),
+    "table_center": (3,), "table_half_extents": (3,), "glass_center": (3,), "obstacle_boxes": (-1, 6),
+    "joint_forces": (7,), "keyframes": (-1, 5),
 }
 _CHOICES = {"robot": ("iiwa14",), "approx_method": ("lm", "lbfgsb")}
-_POSITIVE = {"execution_time", "dt", "ik_tolerance", "exact_eps", "obstacle_dist", "pendulum_length",
+_POSITIVE = {"execution_time", "dt", "ik_tolerance", "exact_eps", "obstacle_dist", "pendulum_length", "sim_dt",
+             "glass_radius", "glass_height", "bottle_radius", "bottle_height", "bottle_mass", "wall_thickness",
+             "marble_radius", "marble_mass", "position_gain", "marble_rolling_friction",
              "contact_distance", "flange_mass", "bob_mass", "gravity", "initial_sigma"}
-_INTEGER = {"n_features", "ik_max_iter", "exact_max_iter"}
+_INTEGER = {"n_features", "ik_max_iter", "exact_max_iter", "marbles", "solver_iterations"}
+_SIGNED = {"collision_reward", "fall_reward"}
 
 
-PROBLEMS = ("viapoint", "obstacle", "pendulum")
+PROBLEMS = ("viapoint", "obstacle", "pendulum", "pouring")
+_DEFAULTS = dict(_kinematic.DEFAULTS, pouring=pouring.POURING)
 
 
 def default_spec(name, space):
     """The default spec of problem ``name`` in policy space ``space`` (a fresh dict)."""
-    if name not in _kinematic.DEFAULTS:
+    if name not in _DEFAULTS:
         raise ValueError(f"Unknown problem {name!r}; expected one of {', '.join(PROBLEMS)}")
     if space not in SPACES:
         raise ValueError(f"Unknown policy space {space!r}; expected one of {', '.join(SPACES)}")
-    spec = copy.deepcopy(_kinematic.DEFAULTS[name])
+    spec = copy.deepcopy(_DEFAULTS[name])
     spec.update(copy.deepcopy(COMMON))
     spec["initial_sigma"] = float(spec["initial_sigma"][space])
     spec["space"] = space
@@ -108,6 +114,11 @@ def _validate(spec):
             if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.integer, np.floating)):
                 raise ValueError(f"Expected {key} as a number, got {value!r}")
             v = float(value)
+            if key in _SIGNED:
+                if not math.isfinite(v):
+                    raise ValueError(f"Expected a finite {key}, got {value!r}")
+                out[key] = v
+                continue
             if not math.isfinite(v) or v < 0 or (key in _POSITIVE and v == 0):
                 raise ValueError(f"Expected a finite {'positive' if key in _POSITIVE else 'non-negative'} {key}, "
                                  f"got {value!r}")
@@ -166,7 +177,7 @@ class Problem:
         self.spec = spec
         self.name = spec["problem"]
         self.space = spec["space"]
-        self._reward = _kinematic.REWARDS[self.name]
+        self._reward = _kinematic.REWARDS.get(self.name)
         self.robot = iiwa14()
         self.constants: DMPConstants = dmp_constants(spec["execution_time"], spec["dt"], spec["n_features"])
         nf = self.constants.n_features
@@ -182,6 +193,14 @@ class Problem:
 
     def _setup(self):
         spec, robot = self.spec, self.robot
+        if self.name == "pouring":
+            self._pouring = pouring.PouringTask(spec, self.space, robot, self.constants, self.approx_ik,
+                                                self.exact_ik)
+            self.initial_weights = self._pouring.initial_weights.copy()
+            self.q_init = self._pouring.q_init
+            self.x0, self.goal = self._pouring.demo[0], self._pouring.demo[-1]
+            self._ik = self.approx_ik if self.space == "cartesian-approx" else self.exact_ik
+            return
         zero = np.zeros(robot.n_joints)
         if "start_joints" in spec:  # the robot starts at given joints; Cartesian start/goal are their FK
             q0 = np.asarray(spec["start_joints"], dtype=np.float64)
@@ -222,6 +241,8 @@ class Problem:
     def execute(self, weights):
         """Run the policy and return the :class:`approxik.policies.EpisodeTrace` (no reward)."""
         w = self.check_weights(weights)
+        if self.name == "pouring":
+            return self._pouring.execute(w)[0]
         nf = self.constants.n_features
         clip = self.spec["clip"]
         if self.space == "joint":
@@ -235,6 +256,9 @@ class Problem:
 
     def rollout(self, weights):
         """Execute the policy with these weights and compute the reward: a :class:`Rollout`."""
+        if self.name == "pouring":
+            tr, info = self._pouring.execute(self.check_weights(weights))
+            return Rollout(**vars(tr), reward=info.pop("reward"), info=info)
         tr = self.execute(weights)
         reward = self._reward(self.spec, tr.joints, tr.poses)
         info = {}
@@ -244,6 +268,8 @@ class Problem:
 
     def evaluate(self, weights):
         """The episode return for these weights (deterministic: same weights, same float, in any process)."""
+        if self.name == "pouring":
+            return self._pouring.execute(self.check_weights(weights))[1]["reward"]
         tr = self.execute(weights)
         return self._reward(self.spec, tr.joints, tr.poses)
 

@@ -1,0 +1,446 @@
+"""The pouring problem: the iiwa holds a bottle with 15 marbles and pours them into a glass (PyBullet physics).
+
+The paper gives only the reward; this module defines the scene. Frames: the world frame is the robot's base
+(``link_0``), z up; the table stands in front of the robot (+x).
+
+* **Table**: a static box, top at z = 0.40 m.
+* **Glass**: a static open cylinder on the table (inner radius 4.5 cm, 10 cm high), built from a bottom disc and 16
+  wall boxes.
+* **Bottle**: an open cylinder (inner radius 3 cm, 12 cm high, 0.25 kg) built from a bottom disc and 12 wall
+  boxes, a fixed link of the robot: its axis is the flange's x axis and it sits 5.5 cm in front of the flange
+  along the flange's z axis. With the flange's z axis pointing forward and its x axis up the bottle is upright;
+  turning joint 7 tilts it.
+* **Marbles**: 15 spheres (radius 8 mm, 5 g) resting in the bottle at the start.
+* **Obstacles**: static boxes: a vase beside the glass (a pour that tilts too far hits it) and a wall behind the
+  glass.
+* **Control**: every policy step (dt = 0.01 s) the commanded joints go to PyBullet's position controller (the
+  iiwa's torque limits), then ``dt / sim_dt`` physics steps follow. After the 101 policy steps the arm holds its
+  last command for ``settle_time`` seconds so that marbles in flight land.
+
+**Reward** (the paper's): +1 per marble in the glass; -(horizontal distance to the glass axis)^2 [m^2] per marble
+elsewhere (on the table, an obstacle or the floor of the scene); -1 per marble still in the bottle. A contact of the
+arm or the bottle with the table, the glass or an obstacle is a collision: the episode ends with -100 (the bottle
+may not touch the glass at all: there is no "gentle" exception). A marble that falls below the table top outside
+the table ends the episode with -1000.
+"""
+from __future__ import annotations
+
+import math
+import os
+import tempfile
+
+import numpy as np
+
+from ..rotations import matrix_from_quaternion, quaternion_from_matrix
+
+__all__ = ["POURING", "PouringScene", "demonstration", "bottle_to_flange", "pouring_reward"]
+
+POURING = {
+    "problem": "pouring",
+    "execution_time": 2.0,
+    "dt": 0.02,
+    "n_features": 50,
+    "sim_dt": 0.004,
+    "settle_time": 1.0,
+    "solver_iterations": 50,
+    "table_center": [0.72, 0.0, 0.2],
+    "table_half_extents": [0.3, 0.5, 0.2],
+    "glass_center": [0.62, 0.15, 0.4],  # centre of the glass's bottom, on the table top
+    "glass_radius": 0.045,
+    "glass_height": 0.1,
+    "bottle_radius": 0.03,
+    "bottle_height": 0.12,
+    "bottle_mass": 0.25,
+    "bottle_offset": 0.055,
+    "wall_thickness": 0.004,
+    "marbles": 15,
+    "marble_radius": 0.008,
+    "marble_mass": 0.005,
+    "marble_friction": 0.4,
+    "marble_restitution": 0.05,
+    "marble_rolling_friction": 0.002,
+    # boxes: centre (x, y, z) and half extents (hx, hy, hz) [m]
+    "obstacle_boxes": [[0.62, 0.3, 0.52, 0.04, 0.04, 0.12], [0.95, 0.0, 0.7, 0.02, 0.5, 0.3]],
+    "joint_forces": [320.0, 320.0, 176.0, 176.0, 110.0, 40.0, 40.0],
+    "position_gain": 0.3,
+    # demonstration keyframes: time [s], bottle bottom centre (x, y, z) [m], tilt towards +y [rad]
+    "keyframes": [[0.0, 0.54, -0.08, 0.6, 0.0], [0.6, 0.62, 0.06, 0.6, 0.0], [1.7, 0.62, 0.06, 0.6, 2.0],
+                  [2.0, 0.62, 0.06, 0.6, 2.0]],
+    "collision_reward": -100.0,
+    "fall_reward": -1000.0,
+    "clip": True,
+    "initial_sigma": {"joint": 60.0, "cartesian-approx": 30.0, "cartesian-exact": 30.0},
+}
+
+#: Bottle orientation in the flange frame: bottle x = flange z, bottle y = -flange y, bottle z = flange x.
+R_FLANGE_BOTTLE = np.array([[0.0, 0.0, 1.0], [0.0, -1.0, 0.0], [1.0, 0.0, 0.0]])
+
+
+def _rot_x(a):
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[1.0, 0, 0], [0, c, -s], [0, s, c]])
+
+
+def bottle_to_flange(spec, position, tilt):
+    """Flange pose (7,) that puts the bottle's bottom centre at ``position`` tilted by ``tilt`` towards +y."""
+    R_wb = _rot_x(-tilt)
+    R_wf = R_wb @ R_FLANGE_BOTTLE.T
+    p_wf = np.asarray(position) - R_wf @ np.array([0.0, 0.0, spec["bottle_offset"]])
+    q = np.empty(4)
+    quaternion_from_matrix(R_wf, q)
+    return np.r_[p_wf, q]
+
+
+def demonstration(spec, n_steps=None):
+    """The demonstrated flange poses (n_steps, 7): minimum-jerk segments between the keyframes."""
+    T, dt = spec["execution_time"], spec["dt"]
+    n = n_steps or int(T / dt + 0.5) + 1
+    kf = np.asarray(spec["keyframes"], dtype=np.float64)
+    t = np.arange(n) * dt
+    out = np.empty((n, 7))
+    prev = None
+    for i, ti in enumerate(t):
+        k = min(max(np.searchsorted(kf[:, 0], ti, side="right") - 1, 0), len(kf) - 2)
+        t0, t1 = kf[k, 0], kf[k + 1, 0]
+        s = min(max((ti - t0) / (t1 - t0), 0.0), 1.0)
+        s = 10 * s**3 - 15 * s**4 + 6 * s**5
+        x = kf[k, 1:] + s * (kf[k + 1, 1:] - kf[k, 1:])
+        pose = bottle_to_flange(spec, x[:3], x[3])
+        if prev is not None and pose[3:] @ prev[3:] < 0:
+            pose[3:] *= -1  # sign-continuous quaternions
+        out[i] = pose
+        prev = pose
+    return out
+
+
+def _bottle_urdf(spec, robot_urdf):
+    """The robot URDF with the bottle added as a fixed link of link_7 (written once per spec to a temp file)."""
+    import hashlib
+    import json
+
+    with open(robot_urdf) as f:
+        text = f.read()
+    r_in, h, w = spec["bottle_radius"], spec["bottle_height"], spec["wall_thickness"]
+    pieces = [f'<collision><origin xyz="0 0 {w / 2}"/><geometry><cylinder radius="{r_in + w}" length="{w}"/>'
+              f'</geometry></collision>']
+    visuals = [f'<visual><origin xyz="0 0 {w / 2}"/><geometry><cylinder radius="{r_in + w}" length="{w}"/>'
+               f'</geometry><material name="glass"/></visual>']
+    n_walls = 12
+    half_width = (r_in + w) * math.tan(math.pi / n_walls) * 1.05
+    for k in range(n_walls):
+        a = 2 * math.pi * k / n_walls
+        cx, cy = (r_in + w / 2) * math.cos(a), (r_in + w / 2) * math.sin(a)
+        box = f'<box size="{w} {2 * half_width} {h}"/>'
+        org = f'<origin xyz="{cx} {cy} {h / 2}" rpy="0 0 {a}"/>'
+        pieces.append(f"<collision>{org}<geometry>{box}</geometry></collision>")
+        visuals.append(f'<visual>{org}<geometry>{box}</geometry><material name="glass"/></visual>')
+    import warnings
+
+    from scipy.spatial.transform import Rotation
+
+    with warnings.catch_warnings():  # R_FLANGE_BOTTLE is a gimbal-lock case; scipy picks a valid triple
+        warnings.simplefilter("ignore", UserWarning)
+        roll, pitch, yaw = Rotation.from_matrix(R_FLANGE_BOTTLE).as_euler("xyz")  # URDF rpy: fixed axes x, y, z
+    assert np.allclose(Rotation.from_euler("xyz", [roll, pitch, yaw]).as_matrix(), R_FLANGE_BOTTLE)
+    link = (f'<material name="glass"><color rgba="0.6 0.8 1.0 0.5"/></material>'
+            f'<link name="bottle"><inertial><origin xyz="0 0 {h / 3}"/><mass value="{spec["bottle_mass"]}"/>'
+            f'<inertia ixx="1e-4" ixy="0" ixz="0" iyy="1e-4" iyz="0" izz="1e-4"/></inertial>'
+            + "".join(visuals) + "".join(pieces) + "</link>"
+            f'<joint name="bottle_mount" type="fixed"><parent link="link_7"/><child link="bottle"/>'
+            f'<origin xyz="0 0 {spec["bottle_offset"]}" rpy="{roll} {pitch} {yaw}"/></joint>')
+    text = text.replace("</robot>", link + "\n</robot>")
+    key = hashlib.sha256((text + json.dumps(spec, sort_keys=True)).encode()).hexdigest()[:16]
+    path = os.path.join(tempfile.gettempdir(), f"approxik-pouring-{key}.urdf")
+    if not os.path.exists(path):
+        tmp = path + f".{os.getpid()}"
+        with open(tmp, "w") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    return path
+
+
+class PouringScene:
+    """A PyBullet world (DIRECT mode) for one pouring problem spec; ``reset`` rebuilds it identically."""
+
+    def __init__(self, spec, robot):
+        import pybullet
+
+        self.spec = spec
+        self.robot = robot
+        self.pb = pybullet
+        self.client = pybullet.connect(pybullet.DIRECT)
+        self.urdf = _bottle_urdf(spec, robot.urdf_path)
+        self.substeps = max(1, int(round(spec["dt"] / spec["sim_dt"])))
+
+    def close(self):
+        if self.client is not None:
+            try:
+                self.pb.disconnect(self.client)
+            except Exception:
+                pass
+            self.client = None
+
+    def __del__(self):
+        self.close()
+
+    # -- building -------------------------------------------------------------------------------------------------
+    def _box(self, center, half, mass=0.0, color=(0.6, 0.5, 0.4, 1)):
+        pb, c = self.pb, self.client
+        col = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=half, physicsClientId=c)
+        vis = pb.createVisualShape(pb.GEOM_BOX, halfExtents=half, rgbaColor=color, physicsClientId=c)
+        return pb.createMultiBody(mass, col, vis, basePosition=center, physicsClientId=c)
+
+    def _glass(self):
+        """The glass as static pieces (a bottom disc and 16 wall boxes); returns their body ids."""
+        pb, c, s = self.pb, self.client, self.spec
+        r, h, w = s["glass_radius"], s["glass_height"], s["wall_thickness"]
+        g = np.asarray(s["glass_center"], dtype=np.float64)
+        color = [0.7, 0.9, 1.0, 0.4]
+        col = pb.createCollisionShape(pb.GEOM_CYLINDER, radius=r + w, height=w, physicsClientId=c)
+        vis = pb.createVisualShape(pb.GEOM_CYLINDER, radius=r + w, length=w, rgbaColor=color, physicsClientId=c)
+        ids = [pb.createMultiBody(0, col, vis, basePosition=list(g + [0, 0, w / 2]), physicsClientId=c)]
+        n = 16
+        half = [w / 2, (r + w) * math.tan(math.pi / n) * 1.05, h / 2]
+        col = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=half, physicsClientId=c)
+        vis = pb.createVisualShape(pb.GEOM_BOX, halfExtents=half, rgbaColor=color, physicsClientId=c)
+        for k in range(n):
+            a = 2 * math.pi * k / n
+            pos = g + [(r + w / 2) * math.cos(a), (r + w / 2) * math.sin(a), h / 2]
+            ids.append(pb.createMultiBody(0, col, vis, basePosition=list(pos),
+                                          baseOrientation=pb.getQuaternionFromEuler([0, 0, a]), physicsClientId=c))
+        return ids
+
+    def reset(self, q_init):
+        """Rebuild the world with the robot at ``q_init`` and the marbles resting in the bottle."""
+        pb, c, s = self.pb, self.client, self.spec
+        pb.resetSimulation(physicsClientId=c)
+        pb.setGravity(0, 0, -9.81, physicsClientId=c)
+        pb.setPhysicsEngineParameter(fixedTimeStep=s["sim_dt"], numSolverIterations=int(s["solver_iterations"]),
+                                     deterministicOverlappingPairs=1, physicsClientId=c)
+        self.robot_id = pb.loadURDF(self.urdf, useFixedBase=True, flags=pb.URDF_USE_INERTIA_FROM_FILE,
+                                    physicsClientId=c)
+        self.joints = list(range(self.robot.n_joints))
+        self.bottle_link = pb.getNumJoints(self.robot_id, physicsClientId=c) - 1
+        for j, q in zip(self.joints, q_init):
+            pb.resetJointState(self.robot_id, j, float(q), physicsClientId=c)
+        self.table = self._box(s["table_center"], s["table_half_extents"])
+        self.glass = self._glass()
+        self.obstacles = [self._box(b[:3], b[3:], color=(0.8, 0.3, 0.3, 1)) for b in s["obstacle_boxes"]]
+        self.forbidden = {self.table, *self.glass, *self.obstacles}
+        self.command(q_init)
+        # marbles in layers inside the bottle
+        R, p = self.bottle_frame()
+        r = s["marble_radius"]
+        col = pb.createCollisionShape(pb.GEOM_SPHERE, radius=r, physicsClientId=c)
+        vis = pb.createVisualShape(pb.GEOM_SPHERE, radius=r, rgbaColor=[0.9, 0.6, 0.1, 1], physicsClientId=c)
+        slots = []
+        ring = s["bottle_radius"] - r - 0.001
+        layer = 0
+        while len(slots) < s["marbles"]:
+            z = s["wall_thickness"] + r + 0.0005 + layer * (2 * r + 0.001)
+            local = [(0.0, 0.0)] + [(ring * math.cos(2 * math.pi * k / 6 + layer), ring * math.sin(2 * math.pi * k / 6
+                                     + layer)) for k in range(6)]
+            slots += [(x, y, z) for x, y in local]
+            layer += 1
+        self.marbles = []
+        for x, y, z in slots[: s["marbles"]]:
+            m = pb.createMultiBody(s["marble_mass"], col, vis, basePosition=list(p + R @ np.array([x, y, z])),
+                                   physicsClientId=c)
+            pb.changeDynamics(m, -1, lateralFriction=s["marble_friction"], restitution=s["marble_restitution"],
+                              rollingFriction=s["marble_rolling_friction"], spinningFriction=1e-4,
+                              physicsClientId=c)
+            self.marbles.append(m)
+        for _ in range(int(0.2 / s["sim_dt"])):  # let the marbles settle in the still bottle
+            pb.stepSimulation(physicsClientId=c)
+
+    # -- stepping -------------------------------------------------------------------------------------------------
+    def command(self, q):
+        s = self.spec
+        self.pb.setJointMotorControlArray(self.robot_id, self.joints, self.pb.POSITION_CONTROL,
+                                          targetPositions=[float(v) for v in q], forces=s["joint_forces"],
+                                          positionGains=[s["position_gain"]] * len(self.joints),
+                                          physicsClientId=self.client)
+
+    def step(self, n):
+        """``n`` physics steps; returns "collision", "fell" or None."""
+        pb, c = self.pb, self.client
+        for _ in range(n):
+            pb.stepSimulation(physicsClientId=c)
+        for cp in pb.getContactPoints(bodyA=self.robot_id, physicsClientId=c):
+            if cp[2] in self.forbidden:
+                return "collision"
+        if self._fallen():
+            return "fell"
+        return None
+
+    def joints_measured(self):
+        states = self.pb.getJointStates(self.robot_id, self.joints, physicsClientId=self.client)
+        return np.array([st[0] for st in states])
+
+    def bottle_frame(self):
+        st = self.pb.getLinkState(self.robot_id, self.bottle_link, computeForwardKinematics=True,
+                                  physicsClientId=self.client)
+        pos, quat = np.array(st[4]), st[5]  # URDF link frame (x, y, z, w)
+        R = np.empty((3, 3))
+        matrix_from_quaternion(np.array([quat[3], quat[0], quat[1], quat[2]]), R)
+        return R, pos
+
+    def marble_positions(self):
+        return np.array([self.pb.getBasePositionAndOrientation(m, physicsClientId=self.client)[0]
+                         for m in self.marbles])
+
+    def _fallen(self):
+        s = self.spec
+        top = s["table_center"][2] + s["table_half_extents"][2]
+        P = self.marble_positions()
+        return bool(np.any(P[:, 2] < top - 0.05))
+
+
+def classify_marbles(spec, P, bottle_R, bottle_p):
+    """Per marble "glass", "bottle" or "outside" from positions (n, 3) and the bottle frame."""
+    g = np.asarray(spec["glass_center"])
+    out = []
+    for x in P:
+        local = bottle_R.T @ (x - bottle_p)
+        if np.hypot(local[0], local[1]) < spec["bottle_radius"] + 1e-3 and -1e-3 < local[2] < spec["bottle_height"]:
+            out.append("bottle")
+        elif np.hypot(*(x[:2] - g[:2])) < spec["glass_radius"] and g[2] < x[2] < g[2] + spec["glass_height"] + 0.01:
+            out.append("glass")
+        else:
+            out.append("outside")
+    return out
+
+
+def pouring_reward(spec, P, bottle_R, bottle_p):
+    """The paper's pouring reward for final marble positions P (n, 3)."""
+    g = np.asarray(spec["glass_center"])
+    reward = 0.0
+    for x, where in zip(P, classify_marbles(spec, P, bottle_R, bottle_p)):
+        if where == "glass":
+            reward += 1.0
+        elif where == "bottle":
+            reward -= 1.0
+        else:
+            reward -= float(np.sum((x[:2] - g[:2]) ** 2))
+    return reward
+
+
+def start_joints(spec, robot, pose, n_seeds=40):
+    """Joints for the demonstration's first flange pose: among IK solutions from fixed random seeds, the one with
+    the highest elbow (link_4) that keeps every joint 8 % of its range away from its limits (deterministic)."""
+    from ..ik import ApproximateIK
+    from ..robot import Robot
+
+    elbow = Robot.from_urdf(robot.urdf_path, robot.base_link, "link_4")
+    ik = ApproximateIK(robot, 1.0, 1.0)
+    rng = np.random.default_rng(0)
+    best = None
+    for _ in range(n_seeds):
+        r = ik.solve(pose, rng.uniform(0.8 * robot.lower, 0.8 * robot.upper))
+        if not r.success:
+            continue
+        margin = np.min(np.minimum(r.q - robot.lower, robot.upper - r.q) / (robot.upper - robot.lower))
+        score = elbow.forward(r.q[:4])[2] if margin > 0.08 else -10.0 + margin
+        if best is None or score > best[0]:
+            best = (score, r.q)
+    if best is None:
+        raise ValueError("The pouring demonstration's start pose is out of reach")
+    return best[1]
+
+
+class PouringTask:
+    """The pouring problem in one policy space: demonstration, imitated initial weights, physics episodes."""
+
+    def __init__(self, spec, space, robot, constants, approx_ik, exact_ik):
+        from ..dmp import DMP, CartesianDMP
+        from ..ik import ApproximateIK
+
+        self.spec, self.space, self.robot, self.constants = spec, space, robot, constants
+        self.approx_ik, self.exact_ik = approx_ik, exact_ik
+        self.demo = demonstration(spec, constants.n_phases)
+        self.q_init = start_joints(spec, robot, self.demo[0])
+        track = ApproximateIK(robot, 1.0, 1.0)
+        Q = [self.q_init]
+        for pose in self.demo[1:]:  # the demonstration's joint-space image
+            Q.append(track.solve(pose, Q[-1]).q)
+        self.demo_joints = np.array(Q)
+        nf = constants.n_features
+        if space == "joint":
+            dmp = DMP(robot.n_joints, constants.execution_time, constants.dt, nf)
+            dmp.imitate(self.demo_joints)
+        else:
+            dmp = CartesianDMP(constants.execution_time, constants.dt, nf)
+            dmp.imitate(self.demo)
+        self.initial_weights = dmp.weights.copy()
+        self.dmp_goal = dmp.goal.copy()
+        self.dmp_start = dmp.start.copy()
+        self._scene = None
+
+    @property
+    def scene(self):
+        if self._scene is None:
+            self._scene = PouringScene(self.spec, self.robot)
+        return self._scene
+
+    def execute(self, weights):
+        """One physics episode; returns (EpisodeTrace, info) with info["reward"], ["end"], ["end_step"],
+        ["marbles"] (final positions, (15, 3))."""
+        from ..dmp import DMP, CartesianDMP
+        from ..policies import EpisodeTrace
+
+        spec, robot, c = self.spec, self.robot, self.constants
+        scene = self.scene
+        scene.reset(self.q_init)
+        N, n = c.n_phases, robot.n_joints
+        Q, P = np.empty((N, n)), np.empty((N, 7))
+        D = np.empty((N, n if self.space == "joint" else 7))
+        err_p, err_r, failed = np.zeros(N), np.zeros(N), np.zeros(N, dtype=bool)
+        if self.space == "joint":
+            dmp = DMP(n, c.execution_time, c.dt, c.n_features)
+            dmp.configure(goal=self.dmp_goal)
+        else:
+            dmp = CartesianDMP(c.execution_time, c.dt, c.n_features)
+            dmp.configure(start=self.dmp_start, goal=self.dmp_goal)
+            ik = self.approx_ik if self.space == "cartesian-approx" else self.exact_ik
+        dmp.set_weights(weights)
+        q = scene.joints_measured()
+        command = q.copy()
+        end, end_step = "done", N
+        for t in range(N):
+            if self.space == "joint":
+                D[t] = dmp.step(q)
+                command = robot.clip(D[t]) if spec["clip"] else D[t]
+            else:
+                D[t] = dmp.step(robot.forward(q))
+                res = ik.solve(D[t], q)
+                err_p[t], err_r[t], failed[t] = res.position_error, res.rotation_error, False
+                if res.success or self.space == "cartesian-approx":
+                    command = robot.clip(res.q)
+                else:
+                    failed[t] = True  # the exact IK failed: keep the previous command
+            scene.command(command)
+            status = scene.step(scene.substeps)
+            q = scene.joints_measured()
+            Q[t], P[t] = q, robot.forward(q)
+            if status is not None:
+                end, end_step = status, t + 1
+                break
+        if end == "done":
+            for _ in range(int(round(spec["settle_time"] / spec["dt"]))):
+                status = scene.step(scene.substeps)
+                if status is not None:
+                    end = status
+                    break
+        if end_step < N:  # the episode ended early: the robot stays where it was
+            Q[end_step:], P[end_step:], D[end_step:] = Q[end_step - 1], P[end_step - 1], D[end_step - 1]
+        R, p = scene.bottle_frame()
+        marbles = scene.marble_positions()
+        if end == "collision":
+            reward = float(spec["collision_reward"])
+        elif end == "fell":
+            reward = float(spec["fall_reward"])
+        else:
+            reward = pouring_reward(spec, marbles, R, p)
+        info = {"reward": reward, "end": end, "end_step": end_step, "marbles": marbles,
+                "where": classify_marbles(spec, marbles, R, p)}
+        return EpisodeTrace(Q, P, D, err_p, err_r, failed), info

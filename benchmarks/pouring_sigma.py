@@ -1,0 +1,58 @@
+"""Calibrate the pouring problem's initial CMA-ES step sizes: how far does a perturbation of the imitated weights
+move the end effector in each policy space?
+
+For each space and step size sigma, 40 weight vectors ``initial_weights + sigma * N(0, I)`` are executed
+kinematically (the compiled episode of the space without physics: the robot follows its commands exactly) and the
+mean over the episode of the distance between the perturbed and the unperturbed flange positions is averaged
+over the samples. The problem's defaults, 60 (joint) and 30 (Cartesian), move the flange by about 2 cm (2.1 and
+1.8 cm): similar displacements with the joint-space sigma at 2 times the Cartesian one, the lower end of the
+paper's rule of 2 to 3. Run: ``python benchmarks/pouring_sigma.py``.
+"""
+import os
+import sys
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(__file__))
+from _table import print_table  # noqa: E402
+
+import approxik  # noqa: E402
+from approxik.policies import run_cartesian_episode, run_joint_episode  # noqa: E402
+
+SIGMAS = (10.0, 20.0, 30.0, 45.0, 60.0, 90.0)
+
+
+def flange_paths(problem, W):
+    c = problem.constants
+    nf = c.n_features
+    task = problem._pouring
+    out = []
+    for w in W:
+        if problem.space == "joint":
+            tr = run_joint_episode(problem.robot, c, w.reshape(-1, nf), task.q_init, task.dmp_goal)
+        else:
+            tr = run_cartesian_episode(problem.robot, c, w.reshape(6, nf), task.dmp_start, task.dmp_goal,
+                                       task.q_init, problem._ik)
+        out.append(tr.poses[:, :3])
+    return np.array(out)
+
+
+def main():
+    rows = []
+    for space in approxik.SPACES:
+        p = approxik.make_problem("pouring", space)
+        base = flange_paths(p, p.initial_weights[None])[0]
+        rng = np.random.default_rng(0)
+        row = [space]
+        for sigma in SIGMAS:
+            W = p.initial_weights + sigma * rng.normal(size=(40, p.n_weights))
+            d = np.linalg.norm(flange_paths(p, W) - base, axis=2).mean()
+            row.append(f"{100 * d:.2f}")
+        row.append(f"{p.initial_sigma:g}")
+        rows.append(row)
+    print_table(["space"] + [f"sigma {s:g}: cm" for s in SIGMAS] + ["default sigma"], rows,
+                title="Mean flange displacement [cm] caused by weight perturbations (pouring, kinematic)")
+
+
+if __name__ == "__main__":
+    main()

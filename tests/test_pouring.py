@@ -1,0 +1,87 @@
+"""The pouring scene (PyBullet): determinism and the reward's cases."""
+import multiprocessing as mp
+
+import numpy as np
+import pytest
+
+import approxik
+from approxik.problems.pouring import POURING, classify_marbles, demonstration
+
+
+@pytest.fixture(scope="module")
+def approx():
+    return approxik.make_problem("pouring", "cartesian-approx")
+
+
+def _evaluate_in_child(spec, weights, queue):
+    queue.put(approxik.problem_from_spec(spec).evaluate(weights))
+
+
+def test_deterministic_in_one_and_across_processes(approx):
+    w = approx.initial_weights + np.random.default_rng(0).normal(0, approx.initial_sigma, approx.n_weights)
+    a = approx.evaluate(w)
+    assert approx.evaluate(w) == a
+    ctx = mp.get_context("spawn")
+    queue = ctx.Queue()
+    proc = ctx.Process(target=_evaluate_in_child, args=(approx.spec, w, queue))
+    proc.start()
+    assert queue.get(timeout=180) == a
+    proc.join(30)
+
+
+def test_the_demonstration_pours_some_marbles():
+    for space in approxik.SPACES:
+        p = approxik.make_problem("pouring", space)
+        assert p.n_weights == (350 if space == "joint" else 300)
+        assert np.any(p.initial_weights != 0)  # refinement starts from the imitated demonstration
+        r = p.rollout(p.initial_weights)
+        assert r.info["end"] == "done" and r.info["end_step"] == 101
+        in_glass = r.info["where"].count("glass")
+        assert -15 < r.reward < 15 and 0 < in_glass < 15, (space, r.reward, in_glass)
+        assert r.joints.shape == (101, 7) and r.info["marbles"].shape == (15, 3)
+
+
+def _keyframes(*frames):
+    return [list(f) for f in frames]
+
+
+def test_upright_bottle_keeps_every_marble():
+    still = _keyframes((0.0, 0.54, -0.08, 0.6, 0.0), (1.0, 0.6, 0.0, 0.62, 0.0), (2.0, 0.6, 0.0, 0.62, 0.0))
+    p = approxik.make_problem("pouring", "cartesian-approx", keyframes=still)
+    r = p.rollout(p.initial_weights)
+    assert r.info["end"] == "done"
+    assert r.reward == -15.0 and r.info["where"] == ["bottle"] * 15
+
+
+def test_driving_into_an_obstacle_ends_the_episode_with_minus_100():
+    vase = POURING["obstacle_boxes"][0]
+    into = _keyframes((0.0, 0.54, -0.08, 0.6, 0.0), (1.2, vase[0], vase[1], vase[2] + 0.02, 0.0),
+                      (2.0, vase[0], vase[1], vase[2] + 0.02, 0.0))
+    p = approxik.make_problem("pouring", "cartesian-approx", keyframes=into)
+    r = p.rollout(p.initial_weights)
+    assert r.info["end"] == "collision" and r.reward == -100.0
+    assert r.info["end_step"] < 101
+
+
+def test_marble_off_the_table_ends_the_episode_with_minus_1000():
+    edge = _keyframes((0.0, 0.54, -0.08, 0.6, 0.0), (0.6, 0.6, -0.42, 0.6, 0.0), (1.4, 0.6, -0.42, 0.6, -2.2),
+                      (2.0, 0.6, -0.42, 0.6, -2.2))
+    p = approxik.make_problem("pouring", "cartesian-approx", keyframes=edge)
+    r = p.rollout(p.initial_weights)
+    assert r.info["end"] == "fell" and r.reward == -1000.0
+
+
+def test_spec_and_bad_input(approx):
+    demo = demonstration(approx.spec)
+    assert demo.shape == (101, 7)
+    np.testing.assert_allclose(np.linalg.norm(demo[:, 3:], axis=1), 1.0)
+    with pytest.raises(ValueError, match="keyframes"):
+        approxik.make_problem("pouring", "joint", keyframes=[[0.0, 1.0, 2.0]])
+    with pytest.raises(ValueError, match="marbles"):
+        approxik.make_problem("pouring", "joint", marbles=0)
+    with pytest.raises(ValueError, match="length 300"):
+        approx.evaluate(np.zeros(350))
+    R = np.eye(3)
+    where = classify_marbles(approx.spec, np.array([[0.62, 0.15, 0.42], [0.0, 0.0, 0.05], [0.3, 0.0, 0.4]]), R,
+                             np.zeros(3))
+    assert where == ["glass", "bottle", "outside"]
