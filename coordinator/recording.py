@@ -145,6 +145,16 @@ class Recorder:
             rec.log("/scene/obstacles", rr.Ellipsoids3D(centers=obs, half_sizes=[[r, r, r]] * len(obs),
                                                        colors=[(128, 128, 128, 80)], fill_mode="solid"),
                     static=True)
+        if "table_center" in spec:  # pouring
+            rec.log("/scene/table", rr.Boxes3D(centers=[spec["table_center"]], half_sizes=[spec["table_half_extents"]],
+                                               colors=[(160, 130, 100)], fill_mode="solid"), static=True)
+            g = np.asarray(spec["glass_center"], dtype=np.float64)
+            rec.log("/scene/glass", rr.Cylinders3D(centers=[g + [0, 0, spec["glass_height"] / 2]],
+                                                   lengths=[spec["glass_height"]], radii=[spec["glass_radius"]],
+                                                   colors=[(170, 220, 255, 90)], fill_mode="solid"), static=True)
+            boxes = np.asarray(spec["obstacle_boxes"], dtype=np.float64).reshape(-1, 6)
+            rec.log("/scene/obstacles", rr.Boxes3D(centers=boxes[:, :3], half_sizes=boxes[:, 3:],
+                                                   colors=[(200, 80, 80, 160)], fill_mode="solid"), static=True)
         if "sphere" in spec:
             from approxik.problems._kinematic import pendulum_target
 
@@ -204,6 +214,9 @@ class Recorder:
         rec.log(f"/scene/paths/{space}", rr.LineStrips3D([rollout.poses[:, :3]], colors=[color], radii=0.004,
                                                           labels=[f"{space}: {reward:.4g}"]))
         rec.log("/log", rr.TextLog(f"{space} run {run} episode {episode}: best {reward:.6g}", level="INFO"))
+        if "marbles" in rollout.info:  # pouring: where the marbles ended and the bottle's final pose
+            rec.log(f"/scene/marbles/{space}", rr.Points3D(rollout.info["marbles"], radii=0.008, colors=[color]))
+            self._log_bottle(space, rollout)
         joints = self._joints.get(space)
         if joints:
             steps = np.arange(len(rollout.joints))
@@ -212,6 +225,23 @@ class Recorder:
                                  indexes=[rr.TimeColumn("step", sequence=steps)],
                                  columns=joint.compute_transform_columns(rollout.joints[:, k].tolist(), clamp=False))
         rec.reset_time()
+
+    def _log_bottle(self, space, rollout):
+        from approxik.problems.pouring import R_FLANGE_BOTTLE
+
+        problem = self.experiment.problems[space]
+        spec = problem.spec
+        T = problem.robot.forward_transform(rollout.joints[-1])
+        R = T[:3, :3] @ R_FLANGE_BOTTLE
+        p = T[:3, 3] + T[:3, :3] @ np.array([0.0, 0.0, spec["bottle_offset"]])
+        q = np.empty(4)
+        from approxik.rotations import quaternion_from_matrix
+
+        quaternion_from_matrix(R, q)
+        centre = p + R[:, 2] * spec["bottle_height"] / 2
+        self.rec.log(f"/scene/bottle/{space}", self.rr.Cylinders3D(
+            centers=[centre], lengths=[spec["bottle_height"]], radii=[spec["bottle_radius"]],
+            quaternions=[self.rr.Quaternion(xyzw=[q[1], q[2], q[3], q[0]])], colors=[(150, 200, 255, 120)]))
 
     def service(self, elapsed, episodes_per_second, live_workers):
         rr, rec = self.rr, self.rec

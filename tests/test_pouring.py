@@ -85,3 +85,18 @@ def test_spec_and_bad_input(approx):
     where = classify_marbles(approx.spec, np.array([[0.62, 0.15, 0.42], [0.0, 0.0, 0.05], [0.3, 0.0, 0.4]]), R,
                              np.zeros(3))
     assert where == ["glass", "bottle", "outside"]
+
+
+def test_recording_shows_the_pouring_scene(tmp_path):
+    from rerun.chunk import RrdReader
+
+    from coordinator.experiment import ExperimentConfig
+    from coordinator.service import Coordinator
+
+    cfg = ExperimentConfig(problem="pouring", spaces=["joint"], runs=1, episodes=4, popsize=4)
+    coord = Coordinator(cfg, str(tmp_path), progress=False, record=True)
+    coord.finish(coord.run_in_process())
+    entities = {ch.entity_path for ch in RrdReader(str(tmp_path / "recording.rrd")).stream().collect().stream()}
+    for e in ("/scene/table", "/scene/glass", "/scene/obstacles", "/scene/marbles/joint", "/scene/bottle/joint",
+              "/scene/paths/joint", "/learning/joint/mean"):
+        assert e in entities, e
