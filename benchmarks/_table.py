@@ -3,7 +3,7 @@
 
 def print_table(headers, rows, title=None):
     """Print ``rows`` (lists of already formatted strings) as a Markdown table."""
-    widths = [max(len(str(h)), *(len(str(r[i])) for r in rows)) for i, h in enumerate(headers)]
+    widths = [max([len(str(h))] + [len(str(r[i])) for r in rows]) for i, h in enumerate(headers)]
     if title:
         print(f"\n### {title}\n")
     print("| " + " | ".join(str(h).ljust(w) for h, w in zip(headers, widths)) + " |")

@@ -51,8 +51,9 @@ def main():
             p.evaluate(W[0])  # warm-up (numba compilation, caches)
             fast_ms = 1e3 * np.median([timed(p.evaluate, w) for w in W])
             rows.append([name, space, f"{fast_ms:.3f}", f"{slow_ms:.1f}", f"{slow_ms / fast_ms:.0f} x"])
-    print_table(["problem", "space", "median ms / episode", "baseline ms / episode", "baseline / this"],
-                rows, title=f"Rollout benchmark ({args.episodes} episodes each, one process)")
+    if rows:
+        print_table(["problem", "space", "median ms / episode", "baseline ms / episode", "baseline / this"],
+                    rows, title=f"Rollout benchmark ({args.episodes} episodes each, one process)")
     print("\nBaseline: the straightforward path, cartesian-approx with the Cartesian DMP stepped from Python and "
           "scipy's L-BFGS-B approximate IK (approx_method='lbfgsb'), measured in the same run.")
     if args.pouring_episodes > 0:

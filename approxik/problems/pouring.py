@@ -4,7 +4,7 @@ The paper gives only the reward; this module defines the scene. Frames: the worl
 (``link_0``), z up; the table stands in front of the robot (+x).
 
 * **Table**: a static box, top at z = 0.40 m.
-* **Glass**: a static open cylinder on the table (inner radius 4.5 cm, 10 cm high), built from a bottom disc and 16
+* **Glass**: a static open cylinder on the table (inner radius 4.5 cm, 10 cm high), built from a bottom disc and 12
   wall boxes.
 * **Bottle**: an open cylinder (inner radius 3 cm, 12 cm high, 0.25 kg) built from a bottom disc and 12 wall
   boxes, a fixed link of the robot: its axis is the flange's x axis and it sits 5.5 cm in front of the flange
@@ -40,9 +40,9 @@ POURING = {
     "execution_time": 2.0,
     "dt": 0.02,
     "n_features": 50,
-    "sim_dt": 0.004,
-    "settle_time": 1.0,
-    "solver_iterations": 50,
+    "sim_dt": 0.005,
+    "settle_time": 0.6,
+    "solver_iterations": 20,
     "table_center": [0.72, 0.0, 0.2],
     "table_half_extents": [0.3, 0.5, 0.2],
     "glass_center": [0.62, 0.15, 0.4],  # centre of the glass's bottom, on the table top
@@ -191,7 +191,7 @@ class PouringScene:
         return pb.createMultiBody(mass, col, vis, basePosition=center, physicsClientId=c)
 
     def _glass(self):
-        """The glass as static pieces (a bottom disc and 16 wall boxes); returns their body ids."""
+        """The glass as static pieces (a bottom disc and 12 wall boxes); returns their body ids."""
         pb, c, s = self.pb, self.client, self.spec
         r, h, w = s["glass_radius"], s["glass_height"], s["wall_thickness"]
         g = np.asarray(s["glass_center"], dtype=np.float64)
@@ -199,7 +199,7 @@ class PouringScene:
         col = pb.createCollisionShape(pb.GEOM_CYLINDER, radius=r + w, height=w, physicsClientId=c)
         vis = pb.createVisualShape(pb.GEOM_CYLINDER, radius=r + w, length=w, rgbaColor=color, physicsClientId=c)
         ids = [pb.createMultiBody(0, col, vis, basePosition=list(g + [0, 0, w / 2]), physicsClientId=c)]
-        n = 16
+        n = 12
         half = [w / 2, (r + w) * math.tan(math.pi / n) * 1.05, h / 2]
         col = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=half, physicsClientId=c)
         vis = pb.createVisualShape(pb.GEOM_BOX, halfExtents=half, rgbaColor=color, physicsClientId=c)
@@ -250,7 +250,7 @@ class PouringScene:
                               rollingFriction=s["marble_rolling_friction"], spinningFriction=1e-4,
                               physicsClientId=c)
             self.marbles.append(m)
-        for _ in range(int(0.2 / s["sim_dt"])):  # let the marbles settle in the still bottle
+        for _ in range(int(round(0.2 / s["sim_dt"]))):  # let the marbles settle in the still bottle
             pb.stepSimulation(physicsClientId=c)
 
     # -- stepping -------------------------------------------------------------------------------------------------
