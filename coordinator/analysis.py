@@ -21,9 +21,10 @@ SPACE_LABELS = {"joint": "joint space", "cartesian-approx": "Cartesian, approxim
 TABLE_EPISODES = (100, 200, 500, 1000, 2000)
 #: Reward thresholds for "episodes to reach" per problem.
 DEFAULT_THRESHOLDS = {"viapoint": (-50.0, -20.0, -10.0), "obstacle": (-100.0, -50.0, -25.0),
-                      "pendulum": (-0.3, -0.1, -0.03)}
+                      "pendulum": (-0.3, -0.1, -0.03), "pouring": (10.0, 13.0, 15.0)}
 #: The paper's axes: symlog y for viapoint and obstacle, linear for the pendulum; y limits where it set them.
-PAPER_AXES = {"viapoint": ("symlog", (-100, -5)), "obstacle": ("symlog", None), "pendulum": ("linear", (-0.5, 0))}
+PAPER_AXES = {"viapoint": ("symlog", (-100, -5)), "obstacle": ("symlog", None), "pendulum": ("linear", (-0.5, 0)),
+              "pouring": ("linear", None)}
 
 
 def _plt():

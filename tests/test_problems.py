@@ -41,7 +41,8 @@ def test_first_generation_of_the_reference(key, problem, space, case):
 
 
 def test_api_shapes_and_rollout_contents():
-    for name in approxik.PROBLEMS:
+    assert approxik.PROBLEMS == ("viapoint", "obstacle", "pendulum", "pouring")
+    for name in ("viapoint", "obstacle", "pendulum"):  # pouring: tests/test_pouring.py
         for space in approxik.SPACES:
             p = make_problem(name, space)
             assert p.n_weights == (350 if space == "joint" else 300)
