@@ -60,6 +60,12 @@ class EpisodeTrace:
     ik_rotation_error: np.ndarray
     ik_failed: np.ndarray
 
+    @classmethod
+    def allocate(cls, n_steps, n_joints, desired_dim):
+        """A trace of uninitialised arrays (IK errors zero, no failures) for an episode to fill in."""
+        return cls(np.empty((n_steps, n_joints)), np.empty((n_steps, 7)), np.empty((n_steps, desired_dim)),
+                   np.zeros(n_steps), np.zeros(n_steps), np.zeros(n_steps, dtype=bool))
+
 
 @njit(cache=True)
 def _env_apply(q, cmd, lower, upper, clip):
@@ -166,13 +172,11 @@ def run_joint_episode(robot, constants, weights, q_start, goal, clip=True):
     EpisodeTrace
     """
     c = constants
-    n = robot.n_joints
-    N = c.n_phases
-    Q, P, D = np.empty((N, n)), np.empty((N, 7)), np.empty((N, n))
+    tr = EpisodeTrace.allocate(c.n_phases, robot.n_joints, robot.n_joints)
     joint_episode(weights, q_start, goal, robot.lower, robot.upper, clip, c.activations, c.goal_basis,
-                  c.execution_time, c.dt, N, robot._fixed, robot._axes, robot._axis_kind, Q, P, D)
-    zeros = np.zeros(N)
-    return EpisodeTrace(Q, P, D, zeros, zeros.copy(), np.zeros(N, dtype=bool))
+                  c.execution_time, c.dt, c.n_phases, robot._fixed, robot._axes, robot._axis_kind, tr.joints,
+                  tr.poses, tr.desired)
+    return tr
 
 
 def run_cartesian_episode(robot, constants, weights, x0, goal, q_init, ik, clip=True):
@@ -198,10 +202,7 @@ def run_cartesian_episode(robot, constants, weights, x0, goal, q_init, ik, clip=
     from .ik import ApproximateIK
 
     c = constants
-    n = robot.n_joints
-    N = c.n_phases
-    Q, P, D = np.empty((N, n)), np.empty((N, 7)), np.empty((N, 7))
-    err_p, err_r, failed = np.empty(N), np.empty(N), np.empty(N, dtype=bool)
+    tr = EpisodeTrace.allocate(c.n_phases, robot.n_joints, 7)
     if isinstance(ik, ApproximateIK):
         kind, sw, tol_p, tol_r, max_iter, eps, nr_iter = (IK_APPROX, ik._sw, ik.position_tolerance,
                                                           ik.rotation_tolerance, ik.max_iter, 1e-5, 1)
@@ -210,9 +211,10 @@ def run_cartesian_episode(robot, constants, weights, x0, goal, q_init, ik, clip=
     x0 = np.ascontiguousarray(x0, dtype=np.float64)
     goal = np.ascontiguousarray(goal, dtype=np.float64)
     cartesian_episode(weights, x0, goal, q_init, robot.lower, robot.upper, clip, kind, sw, tol_p, tol_r, max_iter,
-                      eps, nr_iter, c.activations, c.goal_basis, c.execution_time, c.dt, N, robot._fixed,
-                      robot._axes, robot._axis_kind, Q, P, D, err_p, err_r, failed)
-    return EpisodeTrace(Q, P, D, err_p, err_r, failed)
+                      eps, nr_iter, c.activations, c.goal_basis, c.execution_time, c.dt, c.n_phases, robot._fixed,
+                      robot._axes, robot._axis_kind, tr.joints, tr.poses, tr.desired, tr.ik_position_error,
+                      tr.ik_rotation_error, tr.ik_failed)
+    return tr
 
 
 def run_cartesian_episode_python(robot, constants, weights, x0, goal, q_init, ik, clip=True):
@@ -224,18 +226,16 @@ def run_cartesian_episode_python(robot, constants, weights, x0, goal, q_init, ik
     dmp = CartesianDMP(c.execution_time, c.dt, c.n_features)
     dmp.set_weights(weights)
     dmp.configure(start=x0, goal=goal)
-    N = c.n_phases
-    n = robot.n_joints
-    Q, P, D = np.empty((N, n)), np.empty((N, 7)), np.empty((N, 7))
-    err_p, err_r, failed = np.empty(N), np.empty(N), np.empty(N, dtype=bool)
+    tr = EpisodeTrace.allocate(c.n_phases, robot.n_joints, 7)
     q = np.array(q_init, dtype=np.float64)
-    for t in range(N):
-        D[t] = dmp.step(robot.forward(q))
-        res = ik.solve(D[t], q)
-        err_p[t], err_r[t], failed[t] = res.position_error, res.rotation_error, not res.success
+    for t in range(c.n_phases):
+        tr.desired[t] = dmp.step(robot.forward(q))
+        res = ik.solve(tr.desired[t], q)
+        tr.ik_position_error[t], tr.ik_rotation_error[t] = res.position_error, res.rotation_error
         if res.success or not hasattr(ik, "eps"):  # the approximate IK never fails
-            failed[t] = False
             q = np.clip(res.q, robot.lower, robot.upper) if clip else res.q
-        Q[t] = q
-        P[t] = robot.forward(q)
-    return EpisodeTrace(Q, P, D, err_p, err_r, failed)
+        else:
+            tr.ik_failed[t] = True
+        tr.joints[t] = q
+        tr.poses[t] = robot.forward(q)
+    return tr

@@ -392,9 +392,9 @@ class PouringTask:
         scene = self.scene
         scene.reset(self.q_init)
         N, n = c.n_phases, robot.n_joints
-        Q, P = np.empty((N, n)), np.empty((N, 7))
-        D = np.empty((N, n if self.space == "joint" else 7))
-        err_p, err_r, failed = np.zeros(N), np.zeros(N), np.zeros(N, dtype=bool)
+        tr = EpisodeTrace.allocate(N, n, n if self.space == "joint" else 7)
+        Q, P, D = tr.joints, tr.poses, tr.desired
+        err_p, err_r, failed = tr.ik_position_error, tr.ik_rotation_error, tr.ik_failed
         if self.space == "joint":
             dmp = DMP(n, c.execution_time, c.dt, c.n_features)
             dmp.configure(goal=self.dmp_goal)
@@ -443,4 +443,4 @@ class PouringTask:
             reward = pouring_reward(spec, marbles, R, p)
         info = {"reward": reward, "end": end, "end_step": end_step, "marbles": marbles,
                 "where": classify_marbles(spec, marbles, R, p)}
-        return EpisodeTrace(Q, P, D, err_p, err_r, failed), info
+        return tr, info
