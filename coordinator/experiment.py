@@ -49,8 +49,7 @@ class ExperimentConfig:
         Reward given to a task that failed ``max_attempts`` times (finite, never NaN).
     max_attempts : int
     cma_options : dict
-        Extra pycma options. By default, as in the reference CMA-ES, there is no active (negative) covariance
-        update, and the eigendecomposition of C is refreshed every
+        Extra pycma options. By default the eigendecomposition of C is refreshed every
         ``1 / ((c_1 + c_mu) n 10)`` generations with the reference CMA-ES's learning rates (about 10 generations
         for 300 and 350 weights) instead of pycma's 3 to 4; this is the reference's schedule and a third of the
         coordinator's CPU time.
@@ -177,7 +176,6 @@ class RunState:
             "tolx": 0,
             "tolstagnation": 10**9,
             "updatecovwait": reference_eigen_interval(len(problem.initial_weights), config.popsize),
-            "CMA_active": False,  # the reference CMA-ES has no negative (active) covariance update
         }
         opts.update(config.cma_options)
         with single_threaded_blas():
