@@ -73,9 +73,12 @@ class Recorder:
             sinks.append(rr.GrpcSink(connect))
         self.rec.set_sinks(*sinks, default_blueprint=blueprint)
         if viewer:
-            self.rec.spawn(connect=False, default_blueprint=blueprint)
-            sinks.append(rr.GrpcSink())
-            self.rec.set_sinks(*sinks, default_blueprint=blueprint)
+            try:
+                self.rec.spawn(connect=False, default_blueprint=blueprint)
+                sinks.append(rr.GrpcSink())
+                self.rec.set_sinks(*sinks, default_blueprint=blueprint)
+            except Exception as exc:  # no display, no viewer binary: the file is still written
+                log.warning("could not spawn a Rerun viewer (%s); writing %s only", exc, path)
         self.best = {s: -np.inf for s in self.config.spaces}
         self._band_done = {s: 0 for s in self.config.spaces}
         self._joints = {}
