@@ -15,7 +15,8 @@ The paper gives only the reward; this module defines the scene. Frames: the worl
   glass.
 * **Control**: every policy step (dt = 0.01 s) the commanded joints go to PyBullet's position controller (the
   iiwa's torque limits), then ``dt / sim_dt`` physics steps follow. After the 101 policy steps the arm holds its
-  last command for ``settle_time`` seconds so that marbles in flight land.
+  last command for up to ``settle_time`` seconds so that marbles in flight land (less when all marbles have come
+  to rest, below 1 cm/s).
 
 **Reward** (the paper's): +1 per marble in the glass; -(horizontal distance to the glass axis)^2 [m^2] per marble
 elsewhere (on the table, an obstacle or the floor of the scene); -1 per marble still in the bottle. A contact of the
@@ -285,6 +286,11 @@ class PouringScene:
         matrix_from_quaternion(np.array([quat[3], quat[0], quat[1], quat[2]]), R)
         return R, pos
 
+    def marbles_at_rest(self, speed=0.01):
+        """True when every marble moves slower than ``speed`` [m/s]."""
+        pb, c = self.pb, self.client
+        return all(np.linalg.norm(pb.getBaseVelocity(m, physicsClientId=c)[0]) < speed for m in self.marbles)
+
     def marble_positions(self):
         return np.array([self.pb.getBasePositionAndOrientation(m, physicsClientId=self.client)[0]
                          for m in self.marbles])
@@ -430,6 +436,8 @@ class PouringTask:
                 status = scene.step(scene.substeps)
                 if status is not None:
                     end = status
+                    break
+                if scene.marbles_at_rest():  # nothing left to land: a deterministic early stop
                     break
         if end_step < N:  # the episode ended early: the robot stays where it was
             Q[end_step:], P[end_step:], D[end_step:] = Q[end_step - 1], P[end_step - 1], D[end_step - 1]
