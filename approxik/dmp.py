@@ -33,7 +33,7 @@ import numpy as np
 from numba import njit
 
 from ._validation import check_positive
-from .rotations import quaternion_conjugate, quaternion_exp, quaternion_log, quaternion_multiply
+from .rotations import quaternion_exp, quaternion_log, quaternion_multiply
 
 __all__ = ["DMPConstants", "dmp_constants", "DMP", "CartesianDMP", "ALPHA", "BETA", "N_FEATURES"]
 

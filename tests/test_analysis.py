@@ -1,5 +1,4 @@
 """Recordings, reports, reward surfaces and IK comparisons on tiny experiments."""
-import json
 import os
 import subprocess
 import sys

@@ -9,7 +9,6 @@ import time
 
 import numpy as np
 import pyarrow.parquet as pq
-import pytest
 
 import protocol
 from conftest import ROOT, client_session, spawn, start_worker, stop, wait_for
