@@ -113,11 +113,11 @@ def summary(config, cols, wall_seconds, status, counters, versions=None):
 def _versions():
     import msgpack
 
+    import approxik
+
     from .experiment import _import_cma
 
     cma = _import_cma()
-    import approxik
-
     v = {"python": platform.python_version(), "approxik": approxik.__version__, "numpy": np.__version__,
          "cma": cma.__version__, "msgpack": ".".join(map(str, msgpack.version))}
     try:

@@ -277,10 +277,11 @@ class Coordinator:
                     pass
 
     @staticmethod
-    def _reply(query, key, message):
+    def _answer(query, send):
+        """Call ``send(query)`` and finalise the query; a querier that has gone never stops the loop."""
         try:
-            query.reply(key, protocol.encode(message))
-        except Exception as exc:  # the querier may have gone; never let that stop the loop
+            send(query)
+        except Exception as exc:
             log.debug("reply failed: %s", exc)
         finally:
             try:
@@ -288,17 +289,11 @@ class Coordinator:
             except Exception:
                 pass
 
-    @staticmethod
-    def _reply_err(query, text):
-        try:
-            query.reply_err(text.encode())
-        except Exception as exc:
-            log.debug("error reply failed: %s", exc)
-        finally:
-            try:
-                query.drop()
-            except Exception:
-                pass
+    def _reply(self, query, key, message):
+        self._answer(query, lambda q: q.reply(key, protocol.encode(message)))
+
+    def _reply_err(self, query, text):
+        self._answer(query, lambda q: q.reply_err(text.encode()))
 
     def _decode_query(self, query, expect, what):
         """The query's message, or None after answering a malformed one with an error reply."""

@@ -21,13 +21,20 @@ import numpy as np
 
 ANGLE_X_180 = [0.0, 1.0, 0.0, 0.0]
 
-VIAPOINT = {
-    "problem": "viapoint",
+#: Shared by viapoint and obstacle: the same robot task (flange pointing down, 0.4 m to the right in 1 s).
+_REACHING = {
     "execution_time": 1.0,
     "dt": 0.01,
     "n_features": 50,
     "start": [-0.2, -0.5, 0.8] + ANGLE_X_180,
     "goal": [0.2, -0.5, 0.8] + ANGLE_X_180,
+    "clip": True,
+    "initial_sigma": {"joint": 200.0, "cartesian-approx": 100.0, "cartesian-exact": 100.0},
+}
+
+VIAPOINT = {
+    **_REACHING,
+    "problem": "viapoint",
     "viapoints": [
         [0.0, -0.2, -0.5, 0.8],
         [0.1, -0.1, -0.5, 1.0],
@@ -38,17 +45,11 @@ VIAPOINT = {
     "penalty_via_point": 100.0,
     "penalty_vel": 1e-4,
     "penalty_acc": 1e-5,
-    "clip": True,
-    "initial_sigma": {"joint": 200.0, "cartesian-approx": 100.0, "cartesian-exact": 100.0},
 }
 
 OBSTACLE = {
+    **_REACHING,
     "problem": "obstacle",
-    "execution_time": 1.0,
-    "dt": 0.01,
-    "n_features": 50,
-    "start": [-0.2, -0.5, 0.8] + ANGLE_X_180,
-    "goal": [0.2, -0.5, 0.8] + ANGLE_X_180,
     "obstacles": [
         [0.0, -0.6, 0.65], [0.0, -0.4, 0.65], [0.0, -0.2, 0.65],
         [0.0, -0.7, 0.8], [0.0, -0.5, 0.8], [0.0, -0.3, 0.8], [0.0, -0.1, 0.8],
@@ -59,8 +60,6 @@ OBSTACLE = {
     "penalty_goal_dist": 100.0,
     "penalty_vel": 0.01,
     "penalty_acc": 1e-5,
-    "clip": True,
-    "initial_sigma": {"joint": 200.0, "cartesian-approx": 100.0, "cartesian-exact": 100.0},
 }
 
 PENDULUM = {
