@@ -20,6 +20,7 @@ import uuid
 from protocol import Keys, check_namespace
 from protocol.session import add_zenoh_arguments, open_session, zenoh_config
 
+from .cmaes import PRESETS
 from .experiment import DEFAULT_EPISODES, ExperimentConfig
 from .scheduler import Scheduler
 from .service import JOURNAL, Coordinator, OutputFolderError, install_signal_handlers
@@ -41,6 +42,13 @@ def _override(text):
         return key.strip(), value  # a bare string
 
 
+def add_cma_argument(group):
+    """``--cma {reference,pycma}``: the CMA-ES update rules."""
+    group.add_argument("--cma", choices=PRESETS, default="reference",
+                       help="CMA-ES update rules: 'reference' (the paper's experiments, default) or 'pycma' "
+                            "(pycma's own defaults)")
+
+
 def add_experiment_arguments(parser):
     """The experiment options shared by ``approxik run`` and ``approxik-coordinator``."""
     g = parser.add_argument_group("experiment")
@@ -51,6 +59,7 @@ def add_experiment_arguments(parser):
     g.add_argument("--episodes", type=int, default=None,
                    help="episodes per run (default: the reference budget, 2000 / 2000 / 600)")
     g.add_argument("--popsize", type=int, default=21, help="CMA-ES population size (default: 21)")
+    add_cma_argument(g)
     g.add_argument("--set", action="append", type=_override, default=[], metavar="KEY=VALUE",
                    help="override a problem setting, VALUE as JSON (e.g. --set penalty_vel=0)")
     g.add_argument("--out", default=None, help="output folder (default: out/<problem>)")
@@ -79,7 +88,7 @@ def experiment_config(args):
     episodes = args.episodes if args.episodes is not None else DEFAULT_EPISODES.get(args.problem, 2000)
     cfg = ExperimentConfig(problem=args.problem, spaces=args.spaces or ["joint", "cartesian-approx", "cartesian-exact"],
                            runs=args.runs, episodes=episodes, popsize=args.popsize, overrides=dict(args.set),
-                           failure_reward=args.failure_reward, max_attempts=args.max_attempts)
+                           failure_reward=args.failure_reward, max_attempts=args.max_attempts, cma=args.cma)
     cfg.validate()
     if args.lease_timeout <= 0:
         raise ValueError(f"Expected --lease-timeout > 0, got {args.lease_timeout}")
@@ -244,6 +253,7 @@ def main(argv=None):
     srf.add_argument("--offsets", default="-3000:3000:101", help="START:STOP:NUM (default: -3000:3000:101)")
     srf.add_argument("--episodes", type=int, default=1000, help="learning episodes before the sweep (default: 1000)")
     srf.add_argument("--run", type=int, default=0, help="the CMA-ES run (seed) that learns (default: 0)")
+    add_cma_argument(srf)
     srf.add_argument("--out", default=None, help="output folder (default: out/surface-<problem>)")
     srf.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="worker processes (0: in-process)")
     srf.add_argument("--no-progress", action="store_true")

@@ -59,7 +59,7 @@ def surface_main(args, parser):
         if args.run < 0:
             raise ValueError(f"--run must be >= 0, got {args.run}")
         learn_cfg = ExperimentConfig(problem=args.problem, spaces=spaces, runs=args.run + 1,
-                                     episodes=args.episodes).validate()
+                                     episodes=args.episodes, cma=args.cma).validate()
         os.makedirs(out, exist_ok=True)
         learn = _coordinator(learn_cfg, os.path.join(out, "learn"), progress=not args.no_progress)
     except (ValueError, OutputFolderError) as exc:

@@ -1,9 +1,10 @@
 """An experiment: one problem, several policy spaces, R independent CMA-ES runs per space, E episodes per run.
 
-Each run is a pycma CMA-ES with mean = the problem's ``initial_weights``, step size = its ``initial_sigma`` and a
-private sampling stream ``numpy.random.RandomState(run).randn``, so run r's first generation equals the reference
-implementation's run r (up to pycma's ~1e-4 perturbation of the initial covariance). CMA-ES is told -reward in
-candidate order. With E episodes a run has ceil(E / popsize) generations; the last one is evaluated only up to
+Each run is a pycma CMA-ES (update rules of the ``cma`` preset, see :mod:`coordinator.cmaes`) with mean = the
+problem's ``initial_weights``, step size = its ``initial_sigma`` and a private sampling stream
+``numpy.random.RandomState(run).randn``, so run r's first generation equals the reference implementation's run r
+(exactly with the reference preset, which starts from C = I; pycma's own preset spreads the initial eigenvalues by
+up to 1e-4). CMA-ES is told -reward in candidate order. With E episodes a run has ceil(E / popsize) generations; the last one is evaluated only up to
 episode E and never told, like the reference's budget.
 
 The state of every run is a pure function of the rewards it has been told, so an experiment is resumed by
@@ -16,12 +17,14 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 
 import numpy as np
 
 import approxik
 from protocol import Task
+
+from . import cmaes
 
 __all__ = ["ExperimentConfig", "RunState", "Experiment", "DEFAULT_EPISODES"]
 
@@ -48,11 +51,12 @@ class ExperimentConfig:
     failure_reward : float
         Reward given to a task that failed ``max_attempts`` times (finite, never NaN).
     max_attempts : int
+    cma : {"reference", "pycma"}
+        CMA-ES update rules (:mod:`coordinator.cmaes`): the reference experiments' (default) or pycma's own.
+        Both refresh the eigendecomposition of C on the reference's schedule (about every 11-12 generations for
+        300 and 350 weights instead of pycma's 3 to 4), a third of the coordinator's CPU time.
     cma_options : dict
-        Extra pycma options. By default the eigendecomposition of C is refreshed every
-        ``1 / ((c_1 + c_mu) n 10)`` generations with the reference CMA-ES's learning rates (about 10 generations
-        for 300 and 350 weights) instead of pycma's 3 to 4; this is the reference's schedule and a third of the
-        coordinator's CPU time.
+        Extra pycma options, applied on top of the preset.
     """
 
     problem: str
@@ -63,6 +67,7 @@ class ExperimentConfig:
     overrides: dict = field(default_factory=dict)
     failure_reward: float = -1e6
     max_attempts: int = 3
+    cma: str = "reference"
     cma_options: dict = field(default_factory=dict)
 
     def validate(self):
@@ -82,6 +87,10 @@ class ExperimentConfig:
                 raise ValueError(f"Expected a positive integer for {name}, got {v!r}")
         if self.popsize < 2:
             raise ValueError(f"Expected popsize >= 2, got {self.popsize}")
+        if self.cma not in cmaes.PRESETS:
+            raise ValueError(f"Unknown CMA-ES preset {self.cma!r}; expected one of {', '.join(cmaes.PRESETS)}")
+        if not isinstance(self.cma_options, dict):
+            raise ValueError(f"Expected cma_options as a dict, got {type(self.cma_options).__name__}")
         if not math.isfinite(self.failure_reward):
             raise ValueError(f"Expected a finite failure_reward, got {self.failure_reward}")
         for s in self.spaces:
@@ -93,6 +102,12 @@ class ExperimentConfig:
 
     @classmethod
     def from_dict(cls, d):
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ValueError(f"Unknown experiment option(s) {unknown}; expected some of {sorted(known)}")
+        if "cma" not in d:  # written before presets existed: those runs used pycma's own rules
+            d = dict(d, cma="pycma")
         return cls(**d)
 
     @property
@@ -119,28 +134,6 @@ def single_threaded_blas():
 _BLAS = None
 
 
-def _import_cma():
-    import warnings
-
-    with warnings.catch_warnings():  # pycma warns when matplotlib is missing; plotting is not used here
-        warnings.simplefilter("ignore", UserWarning)
-        import cma
-    return cma
-
-
-def reference_eigen_interval(n, popsize):
-    """Generations between eigendecompositions in the reference CMA-ES: 1 / ((c_1 + c_mu) n 10), with its
-    learning rates c_1 = 2 / ((n + 1.3)^2 + mu_eff) and c_mu = min(1 - c_1, 2 mu_eff - 2 + 1 / mu_eff) /
-    ((n + 2)^2 + mu_eff) (paper-experiments.md section 9.2)."""
-    mu = popsize // 2
-    w = np.log(popsize / 2 + 0.5) - np.log(np.arange(1, mu + 1))
-    w /= w.sum()
-    mu_eff = 1.0 / np.sum(w**2)
-    c1 = 2.0 / ((n + 1.3) ** 2 + mu_eff)
-    cmu = min(1 - c1, 2 * mu_eff - 2 + 1 / mu_eff) / ((n + 2) ** 2 + mu_eff)
-    return max(1, int(1.0 / ((c1 + cmu) * n * 10)))
-
-
 def spec_key(spec):
     """Short digest of a problem spec, used by workers to cache built problems."""
     return hashlib.sha256(json.dumps(spec, sort_keys=True, separators=(",", ":")).encode()).hexdigest()[:16]
@@ -155,8 +148,6 @@ class RunState:
     """One CMA-ES run: its optimizer, the current generation's candidates and the rewards received so far."""
 
     def __init__(self, experiment_id, config, space, run, problem):
-        cma = _import_cma()
-
         self.experiment_id = experiment_id
         self.space = space
         self.run = run
@@ -175,11 +166,10 @@ class RunState:
             "tolfunhist": 0,
             "tolx": 0,
             "tolstagnation": 10**9,
-            "updatecovwait": reference_eigen_interval(len(problem.initial_weights), config.popsize),
         }
         opts.update(config.cma_options)
         with single_threaded_blas():
-            self.es = cma.CMAEvolutionStrategy(problem.initial_weights, problem.initial_sigma, opts)
+            self.es = cmaes.make_strategy(config.cma, problem.initial_weights, problem.initial_sigma, opts)
         self.generation = -1
         self.X = None
         self.rewards = None

@@ -78,8 +78,9 @@ def best_so_far_curves(cols, space):
     return np.array([c[:n] for c in curves])
 
 
-def summary(config, cols, wall_seconds, status, counters, versions=None):
-    """The summary dict: options, versions, per-space statistics, timing and fault counters."""
+def summary(config, cols, wall_seconds, status, counters, versions=None, cma_effective=None):
+    """The summary dict: options, versions, the effective CMA-ES settings, per-space statistics, timing and fault
+    counters."""
     import approxik
 
     spaces = {}
@@ -99,6 +100,7 @@ def summary(config, cols, wall_seconds, status, counters, versions=None):
         "experiment": config.experiment_id,
         "status": status,
         "options": config.to_dict(),
+        "cma": {"preset": config.cma, "effective": cma_effective or {}},
         "versions": versions or _versions(),
         "spaces": spaces,
         "episodes": n,
@@ -115,17 +117,17 @@ def _versions():
 
     import approxik
 
-    from .experiment import _import_cma
+    from importlib.metadata import PackageNotFoundError, version
 
-    cma = _import_cma()
+    from .cmaes import cma
+
     v = {"python": platform.python_version(), "approxik": approxik.__version__, "numpy": np.__version__,
          "cma": cma.__version__, "msgpack": ".".join(map(str, msgpack.version))}
-    try:
-        import zenoh
-
-        v["eclipse-zenoh"] = getattr(zenoh, "__version__", "unknown")
-    except ImportError:  # pragma: no cover
-        pass
+    for dist in ("eclipse-zenoh", "numba", "scipy", "pybullet", "pin", "rerun-sdk"):
+        try:
+            v[dist] = version(dist)
+        except PackageNotFoundError:  # pragma: no cover
+            v[dist] = "not installed"
     return v
 
 

@@ -18,6 +18,7 @@ import numpy as np
 import protocol
 from protocol import STATUS_OK, Ack, Keys, Lease, ProtocolError, ResultBatch, Wait, WorkRequest
 
+from . import cmaes
 from .experiment import Experiment, ExperimentConfig
 from .journal import Journal, read_journal
 from .outputs import summary, write_episodes, write_summary
@@ -370,7 +371,11 @@ class Coordinator:
         records = self.experiment.generation_records
         cols = write_episodes(os.path.join(self.out_dir, EPISODES), self.config, records)
         counters = dict(self.counters, requeued=self.scheduler.requeued)
-        data = summary(self.config, cols, wall, status, counters)
+        effective = {}
+        for (space, _), state in self.experiment.runs.items():
+            if space not in effective and hasattr(state, "es"):  # a sweep has no optimiser
+                effective[space] = cmaes.effective_options(state.es)
+        data = summary(self.config, cols, wall, status, counters, cma_effective=effective)
         write_summary(os.path.join(self.out_dir, SUMMARY), data)
         return data
 
