@@ -22,8 +22,12 @@ from .rotations import quaternion_from_matrix
 @njit(cache=True)
 def _chain_step(R, p, kind, axis, angle, F):
     """In place (R, p) <- (R, p) * Rot(axis, angle) * F, with ``F`` a fixed transform (4, 4)."""
-    c = math.cos(angle)
-    s = math.sin(angle)
+    _chain_step_cs(R, p, kind, axis, math.cos(angle), math.sin(angle), F)
+
+
+@njit(cache=True)
+def _chain_step_cs(R, p, kind, axis, c, s, F):
+    """:func:`_chain_step` with the cosine ``c`` and sine ``s`` of the joint angle given."""
     # M = R @ Rot(axis, angle), kept in scalars
     if kind == 2:
         m00, m01, m02 = R[0, 0] * c + R[0, 1] * s, R[0, 1] * c - R[0, 0] * s, R[0, 2]

@@ -16,11 +16,16 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import _ik_kernels
+from . import _ik_kernels, _lbfgsb
 from ._validation import check_pose, check_positive, check_vector
 from .rotations import matrix_from_quaternion
 
-__all__ = ["IKResult", "ApproximateIK", "ExactIK"]
+__all__ = ["IKResult", "ApproximateIK", "ExactIK", "METHODS"]
+
+#: Methods of the approximate IK.
+METHODS = ("lm", "lbfgsb", "scipy")
+#: Iteration cap of the reference's approximate IK (``maxiter`` of its L-BFGS-B).
+REFERENCE_MAX_ITER = 100000
 
 
 @dataclass(slots=True)
@@ -97,12 +102,23 @@ class ApproximateIK:
         Per-axis weights replacing ``position_weight`` and ``rotation_weight``: x, y, z position error in base
         axes and the rotation error about the x, y, z axes of the *target* frame. A zero weight leaves that axis
         free (for example rotation about the tool axis of a symmetric tool).
-    method : {"lm", "lbfgsb"}, optional (default: "lm")
-        "lm": damped least squares / Levenberg-Marquardt with an active set for the joint limits (compiled).
-        "lbfgsb": scipy's bounded L-BFGS-B on d(q) with the analytic gradient, stopping as the reference's
-        optimiser does (projected gradient < ``gradient_tolerance`` or decrease < ``function_tolerance``).
-    max_iter : int, optional (default: 100)
-        Iteration cap per start.
+    method : {"lm", "lbfgsb", "scipy"}, optional (default: "lm")
+        "lm": damped least squares / Levenberg-Marquardt with an active set for the joint limits (compiled): the
+        precise closest pose (to ``position_tolerance`` / ``rotation_tolerance``).
+        "lbfgsb": the reference experiments' optimiser (cppoptlib's bounded L-BFGS-B, compiled, see
+        :mod:`approxik._lbfgsb`): stops on the weighted objective (projected gradient < 1e-4, decrease < 1e-8), so
+        with a small ``rotation_weight`` it leaves some orientation error and moves the joints less; the seed and
+        the result are clipped into the limits and a start where the solver does not move is retried with the
+        target shifted by 1 mm, as in the reference. This is the IK of the ``cartesian-approx`` policy space.
+        "scipy": scipy's L-BFGS-B on d(q) with the analytic gradient and the same two stopping rules
+        (``gradient_tolerance``, ``function_tolerance``); another implementation of the same method, used as an
+        oracle in tests.
+    max_iter : int, optional
+        Iteration cap per start (default: 100 for "lm" and "scipy", the reference's 100000 for "lbfgsb").
+    gradient : {"analytic", "central"}, optional (default: "analytic")
+        Gradient of d(q) for ``method="lbfgsb"``: analytic (one FK + Jacobian per evaluation) or the reference's
+        central differences (h = 2.2204e-6, 2 n FK per evaluation; isotropic weights only). Both give the same
+        solutions to about 1e-9 rad; analytic is 2-4 times faster.
     position_tolerance : float, optional (default: 1e-5)
         Per-component position tolerance [m] at which a target counts as reached (LM stops there).
     rotation_tolerance : float, optional (default: 1e-5)
@@ -127,7 +143,7 @@ class ApproximateIK:
         rotation_weight=0.001,
         dof_weights=None,
         method="lm",
-        max_iter=100,
+        max_iter=None,
         position_tolerance=1e-5,
         rotation_tolerance=1e-5,
         max_step=None,
@@ -135,6 +151,7 @@ class ApproximateIK:
         seed=0,
         gradient_tolerance=1e-4,
         function_tolerance=1e-8,
+        gradient="analytic",
     ):
         self.robot = robot
         if dof_weights is None:
@@ -147,13 +164,20 @@ class ApproximateIK:
                 raise ValueError(f"Expected non-negative dof_weights, got {weights}")
         if not np.any(weights > 0):
             raise ValueError("Expected at least one positive weight; all position and rotation weights are zero")
-        if method not in ("lm", "lbfgsb"):
-            raise ValueError(f"Expected method 'lm' or 'lbfgsb', got {method!r}")
+        if method not in METHODS:
+            raise ValueError(f"Expected method in {METHODS}, got {method!r}")
+        if gradient not in ("analytic", "central"):
+            raise ValueError(f"Expected gradient 'analytic' or 'central', got {gradient!r}")
+        if gradient == "central" and not (weights[3] == weights[4] == weights[5]):
+            raise ValueError("gradient='central' needs one rotation weight for all axes (the reference's metric)")
+        self.gradient = gradient
         self.weights = weights
         self.position_weight = float(weights[0]) if dof_weights is None else None
         self.rotation_weight = float(weights[3]) if dof_weights is None else None
         self._sw = np.sqrt(weights)
         self.method = method
+        if max_iter is None:
+            max_iter = REFERENCE_MAX_ITER if method == "lbfgsb" else 100
         self.max_iter = int(max_iter)
         if self.max_iter < 1:
             raise ValueError(f"Expected max_iter >= 1, got {max_iter!r}")
@@ -205,11 +229,30 @@ class ApproximateIK:
         pose = check_pose(pose)
         q_seed = check_vector(q_seed, r.n_joints, "q_seed")
         Rd, pd = _target(pose)
-        q = r.clip(q_seed)
-        lo, hi = self._box(q)
-        q, it, d, reached = self._solve_lbfgsb(q, lo, hi, Rd, pd)
+        lo, hi = self._box(r.clip(q_seed))
+        if self.method == "lbfgsb":
+            q, it, d, reached = self._solve_compiled(q_seed, lo, hi, Rd, pd)
+        else:
+            q, it, d, reached = self._solve_scipy(r.clip(q_seed), lo, hi, Rd, pd)
         dp, dr = _ik_kernels.pose_errors(q, Rd, pd, r._fixed, r._axes, r._axis_kind)
         return IKResult(q, bool(reached), dp, dr, int(it), float(d))
+
+    def _solve_compiled(self, q_seed, lo, hi, Rd, pd):
+        r = self.robot
+        central = self.gradient == "central"
+        best = None
+        total = 0
+        for start in [q_seed] + list(self._seeds):
+            q = np.empty(r.n_joints)
+            total += _lbfgsb.reference_ik(start, lo, hi, Rd, pd, self._sw, r._fixed, r._axes, r._axis_kind,
+                                          self.max_iter, central, q)
+            d, _ = _ik_kernels.weighted_distance(q, Rd, pd, self._sw, r._fixed, r._axes, r._axis_kind)
+            reached = self._reached(q, Rd, pd)
+            if best is None or reached or d < best[2]:
+                best = (q, total, float(d), reached)
+            if reached:
+                break
+        return best[0], total, best[2], best[3]
 
     def _reached(self, q, Rd, pd):
         r = self.robot
@@ -218,7 +261,7 @@ class ApproximateIK:
         _ik_kernels.weighted_residual(q, r._fixed, r._axes, r._axis_kind, Rd, pd, self._sw, R, p, J, rv, f, A)
         return bool(_ik_kernels._reached(f, self._sw, self.position_tolerance, self.rotation_tolerance))
 
-    def _solve_lbfgsb(self, q0, lo, hi, Rd, pd):
+    def _solve_scipy(self, q0, lo, hi, Rd, pd):
         from scipy.optimize import minimize
 
         r = self.robot

@@ -23,6 +23,7 @@ import numpy as np
 from numba import njit
 
 from ._ik_kernels import _errors_of, lm_solve, nr_solve, pose_target
+from ._lbfgsb import reference_ik
 from ._kinematics import forward_jacobian, forward_pose
 from .dmp import position_step, quaternion_step
 
@@ -31,8 +32,10 @@ __all__ = ["SPACES", "EpisodeTrace", "run_joint_episode", "run_cartesian_episode
 #: Names of the policy spaces, as used in the CLI, files and recordings.
 SPACES = ("joint", "cartesian-approx", "cartesian-exact")
 
-IK_APPROX = 0
-IK_EXACT = 1
+#: IK kinds of the compiled Cartesian episode.
+IK_APPROX = 0  # approximate IK, Levenberg-Marquardt (approx_method="lm")
+IK_EXACT = 1  # exact IK, KDL Newton-Raphson
+IK_LBFGSB = 2  # approximate IK, the reference's L-BFGS-B (approx_method="lbfgsb")
 
 
 @dataclass
@@ -101,10 +104,11 @@ def joint_episode(W, q_start, goal, lower, upper, clip, activations, goal_basis,
 
 
 @njit(cache=True)
-def cartesian_episode(W, x0, goal, q_init, lower, upper, clip, ik_kind, sw, tol_p, tol_r, max_iter, eps,
+def cartesian_episode(W, x0, goal, q_init, lower, upper, clip, ik_kind, sw, tol_p, tol_r, max_iter, central, eps,
                       nr_max_iter, activations, goal_basis, T, dt, n_steps, fixed, axes, kinds,
                       Q, P, D, err_p, err_r, failed):
-    """Cartesian episode through the approximate (``ik_kind`` 0) or exact (1) IK; fills the output arrays."""
+    """Cartesian episode through the approximate IK (``ik_kind`` IK_APPROX: LM, IK_LBFGSB: the reference's
+    L-BFGS-B) or the exact IK (IK_EXACT); fills the output arrays."""
     n = q_init.shape[0]
     q = q_init.copy()
     z = np.zeros(3)
@@ -139,6 +143,10 @@ def cartesian_episode(W, x0, goal, q_init, lower, upper, clip, ik_kind, sw, tol_
                 cmd[k] = min(max(q[k], lower[k]), upper[k])
             it, E, reached, err_p[t], err_r[t] = lm_solve(cmd, lower, upper, Rd, pd, sw, fixed, axes, kinds,
                                                           tol_p, tol_r, max_iter)
+        elif ik_kind == IK_LBFGSB:
+            reference_ik(q, lower, upper, Rd, pd, sw, fixed, axes, kinds, max_iter, central, cmd)
+            forward_jacobian(cmd, fixed, axes, kinds, R, p, J)
+            err_p[t], err_r[t] = _errors_of(R, p, Rd, pd)
         else:
             for k in range(n):
                 cmd[k] = q[k]
@@ -203,15 +211,20 @@ def run_cartesian_episode(robot, constants, weights, x0, goal, q_init, ik, clip=
 
     c = constants
     tr = EpisodeTrace.allocate(c.n_phases, robot.n_joints, 7)
+    central = False
     if isinstance(ik, ApproximateIK):
-        kind, sw, tol_p, tol_r, max_iter, eps, nr_iter = (IK_APPROX, ik._sw, ik.position_tolerance,
-                                                          ik.rotation_tolerance, ik.max_iter, 1e-5, 1)
+        if ik.method == "scipy":
+            raise ValueError("The compiled episode has no scipy IK; use run_cartesian_episode_python")
+        kind = IK_APPROX if ik.method == "lm" else IK_LBFGSB
+        sw, tol_p, tol_r, max_iter, eps, nr_iter = (ik._sw, ik.position_tolerance, ik.rotation_tolerance,
+                                                    ik.max_iter, 1e-5, 1)
+        central = ik.gradient == "central"
     else:
         kind, sw, tol_p, tol_r, max_iter, eps, nr_iter = IK_EXACT, np.ones(6), 1e-5, 1e-5, 1, ik.eps, ik.max_iter
     x0 = np.ascontiguousarray(x0, dtype=np.float64)
     goal = np.ascontiguousarray(goal, dtype=np.float64)
     cartesian_episode(weights, x0, goal, q_init, robot.lower, robot.upper, clip, kind, sw, tol_p, tol_r, max_iter,
-                      eps, nr_iter, c.activations, c.goal_basis, c.execution_time, c.dt, c.n_phases, robot._fixed,
+                      central, eps, nr_iter, c.activations, c.goal_basis, c.execution_time, c.dt, c.n_phases, robot._fixed,
                       robot._axes, robot._axis_kind, tr.joints, tr.poses, tr.desired, tr.ik_position_error,
                       tr.ik_rotation_error, tr.ik_failed)
     return tr

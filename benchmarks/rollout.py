@@ -1,8 +1,11 @@
 """Rollout benchmark: median milliseconds per episode for every (problem, space), single process, after warm-up.
 
-Every space runs as one compiled episode kernel. The ratio baseline, measured in the same run, is the
-straightforward path: ``cartesian-approx`` with the Cartesian DMP stepped from Python and scipy's L-BFGS-B
-approximate IK (``approx_method="lbfgsb"``). Weights are drawn like the first CMA-ES generation (the space's sigma).
+Every space runs as one compiled episode kernel; ``cartesian-approx`` gets one row per approximate-IK method (the
+reference's L-BFGS-B with analytic gradient, the default; the same with the reference's central differences; the
+LM). The ratio baseline, measured in the same run, is the straightforward path: ``cartesian-approx`` with the
+Cartesian DMP stepped from Python and scipy's L-BFGS-B approximate IK (``approx_method="scipy"``). The last column
+compares each row with the joint-space episode of the same problem. Weights are drawn like the first CMA-ES
+generation (the space's sigma).
 
 Run: ``python benchmarks/rollout.py [--episodes 50] [--baseline-episodes 5]``.
 """
@@ -35,7 +38,7 @@ def main():
 
     rows = []
     for name in args.problems:
-        baseline = approxik.make_problem(name, "cartesian-approx", approx_method="lbfgsb")
+        baseline = approxik.make_problem(name, "cartesian-approx", approx_method="scipy")
         approx = approxik.make_problem(name, "cartesian-approx")
         rng = np.random.default_rng(0)
         Wb = rng.normal(0.0, approx.initial_sigma, (args.baseline_episodes, approx.n_weights))
@@ -45,17 +48,27 @@ def main():
             slow.append(timed(baseline.evaluate, w))
             timed(approx.evaluate, w)
         slow_ms = 1e3 * np.median(slow)
-        for space in approxik.SPACES:
-            p = approxik.make_problem(name, space)
-            W = rng.normal(0.0, p.initial_sigma, (args.episodes, p.n_weights))
-            p.evaluate(W[0])  # warm-up (numba compilation, caches)
-            fast_ms = 1e3 * np.median([timed(p.evaluate, w) for w in W])
-            rows.append([name, space, f"{fast_ms:.3f}", f"{slow_ms:.1f}", f"{slow_ms / fast_ms:.0f} x"])
+        variants = [("joint", "", {}), ("cartesian-approx", "lbfgsb, analytic (default)", {}),
+                    ("cartesian-approx", "lbfgsb, central", {"ik_gradient": "central"}),
+                    ("cartesian-approx", "lm", {"approx_method": "lm"}), ("cartesian-exact", "", {})]
+        problems = [approxik.make_problem(name, space, **kw) for space, _, kw in variants]
+        for p in problems:
+            p.evaluate(np.zeros(p.n_weights))  # warm-up (numba compilation, caches)
+        W = {p.n_weights: rng.normal(0.0, 1.0, (args.episodes, p.n_weights)) for p in problems}
+        times = [[] for _ in problems]
+        for e in range(args.episodes):  # interleaved, so that machine noise hits every row alike
+            for k, p in enumerate(problems):
+                times[k].append(timed(p.evaluate, p.initial_sigma * W[p.n_weights][e]))
+        joint_ms = 1e3 * np.median(times[0])
+        for (space, ik, _), t in zip(variants, times):
+            fast_ms = 1e3 * np.median(t)
+            rows.append([name, space, ik, f"{fast_ms:.3f}", f"{slow_ms:.1f}", f"{slow_ms / fast_ms:.0f} x",
+                         f"{fast_ms / joint_ms:.1f} x"])
     if rows:
-        print_table(["problem", "space", "median ms / episode", "baseline ms / episode", "baseline / this"],
-                    rows, title=f"Rollout benchmark ({args.episodes} episodes each, one process)")
+        print_table(["problem", "space", "IK", "median ms / episode", "baseline ms / episode", "baseline / this",
+                     "this / joint"], rows, title=f"Rollout benchmark ({args.episodes} episodes each, one process)")
     print("\nBaseline: the straightforward path, cartesian-approx with the Cartesian DMP stepped from Python and "
-          "scipy's L-BFGS-B approximate IK (approx_method='lbfgsb'), measured in the same run.")
+          "scipy's L-BFGS-B approximate IK (approx_method='scipy'), measured in the same run.")
     if args.pouring_episodes > 0:
         rows = []
         for space in approxik.SPACES:

@@ -147,7 +147,7 @@ def test_compiled_episodes_match_the_python_classes():
     x0 = np.array([-0.2, -0.5, 0.8, 0.0, 1.0, 0.0, 0.0])
     xg = np.array([0.2, -0.5, 0.8, 0.0, 1.0, 0.0, 0.0])
     w = rng.normal(0, 100, 300).reshape(6, 50)
-    for ik in (approxik.ApproximateIK(robot), approxik.ExactIK(robot)):
+    for ik in (approxik.ApproximateIK(robot), approxik.ApproximateIK(robot, method="lbfgsb"), approxik.ExactIK(robot)):
         a = run_cartesian_episode(robot, c, w, x0, xg, q0, ik)
         b = run_cartesian_episode_python(robot, c, w, x0, xg, q0, ik)
         np.testing.assert_allclose(a.joints, b.joints, atol=1e-5)  # the IK tolerance

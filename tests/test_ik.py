@@ -43,7 +43,7 @@ def test_exact_ik_reports_failure_with_last_iterate():
         assert res.position_error > 1e-4
 
 
-@pytest.mark.parametrize("method", ["lm", "lbfgsb"])
+@pytest.mark.parametrize("method", ["lm", "lbfgsb", "scipy"])
 def test_reachable_targets_are_reached(method):
     rng = np.random.default_rng(0)
     ik = ApproximateIK(ROBOT, 1.0, 1.0, method=method, restarts=10, gradient_tolerance=1e-10,
@@ -66,7 +66,7 @@ def test_reachable_targets_are_reached(method):
     q_target=st.lists(st.floats(-3.5, 3.5), min_size=7, max_size=7),
     q_seed=st.lists(st.floats(-4.0, 4.0), min_size=7, max_size=7),
     offset=st.lists(st.floats(-1.0, 1.0), min_size=3, max_size=3),
-    method=st.sampled_from(["lm", "lbfgsb"]),
+    method=st.sampled_from(["lm", "lbfgsb", "scipy"]),
     max_step=st.sampled_from([None, 0.05, 0.5]),
 )
 def test_results_never_leave_the_joint_limits(q_target, q_seed, offset, method, max_step):
@@ -169,7 +169,7 @@ def test_local_variant_limits_each_call():
 def test_reference_bound_violation_case():
     q = np.array([-0.383964, 1.13772, 0.639001, 0.632084, -0.836381, 2.07997, -3.02979])
     target = np.array([0.506597, -0.39263, 0.781173, 0.00687452, 0.868186, -0.463353, 0.177511])
-    for method in ("lm", "lbfgsb"):
+    for method in ("lm", "lbfgsb", "scipy"):
         res = ApproximateIK(ROBOT, 1.0, 0.001, method=method).solve(target, q)
         assert ROBOT.within_limits(res.q)
 

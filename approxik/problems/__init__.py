@@ -32,10 +32,13 @@ SPACES = policies.SPACES
 #: Settings every problem has, with their defaults (the reference experiments' values).
 COMMON = {
     "robot": "iiwa14",
-    # approximate IK of cartesian-approx
+    # approximate IK of cartesian-approx: the reference's L-BFGS-B ("lbfgsb"), the precise LM ("lm") or scipy's
+    # L-BFGS-B ("scipy", slow: the oracle of the tests)
     "position_weight": 1.0,
     "rotation_weight": 0.001,
-    "approx_method": "lm",
+    "approx_method": "lbfgsb",
+    "lbfgsb_max_iter": 100000,
+    "ik_gradient": "analytic",
     "ik_max_iter": 100,
     "ik_tolerance": 1e-5,
     # exact IK of cartesian-exact (and of the joint space's start/goal)
@@ -49,12 +52,12 @@ _SHAPES = {
     "table_center": (3,), "table_half_extents": (3,), "glass_center": (3,), "obstacle_boxes": (-1, 6),
     "joint_forces": (7,), "keyframes": (-1, 5),
 }
-_CHOICES = {"robot": ("iiwa14",), "approx_method": ("lm", "lbfgsb")}
+_CHOICES = {"robot": ("iiwa14",), "approx_method": ("lbfgsb", "lm", "scipy"), "ik_gradient": ("analytic", "central")}
 _POSITIVE = {"execution_time", "dt", "ik_tolerance", "exact_eps", "obstacle_dist", "pendulum_length", "sim_dt",
              "glass_radius", "glass_height", "bottle_radius", "bottle_height", "bottle_mass", "wall_thickness",
              "marble_radius", "marble_mass", "position_gain", "marble_rolling_friction",
              "contact_distance", "flange_mass", "bob_mass", "gravity", "initial_sigma"}
-_INTEGER = {"n_features", "ik_max_iter", "exact_max_iter", "marbles", "solver_iterations"}
+_INTEGER = {"n_features", "ik_max_iter", "lbfgsb_max_iter", "exact_max_iter", "marbles", "solver_iterations"}
 _SIGNED = {"collision_reward", "fall_reward"}
 
 
@@ -185,10 +188,12 @@ class Problem:
         self.initial_weights = np.zeros(self.n_weights)
         self.initial_sigma = float(spec["initial_sigma"])
         self.exact_ik = ExactIK(self.robot, spec["exact_eps"], spec["exact_max_iter"])
+        method = spec["approx_method"]
         self.approx_ik = ApproximateIK(self.robot, spec["position_weight"], spec["rotation_weight"],
-                                       method=spec["approx_method"], max_iter=spec["ik_max_iter"],
+                                       method=method,
+                                       max_iter=spec["lbfgsb_max_iter"] if method == "lbfgsb" else spec["ik_max_iter"],
                                        position_tolerance=spec["ik_tolerance"],
-                                       rotation_tolerance=spec["ik_tolerance"])
+                                       rotation_tolerance=spec["ik_tolerance"], gradient=spec["ik_gradient"])
         self._setup()
 
     def _setup(self):
@@ -248,7 +253,7 @@ class Problem:
         if self.space == "joint":
             return policies.run_joint_episode(self.robot, self.constants, w.reshape(-1, nf), self.joint_start,
                                               self.joint_goal, clip)
-        if self.space == "cartesian-approx" and self.spec["approx_method"] != "lm":
+        if self.space == "cartesian-approx" and self.spec["approx_method"] == "scipy":
             return policies.run_cartesian_episode_python(self.robot, self.constants, w.reshape(6, nf), self.x0,
                                                          self.goal, self.q_init, self._ik, clip)
         return policies.run_cartesian_episode(self.robot, self.constants, w.reshape(6, nf), self.x0, self.goal,

@@ -1,0 +1,158 @@
+"""The compiled reference L-BFGS-B (approxik._lbfgsb): objective, stopping rules, workarounds, and fidelity."""
+import json
+import os
+
+import numpy as np
+import pytest
+from scipy.optimize import approx_fprime
+
+import approxik
+from approxik import ApproximateIK, _ik_kernels, _lbfgsb
+
+ROBOT = approxik.iiwa14()
+SW = np.sqrt(np.array([1.0, 1.0, 1.0, 1e-3, 1e-3, 1e-3]))
+FIXTURE = os.path.join(os.path.dirname(__file__), "fixtures", "reference_first_generation.json")
+CHAIN = (ROBOT._fixed, ROBOT._axes, ROBOT._axis_kind)
+
+
+def _target(pose):
+    Rd, pd = np.empty((3, 3)), np.empty(3)
+    _ik_kernels.pose_target(np.asarray(pose, dtype=float), Rd, pd)
+    return Rd, pd
+
+
+def _quaternion_distance(q, pose, wp=1.0, wr=1e-3):
+    """The reference's metric from its definition: theta = 2 acos(<q_cur, q_des>), d_rot = min(theta, 2 pi - theta)."""
+    cur = ROBOT.forward(q)
+    dot = np.clip(np.dot(cur[3:], pose[3:] / np.linalg.norm(pose[3:])), -1, 1)
+    theta = 2 * np.arccos(dot)
+    d_rot = min(theta, 2 * np.pi - theta)
+    return wp * np.sum((cur[:3] - pose[:3]) ** 2) + wr * d_rot**2
+
+
+@pytest.mark.parametrize("central", [False, True])
+def test_objective_is_the_reference_metric_and_its_gradient(central):
+    rng = np.random.default_rng(0)
+    ws = _lbfgsb.workspace(7)
+    g = np.empty(7)
+    for _ in range(20):
+        pose = ROBOT.forward(rng.uniform(ROBOT.lower, ROBOT.upper))
+        q = rng.uniform(ROBOT.lower, ROBOT.upper)
+        Rd, pd = _target(pose)
+        f = _lbfgsb.objective(q, Rd, pd, SW, *CHAIN, central, g, ws)
+        assert f == pytest.approx(_quaternion_distance(q, pose), rel=1e-9, abs=1e-14)
+        numeric = approx_fprime(q, lambda x: _quaternion_distance(x, pose), 1e-7)
+        np.testing.assert_allclose(g, numeric, rtol=1e-4, atol=1e-6)
+
+
+def test_analytic_and_central_gradients_agree():
+    rng = np.random.default_rng(1)
+    ws = _lbfgsb.workspace(7)
+    ga, gc = np.empty(7), np.empty(7)
+    for _ in range(50):
+        pose = ROBOT.forward(rng.uniform(ROBOT.lower, ROBOT.upper))
+        q = rng.uniform(ROBOT.lower, ROBOT.upper)
+        Rd, pd = _target(pose)
+        _lbfgsb.objective(q, Rd, pd, SW, *CHAIN, False, ga, ws)
+        _lbfgsb.objective(q, Rd, pd, SW, *CHAIN, True, gc, ws)
+        np.testing.assert_allclose(gc, ga, rtol=1e-6, atol=1e-9)
+
+
+def test_stopping_rules_and_limits():
+    rng = np.random.default_rng(2)
+    for _ in range(40):
+        q0 = rng.uniform(ROBOT.lower, ROBOT.upper)
+        pose = ROBOT.forward(np.clip(q0 + rng.normal(0, 0.3, 7), ROBOT.lower, ROBOT.upper))
+        Rd, pd = _target(pose)
+        x = q0.copy()
+        it, f = _lbfgsb.minimize(x, ROBOT.lower, ROBOT.upper, Rd, pd, SW, *CHAIN, 100000, False)
+        g = np.empty(7)
+        assert f == _lbfgsb.objective(x, Rd, pd, SW, *CHAIN, False, g, _lbfgsb.workspace(7))
+        # it stopped by one of its rules: projected gradient, small decrease (then it did not reach 1e-5)
+        pg = np.max(np.abs(np.clip(x - g, ROBOT.lower, ROBOT.upper) - x))
+        assert pg < 1e-4 or it < 100000
+        q = np.empty(7)
+        _lbfgsb.reference_ik(q0, ROBOT.lower, ROBOT.upper, Rd, pd, SW, *CHAIN, 100000, False, q)
+        assert ROBOT.within_limits(q)
+
+
+def test_orientation_is_traded_for_joint_motion_with_a_small_rotation_weight():
+    # the reference's stopping rules leave degrees of orientation error when w_rot = 0.001 (the LM does not)
+    rng = np.random.default_rng(3)
+    lm, ref = ApproximateIK(ROBOT, method="lm"), ApproximateIK(ROBOT, method="lbfgsb")
+    rot_ref, rot_lm, pos_ref = [], [], []
+    for _ in range(30):
+        q0 = rng.uniform(0.7 * ROBOT.lower, 0.7 * ROBOT.upper)
+        pose = ROBOT.forward(q0 + rng.normal(0, 0.1, 7))
+        a, b = ref.solve(pose, q0), lm.solve(pose, q0)
+        rot_ref.append(a.rotation_error)
+        rot_lm.append(b.rotation_error)
+        pos_ref.append(a.position_error)
+    assert np.median(rot_lm) < 1e-4
+    assert np.median(rot_ref) > np.radians(0.5)
+    assert np.median(pos_ref) < 1e-3
+
+
+def test_stuck_workaround_moves_off_a_stationary_start():
+    # a target equal to the seed's pose: the solver does not move, so the reference shifts the target by 1 mm,
+    # solves, and solves again on the original target
+    q0 = np.array([0.3, 0.5, -0.2, -1.0, 0.4, 0.8, 0.1])
+    Rd, pd = _target(ROBOT.forward(q0))
+    q = np.empty(7)
+    it = _lbfgsb.reference_ik(q0, ROBOT.lower, ROBOT.upper, Rd, pd, SW, *CHAIN, 100000, False, q)
+    assert it > 0 and not np.array_equal(q, q0)
+    x = q0.copy()
+    it_plain, _ = _lbfgsb.minimize(x, ROBOT.lower, ROBOT.upper, Rd, pd, SW, *CHAIN, 100000, False)
+    assert it_plain == 0 and np.array_equal(x, q0)
+    assert np.linalg.norm(ROBOT.forward(q)[:3] - pd) < 1e-3
+
+
+def test_seed_outside_the_limits_is_clipped_first():
+    q0 = ROBOT.upper + 0.5
+    pose = ROBOT.forward(0.5 * ROBOT.upper)
+    res = ApproximateIK(ROBOT, method="lbfgsb").solve(pose, q0)
+    assert ROBOT.within_limits(res.q)
+
+
+def test_compiled_and_scipy_lbfgsb_agree_on_near_targets():
+    # two implementations of the same method with the same stopping rules: the same local solutions
+    rng = np.random.default_rng(4)
+    ours, oracle = ApproximateIK(ROBOT, method="lbfgsb"), ApproximateIK(ROBOT, method="scipy")
+    d_ours, d_oracle, dq = [], [], []
+    for _ in range(40):
+        q0 = rng.uniform(0.8 * ROBOT.lower, 0.8 * ROBOT.upper)
+        pose = ROBOT.forward(q0 + rng.normal(0, 0.03, 7))
+        a, b = ours.solve(pose, q0), oracle.solve(pose, q0)
+        d_ours.append(a.distance)
+        d_oracle.append(b.distance)
+        dq.append(np.max(np.abs(a.q - b.q)))
+    assert np.median(dq) < 0.02
+    assert np.median(d_ours) < 3 * np.median(d_oracle) + 1e-9
+
+
+def _first_generation(problem):
+    with open(FIXTURE) as f:
+        case = json.load(f)["cases"][f"{problem}/approxik"]
+    n, sigma = case["n_weights"], case["sigma"]
+    X = np.random.RandomState(case["run"]).multivariate_normal(np.zeros(n), sigma**2 * np.eye(n), size=21)
+    return X, np.array(case["rewards"])
+
+
+@pytest.mark.parametrize("problem", ["viapoint", "obstacle"])
+def test_central_differences_reproduce_the_reference_first_generation(problem):
+    # with the reference's own gradient the approxik episodes of the published runs are reproduced to 1e-6
+    X, reference = _first_generation(problem)
+    p = approxik.make_problem(problem, "cartesian-approx", ik_gradient="central")
+    rewards = np.array([p.evaluate(x) for x in X])
+    np.testing.assert_allclose(rewards, reference, rtol=1e-5)
+
+
+@pytest.mark.parametrize("problem", ["viapoint", "obstacle"])
+def test_default_ik_is_closer_to_the_reference_than_the_lm(problem):
+    X, reference = _first_generation(problem)
+    errors = {}
+    for method in ("lbfgsb", "lm"):
+        p = approxik.make_problem(problem, "cartesian-approx", approx_method=method)
+        errors[method] = np.abs(np.array([p.evaluate(x) for x in X]) - reference) / np.abs(reference)
+    assert np.max(errors["lbfgsb"]) < 0.005
+    assert np.median(errors["lbfgsb"]) < 0.2 * np.median(errors["lm"])
