@@ -11,9 +11,14 @@ COPY approxik ./approxik
 COPY protocol ./protocol
 COPY coordinator ./coordinator
 COPY worker ./worker
+# install from the wheel, then check (and compile the numba kernels once, so containers start fast) from outside the
+# source tree, which is removed: the image runs what the wheel installed
 RUN pip install --no-cache-dir . \
-    # compile the numba kernels once at build time so containers start fast
-    && python -c "import approxik; [approxik.make_problem('viapoint', s).evaluate([0.0] * (350 if s == 'joint' else 300)) for s in approxik.SPACES]"
+    && cd / && rm -rf /opt/approxik \
+    && python -c "import approxik, approxik.problems, coordinator.cli, worker.main; [approxik.make_problem('viapoint', s).evaluate([0.0] * (350 if s == 'joint' else 300)) for s in approxik.SPACES]" \
+    && approxik --help > /dev/null && approxik-worker --help > /dev/null \
+    # containers may run as any user (compose maps the host's): the kernel cache stays usable
+    && chmod -R a+rwX /tmp/numba-cache
 
 WORKDIR /work
 CMD ["approxik", "--help"]

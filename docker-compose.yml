@@ -1,23 +1,18 @@
 # A cluster on one compose network: a Zenoh router, one coordinator and N workers.
 #
-#   PROBLEM=viapoint RUNS=30 docker compose up --build --scale worker=8
+#   PROBLEM=obstacle RUNS=30 UID=$(id -u) GID=$(id -g) \
+#     docker compose up --build --scale worker=8 --exit-code-from coordinator
 #
+# --exit-code-from coordinator ends `docker compose up` (and stops the router and the workers) when the experiment
+# ends, with the coordinator's exit code: 0 done, 2 bad input, 3 finished with failed episodes, 130 interrupted.
+# Experiment options: PROBLEM (viapoint), RUNS (30), EPISODES (the problem's budget), CMA (reference),
+# EXTRA (further approxik-coordinator options, e.g. EXTRA="--space joint --set penalty_vel=0").
+# Results land in ./out/<problem>/ (episodes.parquet, summary.json, best.npz, recording.rrd, the checkpoint
+# journal), owned by UID:GID; re-running the same command resumes an interrupted experiment.
 # Workers on other machines join with:  approxik-worker --connect tcp/<this host>:7447
-# Results land in ./out/<problem>/ (episodes.parquet, summary.json, the checkpoint journal);
-# re-running the same command resumes an interrupted experiment.
 # The router may equally be the official image: eclipse/zenoh:<eclipse-zenoh version> with
 # command ["-l", "tcp/0.0.0.0:7447", "--no-multicast-scouting"].
 name: approxik
-
-x-approxik: &approxik
-  build: .
-  image: approxik:0.1.0
-  init: true            # forwards SIGTERM to Python: clean shutdown with a checkpoint
-  environment:
-    APPROXIK_CONNECT: tcp/router:7447
-    APPROXIK_NAMESPACE: ${NAMESPACE:-default}
-  depends_on:
-    - router
 
 services:
   router:
@@ -27,24 +22,33 @@ services:
     command: ["approxik-router", "--listen", "tcp/0.0.0.0:7447"]
     ports:
       - "7447:7447"     # only needed for workers outside this compose network
-
-  coordinator:
-    <<: *approxik
-    command:
-      - approxik-coordinator
-      - --problem
-      - ${PROBLEM:-viapoint}
-      - --runs
-      - "${RUNS:-30}"
-      - --out
-      - /out/${PROBLEM:-viapoint}
-      - --resume-if-present
-      - --no-progress
-    volumes:
-      - ./out:/out
     restart: on-failure
 
+  coordinator:
+    image: approxik:0.1.0
+    build: .
+    init: true            # forwards SIGTERM to Python: clean shutdown with a checkpoint
+    user: "${UID:-1000}:${GID:-1000}"
+    environment:
+      APPROXIK_CONNECT: tcp/router:7447
+      APPROXIK_NAMESPACE: ${NAMESPACE:-default}
+    depends_on:
+      - router
+    command: >-
+      approxik-coordinator --problem ${PROBLEM:-viapoint} --runs ${RUNS:-30} ${EPISODES:+--episodes $EPISODES}
+      --cma ${CMA:-reference} --out /out/${PROBLEM:-viapoint} --resume-if-present --no-progress ${EXTRA:-}
+    volumes:
+      - ./out:/out
+    restart: "no"         # its exit is the experiment's end (bad input must not loop); re-run to resume
+
   worker:
-    <<: *approxik
+    image: approxik:0.1.0
+    build: .
+    init: true
+    environment:
+      APPROXIK_CONNECT: tcp/router:7447
+      APPROXIK_NAMESPACE: ${NAMESPACE:-default}
+    depends_on:
+      - router
     command: ["approxik-worker"]
-    restart: unless-stopped
+    restart: on-failure   # a crashed worker comes back; a stopped one stays stopped

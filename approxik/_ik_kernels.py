@@ -9,7 +9,12 @@ import numpy as np
 from numba import njit
 
 from ._kinematics import forward_jacobian
-from .rotations import left_jacobian_inverse, log_map, matrix_from_quaternion, rotvec_from_matrix
+from .rotations import (
+    left_jacobian_inverse,
+    log_map,
+    matrix_from_quaternion,
+    rotvec_from_matrix,
+)
 
 #: Damping floor w-bar of the LM damping lambda = mu * (E + w-bar).
 DAMPING_FLOOR = 1e-6

@@ -23,11 +23,12 @@ import numpy as np
 from numba import njit
 
 from ._ik_kernels import _errors_of, lm_solve, nr_solve, pose_target
-from ._lbfgsb import reference_ik
 from ._kinematics import forward_jacobian, forward_pose
+from ._lbfgsb import reference_ik
 from .dmp import position_step, quaternion_step
 
-__all__ = ["SPACES", "EpisodeTrace", "run_joint_episode", "run_cartesian_episode", "run_cartesian_episode_python"]
+__all__ = ["SPACES", "EpisodeTrace", "run_joint_episode", "run_cartesian_episode", "run_cartesian_episode_python",
+           "kernels_compiled"]
 
 #: Names of the policy spaces, as used in the CLI, files and recordings.
 SPACES = ("joint", "cartesian-approx", "cartesian-exact")
@@ -160,6 +161,20 @@ def cartesian_episode(W, x0, goal, q_init, lower, upper, clip, ik_kind, sw, tol_
         Q[t] = q
         for k in range(7):
             P[t, k] = pose[k]
+
+
+def kernels_compiled():
+    """Whether the episode kernels are in numba's on-disk cache (False before the first run: the first episodes
+    then spend about a minute compiling)."""
+    import os
+
+    for kernel in (joint_episode, cartesian_episode):
+        try:
+            if not os.path.exists(kernel._cache._cache_file._index_path):
+                return False
+        except AttributeError:  # another numba version: assume nothing about its cache
+            return True
+    return True
 
 
 def run_joint_episode(robot, constants, weights, q_start, goal, clip=True):

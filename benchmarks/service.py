@@ -20,9 +20,8 @@ import time
 
 sys.path.insert(0, os.path.dirname(__file__))
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from _table import print_table  # noqa: E402
-
 import zenoh  # noqa: E402
+from _table import print_table  # noqa: E402
 
 from coordinator.cli import _start_router, free_port  # noqa: E402
 from coordinator.experiment import ExperimentConfig  # noqa: E402

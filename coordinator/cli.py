@@ -1,8 +1,9 @@
 """Command line: ``approxik run`` (embedded router + workers + coordinator), ``approxik-coordinator``,
 ``approxik-router``.
 
-Exit codes: 0 done, 2 bad input (nothing written), 130 interrupted by SIGINT/SIGTERM (checkpoint written, resume
-with ``--resume``), 1 other errors.
+Exit codes: 0 done, 2 bad input (nothing written), 3 done but some episodes failed every attempt (they are listed
+in ``summary.json``), 130 interrupted by SIGINT/SIGTERM (checkpoint and partial outputs written, resume with
+``--resume``), 1 other errors.
 """
 from __future__ import annotations
 
@@ -18,18 +19,30 @@ import time
 import uuid
 
 from protocol import Keys, check_namespace
-from protocol.session import add_zenoh_arguments, open_session, zenoh_config
+from protocol.cli import add_log_argument, setup_logging
+from protocol.session import (
+    SessionInterrupted,
+    add_zenoh_arguments,
+    open_session_waiting,
+    zenoh_config,
+)
 
 from .cmaes import PRESETS
 from .experiment import DEFAULT_EPISODES, ExperimentConfig
 from .scheduler import Scheduler
-from .service import JOURNAL, Coordinator, OutputFolderError, install_signal_handlers
+from .service import (
+    JOURNAL,
+    Coordinator,
+    OutputFolderError,
+    install_signal_handlers,
+    silence,
+)
 
 __all__ = ["main", "coordinator_main", "router_main"]
 
 log = logging.getLogger("approxik")
 
-EXIT_OK, EXIT_ERROR, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
+EXIT_OK, EXIT_ERROR, EXIT_USAGE, EXIT_FAILED_EPISODES, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
 
 
 def _override(text):
@@ -80,11 +93,16 @@ def add_experiment_arguments(parser):
     r.add_argument("--viewer", action="store_true", help="also stream live to a newly spawned Rerun viewer")
     r.add_argument("--viewer-url", metavar="URL",
                    help="also stream live to a running Rerun viewer, e.g. rerun+http://127.0.0.1:9876/proxy")
-    s.add_argument("--log-level", default=os.environ.get("APPROXIK_LOG", "WARNING"))
+    add_log_argument(s)
 
 
 def experiment_config(args):
     """ExperimentConfig from parsed arguments; raises ValueError on bad input."""
+    for key, flag in (("problem", "--problem"), ("space", "--space"), ("spaces", "--space")):
+        if key in dict(args.set):
+            raise ValueError(f"--set {key}=... is not a problem setting; use {flag}")
+    if args.out is not None and os.path.exists(args.out) and not os.path.isdir(args.out):
+        raise ValueError(f"--out {args.out} is a file; expected a folder (it is created when missing)")
     episodes = args.episodes if args.episodes is not None else DEFAULT_EPISODES.get(args.problem, 2000)
     cfg = ExperimentConfig(problem=args.problem, spaces=args.spaces or ["joint", "cartesian-approx", "cartesian-exact"],
                            runs=args.runs, episodes=episodes, popsize=args.popsize, overrides=dict(args.set),
@@ -107,23 +125,52 @@ def _make_coordinator(args, cfg):
 
 def _finish(coord, status, out=sys.stdout):
     data = coord.finish(status)
+    this = data["this_process"]
     lines = [f"{status}: {data['episodes']} episodes in {data['wall_seconds']:.1f} s "
              f"({data['episodes_per_second']:.0f} episodes/s) -> {coord.out_dir}"]
+    if data["processes"] > 1:
+        lines[0] += (f" (this process: {this['episodes']} episodes in {this['wall_seconds']:.1f} s, "
+                     f"{this['episodes_per_second']:.0f} episodes/s)")
     for space, s in data["spaces"].items():
         last = s["best_so_far"].get(str(coord.config.episodes)) or (list(s["best_so_far"].values()) or [None])[-1]
         if last:
             lines.append(f"  {space:17s} best-so-far {last['mean']:.4g} +- {last['sem']:.2g} (mean +- s.e.m. over "
                          f"{s['runs']} runs)")
-    print("\n".join(lines), file=out, flush=True)
-    return EXIT_OK if status == "done" else EXIT_INTERRUPTED
+    failed = data["failed_episodes"]
+    if failed:
+        lines.append(f"  {len(failed)} episode(s) failed every attempt and got --failure-reward "
+                     f"{coord.config.failure_reward if hasattr(coord.config, 'failure_reward') else ''} "
+                     f"(listed in summary.json)")
+    say("\n".join(lines), out)
+    if status != "done":
+        return EXIT_INTERRUPTED
+    return EXIT_FAILED_EPISODES if failed else EXIT_OK
+
+
+def say(text, out=None):
+    """Print a line to ``out`` (stdout); a closed pipe (``| head``, a killed ``| tee``) is not an error."""
+    out = sys.stdout if out is None else out
+    try:
+        print(text, file=out, flush=True)
+    except OSError:
+        silence(out)
 
 
 def _prepare(parser, args):
-    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    setup_logging(parser, args.log_level)
+    from approxik.policies import kernels_compiled
+
+    first_run = not kernels_compiled()
     try:
         cfg = experiment_config(args)
+        if first_run:
+            say(f"{parser.prog}: first run: compiling the numerical kernels (about a minute, once per "
+                "installation)", sys.stderr)
         return cfg, _make_coordinator(args, cfg)
     except (ValueError, OutputFolderError) as exc:
+        print(f"{parser.prog}: error: {exc}", file=sys.stderr)
+        raise SystemExit(EXIT_USAGE)
+    except OSError as exc:  # e.g. --out not writable
         print(f"{parser.prog}: error: {exc}", file=sys.stderr)
         raise SystemExit(EXIT_USAGE)
 
@@ -142,10 +189,12 @@ def coordinator_main(argv=None):
     cfg, coord = _prepare(parser, args)
     install_signal_handlers(coord.stop_requested)
     try:
-        session = open_session("client", args, wait_for_router=True)
+        session = open_session_waiting("client", args, coord.stop_requested, prog=parser.prog)
     except FileNotFoundError as exc:
         print(f"{parser.prog}: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
+    except SessionInterrupted:
+        return _finish(coord, "interrupted")
     with session:
         status = coord.serve(session, keys)
     return _finish(coord, status)
@@ -257,7 +306,7 @@ def main(argv=None):
     srf.add_argument("--out", default=None, help="output folder (default: out/surface-<problem>)")
     srf.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="worker processes (0: in-process)")
     srf.add_argument("--no-progress", action="store_true")
-    srf.add_argument("--log-level", default=os.environ.get("APPROXIK_LOG", "WARNING"))
+    add_log_argument(srf)
     cik = sub.add_parser("compare-ik", help="approximate vs exact IK along a built-in trajectory (a figure)")
     cik.add_argument("--trajectory", default="spiral", help="line, viapoint or spiral (default: spiral)")
     cik.add_argument("--steps", type=int, default=None, help="waypoints (default: the trajectory's own)")

@@ -1,11 +1,13 @@
 """The analysis commands of ``approxik``: ``report``, ``surface`` and ``compare-ik``."""
 from __future__ import annotations
 
-import logging
 import os
 import sys
 
 import numpy as np
+
+import approxik
+from protocol.cli import setup_logging
 
 from .cli import EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE, run_embedded
 from .service import JOURNAL, Coordinator, OutputFolderError, install_signal_handlers
@@ -49,7 +51,7 @@ def surface_main(args, parser):
     from .experiment import ExperimentConfig
     from .sweep import Sweep, SweepConfig, parse_offsets
 
-    logging.basicConfig(level=args.log_level.upper())
+    setup_logging(parser, args.log_level)
     spaces = args.spaces or ["joint", "cartesian-approx", "cartesian-exact"]
     out = args.out or os.path.join("out", f"surface-{args.problem}")
     try:
@@ -60,6 +62,10 @@ def surface_main(args, parser):
             raise ValueError(f"--run must be >= 0, got {args.run}")
         learn_cfg = ExperimentConfig(problem=args.problem, spaces=spaces, runs=args.run + 1,
                                      episodes=args.episodes, cma=args.cma).validate()
+        for s in spaces:  # checked before the learning phase, not after it
+            n = approxik.make_problem(args.problem, s).n_weights
+            if not 0 <= args.weight_index < n:
+                raise ValueError(f"Expected --weight-index in [0, {n - 1}] for {s}, got {args.weight_index}")
         os.makedirs(out, exist_ok=True)
         learn = _coordinator(learn_cfg, os.path.join(out, "learn"), progress=not args.no_progress)
     except (ValueError, OutputFolderError) as exc:
@@ -71,7 +77,9 @@ def surface_main(args, parser):
         sweep_cfg = SweepConfig(problem=args.problem, spaces=spaces, weight_index=args.weight_index,
                                 offsets=offsets.tolist(), base_weights=base)
         sweep = Sweep(sweep_cfg)
-        coord = _coordinator(sweep_cfg, os.path.join(out, "sweep"), job=sweep, progress=not args.no_progress)
+        # one folder per sweep, so that other weights or offsets can be swept after the same learning phase
+        sweep_dir = os.path.join(out, f"sweep-w{args.weight_index}-{sweep.id[:8]}")
+        coord = _coordinator(sweep_cfg, sweep_dir, job=sweep, progress=not args.no_progress)
     except (ValueError, OutputFolderError) as exc:
         return _fail(parser, exc)
     if not _run(coord, args):

@@ -8,8 +8,8 @@ ignores and appending truncates. ``fsync`` (protection against a crash of the ma
 """
 import os
 import struct
-import time
 import tempfile
+import time
 import zlib
 
 import msgpack
@@ -20,13 +20,25 @@ _MAGIC = b"AXJ1"
 _HEADER = struct.Struct("<4sII")
 
 
+def _file_mode():
+    """The mode ``open()`` gives new files under the current umask (0644 with the usual 022)."""
+    umask = os.umask(0)
+    os.umask(umask)
+    return 0o666 & ~umask
+
+
 def atomic_write(path, data):
-    """Write ``data`` (bytes or str) to ``path`` atomically: a temporary file in the same folder, fsync, rename."""
+    """Write ``data`` (bytes or str) to ``path`` atomically: a temporary file in the same folder, fsync, rename.
+
+    The file gets the mode of any new file (0644 with the usual umask), not the temporary file's private 0600, so
+    that results written in a container are readable from the host.
+    """
     if isinstance(data, str):
         data = data.encode()
     folder = os.path.dirname(os.path.abspath(path))
     fd, tmp = tempfile.mkstemp(prefix=".tmp-", dir=folder)
     try:
+        os.fchmod(fd, _FILE_MODE)
         with os.fdopen(fd, "wb") as f:
             f.write(data)
             f.flush()
@@ -36,6 +48,9 @@ def atomic_write(path, data):
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+
+
+_FILE_MODE = _file_mode()
 
 
 def read_journal(path):

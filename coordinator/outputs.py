@@ -96,28 +96,33 @@ def summary(config, cols, wall_seconds, status, counters, versions=None, cma_eff
         spaces[space] = {"runs": int(curves.shape[0]), "episodes": int(curves.shape[1]) if curves.size else 0,
                          "best_so_far": at, "failed_episodes": n_failed}
     n = len(cols["reward"])
+    failed = [{"space": cols["space"][i], "run": cols["run"][i], "episode": cols["episode"][i],
+               "generation": cols["generation"][i], "candidate": cols["candidate"][i], "status": cols["status"][i],
+               "attempts": cols["attempts"][i]}
+              for i in range(n) if cols["status"][i] != "ok"]
     out = {
         "experiment": config.experiment_id,
         "status": status,
         "options": config.to_dict(),
-        "cma": {"preset": config.cma, "effective": cma_effective or {}},
+        "cma": {"preset": getattr(config, "cma", None), "effective": cma_effective or {}},
         "versions": versions or _versions(),
         "spaces": spaces,
         "episodes": n,
         "wall_seconds": wall_seconds,
         "episodes_per_second": n / wall_seconds if wall_seconds > 0 else 0.0,
         "counters": counters,
+        "failed_episodes": failed,
         "approxik": approxik.__version__,
     }
     return out
 
 
 def _versions():
+    from importlib.metadata import PackageNotFoundError, version
+
     import msgpack
 
     import approxik
-
-    from importlib.metadata import PackageNotFoundError, version
 
     from .cmaes import cma
 

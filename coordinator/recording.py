@@ -22,12 +22,45 @@ import os
 
 import numpy as np
 
-__all__ = ["Recorder", "SPACE_COLORS", "visual_urdf"]
+__all__ = ["Recorder", "SPACE_COLORS", "visual_urdf", "next_segment", "segments"]
 
 log = logging.getLogger("approxik.recording")
 
 SPACE_COLORS = {"joint": (31, 119, 180), "cartesian-approx": (44, 160, 44), "cartesian-exact": (214, 39, 40)}
 APP_ID = "approxik"
+
+
+def segments(path):
+    """The files of a recording in order: ``recording.rrd``, then ``recording.2.rrd``, ... (one per resume)."""
+    base, ext = os.path.splitext(path)
+    out = [path] if os.path.exists(path) else []
+    k = 2
+    while os.path.exists(f"{base}.{k}{ext}"):
+        out.append(f"{base}.{k}{ext}")
+        k += 1
+    return out
+
+
+def next_segment(path):
+    """The next free segment file of a recording (``recording.2.rrd`` after ``recording.rrd``, ...)."""
+    base, ext = os.path.splitext(path)
+    k = 2
+    while os.path.exists(f"{base}.{k}{ext}"):
+        k += 1
+    return f"{base}.{k}{ext}"
+
+
+def _viewer_reachable(url, timeout=3.0):
+    """Whether something accepts TCP connections at the host and port of a ``rerun+http://HOST:PORT/...`` URL."""
+    import socket
+    from urllib.parse import urlparse
+
+    parsed = urlparse(url.replace("rerun+", "", 1))
+    try:
+        with socket.create_connection((parsed.hostname or "127.0.0.1", parsed.port or 9876), timeout=timeout):
+            return True
+    except OSError:
+        return False
 
 
 def visual_urdf():
@@ -60,17 +93,22 @@ class Recorder:
         Also stream to a running viewer at this gRPC URL (e.g. ``rerun+http://127.0.0.1:9876/proxy``).
     """
 
-    def __init__(self, path, experiment, viewer=False, connect=None):
+    def __init__(self, path, experiment, viewer=False, connect=None, elapsed_offset=0.0):
         import rerun as rr
 
         self.rr = rr
         self.experiment = experiment
         self.config = experiment.config
         self.rec = rr.RecordingStream(APP_ID, recording_id=f"{experiment.id}")
+        self.path = path
+        self.elapsed_offset = float(elapsed_offset)
         blueprint = self.blueprint()
         sinks = [rr.FileSink(path)]
         if connect:
-            sinks.append(rr.GrpcSink(connect))
+            if _viewer_reachable(connect):
+                sinks.append(rr.GrpcSink(connect))
+            else:
+                log.warning("no Rerun viewer answers at %s; writing %s only", connect, path)
         self.rec.set_sinks(*sinks, default_blueprint=blueprint)
         if viewer:
             try:
@@ -175,7 +213,8 @@ class Recorder:
             try:
                 tree = rr.urdf.UrdfTree.from_file_path(path, entity_path_prefix=f"robot-{space}",
                                                        frame_prefix=f"{space}/")
-                tree.log_urdf_to_recording(rec)
+                log_tree = getattr(tree, "log_to_recording", None) or tree.log_urdf_to_recording  # renamed in 0.46
+                log_tree(rec)
                 joints = {j.name: j for j in tree.joints()}
                 self._joints[space] = [joints[n] for n in names]
             except Exception as exc:  # a viewer-side nicety: never let it stop an experiment
@@ -246,9 +285,17 @@ class Recorder:
             centers=[centre], lengths=[spec["bottle_height"]], radii=[spec["bottle_radius"]],
             quaternions=[self.rr.Quaternion(xyzw=[q[1], q[2], q[3], q[0]])], colors=[(150, 200, 255, 120)]))
 
+    def catch_up(self):
+        """Continue after a resume: what the earlier processes recorded is in the earlier files, log only new data."""
+        for space in self.config.spaces:
+            runs = [st for (s, _), st in self.experiment.runs.items() if s == space]
+            self._band_done[space] = min(len(st.history) for st in runs)
+            self.best[space] = max(st.best_reward for st in runs)
+
     def service(self, elapsed, episodes_per_second, live_workers):
+        """Throughput and live workers at ``elapsed`` seconds of this process (continuing earlier processes')."""
         rr, rec = self.rr, self.rec
-        rec.set_time("elapsed", duration=float(elapsed))
+        rec.set_time("elapsed", duration=self.elapsed_offset + float(elapsed))
         rec.log("/service/episodes_per_second", rr.Scalars(float(episodes_per_second)))
         rec.log("/service/live_workers", rr.Scalars(float(live_workers)))
         rec.reset_time()
@@ -257,5 +304,12 @@ class Recorder:
         self.rec.log("/log", self.rr.TextLog(text, level=level))
 
     def close(self):
-        self.rec.flush()
-        self.rec.disconnect()
+        """Flush and close every sink; a failing live connection is logged, never raised (the file is kept)."""
+        try:
+            self.rec.flush(timeout_sec=10.0)
+        except Exception as exc:  # e.g. the viewer went away: the file sink has been flushed before the error
+            log.warning("the live Rerun connection failed (%s); %s is written", exc, self.path)
+        try:
+            self.rec.disconnect()
+        except Exception as exc:  # pragma: no cover - rerun raises only for broken sinks
+            log.warning("closing the Rerun recording failed (%s)", exc)

@@ -9,14 +9,24 @@ from __future__ import annotations
 import logging
 import os
 import queue
-import signal
+import sys
 import threading
 import time
 
 import numpy as np
 
 import protocol
-from protocol import STATUS_OK, Ack, Keys, Lease, ProtocolError, ResultBatch, Wait, WorkRequest
+from protocol import (
+    STATUS_OK,
+    Ack,
+    Keys,
+    Lease,
+    ProtocolError,
+    ResultBatch,
+    Wait,
+    WorkRequest,
+)
+from protocol.cli import install_stop_handlers
 
 from . import cmaes
 from .experiment import Experiment, ExperimentConfig
@@ -79,28 +89,42 @@ class Coordinator:
         self._done_results = self.experiment.episodes_done()
         self._results_at_start = self._done_results
         self._progress = None
-        if progress:
-            try:
-                from tqdm import tqdm
-
-                self._progress = tqdm(total=self.experiment.total_episodes, initial=self._done_results,
-                                      unit="ep", dynamic_ncols=True, desc=config.problem)
-            except ImportError:  # pragma: no cover
-                self._progress = None
+        self._want_progress = progress  # the bar starts with the first result, so that its rate (and ETA) does
+        # not include the start-up (numba compilation on a first run, workers joining)
         self._t0 = time.perf_counter()
         self._last_postfix = 0.0
         self._last_service_log = 0.0
         self.stop_requested = threading.Event()
+        self._previous = self._previous_summary() if records else {}
+        self._elapsed_before = float(self._previous.get("wall_seconds", 0.0))
         self.recorder = None
         if record or viewer or viewer_url:
-            from .recording import Recorder
+            from .recording import Recorder, next_segment
 
-            self.recorder = Recorder(os.path.join(out_dir, RECORDING), self.experiment, viewer=viewer,
-                                     connect=viewer_url)
-            for rec in records:  # a resumed experiment's recording starts with its history
-                self._record_generation(rec)
+            path = os.path.join(out_dir, RECORDING)
+            segment = records and os.path.exists(path)
+            if segment:  # continue the recording in a new file: the viewer merges files of one recording id
+                path = next_segment(path)
+            self.recorder = Recorder(path, self.experiment, viewer=viewer, connect=viewer_url,
+                                     elapsed_offset=self._elapsed_before)
+            if segment:
+                self.recorder.catch_up()
+            else:
+                for rec in records:  # no recording of the earlier processes: start with the history
+                    self._record_generation(rec)
 
     # -- output folder --------------------------------------------------------------------------------------------
+    def _previous_summary(self):
+        """The summary.json of the processes that ran this experiment before (empty when there is none)."""
+        import json
+
+        try:
+            with open(os.path.join(self.out_dir, SUMMARY)) as f:
+                data = json.load(f)
+        except (OSError, ValueError):
+            return {}
+        return data if data.get("experiment") == self.experiment.id else {}
+
     def _prepare_folder(self, resume):
         os.makedirs(self.out_dir, exist_ok=True)
         self._valid_length = 0
@@ -115,10 +139,10 @@ class Coordinator:
         if header is None:
             raise OutputFolderError(f"{self.journal_path} is not an approxik experiment journal")
         if header["experiment"] != self.experiment.id:
-            raise OutputFolderError(
-                f"{self.out_dir} holds experiment {header['experiment']} ({header['config']['problem']}, "
-                f"{header['config']['runs']} runs x {header['config']['episodes']} episodes), not this one "
-                f"({self.experiment.id}); choose another --out")
+            other = header.get("config", {})
+            what = ", ".join(f"{k} {other[k]}" for k in ("problem", "runs", "episodes", "weight_index") if k in other)
+            raise OutputFolderError(f"{self.out_dir} holds experiment {header['experiment']} ({what}), not this one "
+                                    f"({self.experiment.id}); choose another --out")
         if not resume:
             raise OutputFolderError(f"{self.out_dir} already holds this experiment; pass --resume to continue it "
                                     "or choose another --out")
@@ -136,12 +160,17 @@ class Coordinator:
                 self.scheduler.add(new_tasks)
             if self.recorder is not None:
                 self._record_generation(rec)
+        if self._progress is None and self._want_progress:
+            self._start_progress()
         if self._progress is not None:
-            self._progress.update(1)
-            now = time.perf_counter()
-            if now - self._last_postfix > 0.5:
-                self._last_postfix = now
-                self._progress.set_postfix_str(self._postfix(), refresh=False)
+            try:
+                self._progress.update(1)
+                now = time.perf_counter()
+                if now - self._last_postfix > 0.5:
+                    self._last_postfix = now
+                    self._progress.set_postfix_str(self._postfix(), refresh=False)
+            except OSError:  # stderr went away (a closed pipe): keep working without the bar
+                self._drop_progress()
 
     def _record_generation(self, rec):
         space, run = rec["space"], rec["run"]
@@ -159,6 +188,22 @@ class Coordinator:
             elapsed = now - self._t0
             rate = (self._done_results - self._results_at_start) / elapsed if elapsed > 0 else 0.0
             self.recorder.service(elapsed, rate, len(self.live_workers))
+
+    def _start_progress(self):
+        self._want_progress = False
+        try:
+            from tqdm import tqdm
+
+            self._progress = tqdm(total=self.experiment.total_episodes, initial=self._done_results - 1,
+                                  unit="ep", dynamic_ncols=True, desc=self.config.problem)
+        except ImportError:  # pragma: no cover
+            self._progress = None
+        except OSError:
+            self._drop_progress()
+
+    def _drop_progress(self):
+        self._progress = None
+        silence(sys.stderr)
 
     def _postfix(self):
         parts = []
@@ -361,22 +406,31 @@ class Coordinator:
     def finish(self, status):
         """Close the journal and write ``episodes.parquet`` and ``summary.json`` (also after an interruption)."""
         self.journal.close()
-        if self.recorder is not None:
-            self.recorder.close()
         self._write_best()
         if self._progress is not None:
-            self._progress.set_postfix_str(self._postfix(), refresh=False)
-            self._progress.close()
+            try:
+                self._progress.set_postfix_str(self._postfix(), refresh=False)
+                self._progress.close()
+            except OSError:
+                self._drop_progress()
         wall = time.perf_counter() - self._t0
         records = self.experiment.generation_records
         cols = write_episodes(os.path.join(self.out_dir, EPISODES), self.config, records)
         counters = dict(self.counters, requeued=self.scheduler.requeued)
+        before = self._previous.get("counters", {})
+        total = {k: int(v) + int(before.get(k, 0)) for k, v in counters.items()}
         effective = {}
         for (space, _), state in self.experiment.runs.items():
             if space not in effective and hasattr(state, "es"):  # a sweep has no optimiser
                 effective[space] = cmaes.effective_options(state.es)
-        data = summary(self.config, cols, wall, status, counters, cma_effective=effective)
+        data = summary(self.config, cols, self._elapsed_before + wall, status, total, cma_effective=effective)
+        data["processes"] = int(self._previous.get("processes", 0)) + 1
+        this = self._done_results - self._results_at_start
+        data["this_process"] = {"episodes": this, "wall_seconds": wall,
+                                "episodes_per_second": this / wall if wall > 0 else 0.0, "counters": counters}
         write_summary(os.path.join(self.out_dir, SUMMARY), data)
+        if self.recorder is not None:
+            self.recorder.close()
         return data
 
     def _write_best(self):
@@ -396,10 +450,17 @@ class Coordinator:
         atomic_write(os.path.join(self.out_dir, BEST), buf.getvalue())
 
 
+def silence(stream):
+    """Point a standard stream whose reader is gone (a closed pipe) at /dev/null, so that writing, including the
+    interpreter's final flush, no longer raises."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, stream.fileno())
+        os.close(devnull)
+    except (OSError, ValueError):  # pragma: no cover - not a real file descriptor
+        pass
+
+
 def install_signal_handlers(stop_event):
     """SIGINT and SIGTERM set ``stop_event`` (the loops then checkpoint and exit cleanly)."""
-    def handler(signum, frame):
-        stop_event.set()
-
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, handler)
+    install_stop_handlers(stop_event)

@@ -5,9 +5,18 @@ endpoint is explicit; ``--zenoh-config FILE`` passes a complete Zenoh JSON5 conf
 other endpoints) on top of which the explicit options are applied.
 """
 import json
+import logging
 import os
+import sys
+import threading
 
-__all__ = ["add_zenoh_arguments", "zenoh_config", "open_session"]
+__all__ = ["add_zenoh_arguments", "zenoh_config", "open_session", "open_session_waiting", "SessionInterrupted"]
+
+log = logging.getLogger("approxik.session")
+
+
+class SessionInterrupted(Exception):
+    """The stop event was set while waiting for a router."""
 
 
 def add_zenoh_arguments(parser, mode, default_endpoint=None):
@@ -62,3 +71,47 @@ def open_session(mode, args, wait_for_router=False):
 
     endpoints = args.endpoints or ([args._default_endpoint] if args._default_endpoint else None)
     return zenoh.open(zenoh_config(mode, endpoints, args.zenoh_config, wait_for_router))
+
+
+def open_session_waiting(mode, args, stop, wait_for_router=True, interval=5.0, prog="approxik", out=sys.stderr):
+    """:func:`open_session`, saying what it waits for and giving up when ``stop`` is set.
+
+    A client that waits for its router blocks inside ``zenoh.open``; that runs in a helper thread here so that the
+    calling (main) thread keeps handling SIGINT/SIGTERM. Every ``interval`` seconds without a router one line
+    ``<prog>: waiting for a router at <endpoints>`` goes to ``out``.
+
+    Raises
+    ------
+    SessionInterrupted
+        ``stop`` was set before the session opened.
+    FileNotFoundError, zenoh.ZError
+        As :func:`open_session`.
+    """
+    endpoints = args.endpoints or ([args._default_endpoint] if args._default_endpoint else [])
+    box = {}
+    done = threading.Event()
+
+    def target():
+        try:
+            box["session"] = open_session(mode, args, wait_for_router)
+        except BaseException as exc:  # handed to the caller
+            box["error"] = exc
+        done.set()
+
+    threading.Thread(target=target, name="zenoh-open", daemon=True).start()
+    waited = 0.0
+    while not done.wait(min(interval, 0.2)):
+        if stop.is_set():
+            raise SessionInterrupted(f"interrupted while waiting for a router at {', '.join(endpoints)}")
+        waited += 0.2
+        if waited >= interval:
+            waited = 0.0
+            print(f"{prog}: waiting for a router at {', '.join(endpoints) or 'the configured endpoints'}",
+                  file=out, flush=True)
+    if "error" in box:
+        raise box["error"]
+    if stop.is_set():
+        box["session"].close()
+        raise SessionInterrupted("interrupted")
+    log.debug("session open (%s)", ", ".join(endpoints))
+    return box["session"]

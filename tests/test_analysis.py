@@ -1,4 +1,5 @@
 """Recordings, reports, reward surfaces and IK comparisons on tiny experiments."""
+import glob
 import os
 import subprocess
 import sys
@@ -6,8 +7,8 @@ import sys
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
-
 from conftest import ROOT
+
 from coordinator.experiment import ExperimentConfig
 from coordinator.outputs import sem
 from coordinator.service import Coordinator
@@ -102,10 +103,9 @@ def test_report_figure_and_table_match_the_episodes(experiment, tmp_path):
 
 def test_surface_through_the_service(tmp_path):
     out = str(tmp_path / "s")
-    proc = subprocess.run([sys.executable, "-m", "coordinator", "surface", "--problem", "viapoint", "--space",
-                           "joint", "--space", "cartesian-exact", "--episodes", "21", "--offsets", "-3000:3000:7",
-                           "--workers", "1", "--no-progress", "--out", out], cwd=ROOT, capture_output=True, text=True,
-                          timeout=300)
+    cmd = [sys.executable, "-m", "coordinator", "surface", "--problem", "viapoint", "--space", "joint", "--space",
+           "cartesian-exact", "--episodes", "21", "--workers", "1", "--no-progress", "--out", out]
+    proc = subprocess.run(cmd + ["--offsets", "-3000:3000:7"], cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
     assert os.path.getsize(os.path.join(out, "surface.png")) > 1000
     data = np.load(os.path.join(out, "surface.npz"))
@@ -119,15 +119,27 @@ def test_surface_through_the_service(tmp_path):
         w = base.copy()
         w[50] += 3000
         assert data[space][6] == approxik.make_problem("viapoint", space).evaluate(w)
-    sweep = pq.read_table(os.path.join(out, "sweep", "episodes.parquet")).to_pydict()
+    (sweep_dir,) = glob.glob(os.path.join(out, "sweep-w50-*"))
+    sweep = pq.read_table(os.path.join(sweep_dir, "episodes.parquet")).to_pydict()
     assert set(sweep["worker"]) == {next(iter(set(sweep["worker"])))} and sweep["worker"][0] != "in-process"
     _, ents = _chunks(os.path.join(out, "surface.rrd"))
     assert "/surface/reward/joint" in ents and "/surface/offset" in ents
+    # the same folder again with another weight: the learning phase is reused, the new sweep has its own folder
+    again = subprocess.run(cmd + ["--weight-index", "7", "--offsets", "-100:100:3"], cwd=ROOT, capture_output=True,
+                           text=True, timeout=300)
+    assert again.returncode == 0, again.stderr
+    assert len(glob.glob(os.path.join(out, "sweep-w*"))) == 2
+    data = np.load(os.path.join(out, "surface.npz"))
+    assert data["joint"][1] == best["joint/0/reward"]
+    # a bad weight index is refused before anything is learned
+    bad = subprocess.run(cmd[:-2] + ["--out", str(tmp_path / "bad"), "--weight-index", "300"], cwd=ROOT,
+                         capture_output=True, text=True, timeout=120)
+    assert bad.returncode == 2 and "--weight-index" in bad.stderr and not os.path.exists(tmp_path / "bad" / "learn")
 
 
 def test_compare_ik_shows_why_the_approximate_ik_helps(tmp_path):
-    from coordinator.commands import compare_ik
     from approxik.trajectories import trajectory
+    from coordinator.commands import compare_ik
 
     for name in ("line", "viapoint", "spiral"):
         poses = trajectory(name)

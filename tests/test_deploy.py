@@ -2,18 +2,28 @@
 import os
 import re
 import shlex
+import subprocess
 
 import pytest
 import yaml
-
 from conftest import ROOT
 
 COMPOSE = os.path.join(ROOT, "docker-compose.yml")
 
 
-def _substitute(value):
-    # ${VAR:-default} -> default, as compose does when VAR is unset
-    return re.sub(r"\$\{[A-Z_]+:-([^}]*)\}", r"\1", value)
+def _substitute(value, env=None):
+    """Compose's interpolation for the forms the file uses: ${VAR:-default}, ${VAR:+replacement}, $VAR."""
+    env = env or {}
+
+    def one(m):
+        name, op, arg = m.group(1), m.group(2), m.group(3)
+        value = env.get(name, "")
+        if op == ":-":
+            return value or arg
+        return _substitute(arg, env) if value else ""
+
+    value = re.sub(r"\$\{([A-Z_]+)(:-|:\+)([^}]*)\}", one, value)
+    return re.sub(r"\$([A-Z_]+)", lambda m: env.get(m.group(1), ""), value)
 
 
 def _services():
@@ -25,8 +35,7 @@ def _services():
 def _parsers():
     import argparse
 
-    from coordinator import cli
-    from coordinator import router
+    from coordinator import cli, router
     from protocol.session import add_zenoh_arguments
     from worker import main as worker_main
 
@@ -62,7 +71,8 @@ def test_compose_services_and_commands():
         scripts = f.read()
     for name, svc in services.items():
         command = svc["command"]
-        command = shlex.split(command) if isinstance(command, str) else [_substitute(str(c)) for c in command]
+        command = shlex.split(_substitute(command)) if isinstance(command, str) else [_substitute(str(c))
+                                                                                         for c in command]
         exe, args = command[0], command[1:]
         assert f"{exe} = " in scripts, f"{name}: {exe} is not a console script of the package"
         parsers[exe]().parse_args(args)  # raises SystemExit on an unknown option
@@ -71,6 +81,42 @@ def test_compose_services_and_commands():
     assert "container_name" not in worker and "ports" not in worker  # scalable with --scale worker=N
     assert worker["environment"]["APPROXIK_CONNECT"] == "tcp/router:7447"
     assert services["router"]["ports"] == ["7447:7447"]
+    # the coordinator's exit is the experiment's end: it is never restarted (exit 2 would loop)
+    assert services["coordinator"]["restart"] == "no"
+    assert "unless-stopped" not in {svc.get("restart") for svc in services.values()}
+    assert services["coordinator"]["user"] == "${UID:-1000}:${GID:-1000}"
+
+
+def test_compose_experiment_variables():
+    command = _services()["coordinator"]["command"]
+    parser = _parsers()["approxik-coordinator"]()
+    args = parser.parse_args(shlex.split(_substitute(command))[1:])
+    assert (args.problem, args.runs, args.episodes, args.cma) == ("viapoint", 30, None, "reference")
+    env = {"PROBLEM": "obstacle", "RUNS": "5", "EPISODES": "400", "CMA": "pycma",
+           "EXTRA": "--space joint --set penalty_vel=0"}
+    args = parser.parse_args(shlex.split(_substitute(command, env))[1:])
+    assert (args.problem, args.runs, args.episodes, args.cma, args.spaces) == ("obstacle", 5, 400, "pycma", ["joint"])
+    assert args.out == "/out/obstacle" and args.set == [("penalty_vel", 0)]
+
+
+def test_compose_file_is_valid_compose():
+    """``docker compose config`` where the Compose plugin exists; otherwise the compose-spec parser (an independent
+    implementation of the Compose Specification)."""
+    import shutil
+
+    docker = shutil.which("docker")
+    if docker and subprocess.run([docker, "compose", "version"], capture_output=True).returncode == 0:
+        res = subprocess.run([docker, "compose", "-f", COMPOSE, "config", "-q"], capture_output=True, text=True)
+        assert res.returncode == 0, res.stderr
+        return
+    from compose_spec import PyCompose
+
+    with open(COMPOSE) as f:
+        text = _substitute(f.read())  # compose interpolates the variables (here: their defaults) first
+    compose = PyCompose.from_yaml(text)
+    assert set(compose.service_names()) == {"router", "coordinator", "worker"}
+    with pytest.raises(ValueError):  # the parser does reject what Compose rejects
+        PyCompose.from_yaml(text.replace('restart: "no"', "restart: sometimes"))
 
 
 def test_dockerfile_installs_the_package():
@@ -93,3 +139,21 @@ def test_workers_wait_for_the_router():
     assert json.loads(cfg.get_json("scouting/multicast/enabled")) is False
     with pytest.raises(FileNotFoundError, match="not found"):
         zenoh_config("client", None, "/nonexistent.json5")
+
+
+def test_dockerfile_checks_the_installed_package_outside_the_source_tree():
+    with open(os.path.join(ROOT, "Dockerfile")) as f:
+        text = f.read()
+    run = text[text.index("RUN pip install"):]
+    # the import check must not see the copied sources: it runs after leaving and deleting them
+    assert run.index("rm -rf /opt/approxik") < run.index("python -c")
+    assert run.index("cd /") < run.index("python -c")
+    assert "import approxik, approxik.problems" in run
+
+
+def test_dockerignore_keeps_the_build_context_small():
+    with open(os.path.join(ROOT, ".dockerignore")) as f:
+        ignored = {line.strip() for line in f if line.strip() and not line.startswith("#")}
+    assert {".venv", ".git", "out", "tests"} <= ignored
+    for needed in ("approxik", "protocol", "coordinator", "worker", "pyproject.toml", "README.md"):
+        assert needed not in ignored

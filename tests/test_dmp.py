@@ -2,8 +2,12 @@ import numpy as np
 import pytest
 
 import approxik
-from approxik.dmp import CartesianDMP, DMP, dmp_constants
-from approxik.policies import run_cartesian_episode, run_cartesian_episode_python, run_joint_episode
+from approxik.dmp import DMP, CartesianDMP, dmp_constants
+from approxik.policies import (
+    run_cartesian_episode,
+    run_cartesian_episode_python,
+    run_joint_episode,
+)
 from approxik.rotations import quaternion_exp, quaternion_multiply
 
 T = np.linspace(0.0, 1.0, 101)

@@ -6,8 +6,8 @@ import sys
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
-
 from conftest import ROOT
+
 from coordinator.experiment import Experiment, ExperimentConfig
 from coordinator.outputs import sem
 from coordinator.service import Coordinator, OutputFolderError
@@ -73,7 +73,8 @@ def test_first_generation_matches_the_reference():
         exp = Experiment(cfg)
         (state,) = exp.runs.values()
         rewards = [exp.problems["joint"].evaluate(x) for x in state.X]
-        np.testing.assert_allclose(rewards, cases[f"{problem}/joint"]["rewards"], rtol=1e-4)
+        # the reference preset starts from C = I exactly, so the first generation is the reference's samples
+        np.testing.assert_allclose(rewards, cases[f"{problem}/joint"]["rewards"], rtol=1e-9)
 
 
 def test_resume_gives_identical_results(tmp_path):
@@ -85,6 +86,43 @@ def test_resume_gives_identical_results(tmp_path):
     assert resumed["status"] == "done"
     a, b = table(tmp_path / "full"), table(tmp_path / "part")
     assert a["reward"] == b["reward"] and a["episode"] == b["episode"]
+
+
+def test_resume_accumulates_the_summary_and_continues_the_recording(tmp_path):
+    cfg = small(runs=1, episodes=63, spaces=["joint"])
+    coord = Coordinator(cfg, str(tmp_path), progress=False, record=True)
+    original, count = coord.handle_result, [0]
+
+    def counting(result):
+        count[0] += 1
+        if count[0] >= 30:
+            coord.stop_requested.set()
+        return original(result)
+
+    coord.handle_result = counting
+    first = coord.finish(coord.run_in_process())
+    assert first["status"] == "interrupted" and first["processes"] == 1
+    size = os.path.getsize(tmp_path / "recording.rrd")
+    coord = Coordinator(cfg, str(tmp_path), resume=True, progress=False, record=True)
+    second = coord.finish(coord.run_in_process())
+    assert second["status"] == "done" and second["processes"] == 2 and second["episodes"] == 63
+    assert second["wall_seconds"] >= first["wall_seconds"] + second["this_process"]["wall_seconds"] - 1e-9
+    assert second["this_process"]["episodes"] == 63 - first["episodes"]
+    assert second["counters"]["accepted"] == first["counters"]["accepted"] + second["this_process"]["counters"][
+        "accepted"]
+    # the first process's recording is kept; the second continues it in a new file of the same recording
+    assert os.path.getsize(tmp_path / "recording.rrd") == size
+    from rerun.chunk import RrdReader
+
+    episodes = set()
+    for path in ("recording.rrd", "recording.2.rrd"):
+        reader = RrdReader(str(tmp_path / path))
+        for chunk in reader.stream().collect().stream():
+            if chunk.entity_path == "/learning/joint/mean":
+                rb = chunk.to_record_batch()
+                if "episode" in rb.schema.names:
+                    episodes.update(rb.column("episode").to_pylist())
+    assert episodes == set(range(1, 64))  # the band over both files covers every episode exactly once
 
 
 def test_torn_journal_tail_is_ignored(tmp_path):
@@ -124,13 +162,36 @@ def test_bad_options():
     (["--problem", "viapoint", "--episodes", "0"], "episodes"),
     (["--problem", "viapoint", "--space", "task-space"], "Unknown policy space"),
     (["--problem", "viapoint", "--runs", "-1"], "runs"),
+    (["--problem", "viapoint", "--set", "space=joint"], "use --space"),
+    (["--problem", "viapoint", "--set", "problem=obstacle"], "use --problem"),
+    (["--problem", "viapoint", "--set", "penalty_vel=[1, 2]"], "penalty_vel"),
+    (["--problem", "viapoint", "--log-level", "bogus"], "invalid --log-level 'BOGUS'"),
+    (["--problem", "viapoint", "--cma", "textbook"], "invalid choice: 'textbook'"),
 ])
 def test_cli_bad_input_exits_with_2(tmp_path, args, message):
     proc = subprocess.run([sys.executable, "-m", "coordinator", "run", *args, "--workers", "0", "--out",
                            str(tmp_path / "o")], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2, proc.stderr
     assert message in proc.stderr
+    last = proc.stderr.strip().splitlines()[-1]
+    assert "Traceback" not in proc.stderr and "error:" in last and message in last  # one line says what is wrong
     assert not (tmp_path / "o").exists()
+
+
+def test_cli_out_that_is_a_file_exits_with_2(tmp_path):
+    target = tmp_path / "a-file"
+    target.write_text("not a folder")
+    proc = subprocess.run([sys.executable, "-m", "coordinator", "run", "--problem", "viapoint", "--workers", "0",
+                           "--out", str(target)], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and "is a file" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_outputs_are_readable_by_others(tmp_path):
+    run_in_process(small(runs=1, episodes=21, spaces=["joint"]), tmp_path)
+    umask = os.umask(0)
+    os.umask(umask)
+    for name in ("episodes.parquet", "summary.json", "best.npz"):
+        assert os.stat(tmp_path / name).st_mode & 0o777 == 0o666 & ~umask, name
 
 
 def test_cli_refuses_a_folder_with_another_experiment(tmp_path):

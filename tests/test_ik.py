@@ -4,8 +4,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import approxik
-from approxik import ApproximateIK, ExactIK
-from approxik import _ik_kernels
+from approxik import ApproximateIK, ExactIK, _ik_kernels
 from approxik.rotations import matrix_from_quaternion
 
 ROBOT = approxik.iiwa14()

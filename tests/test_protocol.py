@@ -4,8 +4,21 @@ import pytest
 
 import approxik
 import protocol
-from protocol import (Ack, InvalidTask, Keys, Lease, MalformedMessage, Result, ResultBatch, Task, VersionMismatch,
-                      Wait, WorkRequest, decode, encode)
+from protocol import (
+    Ack,
+    InvalidTask,
+    Keys,
+    Lease,
+    MalformedMessage,
+    Result,
+    ResultBatch,
+    Task,
+    VersionMismatch,
+    Wait,
+    WorkRequest,
+    decode,
+    encode,
+)
 
 SPEC = approxik.make_problem("viapoint", "joint").spec
 

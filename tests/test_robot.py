@@ -4,7 +4,12 @@ import pytest
 
 import approxik
 from approxik.robot import Robot
-from approxik.rotations import log_map, matrix_from_quaternion, quaternion_from_matrix, rotvec_from_matrix
+from approxik.rotations import (
+    log_map,
+    matrix_from_quaternion,
+    quaternion_from_matrix,
+    rotvec_from_matrix,
+)
 
 
 def _pin_relative(robot, q_full_of_chain, model, data, fb, ft):

@@ -9,9 +9,9 @@ import time
 
 import numpy as np
 import pyarrow.parquet as pq
+from conftest import ROOT, client_session, spawn, start_worker, stop, wait_for
 
 import protocol
-from conftest import ROOT, client_session, spawn, start_worker, stop, wait_for
 from coordinator.experiment import ExperimentConfig
 from coordinator.scheduler import Scheduler
 from coordinator.service import Coordinator

@@ -13,7 +13,6 @@ import logging
 import os
 import queue
 import re
-import signal
 import socket
 import sys
 import threading
@@ -21,8 +20,23 @@ import time
 from collections import OrderedDict
 
 import protocol
-from protocol import STATUS_ERROR, STATUS_OK, Keys, Lease, ProtocolError, Result, ResultBatch, Wait, WorkRequest
-from protocol.session import add_zenoh_arguments, open_session
+from protocol import (
+    STATUS_ERROR,
+    STATUS_OK,
+    Keys,
+    Lease,
+    ProtocolError,
+    Result,
+    ResultBatch,
+    Wait,
+    WorkRequest,
+)
+from protocol.cli import add_log_argument, install_stop_handlers, setup_logging
+from protocol.session import (
+    SessionInterrupted,
+    add_zenoh_arguments,
+    open_session_waiting,
+)
 
 __all__ = ["Worker", "main"]
 
@@ -119,8 +133,10 @@ class Worker:
                 except ProtocolError as exc:
                     log.warning("bad ack: %s", exc)
                     return False
-            log.warning("results of lease %d not acknowledged (%s); retrying", lease_id, err)
+            log.debug("results of lease %d not acknowledged (%s); retrying", lease_id, err)
             self._sleep(min(2.0, 0.2 * 2**attempt))
+        log.warning("dropped the %d result(s) of lease %d: not acknowledged after 5 sends (%s); the coordinator "
+                    "re-queues them when the lease expires", len(results), lease_id, err)
         return False
 
     def _request_lease(self):
@@ -201,9 +217,9 @@ def main(argv=None):
     add_zenoh_arguments(parser, "client", "tcp/127.0.0.1:7447")
     parser.add_argument("--id", default=None, help="worker id (default: hostname-pid)")
     parser.add_argument("--max-tasks", type=int, default=256, help="largest lease to accept (default: 256)")
-    parser.add_argument("--log-level", default=os.environ.get("APPROXIK_LOG", "WARNING"))
+    add_log_argument(parser)
     args = parser.parse_args(argv)
-    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    setup_logging(parser, args.log_level)
     try:
         keys = Keys(args.namespace)
         worker_id = protocol.check_namespace(args.id or default_worker_id())
@@ -212,13 +228,14 @@ def main(argv=None):
     except ValueError as exc:
         parser.error(str(exc))
     stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    install_stop_handlers(stop)
     try:
-        session = open_session("client", args, wait_for_router=True)
+        session = open_session_waiting("client", args, stop, prog="approxik-worker")
     except FileNotFoundError as exc:
         print(f"approxik-worker: {exc}", file=sys.stderr)
         return 2
+    except SessionInterrupted:
+        return 130
     with session:
         worker = Worker(session, keys, worker_id, max_tasks=args.max_tasks)
         worker.stop = stop

@@ -71,8 +71,8 @@ def default_spec(name, space):
         raise ValueError(f"Unknown problem {name!r}; expected one of {', '.join(PROBLEMS)}")
     if space not in SPACES:
         raise ValueError(f"Unknown policy space {space!r}; expected one of {', '.join(SPACES)}")
-    spec = copy.deepcopy(_DEFAULTS[name])
-    spec.update(copy.deepcopy(COMMON))
+    spec = copy.deepcopy(COMMON)
+    spec.update(copy.deepcopy(_DEFAULTS[name]))  # a problem may change a common default
     spec["initial_sigma"] = float(spec["initial_sigma"][space])
     spec["space"] = space
     return spec

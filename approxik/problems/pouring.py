@@ -71,6 +71,11 @@ POURING = {
     "fall_reward": -1000.0,
     "clip": True,
     "initial_sigma": {"joint": 60.0, "cartesian-approx": 30.0, "cartesian-exact": 30.0},
+    # pouring is a rotation task: with the kinematic problems' w_rot = 0.001 the reference's approximate IK stops
+    # before it turns the bottle (each step's commanded tilt is below its gradient tolerance), and the closed-loop
+    # Cartesian DMP never tilts it. The paper gives no weights for pouring; the reference weights its other
+    # orientation task, throwing, with w_rot = 1.0.
+    "rotation_weight": 1.0,
 }
 
 #: Bottle orientation in the flange frame: bottle x = flange z, bottle y = -flange y, bottle z = flange x.

@@ -1,0 +1,47 @@
+"""Command-line behaviour a new user meets: waiting for a router, interrupts, bad input."""
+import signal
+import subprocess
+import sys
+import threading
+
+import pytest
+from conftest import ROOT, _env, free_port
+
+pytestmark = pytest.mark.slow
+
+
+def _lines_until(proc, needle, timeout):
+    """Read ``proc.stderr`` lines until one contains ``needle`` (or ``timeout`` s pass); returns what was read."""
+    seen = []
+    found = threading.Event()
+
+    def reader():
+        for line in proc.stderr:
+            seen.append(line)
+            if needle in line:
+                found.set()
+                return
+
+    threading.Thread(target=reader, daemon=True).start()
+    found.wait(timeout)
+    return found.is_set(), seen
+
+
+@pytest.mark.parametrize("module, extra", [("worker", []), ("coordinator", ["--problem", "viapoint", "--runs", "1",
+                                                                           "--episodes", "21", "--no-progress"])])
+def test_waits_for_a_router_visibly_and_honours_sigterm(tmp_path, module, extra):
+    port = free_port()  # nothing listens here
+    cmd = [sys.executable, "-m", module, "--connect", f"tcp/127.0.0.1:{port}", *extra]
+    if module == "coordinator":
+        cmd += ["--out", str(tmp_path / "out")]
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=_env(), stderr=subprocess.PIPE, stdout=subprocess.DEVNULL,
+                            text=True, start_new_session=True)
+    try:
+        found, seen = _lines_until(proc, f"waiting for a router at tcp/127.0.0.1:{port}", timeout=120)
+        assert found, seen
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(60) == 130
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
