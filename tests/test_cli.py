@@ -27,13 +27,15 @@ def _lines_until(proc, needle, timeout):
     return found.is_set(), seen
 
 
-@pytest.mark.parametrize("module, extra", [("worker", []), ("coordinator", ["--problem", "viapoint", "--runs", "1",
-                                                                           "--episodes", "21", "--no-progress"])])
-def test_waits_for_a_router_visibly_and_honours_sigterm(tmp_path, module, extra):
+@pytest.mark.parametrize("role", ["worker", "coordinator"])
+def test_waits_for_a_router_visibly_and_honours_sigterm(tmp_path, role):
     port = free_port()  # nothing listens here
-    cmd = [sys.executable, "-m", module, "--connect", f"tcp/127.0.0.1:{port}", *extra]
-    if module == "coordinator":
-        cmd += ["--out", str(tmp_path / "out")]
+    if role == "worker":
+        cmd = [sys.executable, "-m", "worker"]
+    else:  # approxik-coordinator
+        cmd = [sys.executable, "-m", "coordinator", "coordinator", "--problem", "viapoint", "--runs", "1",
+               "--episodes", "21", "--no-progress", "--out", str(tmp_path / "out")]
+    cmd += ["--connect", f"tcp/127.0.0.1:{port}"]
     proc = subprocess.Popen(cmd, cwd=ROOT, env=_env(), stderr=subprocess.PIPE, stdout=subprocess.DEVNULL,
                             text=True, start_new_session=True)
     try:
