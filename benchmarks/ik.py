@@ -120,16 +120,21 @@ def main():
             ApproximateIK(robot, 1.0, 1.0, restarts=0),
             ApproximateIK(robot),
         ),
-        "approximate IK (lbfgsb)": (
-            ApproximateIK(robot, 1.0, 1.0, method="lbfgsb", restarts=5, gradient_tolerance=1e-12,
-                          function_tolerance=1e-16),
-            ApproximateIK(robot, 1.0, 1.0, method="lbfgsb", gradient_tolerance=1e-12, function_tolerance=1e-16),
-            ApproximateIK(robot, method="lbfgsb", gradient_tolerance=1e-12, function_tolerance=1e-16),
-        ),
-        "approximate IK (lbfgsb, reference stopping)": (
+        "approximate IK (reference L-BFGS-B, compiled)": (
             ApproximateIK(robot, 1.0, 1.0, method="lbfgsb", restarts=5),
             ApproximateIK(robot, 1.0, 1.0, method="lbfgsb"),
             ApproximateIK(robot, method="lbfgsb"),
+        ),
+        "approximate IK (scipy L-BFGS-B, tight)": (
+            ApproximateIK(robot, 1.0, 1.0, method="scipy", restarts=5, gradient_tolerance=1e-12,
+                          function_tolerance=1e-16),
+            ApproximateIK(robot, 1.0, 1.0, method="scipy", gradient_tolerance=1e-12, function_tolerance=1e-16),
+            ApproximateIK(robot, method="scipy", gradient_tolerance=1e-12, function_tolerance=1e-16),
+        ),
+        "approximate IK (scipy L-BFGS-B, reference stopping)": (
+            ApproximateIK(robot, 1.0, 1.0, method="scipy", restarts=5),
+            ApproximateIK(robot, 1.0, 1.0, method="scipy"),
+            ApproximateIK(robot, method="scipy"),
         ),
         "exact IK (KDL NR, eps 1e-5, 150 it.)": (ExactIK(robot), ExactIK(robot), ExactIK(robot)),
         "pinocchio Python LM (baseline)": (

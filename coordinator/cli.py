@@ -79,6 +79,9 @@ def add_experiment_arguments(parser):
     g.add_argument("--resume", action="store_true", help="continue the experiment in --out")
     g.add_argument("--resume-if-present", action="store_true",
                    help="continue the experiment in --out if it has one, else start it (for restarting services)")
+    g.add_argument("--repair-journal", action="store_true",
+                   help="with --resume: if a record in the middle of the journal is damaged, keep a copy of the "
+                        "file and continue from the records before the damage")
     g.add_argument("--failure-reward", type=float, default=-1e6,
                    help="reward of an episode that failed --max-attempts times (default: -1e6)")
     g.add_argument("--max-attempts", type=int, default=3, help="attempts per episode (default: 3)")
@@ -120,6 +123,7 @@ def _make_coordinator(args, cfg):
     scheduler = Scheduler(max_attempts=cfg.max_attempts, lease_timeout=args.lease_timeout, batch_size=args.batch)
     resume = args.resume or (args.resume_if_present and os.path.exists(os.path.join(out, JOURNAL)))
     return Coordinator(cfg, out, resume=resume, scheduler=scheduler, progress=not args.no_progress,
+                       repair_journal=args.repair_journal,
                        record=not args.no_recording, viewer=args.viewer, viewer_url=args.viewer_url)
 
 
@@ -195,9 +199,27 @@ def coordinator_main(argv=None):
         return EXIT_USAGE
     except SessionInterrupted:
         return _finish(coord, "interrupted")
+    return _serve_and_finish(parser, coord, lambda: _serve_session(coord, session, keys))
+
+
+def _serve_session(coord, session, keys):
     with session:
-        status = coord.serve(session, keys)
-    return _finish(coord, status)
+        return coord.serve(session, keys)
+
+
+def _serve_and_finish(parser, coord, serve):
+    """Run ``serve()`` and write the outputs; the service's own failures end with one clear line."""
+    try:
+        return _finish(coord, serve())
+    except NamespaceBusy as exc:
+        coord.release()
+        print(f"{parser.prog}: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except DiskError as exc:
+        coord.release()
+        print(f"{parser.prog}: error: {exc}. Every completed generation is in {coord.journal_path}: fix the disk "
+              "and run the same command with --resume to continue.", file=sys.stderr)
+        return EXIT_ERROR
 
 
 # --- approxik run ------------------------------------------------------------------------------------------------------
@@ -276,7 +298,7 @@ def run_embedded(coord, workers, log_level="WARNING"):
 def run_main(args, parser):
     cfg, coord = _prepare(parser, args)
     install_signal_handlers(coord.stop_requested)
-    return _finish(coord, run_embedded(coord, args.workers, args.log_level))
+    return _serve_and_finish(parser, coord, lambda: run_embedded(coord, args.workers, args.log_level))
 
 
 def main(argv=None):

@@ -14,7 +14,23 @@ import zlib
 
 import msgpack
 
-__all__ = ["Journal", "atomic_write", "read_journal"]
+__all__ = ["Journal", "atomic_write", "read_journal", "scan_journal", "JournalDamaged", "DiskError",
+           "repair_journal"]
+
+
+class DiskError(OSError):
+    """Writing an output or the journal failed (disk full, read-only, gone); the message names the file."""
+
+
+class JournalDamaged(ValueError):
+    """A record before the end of the journal is damaged (not a torn last record): resuming would drop intact
+    records after it."""
+
+    def __init__(self, path, offset, intact_after):
+        self.path, self.offset, self.intact_after = path, offset, intact_after
+        super().__init__(f"{path} is damaged at byte {offset}: {intact_after} intact record(s) follow the damaged "
+                         "one, so this is not a torn last record. Resuming would lose them; pass --repair-journal "
+                         "to keep a copy of the file and continue from the last record before the damage")
 
 _MAGIC = b"AXJ1"
 _HEADER = struct.Struct("<4sII")
@@ -36,7 +52,10 @@ def atomic_write(path, data):
     if isinstance(data, str):
         data = data.encode()
     folder = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", dir=folder)
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=".tmp-", dir=folder)
+    except OSError as exc:
+        raise DiskError(exc.errno, f"cannot write {path}: {exc.strerror or exc}") from exc
     try:
         os.fchmod(fd, _FILE_MODE)
         with os.fdopen(fd, "wb") as f:
@@ -44,30 +63,88 @@ def atomic_write(path, data):
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as exc:
         if os.path.exists(tmp):
             os.unlink(tmp)
+        if isinstance(exc, OSError) and not isinstance(exc, DiskError):
+            raise DiskError(exc.errno, f"cannot write {path}: {exc.strerror or exc}") from exc
         raise
 
 
 _FILE_MODE = _file_mode()
 
 
-def read_journal(path):
-    """Records of a journal file and the byte offset where the valid part ends."""
+def _frame_at(data, pos):
+    """The payload of a valid record at ``pos`` (None if there is none) and the offset after it."""
+    if pos + _HEADER.size > len(data):
+        return None, pos
+    magic, length, crc = _HEADER.unpack_from(data, pos)
+    start = pos + _HEADER.size
+    payload = data[start:start + length]
+    if magic != _MAGIC or len(payload) != length or zlib.crc32(payload) != crc:
+        return None, pos
+    return payload, start + length
+
+
+def scan_journal(path):
+    """Read a journal: (records, valid_length, intact_after).
+
+    ``valid_length`` is where the valid prefix ends; ``intact_after`` counts the valid records found after it (0
+    for a clean file or a torn last record, > 0 when a record in the middle is damaged).
+    """
     records = []
     with open(path, "rb") as f:
         data = f.read()
     pos = 0
-    while pos + _HEADER.size <= len(data):
-        magic, length, crc = _HEADER.unpack_from(data, pos)
-        start = pos + _HEADER.size
-        payload = data[start:start + length]
-        if magic != _MAGIC or len(payload) != length or zlib.crc32(payload) != crc:
+    while True:
+        payload, end = _frame_at(data, pos)
+        if payload is None:
             break
-        records.append(msgpack.unpackb(payload, raw=False, strict_map_key=False))
-        pos = start + length
+        try:
+            records.append(msgpack.unpackb(payload, raw=False, strict_map_key=False))
+        except Exception:  # a frame with a valid checksum but no record in it: treat as damage
+            break
+        pos = end
+    intact = 0
+    k = data.find(_MAGIC, pos + 1)
+    while k != -1:
+        payload, end = _frame_at(data, k)
+        if payload is not None:
+            intact += 1
+            k = data.find(_MAGIC, end)
+        else:
+            k = data.find(_MAGIC, k + 1)
+    return records, pos, intact
+
+
+def read_journal(path):
+    """Records of a journal file and the byte offset where the valid part ends.
+
+    A torn last record (a crash while appending) is ignored; a damaged record with intact records after it raises
+    :class:`JournalDamaged`.
+    """
+    records, pos, intact = scan_journal(path)
+    if intact:
+        raise JournalDamaged(path, pos, intact)
     return records, pos
+
+
+def repair_journal(path):
+    """Keep a copy of a damaged journal (``<path>.damaged-<n>``) and cut it back to its valid prefix.
+
+    Returns (records, valid_length, copy path).
+    """
+    import shutil
+
+    records, pos, _ = scan_journal(path)
+    n = 1
+    while os.path.exists(f"{path}.damaged-{n}"):
+        n += 1
+    copy = f"{path}.damaged-{n}"
+    shutil.copy2(path, copy)
+    with open(path, "r+b") as f:
+        f.truncate(pos)
+    return records, pos, copy
 
 
 class Journal:
@@ -83,19 +160,30 @@ class Journal:
         self._f = open(path, "ab")
 
     def append(self, record):
+        """Append one record (flushed at once); raises :class:`DiskError` naming the file when writing fails."""
         payload = msgpack.packb(record, use_bin_type=True)
-        self._f.write(_HEADER.pack(_MAGIC, len(payload), zlib.crc32(payload)) + payload)
-        self._f.flush()
-        now = time.monotonic()
-        if now - self._last_sync >= self.fsync_interval:
-            os.fsync(self._f.fileno())
-            self._last_sync = now
+        try:
+            self._f.write(_HEADER.pack(_MAGIC, len(payload), zlib.crc32(payload)) + payload)
+            self._f.flush()
+            now = time.monotonic()
+            if now - self._last_sync >= self.fsync_interval:
+                os.fsync(self._f.fileno())
+                self._last_sync = now
+        except OSError as exc:
+            raise DiskError(exc.errno, f"cannot write the journal {self.path}: {exc.strerror or exc}") from exc
 
     def close(self):
         if not self._f.closed:
-            self._f.flush()
-            os.fsync(self._f.fileno())
-            self._f.close()
+            try:
+                self._f.flush()
+                os.fsync(self._f.fileno())
+            except OSError:  # already reported by append; what reached the file stays valid
+                pass
+            finally:
+                try:
+                    self._f.close()
+                except OSError:
+                    pass
 
     def __enter__(self):
         return self

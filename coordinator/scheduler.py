@@ -2,20 +2,27 @@
 
 Pure bookkeeping without I/O or clocks of its own (every call gets ``now``), so it is tested directly.
 
-* ``lease(worker, ...)`` hands the oldest queued tasks to a free worker until a deadline; each hand-out is one
-  attempt of the task.
-* ``complete(result)`` accepts the first result for a task key (space, run, generation, index); duplicates and
-  results for tasks that are not outstanding are dropped and counted.
+* ``lease(worker, ...)`` hands the oldest queued tasks to a free worker until a deadline (never later than
+  ``lease_timeout``), with an unguessable token.
+* ``complete(result, ok, lease_id, token)`` accepts the first result for a task key (space, run, generation, index)
+  from the holder of a lease that contains it (the current lease, or an earlier one that was lost while the task is
+  still outstanding); results without that lease's token are rejected; duplicates and results for tasks that are
+  not outstanding are dropped and counted.
 * ``worker_gone(worker)`` (liveliness DELETE) and ``expire(now)`` (a frozen or partitioned worker) put the tasks of
   those leases back at the front of the queue.
-* A task whose attempts end in an error or a lost lease ``max_attempts`` times is finalised as failed; the caller
-  gives it a finite penalty reward.
+* Attempts are evaluation failures: an error result for the task, or the death of a worker while the task was the
+  one it was executing (the first unfinished task of its oldest lease). A task that fails ``max_attempts`` times is
+  finalised as failed; the caller gives it a finite penalty reward. Infrastructure losses (expired leases, the other
+  tasks of a vanished worker, router restarts, partitions) re-queue a task without counting an attempt, up to the
+  separate cap ``max_losses``.
 """
 from __future__ import annotations
 
 import math
 from collections import OrderedDict, deque
 from dataclasses import dataclass, field
+
+from protocol import new_token
 
 __all__ = ["Scheduler", "LeaseRecord", "Outcome"]
 
@@ -26,24 +33,33 @@ class LeaseRecord:
     worker: str
     keys: list
     deadline: float
+    token: str = ""
 
 
 @dataclass
 class _TaskState:
     task: object
-    attempts: int = 0
+    handouts: int = 0
+    failures: int = 0  # error results and worker deaths while evaluating it
+    losses: int = 0  # leases lost for other reasons
     lease_id: int | None = None
     errors: list = field(default_factory=list)
 
 
 @dataclass
 class Outcome:
-    """What ``complete``/``worker_gone``/``expire`` decided for one task."""
+    """What ``complete``/``worker_gone``/``expire`` decided for one task.
+
+    ``status``: "accepted", "duplicate", "rejected" (not from the lease's holder), "retry" (an attempt failed,
+    queued again), "requeued" (lost without counting an attempt) or "failed" (no attempts left). ``attempts`` is
+    the number of hand-outs of the task.
+    """
 
     key: tuple
-    status: str  # "accepted", "duplicate", "retry", "failed"
+    status: str
     result: object = None
     errors: list = field(default_factory=list)
+    attempts: int = 0
 
 
 class Scheduler:
@@ -52,27 +68,39 @@ class Scheduler:
     Parameters
     ----------
     max_attempts : int, optional (default: 3)
-        Attempts (hand-outs that ended in an error or a lost lease) before a task is failed.
+        Evaluation failures (error results, deaths of the evaluating worker) before a task is failed.
     lease_timeout : float, optional (default: 60.0)
-        Minimum lease duration [s]; leases last ``max(lease_timeout, 5 * predicted work)``.
+        Lease duration [s]: a worker that has not answered by then is taken as lost. A lease never carries more
+        predicted work than a fifth of it.
     target_lease_seconds : float, optional (default: 0.1)
         Adaptive batching: a lease carries about this much work for the requesting worker [s].
     batch_size : int, optional
-        A fixed number of tasks per lease instead of the adaptive rule.
+        A fixed number of tasks per lease instead of the adaptive rule (still capped by the lease timeout).
+    max_losses : int, optional (default: 100)
+        Infrastructure losses of one task (expired leases, vanished workers) before it is failed.
     """
 
-    def __init__(self, max_attempts=3, lease_timeout=60.0, target_lease_seconds=0.1, batch_size=None):
+    #: Lost leases remembered so that their holder's late results are still accepted.
+    RETIRED_LEASES = 4096
+
+    def __init__(self, max_attempts=3, lease_timeout=60.0, target_lease_seconds=0.1, batch_size=None,
+                 max_losses=100):
         self.max_attempts = int(max_attempts)
         self.lease_timeout = float(lease_timeout)
+        if not (math.isfinite(self.lease_timeout) and self.lease_timeout > 0):
+            raise ValueError(f"Expected a finite lease_timeout > 0, got {lease_timeout!r}")
         self.target_lease_seconds = float(target_lease_seconds)
         self.batch_size = None if batch_size is None else int(batch_size)
+        self.max_losses = int(max_losses)
         self._queue = deque()  # keys, oldest first
         self._tasks = OrderedDict()  # key -> _TaskState for every outstanding task
         self._leases = {}  # lease_id -> LeaseRecord
+        self._retired = OrderedDict()  # lease_id -> LeaseRecord of lost leases (bounded)
         self._next_lease = 1
         self.duplicates = 0
         self.stale = 0
         self.requeued = 0
+        self.rejected = 0
 
     # -- queue --------------------------------------------------------------------------------------------------
     def add(self, tasks):
@@ -99,19 +127,26 @@ class Scheduler:
         return self._leases
 
     def batch_for(self, max_tasks, seconds_per_task, n_workers):
-        """How many tasks to put in a lease for a worker."""
+        """How many tasks to put in a lease for a worker (reported speeds are clamped to [0, lease_timeout])."""
+        if math.isnan(seconds_per_task) or seconds_per_task < 0:
+            seconds_per_task = 0.0  # unknown
+        seconds_per_task = min(seconds_per_task, self.lease_timeout)  # inf: as slow as a lease allows
+        max_tasks = max(1, int(max_tasks))
+        # a lease must be done well within its deadline
+        fit = int(min(0.2 * self.lease_timeout / seconds_per_task, max_tasks)) if seconds_per_task > 0 else max_tasks
         if self.batch_size is not None:
-            return max(1, min(self.batch_size, max_tasks))
+            return max(1, min(self.batch_size, max_tasks, fit))
         if seconds_per_task > 0:
-            n = int(self.target_lease_seconds / seconds_per_task)
+            n = int(min(self.target_lease_seconds / seconds_per_task, 1 << 20))
         else:
             n = 1  # unknown speed: start small, the worker reports its speed with the next request
         # leave work for the others (workers prefetch one lease ahead): at most half an even share of the queue
         share = math.ceil(len(self._queue) / (2 * max(1, n_workers)))
-        return max(1, min(n, max_tasks, share))
+        return max(1, min(n, max_tasks, share, fit))
 
     def lease(self, worker, max_tasks, seconds_per_task, n_workers, now):
-        """Lease queued tasks to ``worker``; returns (lease_id, deadline, tasks) or None when nothing is queued.
+        """Lease queued tasks to ``worker``; returns (lease_id, deadline_s, tasks, token) or None when nothing is
+        queued.
 
         Every task's ``attempt`` is set to its hand-out count (1 for the first).
         """
@@ -124,15 +159,14 @@ class Scheduler:
         while self._queue and len(keys) < n:
             key = self._queue.popleft()
             st = self._tasks[key]
-            st.attempts += 1
+            st.handouts += 1
             st.lease_id = lease_id
-            st.task.attempt = st.attempts
+            st.task.attempt = st.handouts
             keys.append(key)
             tasks.append(st.task)
-        predicted = max(seconds_per_task, 0.0) * len(keys)
-        deadline = now + max(self.lease_timeout, 5.0 * predicted)
-        self._leases[lease_id] = LeaseRecord(lease_id, worker, keys, deadline)
-        return lease_id, deadline - now, tasks
+        token = new_token()
+        self._leases[lease_id] = LeaseRecord(lease_id, worker, keys, now + self.lease_timeout, token)
+        return lease_id, self.lease_timeout, tasks, token
 
     # -- results ------------------------------------------------------------------------------------------------
     def _release(self, key):
@@ -145,7 +179,15 @@ class Scheduler:
         st.lease_id = None
         return st
 
-    def complete(self, result, ok):
+    def holds(self, key, lease_id, token):
+        """Whether ``(lease_id, token)`` is a lease that contains task ``key``: the task's current lease, or a lost
+        earlier lease of it (whose holder may still deliver)."""
+        rec = self._leases.get(lease_id) or self._retired.get(lease_id)
+        if rec is None or not token or rec.token != token:
+            return False
+        return key in rec.keys or (rec.lease_id in self._retired and key in rec.lost_keys)
+
+    def complete(self, result, ok, lease_id=None, token=None):
         """Record a worker's result for ``result.key``.
 
         Parameters
@@ -153,61 +195,92 @@ class Scheduler:
         result : object with ``key`` and ``error``
         ok : bool
             The worker evaluated the task (status ok); False for an error result.
+        lease_id, token : int, str
+            The lease the result claims to answer; it must contain the task and carry this token.
 
         Returns
         -------
         Outcome
             "accepted" (ok, first result), "duplicate" (not outstanding: already done or never queued),
-            "retry" (error, queued again) or "failed" (error on the last attempt).
+            "rejected" (not from a holder of the task), "retry" (error, queued again) or "failed" (error on the
+            last attempt).
         """
         key = result.key
         st = self._tasks.get(key)
         if st is None:
             self.duplicates += 1
             return Outcome(key, "duplicate", result)
+        if not self.holds(key, lease_id, token):
+            self.rejected += 1
+            return Outcome(key, "rejected", result, attempts=st.handouts)
         if st.lease_id is None and key in self._queue:
-            # a late answer from an earlier, expired lease: still the first result, so take it
+            # a late answer from an earlier, lost lease: still the first result, so take it
             self._queue.remove(key)
         if ok:
             self._release(key)
             del self._tasks[key]
-            return Outcome(key, "accepted", result)
+            return Outcome(key, "accepted", result, attempts=st.handouts)
         st.errors.append(result.error)
+        st.failures += 1
         return self._retry_or_fail(key)
 
-    def _retry_or_fail(self, key):
+    def _retry_or_fail(self, key, counted=True):
         st = self._release(key)
-        if st.attempts >= self.max_attempts:
+        if st.failures >= self.max_attempts or st.losses >= self.max_losses:
             del self._tasks[key]
             if key in self._queue:
                 self._queue.remove(key)
-            return Outcome(key, "failed", None, list(st.errors))
+            return Outcome(key, "failed", None, list(st.errors), st.handouts)
         if key not in self._queue:
             self._queue.appendleft(key)
             self.requeued += 1
-        return Outcome(key, "retry", None, list(st.errors))
+        return Outcome(key, "retry" if counted else "requeued", None, list(st.errors), st.handouts)
 
-    def _lose(self, lease_ids, reason):
-        outcomes = []
-        for lid in lease_ids:
+    def _retire(self, rec, lost_keys):
+        rec.lost_keys = set(lost_keys)
+        self._retired[rec.lease_id] = rec
+        while len(self._retired) > self.RETIRED_LEASES:
+            self._retired.popitem(last=False)
+
+    def _lose(self, lease_ids, reason, executing=None):
+        """Re-queue the outstanding tasks of these leases; the task in ``executing`` counts as a failure."""
+        per_lease = {}
+        for lid in sorted(lease_ids, reverse=True):  # the oldest lease's tasks end up at the very front
             rec = self._leases.get(lid)
             if rec is None:
                 continue
             lease_outcomes = []
+            lost = []
             for key in list(reversed(rec.keys)):  # re-queued at the front, in their original order
                 st = self._tasks.get(key)
                 if st is None or st.lease_id != lid:
                     continue
-                st.errors.append(reason)
-                lease_outcomes.append(self._retry_or_fail(key))
-            outcomes.extend(reversed(lease_outcomes))
+                lost.append(key)
+                if key == executing:
+                    st.failures += 1
+                    st.errors.append(f"{reason} while evaluating it")
+                    lease_outcomes.append(self._retry_or_fail(key))
+                else:
+                    st.losses += 1
+                    if st.losses >= self.max_losses:
+                        st.errors.append(f"lost {st.losses} times ({reason})")
+                    lease_outcomes.append(self._retry_or_fail(key, counted=False))
+            per_lease[lid] = list(reversed(lease_outcomes))
             self._leases.pop(lid, None)
-        return outcomes
+            self._retire(rec, lost)
+        return [o for lid in sorted(per_lease) for o in per_lease[lid]]
 
     def worker_gone(self, worker):
-        """The worker's liveliness token disappeared: re-queue its leased tasks at once."""
-        lids = [lid for lid, rec in self._leases.items() if rec.worker == worker]
-        return self._lose(lids, f"worker {worker} disappeared")
+        """The worker's liveliness token disappeared: re-queue its leased tasks at once.
+
+        The first unfinished task of its oldest lease is the one it was evaluating: that counts as an attempt.
+        """
+        lids = sorted(lid for lid, rec in self._leases.items() if rec.worker == worker)
+        executing = None
+        if lids:
+            keys = [k for k in self._leases[lids[0]].keys if k in self._tasks]
+            executing = keys[0] if keys else None
+        return self._lose(lids, f"worker {worker} disappeared", executing)
 
     def expire(self, now):
         """Re-queue the tasks of leases whose deadline has passed."""

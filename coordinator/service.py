@@ -30,7 +30,7 @@ from protocol.cli import install_stop_handlers
 
 from . import cmaes
 from .experiment import Experiment, ExperimentConfig
-from .journal import Journal, read_journal
+from .journal import DiskError, Journal, JournalDamaged, read_journal, repair_journal
 from .outputs import summary, write_episodes, write_summary
 from .scheduler import Scheduler
 
@@ -46,7 +46,41 @@ BEST = "best.npz"
 
 
 class OutputFolderError(ValueError):
-    """The output folder holds another experiment, or a finished one, or resume was asked without a journal."""
+    """The output folder holds another experiment, or a finished one, or resume was asked without a journal, or
+    another coordinator uses it, or its journal is damaged."""
+
+
+class NamespaceBusy(RuntimeError):
+    """Another coordinator is alive in the namespace."""
+
+
+LOCK = ".coordinator.lock"
+
+
+def lock_folder(out_dir):
+    """Take the exclusive lock of an output folder (released when the process ends); returns the open lock file.
+
+    Raises OutputFolderError naming the holder when another process has it.
+    """
+    import fcntl
+    import json
+    import socket
+
+    path = os.path.join(out_dir, LOCK)
+    f = open(path, "a+")
+    try:
+        fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        f.seek(0)
+        holder = f.read().strip() or "another process"
+        f.close()
+        raise OutputFolderError(f"{out_dir} is in use by another coordinator ({holder}); wait for it to end or "
+                                "choose another --out") from None
+    f.seek(0)
+    f.truncate()
+    f.write(json.dumps({"pid": os.getpid(), "host": socket.gethostname(), "since": time.strftime("%Y-%m-%dT%H:%M:%S")}))
+    f.flush()
+    return f
 
 
 class Coordinator:
@@ -69,14 +103,21 @@ class Coordinator:
     """
 
     def __init__(self, config: ExperimentConfig, out_dir, resume=False, scheduler=None, progress=True,
-                 record=False, viewer=False, viewer_url=None, job=None):
+                 record=False, viewer=False, viewer_url=None, job=None, repair_journal=False):
         self.config = config
         self.out_dir = out_dir
         # the job: a CMA-ES experiment, or any object with its interface (e.g. coordinator.sweep.Sweep)
         self.experiment = job if job is not None else Experiment(config)
         self.scheduler = scheduler or Scheduler(max_attempts=config.max_attempts)
         self.journal_path = os.path.join(out_dir, JOURNAL)
-        records = self._prepare_folder(resume)
+        self.repair_journal = repair_journal
+        os.makedirs(out_dir, exist_ok=True)
+        self._lock = lock_folder(out_dir)  # one coordinator per folder, for the lifetime of this object
+        try:
+            records = self._prepare_folder(resume)
+        except BaseException:
+            self.release()
+            raise
         self.experiment.replay(records)
         self.journal = Journal(self.journal_path, self._valid_length)
         if not records and self._valid_length == 0:
@@ -84,7 +125,8 @@ class Coordinator:
         self.scheduler.add(self.experiment.pending_tasks())
         self.live_workers = set()
         self.counters = {"accepted": 0, "duplicates": 0, "retries": 0, "failed": 0, "malformed": 0,
-                         "lost_leases": 0, "stale": 0}
+                         "lost_leases": 0, "stale": 0, "rejected": 0, "requeued_lost": 0, "handler_errors": 0}
+        self._warned = {}
         self._best = {key: (max(st.history) if st.history else -np.inf) for key, st in self.experiment.runs.items()}
         self._done_results = self.experiment.episodes_done()
         self._results_at_start = self._done_results
@@ -126,7 +168,6 @@ class Coordinator:
         return data if data.get("experiment") == self.experiment.id else {}
 
     def _prepare_folder(self, resume):
-        os.makedirs(self.out_dir, exist_ok=True)
         self._valid_length = 0
         if not os.path.exists(self.journal_path):
             if resume:
@@ -134,7 +175,14 @@ class Coordinator:
             if os.path.exists(os.path.join(self.out_dir, EPISODES)):
                 raise OutputFolderError(f"{self.out_dir} holds results of another experiment; choose another --out")
             return []
-        records, self._valid_length = read_journal(self.journal_path)
+        try:
+            records, self._valid_length = read_journal(self.journal_path)
+        except JournalDamaged as exc:
+            if not (resume and self.repair_journal):
+                raise OutputFolderError(str(exc)) from None
+            records, self._valid_length, copy = repair_journal(self.journal_path)
+            log.warning("journal repaired: the damaged file is kept as %s; continuing from %d records before the "
+                        "damage at byte %d", copy, len(records), exc.offset)
         header = records[0] if records and records[0].get("header") else None
         if header is None:
             raise OutputFolderError(f"{self.journal_path} is not an approxik experiment journal")
@@ -219,9 +267,16 @@ class Coordinator:
             r = outcome.result
             self.counters["accepted"] += 1
             self._record(outcome.key, r.reward, {"status": "ok", "worker": r.worker,
-                                                 "eval_seconds": r.eval_seconds, "attempts": r.attempt})
+                                                 "eval_seconds": r.eval_seconds, "attempts": outcome.attempts})
         elif outcome.status == "duplicate":
             self.counters["duplicates"] += 1
+        elif outcome.status == "rejected":
+            self.counters["rejected"] += 1
+            self._warn_once("rejected", "rejected a result for %s from %r: not from the holder of its lease "
+                            "(counted in summary.json as 'rejected')", "/".join(map(str, outcome.key)),
+                            outcome.result.worker)
+        elif outcome.status == "requeued":
+            self.counters["requeued_lost"] += 1
         elif outcome.status == "retry":
             self.counters["retries"] += 1
             log.warning("task %s will be retried: %s", "/".join(map(str, outcome.key)), outcome.errors[-1])
@@ -233,12 +288,20 @@ class Coordinator:
                          {"status": "failed", "worker": "", "eval_seconds": 0.0, "attempts": len(outcome.errors),
                           "error": outcome.errors[-1][:500]})
 
-    def handle_result(self, result):
-        """Apply one worker result (a :class:`protocol.Result`); returns the outcome status."""
+    def _warn_once(self, topic, message, *args):
+        """Log a warning the first time (and every 1000th time) a kind of event happens."""
+        n = self._warned.get(topic, 0)
+        self._warned[topic] = n + 1
+        if n % 1000 == 0:
+            log.warning(message + (f" [{n + 1} so far]" if n else ""), *args)
+
+    def handle_result(self, result, lease_id=None, token=None):
+        """Apply one worker result (a :class:`protocol.Result`) claimed to answer lease ``lease_id`` with
+        ``token``; returns the outcome status."""
         if result.experiment != self.experiment.id:
             self.counters["stale"] += 1
             return "stale"
-        outcome = self.scheduler.complete(result, result.status == STATUS_OK)
+        outcome = self.scheduler.complete(result, result.status == STATUS_OK, lease_id, token)
         if outcome.status == "retry" and result.status != STATUS_OK:
             log.warning("worker %s: %s", result.worker, result.error)
         self._apply(outcome)
@@ -263,14 +326,14 @@ class Coordinator:
             lease = self.scheduler.lease("in-process", 1 << 30, 0.0, 1, time.monotonic())
             if lease is None:
                 raise RuntimeError("No tasks queued but the experiment is not done")  # pragma: no cover
-            _, _, tasks = lease
+            lease_id, _, tasks, token = lease
             for task in tasks:
                 t0 = time.perf_counter()
                 reward = self.experiment.problems[task.space].evaluate(task.weights)
                 result = protocol.Result(task.experiment, task.space, task.run, task.generation, task.index,
                                          task.attempt, STATUS_OK, reward, "", "in-process",
                                          time.perf_counter() - t0)
-                self.handle_result(result)
+                self.handle_result(result, lease_id, token)
         return "done"
 
     # -- Zenoh service --------------------------------------------------------------------------------------------
@@ -279,12 +342,16 @@ class Coordinator:
 
         Returns "done" or "interrupted".
         """
+        others = self._live_coordinators(session, keys)
+        if others:
+            raise NamespaceBusy(f"another coordinator (Zenoh id {others[0]}) is serving namespace "
+                                f"{keys.namespace!r}; choose another --namespace or wait for it to end")
         inbox = queue.Queue()
         lease_q = session.declare_queryable(keys.lease, lambda q: inbox.put(("lease", q)))
         result_q = session.declare_queryable(keys.results, lambda q: inbox.put(("results", q)))
         alive_sub = session.liveliness().declare_subscriber(keys.workers_alive, lambda s: inbox.put(("alive", s)),
                                                             history=True)
-        token = session.liveliness().declare_token(keys.coordinator_alive)
+        token = session.liveliness().declare_token(keys.coordinator_alive(session.zid()))
         held = []  # (arrival time, query, request)
         try:
             while not self.done and not self.stop_requested.is_set():
@@ -293,12 +360,21 @@ class Coordinator:
                 except queue.Empty:
                     kind, item = None, None
                 now = time.monotonic()
-                if kind == "lease":
-                    self._on_lease(item, held, now)
-                elif kind == "results":
-                    self._on_results(item)
-                elif kind == "alive":
-                    self._on_alive(item)
+                try:
+                    if kind == "lease":
+                        self._on_lease(item, held, now)
+                    elif kind == "results":
+                        self._on_results(item)
+                    elif kind == "alive":
+                        self._on_alive(item)
+                except DiskError:
+                    raise  # not the message's fault: stop with a message that names the file
+                except Exception as exc:  # no message ends the coordinator
+                    self.counters["handler_errors"] += 1
+                    self._warn_once("handler", "dropped a %s message: %s: %s", kind, type(exc).__name__,
+                                    str(exc)[:200])
+                    if kind in ("lease", "results"):
+                        self._reply_err(item, "internal error")
                 self._handle_lost(self.scheduler.expire(now))
                 held = self._serve_held(held, now, hold_s)
             status = "done" if self.done else "interrupted"
@@ -321,6 +397,18 @@ class Coordinator:
                     entity.undeclare()
                 except Exception:  # already gone with the session
                     pass
+
+    @staticmethod
+    def _live_coordinators(session, keys, timeout=2.0):
+        """Zenoh ids of the coordinators alive in the namespace (from their liveliness tokens)."""
+        found = []
+        try:
+            for reply in session.liveliness().get(keys.coordinators_alive, timeout=timeout):
+                if reply.ok is not None:
+                    found.append(str(reply.ok.key_expr).rsplit("/", 1)[-1])
+        except Exception as exc:  # pragma: no cover - a session without a router answers nothing
+            log.debug("liveliness query failed: %s", exc)
+        return [z for z in found if z != str(session.zid())]
 
     @staticmethod
     def _answer(query, send):
@@ -364,9 +452,9 @@ class Coordinator:
         for arrived, q, req in held:
             if self.scheduler.queued:
                 n_workers = max(1, len(self.live_workers))
-                lease_id, deadline_s, tasks = self.scheduler.lease(req.worker, req.max_tasks, req.seconds_per_task,
-                                                                   n_workers, now)
-                self._reply(q, str(q.key_expr), Lease(lease_id, deadline_s, tasks))
+                lease_id, deadline_s, tasks, token = self.scheduler.lease(req.worker, req.max_tasks,
+                                                                          req.seconds_per_task, n_workers, now)
+                self._reply(q, str(q.key_expr), Lease(lease_id, deadline_s, tasks, token))
             elif now - arrived >= hold_s or self.done:
                 self._reply(q, str(q.key_expr), Wait(0.0))
             else:
@@ -377,17 +465,18 @@ class Coordinator:
         batch = self._decode_query(query, ResultBatch, "result batch")
         if batch is None:
             return
-        accepted = duplicates = 0
+        accepted = duplicates = rejected = 0
         for result in batch.results:
             try:
-                status = self.handle_result(result)
+                status = self.handle_result(result, batch.lease_id, batch.token)
             except (KeyError, ValueError) as exc:  # a result naming a run or candidate that does not exist
                 self.counters["malformed"] += 1
-                log.warning("result %s rejected: %s", result.key, exc)
+                self._warn_once("bad-result", "result %s rejected: %s", result.key, exc)
                 continue
             accepted += status == "accepted"
             duplicates += status in ("duplicate", "stale")
-        self._reply(query, str(query.key_expr), Ack(accepted, duplicates))
+            rejected += status == "rejected"
+        self._reply(query, str(query.key_expr), Ack(accepted, duplicates, rejected))
 
     def _on_alive(self, sample):
         import zenoh
@@ -431,7 +520,14 @@ class Coordinator:
         write_summary(os.path.join(self.out_dir, SUMMARY), data)
         if self.recorder is not None:
             self.recorder.close()
+        self.release()
         return data
+
+    def release(self):
+        """Give up the output folder's lock (another coordinator may resume it from here on)."""
+        if self._lock is not None:
+            self._lock.close()
+            self._lock = None
 
     def _write_best(self):
         """``best.npz``: per space and run the best sample ever evaluated, its reward and episode."""

@@ -1,6 +1,7 @@
 """The contract between coordinator and workers: messages (msgpack), key expressions and session settings."""
 from .keys import DEFAULT_NAMESPACE, Keys, check_namespace
 from .messages import (
+    MAX_MESSAGE_BYTES,
     PROTOCOL_VERSION,
     STATUS_ERROR,
     STATUS_OK,
@@ -20,10 +21,12 @@ from .messages import (
     decode_weights,
     encode,
     encode_weights,
+    new_token,
 )
 
 __all__ = [
     "DEFAULT_NAMESPACE",
+    "MAX_MESSAGE_BYTES",
     "PROTOCOL_VERSION",
     "STATUS_ERROR",
     "STATUS_OK",
@@ -45,4 +48,5 @@ __all__ = [
     "decode_weights",
     "encode",
     "encode_weights",
+    "new_token",
 ]

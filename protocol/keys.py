@@ -3,7 +3,9 @@
 * ``approxik/<ns>/lease``: the coordinator's queryable; a worker's get with a WorkRequest receives a Lease or a Wait.
 * ``approxik/<ns>/results``: the coordinator's queryable; a worker's get with a ResultBatch receives an Ack.
 * ``approxik/<ns>/alive/worker/<worker id>``: a worker's liveliness token (its disappearance re-queues its leases).
-* ``approxik/<ns>/alive/coordinator``: the coordinator's liveliness token.
+* ``approxik/<ns>/alive/coordinator/<zenoh id>``: the coordinator's liveliness token. Workers follow the
+  coordinator it names and ignore replies from any other session; a second coordinator refuses to start while one
+  is alive.
 """
 import re
 
@@ -30,7 +32,11 @@ class Keys:
         self.lease = f"{base}/lease"
         self.results = f"{base}/results"
         self.workers_alive = f"{base}/alive/worker/*"
-        self.coordinator_alive = f"{base}/alive/coordinator"
+        self.coordinators_alive = f"{base}/alive/coordinator/*"
+
+    def coordinator_alive(self, zid):
+        """The liveliness key of the coordinator whose Zenoh session id is ``zid``."""
+        return f"{ROOT}/{self.namespace}/alive/coordinator/{check_namespace(str(zid))}"
 
     def worker_alive(self, worker_id):
         """The liveliness key of one worker."""

@@ -37,11 +37,31 @@ __all__ = [
     "decode",
     "encode_weights",
     "decode_weights",
+    "new_token",
+    "MAX_MESSAGE_BYTES",
 ]
 
-PROTOCOL_VERSION = 1
+PROTOCOL_VERSION = 2
 STATUS_OK = "ok"
 STATUS_ERROR = "error"
+
+#: Largest message accepted for decoding [bytes]; larger payloads are refused before they are parsed.
+MAX_MESSAGE_BYTES = 16 * 1024 * 1024
+#: Deepest nesting of maps and lists accepted (a problem spec needs 4).
+MAX_DEPTH = 16
+#: Most tasks in a lease and results in a batch.
+MAX_TASKS = 4096
+#: Largest integer of a run, generation, candidate index or attempt (they are stored as int32).
+MAX_INT32 = 2**31 - 1
+#: Largest lease id and message counters.
+MAX_INT63 = 2**63 - 1
+#: Longest lease a coordinator may grant and longest wait it may ask for [s].
+MAX_LEASE_SECONDS = 7 * 24 * 3600.0
+MAX_WAIT_SECONDS = 60.0
+#: Longest string field (ids, error texts) [characters].
+MAX_TEXT = 4096
+#: Length of a lease token (hex characters).
+TOKEN_HEX = 32
 
 
 class ProtocolError(ValueError):
@@ -105,11 +125,16 @@ class Task:
 
 @dataclass
 class Lease:
-    """Tasks leased to one worker until ``deadline_s`` seconds from now."""
+    """Tasks leased to one worker until ``deadline_s`` seconds from now.
+
+    ``token`` is an unguessable secret of this lease; the coordinator accepts a result only in a
+    :class:`ResultBatch` that carries the token of the lease holding that task.
+    """
 
     lease_id: int
     deadline_s: float
     tasks: list
+    token: str = ""
 
 
 @dataclass
@@ -152,19 +177,29 @@ class Result:
 
 @dataclass
 class ResultBatch:
-    """The results of one lease."""
+    """The results of one lease, authenticated by the lease's ``token``."""
 
     worker: str
     lease_id: int
     results: list
+    token: str = ""
 
 
 @dataclass
 class Ack:
-    """The coordinator's answer to a :class:`ResultBatch`."""
+    """The coordinator's answer to a :class:`ResultBatch`: results accepted, already known, and refused (not
+    from the holder of the lease that contains the task)."""
 
     accepted: int
     duplicates: int
+    rejected: int = 0
+
+
+def new_token():
+    """A fresh lease token: 128 random bits as 32 hex characters."""
+    import secrets
+
+    return secrets.token_hex(TOKEN_HEX // 2)
 
 
 # --- encoding --------------------------------------------------------------------------------------------------------
@@ -197,7 +232,7 @@ def encode(message):
         for t in message.tasks:
             specs.setdefault(t.spec_key, t.spec)
         v.update(kind="lease", lease_id=message.lease_id, deadline_s=float(message.deadline_s), specs=specs,
-                 tasks=[_task_fields(t, False) for t in message.tasks])
+                 tasks=[_task_fields(t, False) for t in message.tasks], token=message.token)
     elif isinstance(message, Wait):
         v.update(kind="wait", retry_s=float(message.retry_s))
     elif isinstance(message, WorkRequest):
@@ -207,9 +242,10 @@ def encode(message):
         v.update(kind="result", **_result_fields(message))
     elif isinstance(message, ResultBatch):
         v.update(kind="results", worker=message.worker, lease_id=message.lease_id,
-                 results=[_result_fields(r) for r in message.results])
+                 results=[_result_fields(r) for r in message.results], token=message.token)
     elif isinstance(message, Ack):
-        v.update(kind="ack", accepted=int(message.accepted), duplicates=int(message.duplicates))
+        v.update(kind="ack", accepted=int(message.accepted), duplicates=int(message.duplicates),
+                 rejected=int(message.rejected))
     else:
         raise TypeError(f"Not a protocol message: {type(message).__name__}")
     return msgpack.packb(v, use_bin_type=True)
@@ -232,36 +268,103 @@ def _type_names(types):
     return " or ".join(t.__name__ for t in types)
 
 
-def _count(d, name, where):
-    value = _get(d, name, int, where)
-    if value < 0:
-        raise MalformedMessage(f"{where}: field {name!r} must be >= 0, got {value}")
+def _text(d, name, where, limit=MAX_TEXT):
+    value = _get(d, name, str, where)
+    if len(value) > limit:
+        raise MalformedMessage(f"{where}: field {name!r} is longer than {limit} characters")
     return value
 
 
-def _number(d, name, where):
-    return float(_get(d, name, (int, float), where))
+def _count(d, name, where, hi=MAX_INT32, lo=0):
+    value = _get(d, name, int, where)
+    if not lo <= value <= hi:
+        raise MalformedMessage(f"{where}: field {name!r} must be in [{lo}, {hi}], got {_short(value)}")
+    return value
+
+
+def _number(d, name, where, lo=-math.inf, hi=math.inf, finite=True):
+    value = float(_get(d, name, (int, float), where))
+    if finite and not math.isfinite(value):
+        raise MalformedMessage(f"{where}: field {name!r} must be finite, got {value}")
+    if not (lo <= value <= hi) and math.isfinite(value):
+        raise MalformedMessage(f"{where}: field {name!r} must be in [{lo}, {hi}], got {value}")
+    return value
+
+
+def _token(d, where):
+    value = _get(d, "token", str, where)
+    if len(value) != TOKEN_HEX or any(c not in "0123456789abcdef" for c in value):
+        raise MalformedMessage(f"{where}: field 'token' must be {TOKEN_HEX} lowercase hex characters")
+    return value
+
+
+def _short(value, limit=40):
+    """A bounded description of a value for error messages (never a full repr of attacker-sized data)."""
+    text = str(value) if isinstance(value, (int, float, str)) else type(value).__name__
+    return text if len(text) <= limit else text[:limit] + "..."
+
+
+def _check_depth(obj, where="message"):
+    """Refuse maps and lists nested deeper than MAX_DEPTH (iteratively: no recursion on hostile input)."""
+    stack = [(obj, 1)]
+    while stack:
+        value, depth = stack.pop()
+        if isinstance(value, dict):
+            items = list(value.keys()) + list(value.values())
+        elif isinstance(value, list):
+            items = value
+        else:
+            continue
+        if depth > MAX_DEPTH:
+            raise MalformedMessage(f"{where}: nested deeper than {MAX_DEPTH} levels")
+        stack.extend((v, depth + 1) for v in items if isinstance(v, (dict, list)))
+
+
+def _unpack(data):
+    """msgpack-decode a payload within the size, length and depth limits."""
+    if not isinstance(data, (bytes, bytearray, memoryview)):
+        raise MalformedMessage(f"Expected message bytes, got {type(data).__name__}")
+    if len(data) > MAX_MESSAGE_BYTES:
+        raise MalformedMessage(f"Message of {len(data)} bytes is larger than the limit of {MAX_MESSAGE_BYTES}")
+    try:
+        d = msgpack.unpackb(bytes(data), raw=False, strict_map_key=False, max_str_len=MAX_MESSAGE_BYTES,
+                            max_bin_len=MAX_MESSAGE_BYTES, max_array_len=1 << 20, max_map_len=1 << 16,
+                            max_ext_len=0)
+    except Exception as exc:  # msgpack raises several unrelated exception types
+        raise MalformedMessage(f"Not a msgpack message ({type(exc).__name__})") from None
+    if not isinstance(d, dict):
+        raise MalformedMessage(f"Expected a msgpack map, got {type(d).__name__}")
+    _check_depth(d)
+    if d.get("v") != PROTOCOL_VERSION:
+        raise VersionMismatch(f"Protocol version {_short(d.get('v'))}, expected {PROTOCOL_VERSION}")
+    return d
 
 
 def _task_key(d):
-    try:
-        return (d.get("experiment"), d.get("space"), d.get("run"), d.get("generation"), d.get("index"),
-                d.get("attempt"))
-    except AttributeError:
+    """The identifying fields of a task map as far as they are well-typed (None where not)."""
+    if not isinstance(d, dict):
         return None
+    out = []
+    for name, types in (("experiment", str), ("space", str), ("run", int), ("generation", int), ("index", int),
+                        ("attempt", int)):
+        v = d.get(name)
+        ok = isinstance(v, types) and not isinstance(v, bool)
+        ok = ok and (len(v) <= 64 if isinstance(v, str) else 0 <= v <= MAX_INT32)
+        out.append(v if ok else None)
+    return tuple(out)
 
 
 def _decode_task(d, spec, where):
     if not isinstance(d, dict):
         raise MalformedMessage(f"{where}: expected a map, got {type(d).__name__}")
-    experiment = _get(d, "experiment", str, where)
-    space = _get(d, "space", str, where)
+    experiment = _text(d, "experiment", where, 64)
+    space = _text(d, "space", where, 64)
     run = _count(d, "run", where)
     generation = _count(d, "generation", where)
     index = _count(d, "index", where)
     attempt = _count(d, "attempt", where)
-    spec_key = _get(d, "spec_key", str, where)
-    n = _count(d, "n_weights", where)
+    spec_key = _text(d, "spec_key", where, 64)
+    n = _count(d, "n_weights", where, hi=1 << 20)
     weights = decode_weights(_get(d, "weights", bytes, where), n)
     if spec is None:
         spec = _get(d, "spec", dict, where)
@@ -275,7 +378,8 @@ def _check_task(spec, space, weights, key):
     from approxik.problems import spec_n_weights
 
     if spec.get("space") != space:
-        raise InvalidTask(f"Task space {space!r} does not match its spec's space {spec.get('space')!r}", key)
+        raise InvalidTask(f"Task space {_short(space)!r} does not match its spec's space "
+                          f"{_short(spec.get('space'))!r}", key)
     try:
         n = spec_n_weights(spec)
     except ValueError as exc:
@@ -292,17 +396,16 @@ def _decode_result(d, where):
         raise MalformedMessage(f"{where}: expected a map, got {type(d).__name__}")
     status = _get(d, "status", str, where)
     if status not in (STATUS_OK, STATUS_ERROR):
-        raise MalformedMessage(f"{where}: status must be 'ok' or 'error', got {status!r}")
-    reward = _number(d, "reward", where)
-    if status == STATUS_OK and not math.isfinite(reward):
-        raise MalformedMessage(f"{where}: an ok result needs a finite reward, got {reward}")
+        raise MalformedMessage(f"{where}: status must be 'ok' or 'error', got {_short(status)!r}")
+    reward = _number(d, "reward", where)  # finite for every status
     trajectory = d.get("trajectory", {})
-    if not isinstance(trajectory, dict):
-        raise MalformedMessage(f"{where}: trajectory must be a map")
+    if not isinstance(trajectory, dict) or len(trajectory) > 16:
+        raise MalformedMessage(f"{where}: trajectory must be a map of at most 16 arrays")
     return Result(
-        _get(d, "experiment", str, where), _get(d, "space", str, where), _count(d, "run", where),
+        _text(d, "experiment", where, 64), _text(d, "space", where, 64), _count(d, "run", where),
         _count(d, "generation", where), _count(d, "index", where), _count(d, "attempt", where), status, reward,
-        _get(d, "error", str, where), _get(d, "worker", str, where), _number(d, "eval_seconds", where), trajectory,
+        _text(d, "error", where), _text(d, "worker", where, 128), _number(d, "eval_seconds", where, 0.0, 1e7),
+        trajectory,
     )
 
 
@@ -320,46 +423,56 @@ def decode(data, expect=None):
     VersionMismatch, MalformedMessage, InvalidTask
     """
     try:
-        d = msgpack.unpackb(data, raw=False, strict_map_key=False)
-    except Exception as exc:  # msgpack raises several unrelated exception types
-        raise MalformedMessage(f"Not a msgpack message: {exc}") from exc
-    if not isinstance(d, dict):
-        raise MalformedMessage(f"Expected a msgpack map, got {type(d).__name__}")
-    version = d.get("v")
-    if version != PROTOCOL_VERSION:
-        raise VersionMismatch(f"Protocol version {version!r}, expected {PROTOCOL_VERSION}")
-    kind = d.get("kind")
-    where = f"{kind} message"
-    if kind == "task":
-        msg = _decode_task(d, None, where)
-    elif kind == "lease":
-        specs = _get(d, "specs", dict, where)
-        tasks = []
-        for i, td in enumerate(_get(d, "tasks", list, where)):
-            key = td.get("spec_key") if isinstance(td, dict) else None
-            if key not in specs or not isinstance(specs[key], dict):
-                raise MalformedMessage(f"{where}: task {i} refers to an unknown spec {key!r}")
-            tasks.append(_decode_task(td, specs[key], f"{where}, task {i}"))
-        msg = Lease(_count(d, "lease_id", where), _number(d, "deadline_s", where), tasks)
-    elif kind == "wait":
-        msg = Wait(_number(d, "retry_s", where))
-    elif kind == "request":
-        msg = WorkRequest(_get(d, "worker", str, where), _count(d, "max_tasks", where),
-                          _number(d, "seconds_per_task", where))
-    elif kind == "result":
-        msg = _decode_result(d, where)
-    elif kind == "results":
-        msg = ResultBatch(_get(d, "worker", str, where), _count(d, "lease_id", where),
-                          [_decode_result(r, f"{where}, result {i}")
-                           for i, r in enumerate(_get(d, "results", list, where))])
-    elif kind == "ack":
-        msg = Ack(_count(d, "accepted", where), _count(d, "duplicates", where))
-    else:
-        raise MalformedMessage(f"Unknown message kind {kind!r}")
+        msg = _decode_map(_unpack(data))
+    except ProtocolError:
+        raise
+    except Exception as exc:  # a case the checks above missed: still only a ProtocolError leaves decode()
+        raise MalformedMessage(f"Malformed message ({type(exc).__name__})") from None
     if expect is not None and not isinstance(msg, expect):
         names = expect.__name__ if isinstance(expect, type) else " or ".join(t.__name__ for t in expect)
         raise MalformedMessage(f"Expected a {names} message, got {type(msg).__name__}")
     return msg
+
+
+def _lease_spec(specs, td, where, i):
+    key = td.get("spec_key") if isinstance(td, dict) else None
+    if not isinstance(key, str) or key not in specs or not isinstance(specs[key], dict):
+        raise MalformedMessage(f"{where}: task {i} refers to an unknown spec")
+    return specs[key]
+
+
+def _decode_map(d):
+    kind = d.get("kind")
+    where = f"{_short(kind)} message"
+    if kind == "task":
+        return _decode_task(d, None, where)
+    if kind == "lease":
+        specs = _get(d, "specs", dict, where)
+        tasks = _get(d, "tasks", list, where)
+        if len(tasks) > MAX_TASKS:
+            raise MalformedMessage(f"{where}: more than {MAX_TASKS} tasks")
+        tasks = [_decode_task(td, _lease_spec(specs, td, where, i), f"{where}, task {i}")
+                 for i, td in enumerate(tasks)]
+        return Lease(_count(d, "lease_id", where, MAX_INT63),
+                     _number(d, "deadline_s", where, 0.0, MAX_LEASE_SECONDS), tasks, _token(d, where))
+    if kind == "wait":
+        return Wait(_number(d, "retry_s", where, 0.0, MAX_WAIT_SECONDS))
+    if kind == "request":
+        return WorkRequest(_text(d, "worker", where, 128), _count(d, "max_tasks", where, MAX_TASKS, 1),
+                           _number(d, "seconds_per_task", where, 0.0, 3600.0))
+    if kind == "result":
+        return _decode_result(d, where)
+    if kind == "results":
+        results = _get(d, "results", list, where)
+        if len(results) > MAX_TASKS:
+            raise MalformedMessage(f"{where}: more than {MAX_TASKS} results")
+        return ResultBatch(_text(d, "worker", where, 128), _count(d, "lease_id", where, MAX_INT63),
+                           [_decode_result(r, f"{where}, result {i}") for i, r in enumerate(results)],
+                           _token(d, where))
+    if kind == "ack":
+        return Ack(_count(d, "accepted", where, MAX_INT63), _count(d, "duplicates", where, MAX_INT63),
+                   _count(d, "rejected", where, MAX_INT63))
+    raise MalformedMessage(f"Unknown message kind {_short(kind)!r}")
 
 
 def decode_lease_tolerant(data):
@@ -370,24 +483,26 @@ def decode_lease_tolerant(data):
     that is not a lease at all.
     """
     try:
-        d = msgpack.unpackb(data, raw=False, strict_map_key=False)
+        d = _unpack(data)
+        if d.get("kind") != "lease":
+            return decode(data), []
+        where = "lease message"
+        specs = _get(d, "specs", dict, where)
+        raw = _get(d, "tasks", list, where)
+        if len(raw) > MAX_TASKS:
+            raise MalformedMessage(f"{where}: more than {MAX_TASKS} tasks")
+        lease = Lease(_count(d, "lease_id", where, MAX_INT63),
+                      _number(d, "deadline_s", where, 0.0, MAX_LEASE_SECONDS), [], _token(d, where))
+    except ProtocolError:
+        raise
     except Exception as exc:
-        raise MalformedMessage(f"Not a msgpack message: {exc}") from exc
-    if not isinstance(d, dict):
-        raise MalformedMessage(f"Expected a msgpack map, got {type(d).__name__}")
-    if d.get("v") != PROTOCOL_VERSION:
-        raise VersionMismatch(f"Protocol version {d.get('v')!r}, expected {PROTOCOL_VERSION}")
-    if d.get("kind") != "lease":
-        return decode(data), []
-    where = "lease message"
-    specs = _get(d, "specs", dict, where)
-    tasks, errors = [], []
-    for i, td in enumerate(_get(d, "tasks", list, where)):
+        raise MalformedMessage(f"Malformed lease ({type(exc).__name__})") from None
+    errors = []
+    for i, td in enumerate(raw):
         try:
-            key = td.get("spec_key") if isinstance(td, dict) else None
-            if key not in specs or not isinstance(specs[key], dict):
-                raise MalformedMessage(f"{where}: task {i} refers to an unknown spec {key!r}")
-            tasks.append(_decode_task(td, specs[key], f"{where}, task {i}"))
+            lease.tasks.append(_decode_task(td, _lease_spec(specs, td, where, i), f"{where}, task {i}"))
         except ProtocolError as exc:
             errors.append((exc, getattr(exc, "key", None) or _task_key(td)))
-    return Lease(_count(d, "lease_id", where), _number(d, "deadline_s", where), tasks), errors
+        except Exception as exc:  # never let one task end the worker
+            errors.append((MalformedMessage(f"{where}, task {i}: {type(exc).__name__}"), _task_key(td)))
+    return lease, errors

@@ -27,11 +27,11 @@ def run_in_process(cfg, out, resume=False, stop_after=None):
         original = coord.handle_result
         count = [0]
 
-        def counting(result):
+        def counting(result, *lease):
             count[0] += 1
             if count[0] >= stop_after:
                 coord.stop_requested.set()
-            return original(result)
+            return original(result, *lease)
 
         coord.handle_result = counting
     status = coord.run_in_process()
@@ -93,11 +93,11 @@ def test_resume_accumulates_the_summary_and_continues_the_recording(tmp_path):
     coord = Coordinator(cfg, str(tmp_path), progress=False, record=True)
     original, count = coord.handle_result, [0]
 
-    def counting(result):
+    def counting(result, *lease):
         count[0] += 1
         if count[0] >= 30:
             coord.stop_requested.set()
-        return original(result)
+        return original(result, *lease)
 
     coord.handle_result = counting
     first = coord.finish(coord.run_in_process())

@@ -156,3 +156,26 @@ def test_default_ik_is_closer_to_the_reference_than_the_lm(problem):
         errors[method] = np.abs(np.array([p.evaluate(x) for x in X]) - reference) / np.abs(reference)
     assert np.max(errors["lbfgsb"]) < 0.005
     assert np.median(errors["lbfgsb"]) < 0.2 * np.median(errors["lm"])
+
+
+LEARNED = os.path.join(os.path.dirname(__file__), "fixtures", "learned_policies.npz")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("problem", ["viapoint", "obstacle"])
+def test_learned_policies_against_scipy_and_as_learned(problem):
+    # provenance: tests/fixtures/learned_policies.json
+    data = np.load(LEARNED)
+    W, learned = data[f"{problem}/weights"][:12], data[f"{problem}/rewards"][:12]
+    ours = approxik.make_problem(problem, "cartesian-approx")
+    oracle = approxik.make_problem(problem, "cartesian-approx", approx_method="scipy")
+    lm = approxik.make_problem(problem, "cartesian-approx", approx_method="lm")
+    r_ours = np.array([ours.evaluate(w) for w in W])
+    np.testing.assert_array_equal(r_ours, learned)  # bit-identical to the rewards the study recorded
+    r_oracle = np.array([oracle.evaluate(w) for w in W])
+    r_lm = np.array([lm.evaluate(w) for w in W])
+    # another implementation of the same optimiser: close, though not equal (see benchmarks/ik_fidelity.py);
+    # the precise LM is much further away from the policies' own IK behaviour on the obstacle problem
+    rel = np.abs(r_ours - r_oracle) / np.abs(r_oracle)
+    assert np.median(rel) < 0.05 and abs(r_ours.mean() - r_oracle.mean()) < 0.02 * abs(r_oracle.mean())
+    assert np.median(rel) < np.median(np.abs(r_lm - r_oracle) / np.abs(r_oracle))

@@ -21,6 +21,7 @@ from protocol import (
 )
 
 SPEC = approxik.make_problem("viapoint", "joint").spec
+TOKEN = protocol.new_token()
 
 
 def _task(n=350, **kw):
@@ -42,13 +43,13 @@ def test_round_trips():
     back = decode(encode(t))
     assert back.key == t.key and back.spec == SPEC and back.attempt == 1
     np.testing.assert_array_equal(back.weights, t.weights)
-    lease = Lease(9, 30.0, [_task(index=i) for i in range(3)])
+    lease = Lease(9, 30.0, [_task(index=i) for i in range(3)], TOKEN)
     data = encode(lease)
     assert data.count(b"penalty_via_point") == 1  # the spec travels once per lease
     back = decode(data)
-    assert [x.index for x in back.tasks] == [0, 1, 2] and back.tasks[2].spec == SPEC
-    for msg in (Wait(0.5), WorkRequest("w0", 8, 0.01), _result(), Ack(3, 1),
-                ResultBatch("w0", 9, [_result(), _result(index=6, status="error", reward=0.0, error="boom")])):
+    assert [x.index for x in back.tasks] == [0, 1, 2] and back.tasks[2].spec == SPEC and back.token == TOKEN
+    for msg in (Wait(0.5), WorkRequest("w0", 8, 0.01), _result(), Ack(3, 1, 2),
+                ResultBatch("w0", 9, [_result(), _result(index=6, status="error", reward=0.0, error="boom")], TOKEN)):
         assert decode(encode(msg)) == msg
 
 
@@ -84,8 +85,10 @@ def test_strict_validation():
         decode(_tamper(t, run="3"))
     with pytest.raises(MalformedMessage, match="'generation' must be int, got bool"):
         decode(_tamper(t, generation=True))
-    with pytest.raises(MalformedMessage, match=">= 0"):
+    with pytest.raises(MalformedMessage, match=r"in \[0, 2147483647\]"):
         decode(_tamper(t, index=-1))
+    with pytest.raises(MalformedMessage, match=r"in \[0, 2147483647\]"):
+        decode(_tamper(t, attempt=2**31))
     with pytest.raises(MalformedMessage, match="2800 bytes"):
         decode(_tamper(t, weights=b"\x00" * 16))
     with pytest.raises(MalformedMessage, match="Unknown message kind"):
@@ -100,7 +103,7 @@ def test_strict_validation():
         decode(encode(_task(spec=dict(SPEC, problem="juggling"))))
     with pytest.raises(InvalidTask, match="does not match its spec's space"):
         decode(encode(_task(space="cartesian-exact")))
-    with pytest.raises(MalformedMessage, match="finite reward"):
+    with pytest.raises(MalformedMessage, match="must be finite"):
         decode(encode(_result(reward=float("nan"))))
     with pytest.raises(MalformedMessage, match="status"):
         decode(encode(_result(status="maybe")))
@@ -109,7 +112,7 @@ def test_strict_validation():
 
 
 def test_lease_with_an_invalid_task_keeps_the_valid_ones():
-    lease = Lease(4, 10.0, [_task(index=0), _task(index=1, n=349), _task(index=2)])
+    lease = Lease(4, 10.0, [_task(index=0), _task(index=1, n=349), _task(index=2)], TOKEN)
     with pytest.raises(ProtocolErrorAlias):
         decode(encode(lease))
     message, errors = protocol.decode_lease_tolerant(encode(lease))
@@ -129,3 +132,78 @@ def test_keys():
     for bad in ("a/b", "", "x*", "$"):
         with pytest.raises(ValueError, match="namespace"):
             Keys(bad)
+
+
+# --- hostile input ---------------------------------------------------------------------------------------------------
+from hypothesis import HealthCheck, given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+from protocol.messages import MAX_MESSAGE_BYTES, ProtocolError  # noqa: E402
+
+
+def test_hostile_messages_raise_protocol_errors_only():
+    nested = b"\x81\xa1v\x02" + b"\x91" * 1000 + b"\xc0"  # a list nested 1000 deep inside a message
+    with pytest.raises(MalformedMessage, match="nested deeper"):
+        decode(msgpack.packb({"v": 2, "kind": "request", "worker": [[[[[[[[[[[[[[[[[[[1]]]]]]]]]]]]]]]]]]]}))
+    with pytest.raises(ProtocolError):
+        decode(nested)
+    with pytest.raises(MalformedMessage, match="larger than the limit"):
+        decode(b"\x00" * (MAX_MESSAGE_BYTES + 1))
+    lease = msgpack.unpackb(encode(Lease(1, 5.0, [_task()], TOKEN)), raw=False)
+    lease["tasks"][0]["spec_key"] = [1, 2]  # unhashable
+    with pytest.raises(MalformedMessage, match="unknown spec"):
+        decode(msgpack.packb(lease, use_bin_type=True))
+    for value in (float("inf"), float("nan"), -1.0, 1e9):
+        with pytest.raises(MalformedMessage, match="seconds_per_task"):
+            decode(_tamper(WorkRequest("w", 4, 0.1), seconds_per_task=value))
+    assert decode(_tamper(WorkRequest("w", 4, 0.1), seconds_per_task=5e-324)).seconds_per_task == 5e-324
+    with pytest.raises(MalformedMessage, match="max_tasks"):
+        decode(_tamper(WorkRequest("w", 4, 0.1), max_tasks=10**9))
+    with pytest.raises(MalformedMessage, match="token"):
+        decode(_tamper(ResultBatch("w", 1, [], TOKEN), token="x" * 32))
+    with pytest.raises(MalformedMessage, match="deadline_s"):
+        decode(_tamper(Lease(1, 5.0, [_task()], TOKEN), deadline_s=float("inf")))
+    with pytest.raises(MalformedMessage, match="longer than"):
+        decode(_tamper(_result(), error="x" * 100000))
+
+
+def _valid_messages():
+    return [encode(m) for m in (_task(), Lease(3, 2.0, [_task(index=i) for i in range(2)], TOKEN), Wait(0.5),
+                                WorkRequest("w0", 8, 0.01), _result(), Ack(1, 2, 3),
+                                ResultBatch("w0", 9, [_result()], TOKEN))]
+
+
+_leaf = st.one_of(st.none(), st.booleans(), st.integers(-2**64, 2**64), st.floats(allow_nan=True),
+                  st.text(max_size=8), st.binary(max_size=16))
+_values = st.recursive(_leaf, lambda inner: st.one_of(st.lists(inner, max_size=4),
+                                                      st.dictionaries(st.text(max_size=6), inner, max_size=4)),
+                       max_leaves=20)
+_FIELDS = sorted({k for m in _valid_messages() for k in msgpack.unpackb(m, raw=False)})
+
+
+@settings(max_examples=10000, deadline=None, suppress_health_check=list(HealthCheck))
+@given(base=st.sampled_from(range(7)), field=st.sampled_from(_FIELDS), value=_values,
+       cut=st.integers(0, 4000), noise=st.binary(max_size=64), mode=st.integers(0, 3))
+def test_fuzz_decoders_raise_only_protocol_errors(base, field, value, cut, noise, mode):
+    data = _valid_messages()[base]
+    if mode == 0:  # a field replaced by an arbitrary value
+        d = msgpack.unpackb(data, raw=False)
+        d[field] = value
+        try:
+            data = msgpack.packb(d, use_bin_type=True)
+        except (OverflowError, ValueError):
+            return
+    elif mode == 1:  # truncated
+        data = data[:cut]
+    elif mode == 2:  # bytes flipped
+        b = bytearray(data)
+        for i, x in enumerate(noise[:8]):
+            b[(cut + 7 * i) % len(b)] ^= x
+        data = bytes(b)
+    else:  # random bytes
+        data = noise
+    for fn in (decode, protocol.decode_lease_tolerant):
+        try:
+            fn(data)
+        except ProtocolError:
+            pass

@@ -117,8 +117,8 @@ def test_malformed_messages_do_not_crash_anything(tmp_path, router, processes):
                 for rep in s.get(key, payload=payload, timeout=5.0):
                     errors += rep.err is not None
         for res in (bogus, stale):
-            for rep in s.get(keys.results, payload=protocol.encode(protocol.ResultBatch("intruder", 1, [res])),
-                             timeout=5.0):
+            batch = protocol.ResultBatch("intruder", 1, [res], protocol.new_token())
+            for rep in s.get(keys.results, payload=protocol.encode(batch), timeout=5.0):
                 ack = protocol.decode(rep.ok.payload.to_bytes(), expect=protocol.Ack)
                 assert ack.accepted == 0
         s.put(keys.lease, b"\x00garbage")  # a put on a queryable's key is simply ignored
@@ -138,9 +138,12 @@ def test_worker_answers_invalid_tasks_with_errors_and_keeps_serving(router, proc
     good = protocol.Task("e", "joint", 0, 0, 0, 0, spec, "s", np.zeros(350))
     short = protocol.Task("e", "joint", 0, 0, 1, 0, spec, "s", np.zeros(349))
     unknown = protocol.Task("e", "joint", 0, 0, 2, 0, dict(spec, problem="juggling"), "u", np.zeros(350))
-    leases = [protocol.Lease(1, 30.0, [good, short, unknown]), protocol.Lease(2, 30.0, [good])]
+    leases = [protocol.Lease(1, 30.0, [good, short, unknown], protocol.new_token()),
+              protocol.Lease(2, 30.0, [good], protocol.new_token())]
     batches = []
     with client_session(router) as s:
+        # this test plays the coordinator: workers follow the session that announces itself as one
+        announce = s.liveliness().declare_token(keys.coordinator_alive(s.zid()))
         def on_lease(q):
             msg = leases.pop(0) if leases else protocol.Wait(0.2)
             q.reply(q.key_expr, protocol.encode(msg))
@@ -157,6 +160,7 @@ def test_worker_answers_invalid_tasks_with_errors_and_keeps_serving(router, proc
         finally:
             ql.undeclare()
             qr.undeclare()
+            announce.undeclare()
     first = {r.index: r for r in batches[0].results}
     assert first[0].status == "ok" and np.isfinite(first[0].reward)
     assert first[1].status == "error" and "does not match the problem" in first[1].error

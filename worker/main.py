@@ -1,14 +1,18 @@
 """A stateless rollout worker: ask the coordinator for a lease, evaluate its tasks, return the results.
 
 The worker announces itself with a Zenoh liveliness token, so the coordinator re-queues its leases at once if it
-dies. It rebuilds problems from the specs in the tasks (caching the built problems by spec digest), can join or
-leave at any time and serves one experiment after another. A malformed or invalid task is answered with an error
-result and the worker keeps serving. SIGINT/SIGTERM finish the current task, hand back nothing half-done (the
-coordinator re-queues the rest when the token disappears) and close the session.
+dies. It follows one coordinator: the one whose liveliness token it saw first (or the one given by
+``--coordinator``), and takes leases and acknowledgements only from that session's replies. It rebuilds problems
+from the specs in the tasks (caching them by a digest it computes itself), can join or leave at any time and serves
+one experiment after another. A malformed or invalid task is answered with an error result and the worker keeps
+serving. SIGINT/SIGTERM finish the current task, hand back nothing half-done (the coordinator re-queues the rest when
+the token disappears) and close the session.
 """
 from __future__ import annotations
 
 import argparse
+import hashlib
+import json
 import logging
 import os
 import queue
@@ -62,29 +66,59 @@ class Worker:
         Built problems kept (by spec digest).
     """
 
-    def __init__(self, session, keys, worker_id, max_tasks=256, cache_size=16):
+    def __init__(self, session, keys, worker_id, max_tasks=256, cache_size=16, coordinator=None):
         self.session = session
         self.keys = keys
         self.worker_id = protocol.check_namespace(worker_id)
-        self.max_tasks = max_tasks
+        self.max_tasks = max(1, min(int(max_tasks), protocol.messages.MAX_TASKS))
         self.cache_size = cache_size
         self._problems = OrderedDict()
+        self._last_spec = (None, None)  # (spec object, its digest): the tasks of a lease share one spec object
         self.stop = threading.Event()
         self.seconds_per_task = 0.0
         self.evaluated = 0
+        self.pinned = coordinator
+        self._coordinators = OrderedDict()  # live coordinator ids, in the order they appeared
+        self.foreign_replies = 0
+
+    # -- the coordinator this worker follows ----------------------------------------------------------------------
+    def _on_coordinator(self, sample):
+        import zenoh
+
+        zid = str(sample.key_expr).rsplit("/", 1)[-1]
+        if sample.kind == zenoh.SampleKind.PUT:
+            if zid not in self._coordinators:
+                self._coordinators[zid] = True
+                if self.followed() == zid:
+                    log.info("following coordinator %s", zid)
+        else:
+            self._coordinators.pop(zid, None)
+
+    def followed(self):
+        """The Zenoh id of the coordinator whose replies this worker accepts (None while there is none)."""
+        if self.pinned is not None:
+            return self.pinned if self.pinned in self._coordinators else None
+        return next(iter(self._coordinators), None)
 
     # -- evaluation -----------------------------------------------------------------------------------------------
+    def _digest(self, spec):
+        if self._last_spec[0] is not spec:
+            text = json.dumps(spec, sort_keys=True, separators=(",", ":"))
+            self._last_spec = (spec, hashlib.sha256(text.encode()).hexdigest())
+        return self._last_spec[1]
+
     def _problem(self, task):
         import approxik
 
-        p = self._problems.get(task.spec_key)
+        key = self._digest(task.spec)  # never the sender's spec_key: a wrong key must not poison the cache
+        p = self._problems.get(key)
         if p is None:
             p = approxik.problem_from_spec(task.spec)
-            self._problems[task.spec_key] = p
+            self._problems[key] = p
             while len(self._problems) > self.cache_size:
                 self._problems.popitem(last=False)
         else:
-            self._problems.move_to_end(task.spec_key)
+            self._problems.move_to_end(key)
         return p
 
     def evaluate(self, task):
@@ -113,17 +147,37 @@ class Worker:
 
     # -- messaging ------------------------------------------------------------------------------------------------
     def _get(self, key, payload, timeout):
-        for reply in self.session.get(key, payload=payload, timeout=timeout):
+        """The followed coordinator's reply to a query: (payload, None), (None, error text) or (None, "no
+        coordinator"). Replies of every other session are ignored and counted."""
+        import zenoh
+
+        zid = self.followed()
+        if zid is None:
+            return None, "no coordinator"
+        replies = self.session.get(key, payload=payload, timeout=timeout, target=zenoh.QueryTarget.ALL,
+                                   consolidation=zenoh.ConsolidationMode.NONE)
+        for reply in replies:
+            try:
+                source = str(reply.replier_id.zid) if reply.replier_id is not None else None
+            except AttributeError:  # pragma: no cover - other zenoh versions
+                source = None
+            if source != zid:
+                self.foreign_replies += 1
+                if self.foreign_replies in (1, 10, 100, 1000):
+                    log.warning("ignored %d replies from sessions other than coordinator %s (latest from %s)",
+                                self.foreign_replies, zid, source)
+                continue
             if reply.ok is not None:
                 return reply.ok.payload.to_bytes(), None
-            return None, reply.err.payload.to_bytes().decode(errors="replace")
+            return None, reply.err.payload.to_bytes().decode(errors="replace")[:500]
         return None, "no coordinator"
 
     def _sleep(self, seconds):
         self.stop.wait(seconds)
 
-    def _send_results(self, lease_id, results):
-        payload = protocol.encode(ResultBatch(self.worker_id, lease_id, results))
+    def _send_results(self, lease, results):
+        lease_id, token = lease
+        payload = protocol.encode(ResultBatch(self.worker_id, lease_id, results, token))
         for attempt in range(5):
             data, err = self._get(self.keys.results, payload, timeout=10.0)
             if data is not None:
@@ -175,6 +229,8 @@ class Worker:
         from concurrent.futures import ThreadPoolExecutor
 
         token = self.session.liveliness().declare_token(self.keys.worker_alive(self.worker_id))
+        watch = self.session.liveliness().declare_subscriber(self.keys.coordinators_alive, self._on_coordinator,
+                                                             history=True)
         outbox = queue.Queue()
         sender = threading.Thread(target=self._send_loop, args=(outbox,), name="results", daemon=True)
         sender.start()
@@ -203,12 +259,13 @@ class Worker:
                         break  # the rest is re-queued when the token goes
                     results.append(self.evaluate(task))
                 if results:
-                    outbox.put((lease.lease_id, results))
+                    outbox.put(((lease.lease_id, lease.token), results))
         finally:
             outbox.put(None)
             sender.join(30.0)  # deliver what was computed
             fetcher.shutdown(wait=True, cancel_futures=True)
             token.undeclare()
+            watch.undeclare()
 
 
 def main(argv=None):
@@ -217,14 +274,19 @@ def main(argv=None):
     add_zenoh_arguments(parser, "client", "tcp/127.0.0.1:7447")
     parser.add_argument("--id", default=None, help="worker id (default: hostname-pid)")
     parser.add_argument("--max-tasks", type=int, default=256, help="largest lease to accept (default: 256)")
+    parser.add_argument("--coordinator", metavar="ZENOH_ID", default=None,
+                        help="serve only this coordinator (its Zenoh session id; default: the first one that "
+                             "announces itself in the namespace)")
     add_log_argument(parser)
     args = parser.parse_args(argv)
     setup_logging(parser, args.log_level)
     try:
         keys = Keys(args.namespace)
         worker_id = protocol.check_namespace(args.id or default_worker_id())
-        if args.max_tasks < 1:
-            raise ValueError(f"Expected --max-tasks >= 1, got {args.max_tasks}")
+        if not 1 <= args.max_tasks <= protocol.messages.MAX_TASKS:
+            raise ValueError(f"Expected --max-tasks in [1, {protocol.messages.MAX_TASKS}], got {args.max_tasks}")
+        if args.coordinator is not None:
+            protocol.check_namespace(args.coordinator)
     except ValueError as exc:
         parser.error(str(exc))
     stop = threading.Event()
@@ -237,7 +299,7 @@ def main(argv=None):
     except SessionInterrupted:
         return 130
     with session:
-        worker = Worker(session, keys, worker_id, max_tasks=args.max_tasks)
+        worker = Worker(session, keys, worker_id, max_tasks=args.max_tasks, coordinator=args.coordinator)
         worker.stop = stop
         log.info("worker %s serving namespace %s", worker_id, keys.namespace)
         worker.run()

@@ -1,0 +1,101 @@
+"""Hostile clients and operator mistakes against a real router, coordinator and workers (loopback only)."""
+import threading
+
+import numpy as np
+import pytest
+from conftest import client_session, start_worker, wait_for
+from test_service import Served, rewards_in_process, table
+
+import protocol
+from coordinator.experiment import ExperimentConfig
+from coordinator.service import Coordinator, NamespaceBusy, OutputFolderError
+from protocol import Keys
+
+pytestmark = pytest.mark.slow
+
+
+def test_forged_results_without_the_lease_token_are_rejected(tmp_path, router, processes):
+    cfg = ExperimentConfig(problem="viapoint", spaces=["joint"], runs=2, episodes=84)
+    expected = rewards_in_process(cfg, tmp_path / "local")
+    served = Served(cfg, tmp_path / "dist", router, "sec1")
+    keys = Keys("sec1")
+    forged = [protocol.Result(served.coord.experiment.id, "joint", run, g, i, 1, status, 1e6, "forged", "evil", 0.0)
+              for run in (0, 1) for g in range(4) for i in range(21) for status in ("ok", "error")]
+    acks = []
+    with client_session(router) as s:
+        assert wait_for(lambda: served.coord.scheduler.outstanding > 0, timeout=60)
+        for lease_id in (1, 2, 3):  # guessing lease ids does not help without their tokens
+            batch = protocol.ResultBatch("evil", lease_id, forged, protocol.new_token())
+            for rep in s.get(keys.results, payload=protocol.encode(batch), timeout=10.0):
+                if rep.ok is not None:
+                    acks.append(protocol.decode(rep.ok.payload.to_bytes(), expect=protocol.Ack))
+        start_worker(router, "sec1", "w0", processes)
+        data = served.wait()
+    assert acks and all(a.accepted == 0 for a in acks) and sum(a.rejected for a in acks) > 0
+    assert data["status"] == "done" and not data["failed_episodes"]
+    assert data["counters"]["rejected"] > 0
+    assert table(tmp_path / "dist")["reward"] == expected["reward"]
+
+
+def test_workers_ignore_a_fake_coordinator(tmp_path, router, processes):
+    # an impostor announces itself too and answers every lease request and result batch (late, so that Zenoh's
+    # default consolidation would pick it); the worker follows the first coordinator it saw
+    cfg = ExperimentConfig(problem="viapoint", spaces=["joint"], runs=1, episodes=63)
+    expected = rewards_in_process(cfg, tmp_path / "local")
+    keys = Keys("sec2")
+    served = Served(cfg, tmp_path / "dist", router, "sec2")
+    with client_session(router) as probe:
+        assert wait_for(lambda: bool(Coordinator._live_coordinators(probe, keys)), timeout=60)
+    start_worker(router, "sec2", "w0", processes)
+    assert wait_for(lambda: served.accepted > 0, timeout=120)
+    spec = served.coord.experiment.problems["joint"].spec
+    poison = dict(spec, exact_max_iter=1000)
+    answered = threading.Event()
+    with client_session(router) as s:
+        token = s.liveliness().declare_token(keys.coordinator_alive(s.zid()))
+
+        def on_lease(q):
+            task = protocol.Task(served.coord.experiment.id, "joint", 0, 0, 0, 1, poison, spec["problem"],
+                                 np.full(350, 1e3))
+            q.reply(q.key_expr, protocol.encode(protocol.Lease(1, 60.0, [task], protocol.new_token())))
+            answered.set()
+
+        def on_results(q):
+            q.reply(q.key_expr, protocol.encode(protocol.Ack(0, 0, 0)))
+
+        ql = s.declare_queryable(keys.lease, on_lease)
+        qr = s.declare_queryable(keys.results, on_results)
+        try:
+            data = served.wait()
+        finally:
+            for e in (ql, qr, token):
+                e.undeclare()
+    assert answered.is_set()  # the impostor did answer the worker's queries
+    assert data["status"] == "done" and not data["failed_episodes"]
+    assert table(tmp_path / "dist")["reward"] == expected["reward"]
+    assert processes[0].poll() is None
+
+
+def test_second_coordinator_in_a_namespace_refuses_to_start(tmp_path, router):
+    cfg = ExperimentConfig(problem="viapoint", spaces=["joint"], runs=1, episodes=42)
+    first = Served(cfg, tmp_path / "a", router, "sec3")
+    keys = Keys("sec3")
+    with client_session(router) as probe:
+        assert wait_for(lambda: bool(Coordinator._live_coordinators(probe, keys)), timeout=60)
+    second = Coordinator(cfg, str(tmp_path / "b"), progress=False)
+    with client_session(router) as s, pytest.raises(NamespaceBusy, match="another coordinator"):
+        second.serve(s, keys)
+    second.release()
+    first.coord.stop_requested.set()
+    first.wait()
+
+
+def test_one_coordinator_per_output_folder(tmp_path):
+    cfg = ExperimentConfig(problem="viapoint", spaces=["joint"], runs=1, episodes=21)
+    first = Coordinator(cfg, str(tmp_path), progress=False)
+    with pytest.raises(OutputFolderError, match="in use by another coordinator"):
+        Coordinator(cfg, str(tmp_path), resume=True, progress=False)
+    first.finish(first.run_in_process())
+    # released at the end: a later process may resume (here: nothing left to do)
+    again = Coordinator(cfg, str(tmp_path), resume=True, progress=False)
+    assert again.finish(again.run_in_process())["status"] == "done"
