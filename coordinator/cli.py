@@ -30,9 +30,11 @@ from protocol.session import (
 from .cmaes import PRESETS
 from .experiment import DEFAULT_EPISODES, ExperimentConfig
 from .scheduler import Scheduler
+from .journal import DiskError
 from .service import (
     JOURNAL,
     Coordinator,
+    NamespaceBusy,
     OutputFolderError,
     install_signal_handlers,
     silence,
