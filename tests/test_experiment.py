@@ -203,3 +203,56 @@ def test_cli_refuses_a_folder_with_another_experiment(tmp_path):
     proc = subprocess.run(base + ["--episodes", "42"], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2 and "not this one" in proc.stderr
     assert open(os.path.join(out, "episodes.parquet"), "rb").read() == before
+
+
+def test_damaged_journal_refuses_resume_unless_repaired(tmp_path):
+    cfg = small(runs=1, episodes=84, spaces=["joint"])
+    full, _ = run_in_process(cfg, tmp_path / "full")
+    run_in_process(cfg, tmp_path / "part", stop_after=70)
+    path = tmp_path / "part" / "checkpoint.journal"
+    data = bytearray(path.read_bytes())
+    from coordinator.journal import scan_journal
+
+    records, end, _ = scan_journal(str(path))
+    assert len(records) >= 3
+    data[len(data) // 3] ^= 0xFF  # one flipped byte in a record in the middle
+    path.write_bytes(bytes(data))
+    before = path.read_bytes()
+    with pytest.raises(OutputFolderError, match=r"damaged at byte \d+: \d+ intact record"):
+        Coordinator(cfg, str(tmp_path / "part"), resume=True, progress=False)
+    assert path.read_bytes() == before  # nothing was truncated
+    coord = Coordinator(cfg, str(tmp_path / "part"), resume=True, progress=False, repair_journal=True)
+    coord.finish(coord.run_in_process())
+    assert (tmp_path / "part" / "checkpoint.journal.damaged-1").read_bytes() == before
+    assert table(tmp_path / "full")["reward"] == table(tmp_path / "part")["reward"]
+
+
+def test_disk_errors_name_the_file_and_say_how_to_continue(tmp_path, capsys):
+    import errno
+
+    from coordinator import cli
+    from coordinator.journal import DiskError
+
+    cfg = small(runs=1, episodes=42, spaces=["joint"])
+    coord = Coordinator(cfg, str(tmp_path), progress=False)
+
+    class Full:
+        closed = False
+
+        def write(self, data):
+            raise OSError(errno.ENOSPC, "No space left on device")
+
+        flush = fileno = close = lambda self: None
+
+    coord.journal._f = Full()
+    with pytest.raises(DiskError, match="cannot write the journal .*checkpoint.journal: No space left"):
+        coord.run_in_process()
+
+    class Parser:
+        prog = "approxik run"
+
+    coord = Coordinator(cfg, str(tmp_path / "b"), progress=False)
+    coord.journal._f = Full()
+    assert cli._serve_and_finish(Parser(), coord, coord.run_in_process) == cli.EXIT_ERROR
+    err = capsys.readouterr().err
+    assert "No space left on device" in err and "--resume" in err and "checkpoint.journal" in err
