@@ -29,16 +29,24 @@ def test_deterministic_in_one_and_across_processes(approx):
     proc.join(30)
 
 
-def test_the_demonstration_pours_some_marbles():
+def test_the_demonstration_pours_some_marbles_and_leaves_room_to_learn():
     for space in approxik.SPACES:
         p = approxik.make_problem("pouring", space)
         assert p.n_weights == (350 if space == "joint" else 300)
         assert np.any(p.initial_weights != 0)  # refinement starts from the imitated demonstration
         r = p.rollout(p.initial_weights)
         assert r.info["end"] == "done" and r.info["end_step"] == 101
-        in_glass = r.info["where"].count("glass")
-        assert -15 < r.reward < 15 and 0 < in_glass < 15, (space, r.reward, in_glass)
+        in_glass, in_bottle = r.info["where"].count("glass"), r.info["where"].count("bottle")
+        assert -15 < r.reward < 15 and in_bottle < 15 and in_glass <= 5, (space, r.reward, in_glass, in_bottle)
         assert r.joints.shape == (101, 7) and r.info["marbles"].shape == (15, 3)
+
+
+def test_the_classic_demonstration_tilting_to_two_radians_pours_into_the_glass():
+    frames = [list(f) for f in POURING["keyframes"]]
+    frames[2][4] = frames[3][4] = 2.0
+    p = approxik.make_problem("pouring", "cartesian-approx", keyframes=frames)
+    r = p.rollout(p.initial_weights)
+    assert r.info["where"].count("glass") >= 8
 
 
 def _keyframes(*frames):

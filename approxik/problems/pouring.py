@@ -64,9 +64,12 @@ POURING = {
     "obstacle_boxes": [[0.62, 0.3, 0.52, 0.04, 0.04, 0.12], [0.95, 0.0, 0.7, 0.02, 0.5, 0.3]],
     "joint_forces": [320.0, 320.0, 176.0, 176.0, 110.0, 40.0, 40.0],
     "position_gain": 0.3,
-    # demonstration keyframes: time [s], bottle bottom centre (x, y, z) [m], tilt towards +y [rad]
-    "keyframes": [[0.0, 0.54, -0.08, 0.6, 0.0], [0.6, 0.62, 0.06, 0.6, 0.0], [1.7, 0.62, 0.06, 0.6, 2.0],
-                  [2.0, 0.62, 0.06, 0.6, 2.0]],
+    # demonstration keyframes: time [s], bottle bottom centre (x, y, z) [m], tilt towards +y [rad]. The
+    # demonstration tilts the bottle to 1.8 rad (103 degrees), just past where the marbles start to roll out: it
+    # pours a few of them, mostly beside the glass, so the policy search has to learn to tilt further and to aim
+    # (with a tilt of 2.0 rad every space pours all 15 within 90 episodes and the scene cannot discriminate)
+    "keyframes": [[0.0, 0.54, -0.08, 0.6, 0.0], [0.6, 0.62, 0.06, 0.6, 0.0], [1.7, 0.62, 0.06, 0.6, 1.8],
+                  [2.0, 0.62, 0.06, 0.6, 1.8]],
     "collision_reward": -100.0,
     "fall_reward": -1000.0,
     "clip": True,
