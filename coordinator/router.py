@@ -4,13 +4,15 @@ import signal
 import sys
 import threading
 
-from protocol.session import add_zenoh_arguments, open_session
+from protocol.session import add_zenoh_arguments, open_session, session_endpoints
 
 
 def main(argv=None):
     """Run a Zenoh router until SIGINT/SIGTERM."""
     parser = argparse.ArgumentParser(prog="approxik-router", description=main.__doc__)
-    add_zenoh_arguments(parser, "router", "tcp/0.0.0.0:7447")
+    # loopback unless told otherwise: a router that other machines can reach is a decision (see "Securing a
+    # cluster" in the README)
+    add_zenoh_arguments(parser, "router", "tcp/127.0.0.1:7447")
     args = parser.parse_args(argv)
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
@@ -24,7 +26,8 @@ def main(argv=None):
         print(f"approxik-router: cannot listen: {exc}", file=sys.stderr)
         return 1
     with session:
-        print("approxik-router: listening on " + ", ".join(args.endpoints or [args._default_endpoint]), flush=True)
+        endpoints = session_endpoints(args) or ["the endpoints of " + args.zenoh_config]
+        print("approxik-router: listening on " + ", ".join(endpoints), flush=True)
         stop.wait()
     return 0
 

@@ -1,8 +1,8 @@
 """One way to open a Zenoh session for every approxik process, and the command-line options that configure it.
 
-Coordinator and workers are clients of a router; the router listens. Multicast scouting is always off and every
-endpoint is explicit; ``--zenoh-config FILE`` passes a complete Zenoh JSON5 configuration (TLS, authentication,
-other endpoints) on top of which the explicit options are applied.
+Coordinator and workers are clients of a router; the router listens. Multicast scouting and shared memory are
+always off and every endpoint is explicit; ``--zenoh-config FILE`` passes a complete Zenoh JSON5 configuration (TLS,
+authentication, access control, endpoints): its endpoints are used unless ``--connect``/``--listen`` are given.
 """
 import json
 import logging
@@ -10,7 +10,8 @@ import os
 import sys
 import threading
 
-__all__ = ["add_zenoh_arguments", "zenoh_config", "open_session", "open_session_waiting", "SessionInterrupted"]
+__all__ = ["add_zenoh_arguments", "zenoh_config", "open_session", "open_session_waiting", "session_endpoints",
+           "SessionInterrupted"]
 
 log = logging.getLogger("approxik.session")
 
@@ -57,6 +58,8 @@ def zenoh_config(mode, endpoints=None, config_file=None, wait_for_router=False):
         config = zenoh.Config()
     config.insert_json5("mode", json.dumps(mode))
     config.insert_json5("scouting/multicast/enabled", "false")
+    # messages are small and cross machines; shared-memory segments would outlive killed processes in /dev/shm
+    config.insert_json5("transport/shared_memory/enabled", "false")
     if endpoints:
         key = "listen/endpoints" if mode == "router" else "connect/endpoints"
         config.insert_json5(key, json.dumps(list(endpoints)))
@@ -65,12 +68,22 @@ def zenoh_config(mode, endpoints=None, config_file=None, wait_for_router=False):
     return config
 
 
+def session_endpoints(args):
+    """The endpoints a session from ``args`` uses: ``--connect``/``--listen`` flags; else those of the
+    ``--zenoh-config`` file (None: the file decides); else ``$APPROXIK_CONNECT``/``$APPROXIK_LISTEN`` or the
+    default."""
+    if args.endpoints:
+        return list(args.endpoints)
+    if args.zenoh_config:
+        return None
+    return [args._default_endpoint] if args._default_endpoint else None
+
+
 def open_session(mode, args, wait_for_router=False):
     """Open a session from parsed command-line ``args`` (see :func:`add_zenoh_arguments`)."""
     import zenoh
 
-    endpoints = args.endpoints or ([args._default_endpoint] if args._default_endpoint else None)
-    return zenoh.open(zenoh_config(mode, endpoints, args.zenoh_config, wait_for_router))
+    return zenoh.open(zenoh_config(mode, session_endpoints(args), args.zenoh_config, wait_for_router))
 
 
 def open_session_waiting(mode, args, stop, wait_for_router=True, interval=5.0, prog="approxik", out=sys.stderr):
@@ -87,7 +100,7 @@ def open_session_waiting(mode, args, stop, wait_for_router=True, interval=5.0, p
     FileNotFoundError, zenoh.ZError
         As :func:`open_session`.
     """
-    endpoints = args.endpoints or ([args._default_endpoint] if args._default_endpoint else [])
+    endpoints = session_endpoints(args) or []
     box = {}
     done = threading.Event()
 

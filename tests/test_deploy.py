@@ -157,3 +157,19 @@ def test_dockerignore_keeps_the_build_context_small():
     assert {".venv", ".git", "out", "tests"} <= ignored
     for needed in ("approxik", "protocol", "coordinator", "worker", "pyproject.toml", "README.md"):
         assert needed not in ignored
+
+
+def test_sessions_use_no_shared_memory_and_the_config_file_endpoints():
+    import argparse
+    import json
+
+    from protocol.session import add_zenoh_arguments, session_endpoints, zenoh_config
+
+    cfg = zenoh_config("client", ["tcp/127.0.0.1:1"])
+    assert json.loads(cfg.get_json("transport/shared_memory/enabled")) is False
+    p = argparse.ArgumentParser()
+    add_zenoh_arguments(p, "router", "tcp/127.0.0.1:7447")
+    assert session_endpoints(p.parse_args([])) == ["tcp/127.0.0.1:7447"]  # loopback by default
+    assert session_endpoints(p.parse_args(["--zenoh-config", "x.json5"])) is None  # the file's endpoints win
+    assert session_endpoints(p.parse_args(["--zenoh-config", "x.json5", "--listen", "tls/0.0.0.0:7447"])) == [
+        "tls/0.0.0.0:7447"]

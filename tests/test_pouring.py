@@ -108,3 +108,16 @@ def test_recording_shows_the_pouring_scene(tmp_path):
     for e in ("/scene/table", "/scene/glass", "/scene/obstacles", "/scene/marbles/joint", "/scene/bottle/joint",
               "/scene/paths/joint", "/learning/joint/mean"):
         assert e in entities, e
+
+
+def test_scene_files_are_private_to_the_process():
+    import os
+    import stat
+
+    from approxik.problems.pouring import _bottle_urdf
+
+    p = approxik.make_problem("pouring", "joint")
+    path = _bottle_urdf(p.spec, p.robot.urdf_path)
+    folder = os.path.dirname(path)
+    assert stat.S_IMODE(os.stat(folder).st_mode) == 0o700 and os.stat(folder).st_uid == os.getuid()
+    assert os.path.basename(folder).startswith("approxik-") and folder != os.path.dirname(folder)

@@ -179,3 +179,40 @@ def test_bad_inputs():
         problem_from_spec("{not json")
     with pytest.raises(ValueError, match="dict"):
         problem_from_spec([1, 2, 3])
+
+
+# --- specs from the network ------------------------------------------------------------------------------------------
+from hypothesis import HealthCheck, given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+from approxik.problems import _validate, default_spec  # noqa: E402
+
+_leaf = st.one_of(st.none(), st.booleans(), st.integers(-10**12, 10**12), st.floats(allow_nan=True),
+                  st.text(max_size=5))
+_value = st.recursive(_leaf, lambda inner: st.lists(inner, max_size=6), max_leaves=30)
+
+
+@settings(max_examples=400, deadline=None, suppress_health_check=list(HealthCheck))
+@given(problem=st.sampled_from(["viapoint", "obstacle", "pendulum", "pouring"]),
+       space=st.sampled_from(list(approxik.SPACES)), data=st.data())
+def test_fuzzed_specs_raise_only_value_errors(problem, space, data):
+    spec = default_spec(problem, space)
+    key = data.draw(st.sampled_from(sorted(spec) + ["unknown_key"]))
+    spec[key] = data.draw(_value)
+    try:
+        if problem == "pouring":
+            _validate(spec)  # building a scene is slow; its schema is what guards it
+        else:
+            problem_from_spec(spec)
+    except ValueError:
+        pass
+
+
+def test_costly_specs_are_refused():
+    for key, value in [("exact_max_iter", 10**12), ("n_features", 5000), ("ik_max_iter", 10**9),
+                       ("execution_time", 1e6), ("dt", 1e-7), ("viapoints", [[0.1, 0, 0, 0]] * 1000)]:
+        with pytest.raises(ValueError, match=key if key != "dt" else "steps"):
+            make_problem("viapoint", "joint", **{key: value})
+    for key, value in [("marbles", 10**6), ("solver_iterations", 10**6), ("sim_dt", 1e-9), ("settle_time", 1e9)]:
+        with pytest.raises(ValueError):
+            _validate(dict(default_spec("pouring", "joint"), **{key: value}))

@@ -58,6 +58,26 @@ _POSITIVE = {"execution_time", "dt", "ik_tolerance", "exact_eps", "obstacle_dist
              "marble_radius", "marble_mass", "position_gain", "marble_rolling_friction",
              "contact_distance", "flange_mass", "bob_mass", "gravity", "initial_sigma"}
 _INTEGER = {"n_features", "ik_max_iter", "lbfgsb_max_iter", "exact_max_iter", "marbles", "solver_iterations"}
+
+#: Upper bounds, so that one episode costs at most a few seconds and a bounded amount of memory whatever a spec
+#: says (the defaults are far below them). Numbers: largest value; arrays: most rows.
+_UPPER = {
+    "n_features": 200,  # RBFs per dimension
+    "ik_max_iter": 10000,  # LM iterations per solve
+    "lbfgsb_max_iter": 100000,  # the reference's own cap; its stopping rules end a solve after tens
+    "exact_max_iter": 1000,  # Newton iterations per solve (the reference: 150)
+    "marbles": 60,
+    "solver_iterations": 200,  # PyBullet solver iterations per physics step
+    "execution_time": 60.0,  # [s]
+    "settle_time": 5.0,  # [s]
+    "initial_sigma": 1e6,
+}
+_MAX_ROWS = {"viapoints": 100, "obstacles": 100, "obstacle_boxes": 20, "keyframes": 50}
+#: Most policy steps (execution_time / dt + 1) and physics steps per policy step (dt / sim_dt).
+MAX_STEPS = 5001
+MAX_SUBSTEPS = 100
+#: Largest coordinate or penalty magnitude accepted [m or reward units].
+MAX_MAGNITUDE = 1e6
 _SIGNED = {"collision_reward", "fall_reward"}
 
 
@@ -104,6 +124,10 @@ def _validate(spec):
             ok = arr.ndim == len(want) and all(w in (-1, s) for w, s in zip(want, arr.shape))
             if not ok or not np.all(np.isfinite(arr)):
                 raise ValueError(f"Expected finite {key} with shape {want} (-1: any), got shape {arr.shape}")
+            if arr.ndim == 2 and arr.shape[0] > _MAX_ROWS.get(key, 1000):
+                raise ValueError(f"Expected at most {_MAX_ROWS.get(key, 1000)} rows of {key}, got {arr.shape[0]}")
+            if np.any(np.abs(arr) > MAX_MAGNITUDE):
+                raise ValueError(f"Expected {key} values of magnitude <= {MAX_MAGNITUDE:g}")
             out[key] = arr.tolist()
         elif isinstance(default, bool):
             if not isinstance(value, (bool, np.bool_)):
@@ -118,13 +142,15 @@ def _validate(spec):
                 raise ValueError(f"Expected {key} as a number, got {value!r}")
             v = float(value)
             if key in _SIGNED:
-                if not math.isfinite(v):
-                    raise ValueError(f"Expected a finite {key}, got {value!r}")
+                if not math.isfinite(v) or abs(v) > MAX_MAGNITUDE:
+                    raise ValueError(f"Expected a finite {key} of magnitude <= {MAX_MAGNITUDE:g}, got {value!r}")
                 out[key] = v
                 continue
             if not math.isfinite(v) or v < 0 or (key in _POSITIVE and v == 0):
                 raise ValueError(f"Expected a finite {'positive' if key in _POSITIVE else 'non-negative'} {key}, "
                                  f"got {value!r}")
+            if v > _UPPER.get(key, MAX_MAGNITUDE):
+                raise ValueError(f"Expected {key} <= {_UPPER.get(key, MAX_MAGNITUDE):g}, got {value!r}")
             if key in _INTEGER:
                 if v != int(v) or v < 1:
                     raise ValueError(f"Expected {key} as a positive integer, got {value!r}")
@@ -132,6 +158,16 @@ def _validate(spec):
             out[key] = v
     if out["dt"] > out["execution_time"]:
         raise ValueError(f"Expected dt <= execution_time, got dt={out['dt']}, execution_time={out['execution_time']}")
+    if out["execution_time"] / out["dt"] + 1 > MAX_STEPS:
+        raise ValueError(f"Expected at most {MAX_STEPS} steps (execution_time / dt + 1), got "
+                         f"{out['execution_time'] / out['dt'] + 1:.0f}")
+    if "sim_dt" in out and out["dt"] / out["sim_dt"] > MAX_SUBSTEPS:
+        raise ValueError(f"Expected at most {MAX_SUBSTEPS} physics steps per policy step (dt / sim_dt), got "
+                         f"{out['dt'] / out['sim_dt']:.0f}")
+    if "keyframes" in out:
+        times = [k[0] for k in out["keyframes"]]
+        if len(times) < 2 or any(b <= a for a, b in zip(times, times[1:])):
+            raise ValueError("Expected at least two keyframes with strictly increasing times")
     if out["position_weight"] == 0 and out["rotation_weight"] == 0:
         raise ValueError("Expected position_weight or rotation_weight > 0")
     for key in ("start", "goal"):
@@ -323,10 +359,21 @@ def make_problem(name, space, **overrides):
 
 
 def problem_from_spec(spec):
-    """Rebuild a problem from its ``spec`` (a dict, or its JSON text)."""
+    """Rebuild a problem from its ``spec`` (a dict, or its JSON text).
+
+    Raises
+    ------
+    ValueError
+        For every spec it cannot build (never another exception type: specs come from the network).
+    """
     if isinstance(spec, (str, bytes)):
         try:
             spec = json.loads(spec)
-        except json.JSONDecodeError as exc:
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
             raise ValueError(f"Malformed problem spec: {exc}") from exc
-    return Problem(spec)
+    try:
+        return Problem(spec)
+    except ValueError:
+        raise
+    except Exception as exc:  # a spec that passes the schema but cannot be built
+        raise ValueError(f"Invalid problem spec ({type(exc).__name__}: {str(exc)[:200]})") from exc

@@ -159,13 +159,26 @@ def _bottle_urdf(spec, robot_urdf):
             f'<origin xyz="0 0 {spec["bottle_offset"]}" rpy="{roll} {pitch} {yaw}"/></joint>')
     text = text.replace("</robot>", link + "\n</robot>")
     key = hashlib.sha256((text + json.dumps(spec, sort_keys=True)).encode()).hexdigest()[:16]
-    path = os.path.join(tempfile.gettempdir(), f"approxik-pouring-{key}.urdf")
+    # a folder of this process only (mode 0700, removed at exit): nobody else can plant or change the file
+    path = os.path.join(_private_dir(), f"pouring-{key}.urdf")
     if not os.path.exists(path):
-        tmp = path + f".{os.getpid()}"
-        with open(tmp, "w") as f:
+        with open(path, "w") as f:
             f.write(text)
-        os.replace(tmp, path)
     return path
+
+
+_PRIVATE = None
+
+
+def _private_dir():
+    global _PRIVATE
+    if _PRIVATE is None or not os.path.isdir(_PRIVATE):
+        import atexit
+        import shutil
+
+        _PRIVATE = tempfile.mkdtemp(prefix="approxik-")
+        atexit.register(shutil.rmtree, _PRIVATE, True)
+    return _PRIVATE
 
 
 class PouringScene:
