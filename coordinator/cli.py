@@ -22,6 +22,7 @@ from protocol import Keys, check_namespace
 from protocol.cli import add_log_argument, setup_logging
 from protocol.session import (
     SessionInterrupted,
+    SessionRefused,
     add_zenoh_arguments,
     open_session_waiting,
     zenoh_config,
@@ -201,6 +202,10 @@ def coordinator_main(argv=None):
         return EXIT_USAGE
     except SessionInterrupted:
         return _finish(coord, "interrupted")
+    except SessionRefused as exc:
+        coord.release()
+        print(f"{parser.prog}: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
     return _serve_and_finish(parser, coord, lambda: _serve_session(coord, session, keys))
 
 

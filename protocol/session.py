@@ -11,13 +11,45 @@ import sys
 import threading
 
 __all__ = ["add_zenoh_arguments", "zenoh_config", "open_session", "open_session_waiting", "session_endpoints",
-           "SessionInterrupted"]
+           "SessionInterrupted", "SessionRefused"]
 
 log = logging.getLogger("approxik.session")
 
 
 class SessionInterrupted(Exception):
     """The stop event was set while waiting for a router."""
+
+
+class SessionRefused(ConnectionError):
+    """The router accepts connections but does not let this client in (TLS or credentials)."""
+
+
+def _endpoints_of(args):
+    """The connect endpoints a session from ``args`` will try (from the flags or the configuration file)."""
+    endpoints = session_endpoints(args)
+    if endpoints is None and args.zenoh_config:
+        try:
+            import zenoh
+
+            endpoints = json.loads(zenoh.Config.from_file(args.zenoh_config).get_json("connect/endpoints"))
+        except Exception:  # the file is checked again when the session opens
+            endpoints = []
+    return list(endpoints or [])
+
+
+def _reachable(endpoint, timeout=1.0):
+    """Whether a TCP connection to a ``tcp/`` or ``tls/`` endpoint's host and port succeeds."""
+    import socket
+
+    try:
+        proto, address = endpoint.split("/", 1)
+        host, port = address.rsplit(":", 1)
+        if proto not in ("tcp", "tls"):
+            return False
+        with socket.create_connection((host.strip("[]"), int(port.split("#")[0])), timeout=timeout):
+            return True
+    except (OSError, ValueError):
+        return False
 
 
 def add_zenoh_arguments(parser, mode, default_endpoint=None):
@@ -86,21 +118,26 @@ def open_session(mode, args, wait_for_router=False):
     return zenoh.open(zenoh_config(mode, session_endpoints(args), args.zenoh_config, wait_for_router))
 
 
-def open_session_waiting(mode, args, stop, wait_for_router=True, interval=5.0, prog="approxik", out=sys.stderr):
-    """:func:`open_session`, saying what it waits for and giving up when ``stop`` is set.
+def open_session_waiting(mode, args, stop, wait_for_router=True, interval=5.0, prog="approxik", out=sys.stderr,
+                         refused_after=3):
+    """:func:`open_session`, saying what it waits for and giving up when ``stop`` is set or it is refused.
 
     A client that waits for its router blocks inside ``zenoh.open``; that runs in a helper thread here so that the
     calling (main) thread keeps handling SIGINT/SIGTERM. Every ``interval`` seconds without a router one line
-    ``<prog>: waiting for a router at <endpoints>`` goes to ``out``.
+    ``<prog>: waiting for a router at <endpoints>`` goes to ``out``. When the router's port accepts TCP
+    connections at ``refused_after`` such checks in a row but the session still does not open, the router is up
+    and refuses this client (a certificate, CA or password that does not match): it gives up.
 
     Raises
     ------
     SessionInterrupted
         ``stop`` was set before the session opened.
+    SessionRefused
+        The router is reachable but refuses the client.
     FileNotFoundError, zenoh.ZError
         As :func:`open_session`.
     """
-    endpoints = session_endpoints(args) or []
+    endpoints = _endpoints_of(args)
     box = {}
     done = threading.Event()
 
@@ -113,14 +150,22 @@ def open_session_waiting(mode, args, stop, wait_for_router=True, interval=5.0, p
 
     threading.Thread(target=target, name="zenoh-open", daemon=True).start()
     waited = 0.0
+    refusals = 0
+    where = ", ".join(endpoints) or "the configured endpoints"
     while not done.wait(min(interval, 0.2)):
         if stop.is_set():
-            raise SessionInterrupted(f"interrupted while waiting for a router at {', '.join(endpoints)}")
+            raise SessionInterrupted(f"interrupted while waiting for a router at {where}")
         waited += 0.2
         if waited >= interval:
             waited = 0.0
-            print(f"{prog}: waiting for a router at {', '.join(endpoints) or 'the configured endpoints'}",
-                  file=out, flush=True)
+            refusals = refusals + 1 if any(_reachable(e) for e in endpoints) else 0
+            if refusals >= refused_after:
+                log.error("the router at %s accepts connections but refuses this client", where)
+                raise SessionRefused(
+                    f"the router at {where} is up but refuses this client: check the TLS settings of "
+                    f"--zenoh-config (root_ca_certificate: the cluster's CA; connect_certificate and "
+                    f"connect_private_key signed by it; enable_mtls) and its user/password")
+            print(f"{prog}: waiting for a router at {where}", file=out, flush=True)
     if "error" in box:
         raise box["error"]
     if stop.is_set():

@@ -38,6 +38,7 @@ from protocol import (
 from protocol.cli import add_log_argument, install_stop_handlers, setup_logging
 from protocol.session import (
     SessionInterrupted,
+    SessionRefused,
     add_zenoh_arguments,
     open_session_waiting,
 )
@@ -298,6 +299,9 @@ def main(argv=None):
         return 2
     except SessionInterrupted:
         return 130
+    except SessionRefused as exc:
+        print(f"approxik-worker: error: {exc}", file=sys.stderr)
+        return 2
     with session:
         worker = Worker(session, keys, worker_id, max_tasks=args.max_tasks, coordinator=args.coordinator)
         worker.stop = stop
