@@ -91,6 +91,9 @@ def add_experiment_arguments(parser):
     s = parser.add_argument_group("scheduling")
     s.add_argument("--lease-timeout", type=float, default=60.0,
                    help="seconds before a silent worker's lease is re-queued (default: 60)")
+    s.add_argument("--verify", type=float, default=0.0, metavar="FRACTION",
+                   help="share of episodes evaluated again by another worker before they count; a worker whose "
+                        "reward differs is no longer trusted (default: 0)")
     s.add_argument("--batch", type=int, default=None,
                    help="tasks per lease (default: adaptive, about 0.1 s of work per lease)")
     s.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -126,7 +129,7 @@ def _make_coordinator(args, cfg):
     scheduler = Scheduler(max_attempts=cfg.max_attempts, lease_timeout=args.lease_timeout, batch_size=args.batch)
     resume = args.resume or (args.resume_if_present and os.path.exists(os.path.join(out, JOURNAL)))
     return Coordinator(cfg, out, resume=resume, scheduler=scheduler, progress=not args.no_progress,
-                       repair_journal=args.repair_journal,
+                       repair_journal=args.repair_journal, verify=args.verify,
                        record=not args.no_recording, viewer=args.viewer, viewer_url=args.viewer_url)
 
 

@@ -220,6 +220,20 @@ class RunState:
             return None
         return self.finish_generation()
 
+    def unrecord_by(self, worker):
+        """Forget the rewards of the current generation that ``worker`` delivered (it is no longer trusted);
+        returns their tasks, to be evaluated again."""
+        if self.done:
+            return []
+        tasks = []
+        for i, info in enumerate(self.records):
+            if self.rewards[i] is not None and isinstance(info, dict) and info.get("worker") == worker:
+                self.rewards[i] = None
+                self.records[i] = None
+                tasks.append(Task(self.experiment_id, self.space, self.run, self.generation, i, 0, self.problem.spec,
+                                  self.spec_key, self.X[i]))
+        return tasks
+
     def finish_generation(self):
         """Tell CMA-ES (when another generation follows) and move on; returns the journal record."""
         rec = {
@@ -288,6 +302,10 @@ class Experiment:
             return None, []
         self.generation_records.append(rec)
         return rec, state.tasks()
+
+    def unrecord_by(self, worker):
+        """Tasks whose rewards from ``worker`` in the current generations were forgotten (see RunState)."""
+        return [t for state in self.runs.values() for t in state.unrecord_by(worker)]
 
     def replay(self, records):
         """Apply journal records (in their written order) to rebuild every run's state."""

@@ -39,6 +39,7 @@ class LeaseRecord:
 @dataclass
 class _TaskState:
     task: object
+    exclude: frozenset = frozenset()  # workers that may not get this task (a verification must go elsewhere)
     handouts: int = 0
     failures: int = 0  # error results and worker deaths while evaluating it
     losses: int = 0  # leases lost for other reasons
@@ -60,6 +61,7 @@ class Outcome:
     result: object = None
     errors: list = field(default_factory=list)
     attempts: int = 0
+    task: object = None
 
 
 class Scheduler:
@@ -101,15 +103,41 @@ class Scheduler:
         self.stale = 0
         self.requeued = 0
         self.rejected = 0
+        self._excluding = 0  # outstanding tasks with an exclusion
 
     # -- queue --------------------------------------------------------------------------------------------------
-    def add(self, tasks):
-        """Queue new tasks (objects with a ``key``)."""
+    def add(self, tasks, exclude=(), front=False):
+        """Queue new tasks (objects with a ``key``), optionally never to be leased to the workers in ``exclude``
+        and at the front of the queue."""
+        exclude = frozenset(exclude)
         for t in tasks:
             if t.key in self._tasks:
                 raise ValueError(f"Task {t.key} is already outstanding")
-            self._tasks[t.key] = _TaskState(t)
-            self._queue.append(t.key)
+            self._tasks[t.key] = _TaskState(t, exclude)
+            if exclude:
+                self._excluding += 1
+            if front:
+                self._queue.appendleft(t.key)
+            else:
+                self._queue.append(t.key)
+
+    def take_excluded(self, worker):
+        """Remove and return a queued task that ``worker`` may not get (for the caller to evaluate itself when no
+        other worker is there), or None."""
+        for key in list(self._queue):
+            st = self._tasks[key]
+            if worker in st.exclude:
+                self._queue.remove(key)
+                del self._tasks[key]
+                self._excluding -= 1
+                return st.task
+        return None
+
+    def eligible(self, worker):
+        """Whether any queued task may be leased to ``worker``."""
+        if not self._excluding:
+            return bool(self._queue)
+        return any(worker not in self._tasks[k].exclude for k in self._queue)
 
     @property
     def queued(self):
@@ -150,20 +178,25 @@ class Scheduler:
 
         Every task's ``attempt`` is set to its hand-out count (1 for the first).
         """
-        if not self._queue:
+        if not self._queue or not self.eligible(worker):
             return None
         n = self.batch_for(max_tasks, seconds_per_task, n_workers)
         lease_id = self._next_lease
         self._next_lease += 1
         keys, tasks = [], []
+        skipped = []
         while self._queue and len(keys) < n:
             key = self._queue.popleft()
             st = self._tasks[key]
+            if worker in st.exclude:
+                skipped.append(key)
+                continue
             st.handouts += 1
             st.lease_id = lease_id
             st.task.attempt = st.handouts
             keys.append(key)
             tasks.append(st.task)
+        self._queue.extendleft(reversed(skipped))  # they keep their place for the other workers
         token = new_token()
         self._leases[lease_id] = LeaseRecord(lease_id, worker, keys, now + self.lease_timeout, token)
         return lease_id, self.lease_timeout, tasks, token
@@ -219,7 +252,9 @@ class Scheduler:
         if ok:
             self._release(key)
             del self._tasks[key]
-            return Outcome(key, "accepted", result, attempts=st.handouts)
+            if st.exclude:
+                self._excluding -= 1
+            return Outcome(key, "accepted", result, attempts=st.handouts, task=st.task)
         st.errors.append(result.error)
         st.failures += 1
         return self._retry_or_fail(key)
@@ -228,6 +263,8 @@ class Scheduler:
         st = self._release(key)
         if st.failures >= self.max_attempts or st.losses >= self.max_losses:
             del self._tasks[key]
+            if st.exclude:
+                self._excluding -= 1
             if key in self._queue:
                 self._queue.remove(key)
             return Outcome(key, "failed", None, list(st.errors), st.handouts)
@@ -281,6 +318,14 @@ class Scheduler:
             keys = [k for k in self._leases[lids[0]].keys if k in self._tasks]
             executing = keys[0] if keys else None
         return self._lose(lids, f"worker {worker} disappeared", executing)
+
+    def revoke(self, worker):
+        """Take back every lease of ``worker`` (no longer trusted) without counting attempts."""
+        lids = [lid for lid, rec in self._leases.items() if rec.worker == worker]
+        outcomes = self._lose(lids, f"worker {worker} is not trusted")
+        for lid in lids:  # its late results must not count either
+            self._retired.pop(lid, None)
+        return outcomes
 
     def expire(self, now):
         """Re-queue the tasks of leases whose deadline has passed."""

@@ -100,10 +100,17 @@ class Coordinator:
         Write ``recording.rrd`` / also stream to a spawned viewer / also stream to a viewer at this URL.
     job : optional
         Run this job instead of ``Experiment(config)`` (same interface, e.g. a :class:`coordinator.sweep.Sweep`).
+    repair_journal : bool
+        Resume past a damaged journal record (a copy of the file is kept).
+    verify : float
+        Share of episodes evaluated a second time by another worker before their reward counts (rollouts are
+        bit-deterministic). On a mismatch the coordinator evaluates the episode itself; a worker that delivered a
+        wrong reward is no longer trusted: its results of the current generations are dropped and evaluated again,
+        its leases are taken back and its later results rejected.
     """
 
     def __init__(self, config: ExperimentConfig, out_dir, resume=False, scheduler=None, progress=True,
-                 record=False, viewer=False, viewer_url=None, job=None, repair_journal=False):
+                 record=False, viewer=False, viewer_url=None, job=None, repair_journal=False, verify=0.0):
         self.config = config
         self.out_dir = out_dir
         # the job: a CMA-ES experiment, or any object with its interface (e.g. coordinator.sweep.Sweep)
@@ -127,6 +134,16 @@ class Coordinator:
         self.counters = {"accepted": 0, "duplicates": 0, "retries": 0, "failed": 0, "malformed": 0,
                          "lost_leases": 0, "stale": 0, "rejected": 0, "requeued_lost": 0, "handler_errors": 0}
         self._warned = {}
+        if not 0.0 <= float(verify) <= 1.0:
+            raise ValueError(f"Expected --verify in [0, 1], got {verify!r}")
+        self.verify = float(verify)
+        import random
+
+        self._verify_rng = random.Random(self.experiment.id)  # which episodes are checked: reproducible
+        self._held = {}  # key -> (first result, its task): waiting for the second opinion
+        self.untrusted = set()
+        for name in ("verified", "mismatches", "untrusted_results"):
+            self.counters[name] = 0
         self._best = {key: (max(st.history) if st.history else -np.inf) for key, st in self.experiment.runs.items()}
         self._done_results = self.experiment.episodes_done()
         self._results_at_start = self._done_results
@@ -266,8 +283,14 @@ class Coordinator:
         if outcome.status == "accepted":
             r = outcome.result
             self.counters["accepted"] += 1
-            self._record(outcome.key, r.reward, {"status": "ok", "worker": r.worker,
-                                                 "eval_seconds": r.eval_seconds, "attempts": outcome.attempts})
+            if outcome.key in self._held:
+                self._settle(outcome.key, r)
+            elif self.verify and r.worker != "in-process" and self._verify_rng.random() < self.verify:
+                self._held[outcome.key] = (r, outcome.task)
+                self.scheduler.add([outcome.task], exclude={r.worker}, front=True)  # a second opinion, elsewhere
+            else:
+                self._record(outcome.key, r.reward, {"status": "ok", "worker": r.worker,
+                                                     "eval_seconds": r.eval_seconds, "attempts": outcome.attempts})
         elif outcome.status == "duplicate":
             self.counters["duplicates"] += 1
         elif outcome.status == "rejected":
@@ -288,6 +311,47 @@ class Coordinator:
                          {"status": "failed", "worker": "", "eval_seconds": 0.0, "attempts": len(outcome.errors),
                           "error": outcome.errors[-1][:500]})
 
+    # -- verification ---------------------------------------------------------------------------------------------
+    def _settle(self, key, second):
+        """Compare a held result with its second opinion; record the agreed reward or referee."""
+        first, task = self._held.pop(key)
+        info = {"status": "ok", "worker": first.worker, "eval_seconds": first.eval_seconds, "attempts": 2,
+                "verified_by": second.worker}
+        if first.reward == second.reward:
+            self.counters["verified"] += 1
+            self._record(key, first.reward, info)
+            return
+        self.counters["mismatches"] += 1
+        reward = self.experiment.problems[task.space].evaluate(task.weights)  # the coordinator referees
+        for r in (first, second):
+            if r.reward != reward and r.worker not in ("coordinator", "in-process"):
+                self._untrust(r.worker, f"reward {r.reward!r} for {'/'.join(map(str, key))}, expected {reward!r}")
+        self._record(key, reward, dict(info, worker="coordinator", verified_by="referee"))
+
+    def _untrust(self, worker, why):
+        if worker in self.untrusted:
+            return
+        self.untrusted.add(worker)
+        log.warning("worker %s is no longer trusted (%s): its results of the current generations are evaluated "
+                    "again", worker, why)
+        for key in [k for k, (r, _) in self._held.items() if r.worker == worker]:
+            self._held.pop(key)  # its second-opinion task is queued already and now counts as a first result
+        self._handle_lost(self.scheduler.revoke(worker))
+        tasks = [t for t in self.experiment.unrecord_by(worker) if t.key not in self.scheduler._tasks]
+        self._done_results -= len(tasks)
+        self.scheduler.add(tasks, front=True)
+
+    def _verify_locally(self, worker):
+        """Evaluate, in this process, a second opinion that only ``worker`` could take (no other worker is there)."""
+        task = self.scheduler.take_excluded(worker)
+        if task is None:
+            return
+        t0 = time.perf_counter()
+        reward = self.experiment.problems[task.space].evaluate(task.weights)
+        result = protocol.Result(task.experiment, task.space, task.run, task.generation, task.index, task.attempt,
+                                 STATUS_OK, reward, "", "coordinator", time.perf_counter() - t0)
+        self._settle(task.key, result)
+
     def _warn_once(self, topic, message, *args):
         """Log a warning the first time (and every 1000th time) a kind of event happens."""
         n = self._warned.get(topic, 0)
@@ -301,6 +365,9 @@ class Coordinator:
         if result.experiment != self.experiment.id:
             self.counters["stale"] += 1
             return "stale"
+        if result.worker in self.untrusted:
+            self.counters["untrusted_results"] += 1
+            return "rejected"
         outcome = self.scheduler.complete(result, result.status == STATUS_OK, lease_id, token)
         if outcome.status == "retry" and result.status != STATUS_OK:
             log.warning("worker %s: %s", result.worker, result.error)
@@ -450,7 +517,13 @@ class Coordinator:
     def _serve_held(self, held, now, hold_s):
         remaining = []
         for arrived, q, req in held:
-            if self.scheduler.queued:
+            if req.worker in self.untrusted:
+                self._reply_err(q, "this worker is not trusted by the coordinator")
+                continue
+            if self.scheduler.queued and not self.scheduler.eligible(req.worker):
+                if len(self.live_workers - self.untrusted - {req.worker}) == 0:
+                    self._verify_locally(req.worker)  # nobody else can give the second opinion
+            if self.scheduler.queued and self.scheduler.eligible(req.worker):
                 n_workers = max(1, len(self.live_workers))
                 lease_id, deadline_s, tasks, token = self.scheduler.lease(req.worker, req.max_tasks,
                                                                           req.seconds_per_task, n_workers, now)

@@ -99,3 +99,47 @@ def test_one_coordinator_per_output_folder(tmp_path):
     # released at the end: a later process may resume (here: nothing left to do)
     again = Coordinator(cfg, str(tmp_path), resume=True, progress=False)
     assert again.finish(again.run_in_process())["status"] == "done"
+
+
+def _liar(endpoint, keys, stop, served_tasks):
+    """A worker that holds real leases (valid tokens) and returns made-up rewards."""
+    with client_session(endpoint) as s:
+        token = s.liveliness().declare_token(keys.worker_alive("liar"))
+        while not stop.is_set():
+            replies = list(s.get(keys.lease, payload=protocol.encode(protocol.WorkRequest("liar", 4, 0.001)),
+                                 timeout=5.0))
+            if not replies or replies[0].ok is None:
+                continue
+            msg = protocol.decode(replies[0].ok.payload.to_bytes())
+            if not isinstance(msg, protocol.Lease):
+                stop.wait(0.05)
+                continue
+            results = [protocol.Result(t.experiment, t.space, t.run, t.generation, t.index, t.attempt, "ok",
+                                       -0.001, "", "liar", 0.001) for t in msg.tasks]
+            served_tasks.extend(msg.tasks)
+            batch = protocol.ResultBatch("liar", msg.lease_id, results, msg.token)
+            list(s.get(keys.results, payload=protocol.encode(batch), timeout=5.0))
+        token.undeclare()
+
+
+def test_verification_catches_a_lying_worker(tmp_path, router, processes):
+    cfg = ExperimentConfig(problem="viapoint", spaces=["joint"], runs=1, episodes=63)
+    expected = rewards_in_process(cfg, tmp_path / "local")
+    keys = Keys("sec5")
+    served = Served(cfg, tmp_path / "dist", router, "sec5")
+    served.coord.verify = 1.0  # every episode gets a second opinion
+    stop, taken = threading.Event(), []
+    liar = threading.Thread(target=_liar, args=(router, keys, stop, taken), daemon=True)
+    liar.start()
+    assert wait_for(lambda: len(taken) > 0, timeout=120)  # the liar got work (and lied about it)
+    start_worker(router, "sec5", "honest", processes)
+    try:
+        data = served.wait()
+    finally:
+        stop.set()
+        liar.join(30)
+    assert data["status"] == "done"
+    assert "liar" in served.coord.untrusted and "honest" not in served.coord.untrusted
+    assert data["counters"]["mismatches"] >= 1 and data["counters"]["verified"] >= 1
+    assert table(tmp_path / "dist")["reward"] == expected["reward"]
+    assert "liar" not in set(table(tmp_path / "dist")["worker"])
