@@ -22,8 +22,8 @@ def test_forged_results_without_the_lease_token_are_rejected(tmp_path, router, p
     forged = [protocol.Result(served.coord.experiment.id, "joint", run, g, i, 1, status, 1e6, "forged", "evil", 0.0)
               for run in (0, 1) for g in range(4) for i in range(21) for status in ("ok", "error")]
     acks = []
+    served.wait_serving(router)
     with client_session(router) as s:
-        assert wait_for(lambda: served.coord.scheduler.outstanding > 0, timeout=60)
         for lease_id in (1, 2, 3):  # guessing lease ids does not help without their tokens
             batch = protocol.ResultBatch("evil", lease_id, forged, protocol.new_token())
             for rep in s.get(keys.results, payload=protocol.encode(batch), timeout=10.0):
@@ -128,6 +128,7 @@ def test_verification_catches_a_lying_worker(tmp_path, router, processes):
     keys = Keys("sec5")
     served = Served(cfg, tmp_path / "dist", router, "sec5")
     served.coord.verify = 1.0  # every episode gets a second opinion
+    served.wait_serving(router)
     stop, taken = threading.Event(), []
     liar = threading.Thread(target=_liar, args=(router, keys, stop, taken), daemon=True)
     liar.start()

@@ -45,6 +45,12 @@ class Served:
     def _serve(self):
         self.status = self.coord.serve(self.session, self.keys)
 
+    def wait_serving(self, endpoint, timeout=60):
+        """Block until the coordinator's liveliness token is visible (its queryables are declared just before)."""
+        with client_session(endpoint) as probe:
+            assert wait_for(lambda: bool(Coordinator._live_coordinators(probe, self.keys, timeout=1.0)),
+                            timeout=timeout)
+
     def wait(self, timeout=240):
         self.thread.join(timeout)
         assert not self.thread.is_alive(), "the experiment did not finish"
@@ -104,6 +110,7 @@ def test_malformed_messages_do_not_crash_anything(tmp_path, router, processes):
     expected = rewards_in_process(cfg, tmp_path / "local")
     start_worker(router, "t3", "w0", processes)
     served = Served(cfg, tmp_path / "dist", router, "t3")
+    served.wait_serving(router)
     keys = Keys("t3")
     junk = [b"", b"\xc1\xc1", protocol.encode(protocol.Wait(1.0)),
             protocol.encode(protocol.WorkRequest("intruder", 1, 0.0))[:-3]]
