@@ -3,6 +3,7 @@ import os
 import socket
 import subprocess
 import sys
+import threading
 import time
 
 import pytest
@@ -45,8 +46,11 @@ def router():
     port = free_port()
     proc = spawn(["-m", "coordinator.router", "--listen", f"tcp/127.0.0.1:{port}"], stdout=subprocess.PIPE,
                  text=True)
-    line = proc.stdout.readline()
-    assert "listening" in line, line
+    line = []
+    reader = threading.Thread(target=lambda: line.append(proc.stdout.readline()), daemon=True)
+    reader.start()
+    reader.join(120)  # a router that never answers fails the test instead of hanging it
+    assert line and "listening" in line[0], line
     yield f"tcp/127.0.0.1:{port}"
     stop([proc])
 

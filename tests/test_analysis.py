@@ -160,7 +160,6 @@ def test_viewer_url_streams_live(tmp_path):
     """``--viewer-url``: the coordinator streams to a running viewer (here a headless collector on loopback)."""
     import shutil
     import signal
-    import time
 
     from conftest import free_port, wait_for
 
@@ -177,7 +176,13 @@ def test_viewer_url_streams_live(tmp_path):
                                str(tmp_path / "o"), "--viewer-url", f"rerun+http://127.0.0.1:{port}/proxy"],
                               cwd=ROOT, capture_output=True, text=True, timeout=120)
         assert proc.returncode == 0, proc.stderr
-        time.sleep(1.0)
+        sizes = []  # let the collector write what it received: until the file stops growing
+
+        def settled():
+            sizes.append(os.path.getsize(collected) if os.path.exists(collected) else -1)
+            return len(sizes) >= 3 and sizes[-1] == sizes[-2] == sizes[-3]
+
+        wait_for(settled, timeout=30, interval=0.5)
     finally:
         os.killpg(collector.pid, signal.SIGINT)  # the wrapper and the viewer binary both stop on SIGINT
         try:

@@ -5,7 +5,6 @@ import signal
 import subprocess
 import sys
 import threading
-import time
 
 import numpy as np
 import pyarrow.parquet as pq
@@ -61,6 +60,13 @@ class Served:
     def accepted(self):
         return self.coord.counters["accepted"]
 
+    def workers_with_results(self):
+        """Workers whose results are in the experiment's completed generations or the current ones."""
+        exp = self.coord.experiment
+        infos = [i for rec in list(exp.generation_records) for i in rec["info"]]
+        infos += [i for st in list(exp.runs.values()) for i in (st.records or [])]
+        return {i["worker"] for i in infos if isinstance(i, dict)}
+
 
 def test_two_workers_equal_in_process_and_the_reference(tmp_path, router, processes):
     cfg = ExperimentConfig(problem="viapoint", spaces=["joint", "cartesian-exact"], runs=2, episodes=42)
@@ -88,12 +94,12 @@ def test_killed_worker_frozen_worker_and_late_joiner(tmp_path, router, processes
     w0 = start_worker(router, "t2", "w0", processes)
     w1 = start_worker(router, "t2", "w1", processes)
     served = Served(cfg, tmp_path / "dist", router, "t2", lease_timeout=1.5, batch_size=4)
-    assert wait_for(lambda: served.accepted >= 40)
+    assert wait_for(lambda: {"w0", "w1"} <= served.workers_with_results(), timeout=180)
     w0.send_signal(signal.SIGKILL)  # dies holding a lease: re-queued through liveliness
-    assert wait_for(lambda: served.accepted >= 120)
+    assert wait_for(lambda: served.coord.counters["lost_leases"] >= 1, timeout=120)
     w1.send_signal(signal.SIGSTOP)  # frozen: its lease expires after 1.5 s
     frozen_at = served.accepted
-    time.sleep(0.5)
+    assert wait_for(lambda: served.coord.counters["lost_leases"] >= 2, timeout=120)
     start_worker(router, "t2", "late", processes)  # joins mid-run
     data = served.wait()
     w1.send_signal(signal.SIGCONT)
