@@ -68,12 +68,14 @@ def add_cma_argument(group):
 def add_experiment_arguments(parser):
     """The experiment options shared by ``approxik run`` and ``approxik-coordinator``."""
     g = parser.add_argument_group("experiment")
-    g.add_argument("--problem", required=True, help="viapoint, obstacle or pendulum")
+    g.add_argument("--problem", required=True, choices=("viapoint", "obstacle", "pendulum", "pouring"),
+                   help="viapoint, obstacle, pendulum or pouring")
     g.add_argument("--space", action="append", dest="spaces", metavar="SPACE",
                    help="policy space (repeatable; default: joint, cartesian-approx, cartesian-exact)")
     g.add_argument("--runs", type=int, default=30, help="runs 0..R-1 per space, run r seeded with r (default: 30)")
     g.add_argument("--episodes", type=int, default=None,
-                   help="episodes per run (default: the reference budget, 2000 / 2000 / 600)")
+                   help="episodes per run (default: the problem's budget: viapoint 2000, obstacle 2000, pendulum "
+                        "600, pouring 300)")
     g.add_argument("--popsize", type=int, default=21, help="CMA-ES population size (default: 21)")
     add_cma_argument(g)
     g.add_argument("--set", action="append", type=_override, default=[], metavar="KEY=VALUE",
@@ -117,8 +119,10 @@ def experiment_config(args):
                            runs=args.runs, episodes=episodes, popsize=args.popsize, overrides=dict(args.set),
                            failure_reward=args.failure_reward, max_attempts=args.max_attempts, cma=args.cma)
     cfg.validate()
-    if args.lease_timeout <= 0:
-        raise ValueError(f"Expected --lease-timeout > 0, got {args.lease_timeout}")
+    if not (0 < args.lease_timeout <= 7 * 24 * 3600):
+        raise ValueError(f"Expected --lease-timeout in (0, 604800] seconds, got {args.lease_timeout}")
+    if not (0.0 <= args.verify <= 1.0):
+        raise ValueError(f"Expected --verify in [0, 1], got {args.verify}")
     if args.batch is not None and args.batch < 1:
         raise ValueError(f"Expected --batch >= 1, got {args.batch}")
     return cfg
@@ -188,7 +192,9 @@ def _prepare(parser, args):
 # --- approxik-coordinator ----------------------------------------------------------------------------------------------
 def coordinator_main(argv=None):
     """Run an experiment whose rollouts are done by ``approxik-worker`` processes connected to a router."""
-    parser = argparse.ArgumentParser(prog="approxik-coordinator", description=coordinator_main.__doc__)
+    parser = argparse.ArgumentParser(prog="approxik-coordinator",
+                                     description="Run an experiment whose rollouts are done by approxik-worker "
+                                                 "processes connected to a router.")
     add_zenoh_arguments(parser, "client", "tcp/127.0.0.1:7447")
     add_experiment_arguments(parser)
     args = parser.parse_args(argv)

@@ -158,7 +158,7 @@ def test_bad_options():
 
 
 @pytest.mark.parametrize("args,message", [
-    (["--problem", "juggling"], "Unknown problem"),
+    (["--problem", "juggling"], "invalid choice: 'juggling'"),
     (["--problem", "viapoint", "--episodes", "0"], "episodes"),
     (["--problem", "viapoint", "--space", "task-space"], "Unknown policy space"),
     (["--problem", "viapoint", "--runs", "-1"], "runs"),

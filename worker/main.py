@@ -271,7 +271,7 @@ class Worker:
 
 def main(argv=None):
     """``approxik-worker``: serve rollouts for a coordinator."""
-    parser = argparse.ArgumentParser(prog="approxik-worker", description=main.__doc__)
+    parser = argparse.ArgumentParser(prog="approxik-worker", description="Serve rollouts for a coordinator.")
     add_zenoh_arguments(parser, "client", "tcp/127.0.0.1:7447")
     parser.add_argument("--id", default=None, help="worker id (default: hostname-pid)")
     parser.add_argument("--max-tasks", type=int, default=256, help="largest lease to accept (default: 256)")
