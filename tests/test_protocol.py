@@ -1,3 +1,5 @@
+import os
+
 import msgpack
 import numpy as np
 import pytest
@@ -181,18 +183,21 @@ _values = st.recursive(_leaf, lambda inner: st.one_of(st.lists(inner, max_size=4
 _FIELDS = sorted({k for m in _valid_messages() for k in msgpack.unpackb(m, raw=False)})
 
 
-@settings(max_examples=10000, deadline=None, suppress_health_check=list(HealthCheck))
-@given(base=st.sampled_from(range(7)), field=st.sampled_from(_FIELDS), value=_values,
-       cut=st.integers(0, 4000), noise=st.binary(max_size=64), mode=st.integers(0, 3))
-def test_fuzz_decoders_raise_only_protocol_errors(base, field, value, cut, noise, mode):
-    data = _valid_messages()[base]
+#: Examples per fuzz test; a longer run: APPROXIK_FUZZ_EXAMPLES=200000 pytest tests/test_protocol.py -k fuzz
+FUZZ_EXAMPLES = int(os.environ.get("APPROXIK_FUZZ_EXAMPLES", "10000"))
+_VALID = _valid_messages()
+
+
+def _mutate(base, field, value, cut, noise, mode):
+    """A message derived from a valid one: a field replaced, truncated, bytes flipped, or random bytes."""
+    data = _VALID[base]
     if mode == 0:  # a field replaced by an arbitrary value
         d = msgpack.unpackb(data, raw=False)
         d[field] = value
         try:
             data = msgpack.packb(d, use_bin_type=True)
         except (OverflowError, ValueError):
-            return
+            return None
     elif mode == 1:  # truncated
         data = data[:cut]
     elif mode == 2:  # bytes flipped
@@ -202,8 +207,65 @@ def test_fuzz_decoders_raise_only_protocol_errors(base, field, value, cut, noise
         data = bytes(b)
     else:  # random bytes
         data = noise
+    return data
+
+
+_mutations = dict(base=st.sampled_from(range(7)), field=st.sampled_from(_FIELDS), value=_values,
+                  cut=st.integers(0, 4000), noise=st.binary(max_size=64), mode=st.integers(0, 3))
+
+
+@settings(max_examples=FUZZ_EXAMPLES, deadline=None, suppress_health_check=list(HealthCheck))
+@given(**_mutations)
+def test_fuzz_decoders_raise_only_protocol_errors(base, field, value, cut, noise, mode):
+    data = _mutate(base, field, value, cut, noise, mode)
+    if data is None:
+        return
     for fn in (decode, protocol.decode_lease_tolerant):
         try:
             fn(data)
         except ProtocolError:
             pass
+
+
+class _Query:
+    """What the coordinator's handlers use of a Zenoh query."""
+
+    def __init__(self, payload, key):
+        self.payload = type("P", (), {"to_bytes": lambda _: payload})()
+        self.key_expr = key
+        self.replies = []
+
+    def reply(self, key, data):
+        self.replies.append(("ok", data))
+
+    def reply_err(self, data):
+        self.replies.append(("err", data))
+
+    def drop(self):
+        pass
+
+
+@pytest.fixture(scope="module")
+def coordinator(tmp_path_factory):
+    from coordinator.experiment import ExperimentConfig
+    from coordinator.service import Coordinator
+
+    cfg = ExperimentConfig(problem="viapoint", spaces=["joint"], runs=1, episodes=42)
+    coord = Coordinator(cfg, str(tmp_path_factory.mktemp("fuzz")), progress=False)
+    yield coord
+    coord.release()
+
+
+@settings(max_examples=FUZZ_EXAMPLES, deadline=None, suppress_health_check=list(HealthCheck))
+@given(**_mutations)
+def test_fuzz_coordinator_handlers_answer_everything(coordinator, base, field, value, cut, noise, mode):
+    data = _mutate(base, field, value, cut, noise, mode)
+    if data is None:
+        return
+    held = []
+    q = _Query(data, "approxik/fuzz/lease")
+    coordinator._on_lease(q, held, 0.0)
+    coordinator._serve_held(held, 10.0, 1.0)  # a valid request gets a lease or a wait
+    r = _Query(data, "approxik/fuzz/results")
+    coordinator._on_results(r)
+    assert len(q.replies) == 1 and len(r.replies) == 1  # every query is answered exactly once
