@@ -377,6 +377,8 @@ class Coordinator:
     def _handle_lost(self, outcomes):
         if outcomes:
             self.counters["lost_leases"] += 1
+            self._warn_once("lost", "a lease was lost (worker gone, expired or no longer trusted): %d task(s) "
+                            "re-queued; lost leases do not count as attempts", len(outcomes))
         for outcome in outcomes:
             self._apply(outcome)
 

@@ -47,3 +47,29 @@ def test_waits_for_a_router_visibly_and_honours_sigterm(tmp_path, role):
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+
+
+def test_interrupt_with_a_closed_pipe_still_writes_the_outputs(tmp_path):
+    # `approxik run ... 2>&1 | tee log` and Ctrl-C: tee dies first, so stdout and stderr are a closed pipe
+    out = tmp_path / "o"
+    cmd = [sys.executable, "-m", "coordinator", "run", "--problem", "viapoint", "--space", "joint", "--runs", "2",
+           "--episodes", "2000", "--workers", "1", "--out", str(out)]
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            start_new_session=True)
+    try:
+        journal = out / "checkpoint.journal"
+        from conftest import wait_for
+        from coordinator.journal import read_journal
+
+        assert wait_for(lambda: journal.exists() and len(read_journal(str(journal))[0]) >= 3, timeout=300)
+        proc.stdout.close()  # the reader is gone
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(120) == 130
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert (out / "episodes.parquet").exists() and (out / "summary.json").exists()
+    import json
+
+    assert json.loads((out / "summary.json").read_text())["status"] == "interrupted"
