@@ -25,14 +25,15 @@ def installed(tmp_path_factory):
     python = env_dir / "bin" / "python"
     purelib = subprocess.run([str(python), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
                              check=True, capture_output=True, text=True).stdout.strip()
+    # install first, into the empty environment (pip must not see this project's editable install below)
+    clean = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    subprocess.run([sys.executable, "-m", "pip", "--python", str(python), "install", "--no-deps", "--no-index", "-q",
+                    "--force-reinstall", str(wheel)], check=True, env=clean)
     # the dependencies come from this environment's site-packages, added after the new environment's own (so the
     # wheel's modules win over an editable install of this project there, which test_installed_modules_... checks)
     with open(os.path.join(purelib, "_dependencies.pth"), "w") as f:
         f.write(f"import site; site.addsitedir({sysconfig.get_paths()['purelib']!r})\n")
-    subprocess.run([sys.executable, "-m", "pip", "--python", str(python), "install", "--no-deps", "--no-index", "-q",
-                    str(wheel)], check=True)
-    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
-    env["OPENBLAS_NUM_THREADS"] = "1"
+    env = dict(clean, OPENBLAS_NUM_THREADS="1")
     work = tmp / "elsewhere"
     work.mkdir()
     return {"wheel": wheel, "bin": env_dir / "bin", "python": python, "env": env, "cwd": work}
