@@ -248,7 +248,15 @@ def _cauchy_point(x, g, lo, hi, theta, W, M, k2, xc, c, t, order, d, p, Mc, Mp, 
             t[j] = (x[j] - hi[j]) / g[j]
         else:
             t[j] = (x[j] - lo[j]) / g[j]
-    order[:] = np.argsort(t, kind="mergesort")
+    for j in range(n):  # stable insertion sort of the breakpoints (n is the number of joints)
+        order[j] = j
+    for j in range(1, n):
+        o = order[j]
+        i = j - 1
+        while i >= 0 and t[order[i]] > t[o]:
+            order[i + 1] = order[i]
+            i -= 1
+        order[i + 1] = o
     for j in range(n):
         xc[j] = x[j]
     for a in range(k2):
@@ -586,34 +594,29 @@ def _projected_gradient_norm(x, g, lo, hi):
 
 
 @njit(cache=True)
-def minimize(x, lo, hi, Rd, pd, sw, fixed, axes, kinds, max_iter, central):
+def solver_workspace(n):
+    """All scratch arrays of :func:`minimize` for an n-joint chain (allocate once, reuse for every solve)."""
+    m = HISTORY
+    return (workspace(n), np.zeros((n, m)), np.zeros((n, m)), np.zeros((n, 2 * m)), np.zeros((2 * m, 2 * m)),
+            np.zeros((2 * m, 2 * m)), np.zeros((2 * m, 2 * m)), np.zeros((2 * m, 2 * m)), np.zeros((7, 2 * m)),
+            np.zeros((12, n)), np.zeros(n, dtype=np.int64), np.zeros(n, dtype=np.int64),
+            np.zeros(2 * m, dtype=np.int64), np.zeros(2 * m))
+
+
+@njit(cache=True)
+def minimize(x, lo, hi, Rd, pd, sw, fixed, axes, kinds, max_iter, central, lw):
     """Minimise the weighted pose distance from ``x`` (overwritten with the result) within [lo, hi].
 
-    Returns (iterations, d(x)).
+    ``lw`` is a :func:`solver_workspace`. Returns (iterations, d(x)).
     """
     n = x.shape[0]
     m = HISTORY
-    ws = workspace(n)
-    g = np.empty(n)
+    ws, S, Y, W, M, MM, scratch, N, vecs, nvec, order, free, piv, col = lw
+    g = nvec[8]
     f = objective(x, Rd, pd, sw, fixed, axes, kinds, central, g, ws)
-    S = np.zeros((n, m))
-    Y = np.zeros((n, m))
-    W = np.zeros((n, 2 * m))
-    M = np.zeros((2 * m, 2 * m))
-    MM = np.zeros((2 * m, 2 * m))
-    scratch = np.zeros((2 * m, 2 * m))
-    N = np.zeros((2 * m, 2 * m))
-    col = np.zeros(2 * m)
-    vecs = np.zeros((7, 2 * m))
-    nvec = np.zeros((8, n))
-    order = np.zeros(n, dtype=np.int64)
-    free = np.zeros(n, dtype=np.int64)
-    piv = np.zeros(2 * m, dtype=np.int64)
     x_old, g_old, xc, t, d, rr, du, sm = nvec[0], nvec[1], nvec[2], nvec[3], nvec[4], nvec[5], nvec[6], nvec[7]
     c, p, Mc, Mp, wb, Mwb, v = vecs[0], vecs[1], vecs[2], vecs[3], vecs[4], vecs[5], vecs[6]
-    step = np.empty(n)
-    xt = np.empty(n)
-    gt = np.empty(n)
+    step, xt, gt = nvec[9], nvec[10], nvec[11]
     theta = 1.0
     k = 0  # correction pairs in the history
     it = 0
@@ -680,9 +683,10 @@ def minimize(x, lo, hi, Rd, pd, sw, fixed, axes, kinds, max_iter, central):
 
 
 @njit(cache=True)
-def reference_ik(q_seed, lo, hi, Rd, pd, sw, fixed, axes, kinds, max_iter, central, q):
+def reference_ik(q_seed, lo, hi, Rd, pd, sw, fixed, axes, kinds, max_iter, central, q, lw):
     """The reference's approximate-IK call: clip the seed into [lo, hi], minimise, apply the "stuck" workaround,
-    clip the result. Writes the solution into ``q``; returns the iterations summed over the solver runs.
+    clip the result. Writes the solution into ``q`` (``lw``: a :func:`solver_workspace`); returns the iterations
+    summed over the solver runs.
 
     The workaround: when the solution equals the (unclipped) seed exactly, the target position is shifted by
     ``STUCK_SHIFT``, the solver runs again, and then once more from there on the original target.
@@ -690,7 +694,7 @@ def reference_ik(q_seed, lo, hi, Rd, pd, sw, fixed, axes, kinds, max_iter, centr
     n = q_seed.shape[0]
     for i in range(n):
         q[i] = min(max(q_seed[i], lo[i]), hi[i])
-    it, f = minimize(q, lo, hi, Rd, pd, sw, fixed, axes, kinds, max_iter, central)
+    it, f = minimize(q, lo, hi, Rd, pd, sw, fixed, axes, kinds, max_iter, central, lw)
     stuck = True
     for i in range(n):
         if q[i] != q_seed[i]:
@@ -700,8 +704,8 @@ def reference_ik(q_seed, lo, hi, Rd, pd, sw, fixed, axes, kinds, max_iter, centr
         shifted = np.empty(3)
         for k in range(3):
             shifted[k] = pd[k] + STUCK_SHIFT[k]
-        it2, f = minimize(q, lo, hi, Rd, shifted, sw, fixed, axes, kinds, max_iter, central)
-        it3, f = minimize(q, lo, hi, Rd, pd, sw, fixed, axes, kinds, max_iter, central)
+        it2, f = minimize(q, lo, hi, Rd, shifted, sw, fixed, axes, kinds, max_iter, central, lw)
+        it3, f = minimize(q, lo, hi, Rd, pd, sw, fixed, axes, kinds, max_iter, central, lw)
         it += it2 + it3
     for i in range(n):
         q[i] = min(max(q[i], lo[i]), hi[i])

@@ -242,10 +242,11 @@ class ApproximateIK:
         central = self.gradient == "central"
         best = None
         total = 0
+        lw = _lbfgsb.solver_workspace(r.n_joints)
         for start in [q_seed] + list(self._seeds):
             q = np.empty(r.n_joints)
             total += _lbfgsb.reference_ik(start, lo, hi, Rd, pd, self._sw, r._fixed, r._axes, r._axis_kind,
-                                          self.max_iter, central, q)
+                                          self.max_iter, central, q, lw)
             d, _ = _ik_kernels.weighted_distance(q, Rd, pd, self._sw, r._fixed, r._axes, r._axis_kind)
             reached = self._reached(q, Rd, pd)
             if best is None or reached or d < best[2]:

@@ -24,7 +24,7 @@ from numba import njit
 
 from ._ik_kernels import _errors_of, lm_solve, nr_solve, pose_target
 from ._kinematics import forward_jacobian, forward_pose
-from ._lbfgsb import reference_ik
+from ._lbfgsb import reference_ik, solver_workspace
 from .dmp import position_step, quaternion_step
 
 __all__ = ["SPACES", "EpisodeTrace", "run_joint_episode", "run_cartesian_episode", "run_cartesian_episode_python",
@@ -125,6 +125,7 @@ def cartesian_episode(W, x0, goal, q_init, lower, upper, clip, ik_kind, sw, tol_
     R = np.empty((3, 3))
     p = np.empty(3)
     J = np.empty((6, n))
+    lw = solver_workspace(n)
     forward_pose(q, fixed, axes, kinds, pose)
     for t in range(n_steps):
         des = D[t]
@@ -145,7 +146,7 @@ def cartesian_episode(W, x0, goal, q_init, lower, upper, clip, ik_kind, sw, tol_
             it, E, reached, err_p[t], err_r[t] = lm_solve(cmd, lower, upper, Rd, pd, sw, fixed, axes, kinds,
                                                           tol_p, tol_r, max_iter)
         elif ik_kind == IK_LBFGSB:
-            reference_ik(q, lower, upper, Rd, pd, sw, fixed, axes, kinds, max_iter, central, cmd)
+            reference_ik(q, lower, upper, Rd, pd, sw, fixed, axes, kinds, max_iter, central, cmd, lw)
             forward_jacobian(cmd, fixed, axes, kinds, R, p, J)
             err_p[t], err_r[t] = _errors_of(R, p, Rd, pd)
         else:

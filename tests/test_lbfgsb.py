@@ -65,14 +65,14 @@ def test_stopping_rules_and_limits():
         pose = ROBOT.forward(np.clip(q0 + rng.normal(0, 0.3, 7), ROBOT.lower, ROBOT.upper))
         Rd, pd = _target(pose)
         x = q0.copy()
-        it, f = _lbfgsb.minimize(x, ROBOT.lower, ROBOT.upper, Rd, pd, SW, *CHAIN, 100000, False)
+        it, f = _lbfgsb.minimize(x, ROBOT.lower, ROBOT.upper, Rd, pd, SW, *CHAIN, 100000, False, _lbfgsb.solver_workspace(7))
         g = np.empty(7)
         assert f == _lbfgsb.objective(x, Rd, pd, SW, *CHAIN, False, g, _lbfgsb.workspace(7))
         # it stopped by one of its rules: projected gradient, small decrease (then it did not reach 1e-5)
         pg = np.max(np.abs(np.clip(x - g, ROBOT.lower, ROBOT.upper) - x))
         assert pg < 1e-4 or it < 100000
         q = np.empty(7)
-        _lbfgsb.reference_ik(q0, ROBOT.lower, ROBOT.upper, Rd, pd, SW, *CHAIN, 100000, False, q)
+        _lbfgsb.reference_ik(q0, ROBOT.lower, ROBOT.upper, Rd, pd, SW, *CHAIN, 100000, False, q, _lbfgsb.solver_workspace(7))
         assert ROBOT.within_limits(q)
 
 
@@ -99,10 +99,10 @@ def test_stuck_workaround_moves_off_a_stationary_start():
     q0 = np.array([0.3, 0.5, -0.2, -1.0, 0.4, 0.8, 0.1])
     Rd, pd = _target(ROBOT.forward(q0))
     q = np.empty(7)
-    it = _lbfgsb.reference_ik(q0, ROBOT.lower, ROBOT.upper, Rd, pd, SW, *CHAIN, 100000, False, q)
+    it = _lbfgsb.reference_ik(q0, ROBOT.lower, ROBOT.upper, Rd, pd, SW, *CHAIN, 100000, False, q, _lbfgsb.solver_workspace(7))
     assert it > 0 and not np.array_equal(q, q0)
     x = q0.copy()
-    it_plain, _ = _lbfgsb.minimize(x, ROBOT.lower, ROBOT.upper, Rd, pd, SW, *CHAIN, 100000, False)
+    it_plain, _ = _lbfgsb.minimize(x, ROBOT.lower, ROBOT.upper, Rd, pd, SW, *CHAIN, 100000, False, _lbfgsb.solver_workspace(7))
     assert it_plain == 0 and np.array_equal(x, q0)
     assert np.linalg.norm(ROBOT.forward(q)[:3] - pd) < 1e-3
 
