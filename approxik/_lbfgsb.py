@@ -15,7 +15,11 @@ several degrees of orientation error are left when ``rotation_weight`` is small)
 5. stop when the projected gradient |clip(x - g, lo, hi) - x|_inf < 1e-4, when the objective decreased by less
    than 1e-8 in an iteration, or after ``max_iter`` iterations.
 
-Where the reference's code has undefined or degenerate behaviour this module picks the benign reading, which only
+Floating-point semantics are IEEE's, as in the C++ reference (a division by zero gives inf or NaN instead of
+raising): a solve that runs into NaN returns NaN joints, which the episode's environment ignores (the robot holds,
+as the reference's environment does with non-finite commands); :meth:`approxik.ApproximateIK.solve` returns the
+clipped seed instead. Where the reference's code has undefined or degenerate behaviour this module picks the benign
+reading, which only
 matters in cases that end the solve anyway: a rejected correction pair appends nothing (the reference may append
 uninitialised columns), and a subspace direction component that is exactly zero does not limit the step (the
 reference's ratio test divides by it). Gradient: analytic (``central=False``, default) or the reference's central
@@ -43,7 +47,7 @@ STUCK_SHIFT = (1e-3, -1e-3, 1e-3)
 
 
 # --- objective -------------------------------------------------------------------------------------------------------
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _distance_from(R, p, Rd, pd, sw):
     """d = w_pos |p - p_des|^2 + w_rot theta^2 with theta = acos((tr(R_des^T R) - 1) / 2), the reference's metric
     (the angle of its quaternion dot product, in [0, pi])."""
@@ -59,7 +63,7 @@ def _distance_from(R, p, Rd, pd, sw):
     return d + sw[3] * sw[3] * theta * theta
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _central_objective(x, Rd, pd, sw, fixed, axes, kinds, g, Ap, AR, B, R, p, cs):
     """d(x) and its central-difference gradient (step ``CENTRAL_STEP``), as the reference's solver computes it.
 
@@ -115,7 +119,7 @@ def _central_objective(x, Rd, pd, sw, fixed, axes, kinds, g, Ap, AR, B, R, p, cs
     return f
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def objective(x, Rd, pd, sw, fixed, axes, kinds, central, g, ws):
     """d(x) and its gradient into ``g`` (analytic, or central differences when ``central``).
 
@@ -160,7 +164,7 @@ def objective(x, Rd, pd, sw, fixed, axes, kinds, central, g, ws):
     return 2.0 * E
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def workspace(n):
     """Scratch arrays of :func:`objective` for an n-joint chain."""
     return (np.empty((3, 3)), np.empty(3), np.empty((6, n)), np.empty(3), np.empty(6), np.empty((6, n)),
@@ -168,7 +172,7 @@ def workspace(n):
 
 
 # --- small dense linear algebra ----------------------------------------------------------------------------------
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _lu_solve_inplace(A, b, k):
     """Solve A[:k, :k] x = b[:k] by Gaussian elimination with partial pivoting (A and b overwritten; x in b)."""
     for j in range(k):
@@ -196,7 +200,7 @@ def _lu_solve_inplace(A, b, k):
         b[j] = s / A[j, j]
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _inverse(A, k, out, LU, piv):
     """out[:k, :k] = inverse of A[:k, :k]: one LU factorisation with partial pivoting, k substitutions."""
     for i in range(k):
@@ -236,7 +240,7 @@ def _inverse(A, k, out, LU, piv):
 
 
 # --- the three steps of an iteration -------------------------------------------------------------------------------
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _cauchy_point(x, g, lo, hi, theta, W, M, k2, xc, c, t, order, d, p, Mc, Mp, wb, Mwb):
     """Generalised Cauchy point ``xc`` and ``c = W^T (xc - x)`` (the first ``k2`` entries)."""
     n = x.shape[0]
@@ -335,7 +339,7 @@ def _cauchy_point(x, g, lo, hi, theta, W, M, k2, xc, c, t, order, d, p, Mc, Mp, 
         c[a] += dt_min * p[a]
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _subspace_minimum(xc, x, c, g, lo, hi, theta, W, M, k2, out, free, rr, Mc, v, N, Nscratch, col, du):
     """The subspace minimum over the variables that are free at the Cauchy point, truncated into the box."""
     n = x.shape[0]
@@ -397,7 +401,7 @@ def _subspace_minimum(xc, x, c, g, lo, hi, theta, W, M, k2, out, free, rr, Mc, v
         out[free[j]] += alpha * du[j]
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _cstep(stx, fx, dx, sty, fy, dy, stp, fp, dp, brackt, stpmin, stpmax):
     """One safeguarded step of the More-Thuente search (the interval update of MINPACK's ``mcstep``).
 
@@ -499,7 +503,7 @@ def _cstep(stx, fx, dx, sty, fy, dy, stp, fp, dp, brackt, stpmin, stpmax):
     return stx, fx, dx, sty, fy, dy, stp, brackt, info
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _line_search(x, f0, g0, s, Rd, pd, sw, fixed, axes, kinds, central, xt, gt, ws):
     """More-Thuente search along ``s`` from ``x`` (not bounded by the box), first step 1.
 
@@ -584,7 +588,7 @@ def _line_search(x, f0, g0, s, Rd, pd, sw, fixed, axes, kinds, central, xt, gt, 
 
 
 # --- the solver ----------------------------------------------------------------------------------------------------
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _projected_gradient_norm(x, g, lo, hi):
     worst = 0.0
     for i in range(x.shape[0]):
@@ -593,7 +597,7 @@ def _projected_gradient_norm(x, g, lo, hi):
     return worst
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def solver_workspace(n):
     """All scratch arrays of :func:`minimize` for an n-joint chain (allocate once, reuse for every solve)."""
     m = HISTORY
@@ -603,7 +607,7 @@ def solver_workspace(n):
             np.zeros(2 * m, dtype=np.int64), np.zeros(2 * m))
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def minimize(x, lo, hi, Rd, pd, sw, fixed, axes, kinds, max_iter, central, lw):
     """Minimise the weighted pose distance from ``x`` (overwritten with the result) within [lo, hi].
 
@@ -682,7 +686,7 @@ def minimize(x, lo, hi, Rd, pd, sw, fixed, axes, kinds, max_iter, central, lw):
     return it, f
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def reference_ik(q_seed, lo, hi, Rd, pd, sw, fixed, axes, kinds, max_iter, central, q, lw):
     """The reference's approximate-IK call: clip the seed into [lo, hi], minimise, apply the "stuck" workaround,
     clip the result. Writes the solution into ``q`` (``lw``: a :func:`solver_workspace`); returns the iterations

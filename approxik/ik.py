@@ -247,6 +247,8 @@ class ApproximateIK:
             q = np.empty(r.n_joints)
             total += _lbfgsb.reference_ik(start, lo, hi, Rd, pd, self._sw, r._fixed, r._axes, r._axis_kind,
                                           self.max_iter, central, q, lw)
+            if not np.all(np.isfinite(q)):  # the solver ran into NaN (a degenerate start): keep the start
+                q = np.clip(start, lo, hi)
             d, _ = _ik_kernels.weighted_distance(q, Rd, pd, self._sw, r._fixed, r._axes, r._axis_kind)
             reached = self._reached(q, Rd, pd)
             if best is None or reached or d < best[2]:

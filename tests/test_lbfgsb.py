@@ -179,3 +179,13 @@ def test_learned_policies_against_scipy_and_as_learned(problem):
     rel = np.abs(r_ours - r_oracle) / np.abs(r_oracle)
     assert np.median(rel) < 0.05 and abs(r_ours.mean() - r_oracle.mean()) < 0.02 * abs(r_oracle.mean())
     assert np.median(rel) < np.median(np.abs(r_lm - r_oracle) / np.abs(r_oracle))
+
+
+def test_degenerate_starts_never_raise():
+    # from q = 0 (a singular configuration) some targets give a zero curvature in the Cauchy step: IEEE semantics
+    # as in the C++ reference (inf/NaN, no exception), and the API returns joints within the limits
+    ik = ApproximateIK(ROBOT, 1.0, 1.0, method="lbfgsb", restarts=5)
+    rng = np.random.default_rng(0)
+    for _ in range(300):
+        res = ik.solve(ROBOT.forward(rng.uniform(ROBOT.lower, ROBOT.upper)), np.zeros(7))
+        assert np.all(np.isfinite(res.q)) and ROBOT.within_limits(res.q)
