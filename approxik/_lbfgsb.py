@@ -137,18 +137,13 @@ def objective(x, Rd, pd, sw, fixed, axes, kinds, central, g, ws):
             for j in range(3):
                 E3[i, j] = Rd[0, i] * R[0, j] + Rd[1, i] * R[1, j] + Rd[2, i] * R[2, j]
         log_map(E3, r)
-        wp = sw[0] * sw[0]
         wr = sw[3] * sw[3]
         d = 0.0
         for k in range(3):
+            wp = sw[k] * sw[k]
             f[k] = wp * (p[k] - pd[k])
             f[3 + k] = wr * (Rd[k, 0] * r[0] + Rd[k, 1] * r[1] + Rd[k, 2] * r[2])
             d += wp * (p[k] - pd[k]) ** 2 + wr * r[k] * r[k]
-        if not (sw[0] == sw[1] and sw[1] == sw[2]):
-            d = 0.0
-            for k in range(3):
-                f[k] = sw[k] * sw[k] * (p[k] - pd[k])
-                d += f[k] * (p[k] - pd[k]) + wr * r[k] * r[k]
         for i in range(n):
             s = 0.0
             for k in range(6):
@@ -173,39 +168,10 @@ def workspace(n):
 
 # --- small dense linear algebra ----------------------------------------------------------------------------------
 @njit(cache=True, error_model="numpy")
-def _lu_solve_inplace(A, b, k):
-    """Solve A[:k, :k] x = b[:k] by Gaussian elimination with partial pivoting (A and b overwritten; x in b)."""
-    for j in range(k):
-        piv = j
-        big = abs(A[j, j])
-        for i in range(j + 1, k):
-            if abs(A[i, j]) > big:
-                big = abs(A[i, j])
-                piv = i
-        if piv != j:
-            for c in range(k):
-                A[j, c], A[piv, c] = A[piv, c], A[j, c]
-            b[j], b[piv] = b[piv], b[j]
-        d = A[j, j]
-        for i in range(j + 1, k):
-            m = A[i, j] / d
-            if m != 0.0:
-                for c in range(j + 1, k):
-                    A[i, c] -= m * A[j, c]
-                b[i] -= m * b[j]
-    for j in range(k - 1, -1, -1):
-        s = b[j]
-        for c in range(j + 1, k):
-            s -= A[j, c] * b[c]
-        b[j] = s / A[j, j]
-
-
-@njit(cache=True, error_model="numpy")
-def _inverse(A, k, out, LU, piv):
-    """out[:k, :k] = inverse of A[:k, :k]: one LU factorisation with partial pivoting, k substitutions."""
+def _lu_factor(LU, piv, k):
+    """In place LU factorisation of LU[:k, :k] with partial pivoting: the unit lower factor's multipliers below the
+    diagonal, the upper factor on and above it; ``piv[i]`` is the original row of row i."""
     for i in range(k):
-        for c in range(k):
-            LU[i, c] = A[i, c]
         piv[i] = i
     for j in range(k):
         p = j
@@ -225,18 +191,37 @@ def _inverse(A, k, out, LU, piv):
             if m != 0.0:
                 for c in range(j + 1, k):
                     LU[i, c] -= m * LU[j, c]
+
+
+@njit(cache=True, error_model="numpy")
+def _lu_solve(LU, piv, rhs, x, k):
+    """x[:k] = A^-1 rhs[:k] for the factorisation of :func:`_lu_factor`."""
+    for i in range(k):
+        s = rhs[piv[i]]
+        for c in range(i):
+            if LU[i, c] != 0.0:
+                s -= LU[i, c] * x[c]
+        x[i] = s
+    for i in range(k - 1, -1, -1):
+        s = x[i]
+        for c in range(i + 1, k):
+            s -= LU[i, c] * x[c]
+        x[i] = s / LU[i, i]
+
+
+@njit(cache=True, error_model="numpy")
+def _inverse(A, k, out, LU, piv, e, x):
+    """out[:k, :k] = inverse of A[:k, :k]: one LU factorisation, k substitutions (``e``, ``x``: scratch (k,))."""
+    for i in range(k):
+        for c in range(k):
+            LU[i, c] = A[i, c]
+    _lu_factor(LU, piv, k)
     for col in range(k):
-        # solve L U x = P e_col into out[:, col]
         for i in range(k):
-            s = 1.0 if piv[i] == col else 0.0
-            for c in range(i):
-                s -= LU[i, c] * out[c, col]
-            out[i, col] = s
-        for i in range(k - 1, -1, -1):
-            s = out[i, col]
-            for c in range(i + 1, k):
-                s -= LU[i, c] * out[c, col]
-            out[i, col] = s / LU[i, i]
+            e[i] = 1.0 if i == col else 0.0
+        _lu_solve(LU, piv, e, x, k)
+        for i in range(k):
+            out[i, col] = x[i]
 
 
 # --- the three steps of an iteration -------------------------------------------------------------------------------
@@ -340,7 +325,7 @@ def _cauchy_point(x, g, lo, hi, theta, W, M, k2, xc, c, t, order, d, p, Mc, Mp, 
 
 
 @njit(cache=True, error_model="numpy")
-def _subspace_minimum(xc, x, c, g, lo, hi, theta, W, M, k2, out, free, rr, Mc, v, N, Nscratch, col, du):
+def _subspace_minimum(xc, x, c, g, lo, hi, theta, W, M, k2, out, free, rr, Mc, v, N, Nscratch, col, du, piv):
     """The subspace minimum over the variables that are free at the Cauchy point, truncated into the box."""
     n = x.shape[0]
     nf = 0
@@ -383,7 +368,10 @@ def _subspace_minimum(xc, x, c, g, lo, hi, theta, W, M, k2, out, free, rr, Mc, v
                 s += M[a, h] * Nscratch[h, e]
             N[a, e] = (1.0 if a == e else 0.0) - s
     if k2 > 0:
-        _lu_solve_inplace(N, v, k2)
+        _lu_factor(N, piv, k2)
+        _lu_solve(N, piv, v, col, k2)  # col is free again
+        for a in range(k2):
+            v[a] = col[a]
     alpha = 1.0
     for j in range(nf):
         i = free[j]
@@ -631,7 +619,7 @@ def minimize(x, lo, hi, Rd, pd, sw, fixed, axes, kinds, max_iter, central, lw):
             g_old[i] = g[i]
         k2 = 2 * k
         _cauchy_point(x, g, lo, hi, theta, W, M, k2, xc, c, t, order, d, p, Mc, Mp, wb, Mwb)
-        _subspace_minimum(xc, x, c, g, lo, hi, theta, W, M, k2, sm, free, rr, Mc, v, N, scratch, col, du)
+        _subspace_minimum(xc, x, c, g, lo, hi, theta, W, M, k2, sm, free, rr, Mc, v, N, scratch, col, du, piv)
         for i in range(n):
             step[i] = sm[i] - x[i]
         rate, evaluated, f_new = _line_search(x, f, g, step, Rd, pd, sw, fixed, axes, kinds, central, xt, gt, ws)
@@ -679,7 +667,7 @@ def minimize(x, lo, hi, Rd, pd, sw, fixed, axes, kinds, max_iter, central, lw):
                     MM[k + a, b] = sty_ab if a > b else 0.0  # L
                     MM[b, k + a] = sty_ab if a > b else 0.0  # L^T
                     MM[k + a, k + b] = theta * sts_ab
-            _inverse(MM, 2 * k, M, scratch, piv)
+            _inverse(MM, 2 * k, M, scratch, piv, Mc, col)
         if abs(f_old - f) < DECREASE_TOLERANCE:
             break
         it += 1
