@@ -66,13 +66,19 @@ def _chain_step_cs(R, p, kind, axis, c, s, F):
 
 
 @njit(cache=True)
+def _load_transform(F, R, p):
+    """(R, p) <- the rotation and translation of the homogeneous transform ``F`` (4, 4)."""
+    for i in range(3):
+        for j in range(3):
+            R[i, j] = F[i, j]
+        p[i] = F[i, 3]
+
+
+@njit(cache=True)
 def forward(q, fixed, axes, axis_kind, R, p):
     """Tip pose of the chain: write rotation into ``R`` (3, 3) and position [m] into ``p`` (3,)."""
     n = q.shape[0]
-    for i in range(3):
-        for j in range(3):
-            R[i, j] = fixed[0, i, j]
-        p[i] = fixed[0, i, 3]
+    _load_transform(fixed[0], R, p)
     for i in range(n):
         _chain_step(R, p, axis_kind[i], axes[i], q[i], fixed[i + 1])
 
@@ -85,10 +91,7 @@ def forward_jacobian(q, fixed, axes, axis_kind, R, p, J):
     both in base coordinates (pinocchio's LOCAL_WORLD_ALIGNED, KDL's base-frame Jacobian at the tip).
     """
     n = q.shape[0]
-    for i in range(3):
-        for j in range(3):
-            R[i, j] = fixed[0, i, j]
-        p[i] = fixed[0, i, 3]
+    _load_transform(fixed[0], R, p)
     for i in range(n):
         # joint i origin and world axis (the axis is invariant under the joint's own rotation)
         for k in range(3):

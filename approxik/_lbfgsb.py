@@ -31,7 +31,7 @@ import numpy as np
 from numba import njit
 
 from ._ik_kernels import weighted_residual_ws
-from ._kinematics import _chain_step_cs, forward_jacobian
+from ._kinematics import _chain_step_cs, _load_transform, forward_jacobian
 from .rotations import log_map
 
 #: Stopping rule on the projected gradient (infinity norm).
@@ -74,10 +74,7 @@ def _central_objective(x, Rd, pd, sw, fixed, axes, kinds, g, Ap, AR, B, R, p, cs
     for i in range(n):
         cs[i, 0] = math.cos(x[i])
         cs[i, 1] = math.sin(x[i])
-    for i in range(3):
-        for j in range(3):
-            R[i, j] = fixed[0, i, j]
-        p[i] = fixed[0, i, 3]
+    _load_transform(fixed[0], R, p)
     for i in range(n):
         for a in range(3):
             for b in range(3):
@@ -90,10 +87,7 @@ def _central_objective(x, Rd, pd, sw, fixed, axes, kinds, g, Ap, AR, B, R, p, cs
         for b in range(4):
             B[n - 1, a, b] = fixed[n, a, b]
     for i in range(n - 1, 0, -1):
-        for a in range(3):
-            for b in range(3):
-                R[a, b] = fixed[i, a, b]
-            p[a] = fixed[i, a, 3]
+        _load_transform(fixed[i], R, p)
         _chain_step_cs(R, p, kinds[i], axes[i], cs[i, 0], cs[i, 1], B[i])
         for a in range(3):
             for b in range(3):
