@@ -22,23 +22,12 @@ import os
 
 import numpy as np
 
-__all__ = ["Recorder", "SPACE_COLORS", "visual_urdf", "next_segment", "segments"]
+__all__ = ["Recorder", "SPACE_COLORS", "visual_urdf", "next_segment"]
 
 log = logging.getLogger("approxik.recording")
 
 SPACE_COLORS = {"joint": (31, 119, 180), "cartesian-approx": (44, 160, 44), "cartesian-exact": (214, 39, 40)}
 APP_ID = "approxik"
-
-
-def segments(path):
-    """The files of a recording in order: ``recording.rrd``, then ``recording.2.rrd``, ... (one per resume)."""
-    base, ext = os.path.splitext(path)
-    out = [path] if os.path.exists(path) else []
-    k = 2
-    while os.path.exists(f"{base}.{k}{ext}"):
-        out.append(f"{base}.{k}{ext}")
-        k += 1
-    return out
 
 
 def next_segment(path):
@@ -52,15 +41,12 @@ def next_segment(path):
 
 def _viewer_reachable(url, timeout=3.0):
     """Whether something accepts TCP connections at the host and port of a ``rerun+http://HOST:PORT/...`` URL."""
-    import socket
     from urllib.parse import urlparse
 
+    from protocol.session import tcp_reachable
+
     parsed = urlparse(url.replace("rerun+", "", 1))
-    try:
-        with socket.create_connection((parsed.hostname or "127.0.0.1", parsed.port or 9876), timeout=timeout):
-            return True
-    except OSError:
-        return False
+    return tcp_reachable(parsed.hostname or "127.0.0.1", parsed.port or 9876, timeout)
 
 
 def visual_urdf():

@@ -139,6 +139,10 @@ class Scheduler:
             return bool(self._queue)
         return any(worker not in self._tasks[k].exclude for k in self._queue)
 
+    def has(self, key):
+        """Whether the task ``key`` is outstanding (queued or leased)."""
+        return key in self._tasks
+
     @property
     def queued(self):
         """Number of tasks waiting for a worker."""

@@ -6,9 +6,13 @@ passes, then answered with a Wait. Malformed messages get an error reply and a l
 """
 from __future__ import annotations
 
+import fcntl
+import json
 import logging
 import os
 import queue
+import random
+import socket
 import sys
 import threading
 import time
@@ -62,10 +66,6 @@ def lock_folder(out_dir):
 
     Raises OutputFolderError naming the holder when another process has it.
     """
-    import fcntl
-    import json
-    import socket
-
     path = os.path.join(out_dir, LOCK)
     f = open(path, "a+")
     try:
@@ -137,8 +137,6 @@ class Coordinator:
         if not 0.0 <= float(verify) <= 1.0:
             raise ValueError(f"Expected --verify in [0, 1], got {verify!r}")
         self.verify = float(verify)
-        import random
-
         self._verify_rng = random.Random(self.experiment.id)  # which episodes are checked: reproducible
         self._held = {}  # key -> (first result, its task): waiting for the second opinion
         self.untrusted = set()
@@ -175,8 +173,6 @@ class Coordinator:
     # -- output folder --------------------------------------------------------------------------------------------
     def _previous_summary(self):
         """The summary.json of the processes that ran this experiment before (empty when there is none)."""
-        import json
-
         try:
             with open(os.path.join(self.out_dir, SUMMARY)) as f:
                 data = json.load(f)
@@ -337,7 +333,7 @@ class Coordinator:
         for key in [k for k, (r, _) in self._held.items() if r.worker == worker]:
             self._held.pop(key)  # its second-opinion task is queued already and now counts as a first result
         self._handle_lost(self.scheduler.revoke(worker))
-        tasks = [t for t in self.experiment.unrecord_by(worker) if t.key not in self.scheduler._tasks]
+        tasks = [t for t in self.experiment.unrecord_by(worker) if not self.scheduler.has(t.key)]
         self._done_results -= len(tasks)
         self.scheduler.add(tasks, front=True)
 

@@ -282,11 +282,12 @@ def _count(d, name, where, hi=MAX_INT32, lo=0):
     return value
 
 
-def _number(d, name, where, lo=-math.inf, hi=math.inf, finite=True):
+def _number(d, name, where, lo=-math.inf, hi=math.inf):
+    """A finite number in [lo, hi]."""
     value = float(_get(d, name, (int, float), where))
-    if finite and not math.isfinite(value):
+    if not math.isfinite(value):
         raise MalformedMessage(f"{where}: field {name!r} must be finite, got {value}")
-    if not (lo <= value <= hi) and math.isfinite(value):
+    if not lo <= value <= hi:
         raise MalformedMessage(f"{where}: field {name!r} must be in [{lo}, {hi}], got {value}")
     return value
 

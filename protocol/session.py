@@ -7,11 +7,12 @@ authentication, access control, endpoints): its endpoints are used unless ``--co
 import json
 import logging
 import os
+import socket
 import sys
 import threading
 
 __all__ = ["add_zenoh_arguments", "zenoh_config", "open_session", "open_session_waiting", "session_endpoints",
-           "SessionInterrupted", "SessionRefused"]
+           "tcp_reachable", "SessionInterrupted", "SessionRefused"]
 
 log = logging.getLogger("approxik.session")
 
@@ -37,19 +38,24 @@ def _endpoints_of(args):
     return list(endpoints or [])
 
 
+def tcp_reachable(host, port, timeout=1.0):
+    """Whether something accepts a TCP connection at ``host:port`` within ``timeout`` seconds."""
+    try:
+        with socket.create_connection((host, port), timeout=timeout):
+            return True
+    except OSError:
+        return False
+
+
 def _reachable(endpoint, timeout=1.0):
     """Whether a TCP connection to a ``tcp/`` or ``tls/`` endpoint's host and port succeeds."""
-    import socket
-
     try:
         proto, address = endpoint.split("/", 1)
         host, port = address.rsplit(":", 1)
-        if proto not in ("tcp", "tls"):
-            return False
-        with socket.create_connection((host.strip("[]"), int(port.split("#")[0])), timeout=timeout):
-            return True
-    except (OSError, ValueError):
+        port = int(port.split("#")[0])
+    except ValueError:
         return False
+    return proto in ("tcp", "tls") and tcp_reachable(host.strip("[]"), port, timeout)
 
 
 def add_zenoh_arguments(parser, mode, default_endpoint=None):
