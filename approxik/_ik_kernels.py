@@ -4,11 +4,12 @@ Both operate on the chain arrays of :mod:`approxik._kinematics` and are allocati
 inside the compiled episode loops of the policy spaces.
 """
 import math
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
 
-from ._kinematics import forward_jacobian
+from ._kinematics import clamp, forward_jacobian
 from .rotations import (
     left_jacobian_inverse,
     log_map,
@@ -26,14 +27,47 @@ STALL_ABS = 1e-15
 STALL_REL = 1e-9
 
 
+#: IK methods of the compiled Cartesian episode (the first entry of its ``solver`` tuple).
+IK_LM = 0  # approximate IK, Levenberg-Marquardt (approx_method="lm")
+IK_EXACT = 1  # exact IK, KDL Newton-Raphson
+IK_LBFGSB = 2  # approximate IK, the reference's L-BFGS-B (approx_method="lbfgsb")
+
+
+class LMSettings(NamedTuple):
+    """Settings of :func:`lm_solve` (the approximate IK's Levenberg-Marquardt).
+
+    Attributes
+    ----------
+    sw : array, shape (6,)
+        Square roots of the per-axis weights (x, y, z position, then rotation) [1/m, 1/rad].
+    position_tolerance, rotation_tolerance : float
+        Per-component tolerances [m], [rad] at which the target counts as reached.
+    max_iter : int
+        Iteration cap per start.
+    """
+
+    sw: np.ndarray
+    position_tolerance: float
+    rotation_tolerance: float
+    max_iter: int
+
+
+class NRSettings(NamedTuple):
+    """Settings of :func:`nr_solve` (the exact IK): twist tolerance / singular-value threshold ``eps`` and the
+    Newton iterations ``max_iter``."""
+
+    eps: float
+    max_iter: int
+
+
 @njit(cache=True)
-def weighted_residual(q, fixed, axes, kinds, Rd, pd, sw, R, p, J, r, f, A):
+def weighted_residual(q, chain, Rd, pd, sw, R, p, J, r, f, A):
     """Weighted pose residual and its Jacobian at ``q`` (see :func:`weighted_residual_ws`)."""
-    return weighted_residual_ws(q, fixed, axes, kinds, Rd, pd, sw, R, p, J, r, f, A, np.empty((3, 3, 3)))
+    return weighted_residual_ws(q, chain, Rd, pd, sw, R, p, J, r, f, A, np.empty((3, 3, 3)))
 
 
 @njit(cache=True)
-def weighted_residual_ws(q, fixed, axes, kinds, Rd, pd, sw, R, p, J, r, f, A, S):
+def weighted_residual_ws(q, chain, Rd, pd, sw, R, p, J, r, f, A, S):
     """Weighted pose residual and its Jacobian at ``q``, with scratch ``S`` (3, 3, 3).
 
     ``f = sw * [p - p_des; log(R_des^T R)]`` (position in base axes, rotation vector in target axes) and
@@ -41,7 +75,7 @@ def weighted_residual_ws(q, fixed, axes, kinds, Rd, pd, sw, R, p, J, r, f, A, S)
     unweighted rotation error vector in ``r``. Returns ``E = |f|^2 / 2``.
     """
     n = q.shape[0]
-    forward_jacobian(q, fixed, axes, kinds, R, p, J)
+    forward_jacobian(q, chain, R, p, J)
     E3 = S[0]
     for i in range(3):
         for j in range(3):
@@ -114,10 +148,11 @@ def _reached(f, sw, tol_p, tol_r):
 
 
 @njit(cache=True)
-def lm_solve(q, lo, hi, Rd, pd, sw, fixed, axes, kinds, tol_p, tol_r, max_iter):
+def lm_solve(q, lo, hi, Rd, pd, chain, lm):
     """Weighted damped least squares with joint limits kept active-set style; ``q`` is updated in place.
 
-    Minimises ``E(q) = |f(q)|^2 / 2`` (see :func:`weighted_residual`) over the box ``lo <= q <= hi``. The start
+    Minimises ``E(q) = |f(q)|^2 / 2`` (see :func:`weighted_residual`, ``lm`` an :class:`LMSettings`) over the box
+    ``lo <= q <= hi``. The start
     must lie inside the box. Each iteration solves ``(A^T A + lambda I) dq = -A^T f`` with
     ``lambda = mu (E + w)``, freezes joints sitting at a bound whose step points outward and solves again, then
     clamps the step into the box, so every iterate is feasible. A step that does not decrease E is rejected and
@@ -129,6 +164,7 @@ def lm_solve(q, lo, hi, Rd, pd, sw, fixed, axes, kinds, tol_p, tol_r, max_iter):
     (iterations, E, reached, position_error, rotation_error) : (int, float, bool, float, float)
         The errors are the unweighted distances [m] and angle [rad] at the returned ``q``.
     """
+    sw, tol_p, tol_r, max_iter = lm
     n = q.shape[0]
     # few allocations (they dominate the cost of short warm-started solves); the rest are views
     mats = np.empty((5, 3, 3))
@@ -143,7 +179,7 @@ def lm_solve(q, lo, hi, Rd, pd, sw, fixed, axes, kinds, tol_p, tol_r, max_iter):
     free = np.empty(n, dtype=np.bool_)
     hist = np.empty(STALL_WINDOW)
 
-    E = weighted_residual_ws(q, fixed, axes, kinds, Rd, pd, sw, R, p, J, r, f, A, S)
+    E = weighted_residual_ws(q, chain, Rd, pd, sw, R, p, J, r, f, A, S)
     mu = 1.0
     n_acc = 0
     it = 0
@@ -176,18 +212,15 @@ def lm_solve(q, lo, hi, Rd, pd, sw, fixed, axes, kinds, tol_p, tol_r, max_iter):
                     changed = True
             if not changed:
                 break
+        for i in range(n):
+            qn[i] = q[i] + dq[i]
+        clamp(qn, lo, hi, qn)
         step = 0.0
         for i in range(n):
-            v = q[i] + dq[i]
-            if v < lo[i]:
-                v = lo[i]
-            elif v > hi[i]:
-                v = hi[i]
-            qn[i] = v
-            step = max(step, abs(v - q[i]))
+            step = max(step, abs(qn[i] - q[i]))
         if step < 1e-15:
             break  # stationary within the box
-        En = weighted_residual_ws(qn, fixed, axes, kinds, Rd, pd, sw, R2, p2, J2, r2, f2, A2, S)
+        En = weighted_residual_ws(qn, chain, Rd, pd, sw, R2, p2, J2, r2, f2, A2, S)
         if En < E:
             q[:] = qn
             E = En
@@ -223,22 +256,20 @@ def _errors_of(R, p, Rd, pd):
 
 
 @njit(cache=True)
-def lm_solve_restarts(q, lo, hi, Rd, pd, sw, fixed, axes, kinds, tol_p, tol_r, max_iter, seeds):
+def lm_solve_restarts(q, lo, hi, Rd, pd, chain, lm, seeds):
     """:func:`lm_solve` from ``q``; if the target is not reached, again from each row of ``seeds`` (clipped into
     the box) until it is. ``q`` receives the best solution (smallest E).
 
     Returns (total iterations, E, reached, position_error, rotation_error).
     """
-    it, E, reached, dp, dr = lm_solve(q, lo, hi, Rd, pd, sw, fixed, axes, kinds, tol_p, tol_r, max_iter)
+    it, E, reached, dp, dr = lm_solve(q, lo, hi, Rd, pd, chain, lm)
     total = it
     trial = np.empty_like(q)
     for s in range(seeds.shape[0]):
         if reached:
             break
-        for i in range(q.shape[0]):
-            trial[i] = min(max(seeds[s, i], lo[i]), hi[i])
-        it2, E2, reached2, dp2, dr2 = lm_solve(trial, lo, hi, Rd, pd, sw, fixed, axes, kinds, tol_p, tol_r,
-                                               max_iter)
+        clamp(seeds[s], lo, hi, trial)
+        it2, E2, reached2, dp2, dr2 = lm_solve(trial, lo, hi, Rd, pd, chain, lm)
         total += it2
         if reached2 or E2 < E:
             q[:] = trial
@@ -247,7 +278,7 @@ def lm_solve_restarts(q, lo, hi, Rd, pd, sw, fixed, axes, kinds, tol_p, tol_r, m
 
 
 @njit(cache=True)
-def weighted_distance(q, Rd, pd, sw, fixed, axes, kinds):
+def weighted_distance(q, Rd, pd, sw, chain):
     """Weighted squared pose distance ``d = |f|^2`` and its gradient ``2 A^T f`` at ``q`` (for L-BFGS-B)."""
     n = q.shape[0]
     R = np.empty((3, 3))
@@ -256,7 +287,7 @@ def weighted_distance(q, Rd, pd, sw, fixed, axes, kinds):
     r = np.empty(3)
     f = np.empty(6)
     A = np.empty((6, n))
-    E = weighted_residual(q, fixed, axes, kinds, Rd, pd, sw, R, p, J, r, f, A)
+    E = weighted_residual(q, chain, Rd, pd, sw, R, p, J, r, f, A)
     grad = np.empty(n)
     for i in range(n):
         s = 0.0
@@ -406,7 +437,7 @@ def truncated_pinv_solve(J, v, eps, W, V, out):
 
 
 @njit(cache=True)
-def nr_solve(q, lo, hi, Rd, pd, fixed, axes, kinds, eps, max_iter):
+def nr_solve(q, lo, hi, Rd, pd, chain, nr):
     """KDL ``ChainIkSolverPos_NR_JL`` with the ``ChainIkSolverVel_pinv`` velocity solver; ``q`` updated in place.
 
     Newton-Raphson on the 6-D twist error: full step ``dq = J^+ twist`` with a truncated-SVD pseudo-inverse
@@ -418,6 +449,7 @@ def nr_solve(q, lo, hi, Rd, pd, fixed, axes, kinds, eps, max_iter):
     (iterations, success) : (int, bool)
         ``iterations`` is the number of Newton steps taken.
     """
+    eps, max_iter = nr
     n = q.shape[0]
     R = np.empty((3, 3))
     p = np.empty(3)
@@ -427,7 +459,7 @@ def nr_solve(q, lo, hi, Rd, pd, fixed, axes, kinds, eps, max_iter):
     V = np.empty((6, 6))
     dq = np.empty(n)
     for it in range(max_iter):
-        forward_jacobian(q, fixed, axes, kinds, R, p, J)
+        forward_jacobian(q, chain, R, p, J)
         kdl_twist(R, p, Rd, pd, tw)
         done = True
         for k in range(6):
@@ -438,12 +470,8 @@ def nr_solve(q, lo, hi, Rd, pd, fixed, axes, kinds, eps, max_iter):
             return it, True
         truncated_pinv_solve(J, tw, eps, W, V, dq)
         for i in range(n):
-            v = q[i] + dq[i]
-            if v < lo[i]:
-                v = lo[i]
-            if v > hi[i]:
-                v = hi[i]
-            q[i] = v
+            q[i] += dq[i]
+        clamp(q, lo, hi, q)
     return max_iter, False
 
 
@@ -472,18 +500,18 @@ def pose_target(pose, Rd, pd):
 
 
 @njit(cache=True)
-def pose_errors(q, Rd, pd, fixed, axes, kinds):
+def pose_errors(q, Rd, pd, chain):
     """Position error [m] and rotation angle error [rad] of the tip at ``q`` w.r.t. (Rd, pd)."""
     n = q.shape[0]
     R = np.empty((3, 3))
     p = np.empty(3)
     J = np.empty((6, n))
-    forward_jacobian(q, fixed, axes, kinds, R, p, J)
+    forward_jacobian(q, chain, R, p, J)
     return _errors_of(R, p, Rd, pd)
 
 
 @njit(cache=True)
-def approximate_ik(pose, q_seed, lower, upper, max_step, sw, fixed, axes, kinds, tol_p, tol_r, max_iter, seeds):
+def approximate_ik(pose, q_seed, lower, upper, max_step, chain, lm, seeds):
     """One approximate-IK call: clip the seed, build the search box (limits, optionally +-max_step around the
     seed; ``max_step <= 0`` means no step limit), solve with restarts, measure the errors.
 
@@ -499,20 +527,19 @@ def approximate_ik(pose, q_seed, lower, upper, max_step, sw, fixed, axes, kinds,
     q = np.empty(n)
     lo = np.empty(n)
     hi = np.empty(n)
+    clamp(q_seed, lower, upper, q)
     for i in range(n):
-        q[i] = min(max(q_seed[i], lower[i]), upper[i])
         lo[i] = lower[i]
         hi[i] = upper[i]
         if max_step > 0.0:
             lo[i] = max(lo[i], q[i] - max_step)
             hi[i] = min(hi[i], q[i] + max_step)
-    it, E, reached, dp, dr = lm_solve_restarts(q, lo, hi, Rd, pd, sw, fixed, axes, kinds, tol_p, tol_r, max_iter,
-                                               seeds)
+    it, E, reached, dp, dr = lm_solve_restarts(q, lo, hi, Rd, pd, chain, lm, seeds)
     return True, q, it, E, reached, dp, dr
 
 
 @njit(cache=True)
-def exact_ik(pose, q_seed, lower, upper, fixed, axes, kinds, eps, max_iter):
+def exact_ik(pose, q_seed, lower, upper, chain, nr):
     """One exact-IK call from ``q_seed`` (not clipped).
 
     Returns (ok, q, iterations, success, position_error, rotation_error); ``ok`` as in :func:`approximate_ik`.
@@ -523,6 +550,6 @@ def exact_ik(pose, q_seed, lower, upper, fixed, axes, kinds, eps, max_iter):
     pd = np.empty(3)
     pose_target(pose, Rd, pd)
     q = q_seed.copy()
-    it, ok = nr_solve(q, lower, upper, Rd, pd, fixed, axes, kinds, eps, max_iter)
-    dp, dr = pose_errors(q, Rd, pd, fixed, axes, kinds)
+    it, ok = nr_solve(q, lower, upper, Rd, pd, chain, nr)
+    dp, dr = pose_errors(q, Rd, pd, chain)
     return True, q, it, ok, dp, dr

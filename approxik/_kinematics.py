@@ -1,6 +1,7 @@
 """Compiled forward kinematics and geometric Jacobian of a serial revolute chain.
 
-A chain of ``n`` revolute joints is described by plain arrays:
+A chain of ``n`` revolute joints is described by a tuple ``chain = (fixed, axes, axis_kind)`` of plain arrays
+(:attr:`approxik.robot.Robot.chain`):
 
 * ``fixed`` : shape (n + 1, 4, 4). ``fixed[i]`` is the constant transform from the frame of joint ``i - 1`` (or the
   base frame for ``i = 0``) to the origin of joint ``i``; ``fixed[n]`` is the transform from the last joint frame to
@@ -75,8 +76,16 @@ def _load_transform(F, R, p):
 
 
 @njit(cache=True)
-def forward(q, fixed, axes, axis_kind, R, p):
+def clamp(q, lower, upper, out):
+    """``out = min(max(q, lower), upper)`` element-wise (``out`` may be ``q``)."""
+    for i in range(q.shape[0]):
+        out[i] = min(max(q[i], lower[i]), upper[i])
+
+
+@njit(cache=True)
+def forward(q, chain, R, p):
     """Tip pose of the chain: write rotation into ``R`` (3, 3) and position [m] into ``p`` (3,)."""
+    fixed, axes, axis_kind = chain
     n = q.shape[0]
     _load_transform(fixed[0], R, p)
     for i in range(n):
@@ -84,12 +93,13 @@ def forward(q, fixed, axes, axis_kind, R, p):
 
 
 @njit(cache=True)
-def forward_jacobian(q, fixed, axes, axis_kind, R, p, J):
+def forward_jacobian(q, chain, R, p, J):
     """Tip pose and the 6 x n geometric Jacobian.
 
     ``J[:3]`` maps joint velocities to the linear velocity of the tip point and ``J[3:]`` to the angular velocity,
     both in base coordinates (pinocchio's LOCAL_WORLD_ALIGNED, KDL's base-frame Jacobian at the tip).
     """
+    fixed, axes, axis_kind = chain
     n = q.shape[0]
     _load_transform(fixed[0], R, p)
     for i in range(n):
@@ -109,17 +119,17 @@ def forward_jacobian(q, fixed, axes, axis_kind, R, p, J):
 
 
 @njit(cache=True)
-def forward_pose(q, fixed, axes, axis_kind, pose):
+def forward_pose(q, chain, pose):
     """Tip pose as (x, y, z, qw, qx, qy, qz) written into ``pose`` (7,)."""
     R = np.empty((3, 3))
     p = np.empty(3)
-    forward(q, fixed, axes, axis_kind, R, p)
+    forward(q, chain, R, p)
     pose[:3] = p
     quaternion_from_matrix(R, pose[3:])
 
 
 @njit(cache=True)
-def forward_poses(Q, fixed, axes, axis_kind, P):
+def forward_poses(Q, chain, P):
     """Batched :func:`forward_pose`: ``Q`` (m, n) joint vectors -> ``P`` (m, 7) poses."""
     for t in range(Q.shape[0]):
-        forward_pose(Q[t], fixed, axes, axis_kind, P[t])
+        forward_pose(Q[t], chain, P[t])

@@ -26,12 +26,13 @@ reference's ratio test divides by it). Gradient: analytic (``central=False``, de
 differences with h = 2.2204e-6 (``central=True``); see :class:`approxik.ApproximateIK`.
 """
 import math
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
 
 from ._ik_kernels import weighted_residual_ws
-from ._kinematics import _chain_step_cs, _load_transform, forward_jacobian
+from ._kinematics import _chain_step_cs, _load_transform, clamp, forward_jacobian
 from .rotations import log_map
 
 #: Stopping rule on the projected gradient (infinity norm).
@@ -44,6 +45,24 @@ HISTORY = 10
 CENTRAL_STEP = 2.2204e-6
 #: Shift of the target position [m] that gets the reference's solver out of a start where it does not move.
 STUCK_SHIFT = (1e-3, -1e-3, 1e-3)
+
+
+class LBFGSBSettings(NamedTuple):
+    """Settings of :func:`minimize` and :func:`reference_ik`.
+
+    Attributes
+    ----------
+    sw : array, shape (6,)
+        Square roots of the per-axis weights (x, y, z position, then rotation) [1/m, 1/rad].
+    max_iter : int
+        Iteration cap (the reference: 100000).
+    central : bool
+        The reference's central-difference gradient instead of the analytic one.
+    """
+
+    sw: np.ndarray
+    max_iter: int
+    central: bool
 
 
 # --- objective -------------------------------------------------------------------------------------------------------
@@ -64,12 +83,13 @@ def _distance_from(R, p, Rd, pd, sw):
 
 
 @njit(cache=True, error_model="numpy")
-def _central_objective(x, Rd, pd, sw, fixed, axes, kinds, g, Ap, AR, B, R, p, cs):
+def _central_objective(x, Rd, pd, sw, chain, g, Ap, AR, B, R, p, cs):
     """d(x) and its central-difference gradient (step ``CENTRAL_STEP``), as the reference's solver computes it.
 
     The tip pose with joint i perturbed is A_i Rot(q_i +- h) B_i, with the chain's prefix A_i (before joint i)
     and suffix B_i (after it) computed once, so the 2 n perturbed poses cost 2 n joint steps instead of 2 n^2.
     """
+    fixed, axes, kinds = chain
     n = x.shape[0]
     for i in range(n):
         cs[i, 0] = math.cos(x[i])
@@ -114,7 +134,7 @@ def _central_objective(x, Rd, pd, sw, fixed, axes, kinds, g, Ap, AR, B, R, p, cs
 
 
 @njit(cache=True, error_model="numpy")
-def objective(x, Rd, pd, sw, fixed, axes, kinds, central, g, ws):
+def objective(x, Rd, pd, sw, chain, central, g, ws):
     """d(x) and its gradient into ``g`` (analytic, or central differences when ``central``).
 
     ``ws`` is the scratch tuple of :func:`workspace`.
@@ -122,10 +142,10 @@ def objective(x, Rd, pd, sw, fixed, axes, kinds, central, g, ws):
     n = x.shape[0]
     R, p, J, r, f, A, S, Ap, AR, B, cs = ws
     if central:
-        return _central_objective(x, Rd, pd, sw, fixed, axes, kinds, g, Ap, AR, B, R, p, cs)
+        return _central_objective(x, Rd, pd, sw, chain, g, Ap, AR, B, R, p, cs)
     if sw[3] == sw[4] and sw[4] == sw[5]:
         # isotropic rotation weight: grad theta^2 = 2 J_w^T (R_des r), since r^T Jl^-1(r) = r^T
-        forward_jacobian(x, fixed, axes, kinds, R, p, J)
+        forward_jacobian(x, chain, R, p, J)
         E3 = S[0]
         for i in range(3):
             for j in range(3):
@@ -144,7 +164,7 @@ def objective(x, Rd, pd, sw, fixed, axes, kinds, central, g, ws):
                 s += J[k, i] * f[k]
             g[i] = 2.0 * s
         return d
-    E = weighted_residual_ws(x, fixed, axes, kinds, Rd, pd, sw, R, p, J, r, f, A, S)
+    E = weighted_residual_ws(x, chain, Rd, pd, sw, R, p, J, r, f, A, S)
     for i in range(n):
         s = 0.0
         for k in range(6):
@@ -486,7 +506,7 @@ def _cstep(stx, fx, dx, sty, fy, dy, stp, fp, dp, brackt, stpmin, stpmax):
 
 
 @njit(cache=True, error_model="numpy")
-def _line_search(x, f0, g0, s, Rd, pd, sw, fixed, axes, kinds, central, xt, gt, ws):
+def _line_search(x, f0, g0, s, Rd, pd, sw, chain, central, xt, gt, ws):
     """More-Thuente search along ``s`` from ``x`` (not bounded by the box), first step 1.
 
     Returns (step, evaluated, f): when ``evaluated``, ``xt`` holds x + step s, ``gt`` its gradient and ``f`` its
@@ -523,7 +543,7 @@ def _line_search(x, f0, g0, s, Rd, pd, sw, fixed, axes, kinds, central, xt, gt, 
             stp = stx
         for i in range(n):
             xt[i] = x[i] + stp * s[i]
-        f = objective(xt, Rd, pd, sw, fixed, axes, kinds, central, gt, ws)
+        f = objective(xt, Rd, pd, sw, chain, central, gt, ws)
         nfev += 1
         dg = 0.0
         for i in range(n):
@@ -590,16 +610,17 @@ def solver_workspace(n):
 
 
 @njit(cache=True, error_model="numpy")
-def minimize(x, lo, hi, Rd, pd, sw, fixed, axes, kinds, max_iter, central, lw):
+def minimize(x, lo, hi, Rd, pd, chain, lb, lw):
     """Minimise the weighted pose distance from ``x`` (overwritten with the result) within [lo, hi].
 
-    ``lw`` is a :func:`solver_workspace`. Returns (iterations, d(x)).
+    ``lb`` is an :class:`LBFGSBSettings`, ``lw`` a :func:`solver_workspace`. Returns (iterations, d(x)).
     """
+    sw, max_iter, central = lb
     n = x.shape[0]
     m = HISTORY
     ws, S, Y, W, M, MM, scratch, N, vecs, nvec, order, free, piv, col = lw
     g = nvec[8]
-    f = objective(x, Rd, pd, sw, fixed, axes, kinds, central, g, ws)
+    f = objective(x, Rd, pd, sw, chain, central, g, ws)
     x_old, g_old, xc, t, d, rr, du, sm = nvec[0], nvec[1], nvec[2], nvec[3], nvec[4], nvec[5], nvec[6], nvec[7]
     c, p, Mc, Mp, wb, Mwb, v = vecs[0], vecs[1], vecs[2], vecs[3], vecs[4], vecs[5], vecs[6]
     step, xt, gt = nvec[9], nvec[10], nvec[11]
@@ -616,7 +637,7 @@ def minimize(x, lo, hi, Rd, pd, sw, fixed, axes, kinds, max_iter, central, lw):
         _subspace_minimum(xc, x, c, g, lo, hi, theta, W, M, k2, sm, free, rr, Mc, v, N, scratch, col, du, piv)
         for i in range(n):
             step[i] = sm[i] - x[i]
-        rate, evaluated, f_new = _line_search(x, f, g, step, Rd, pd, sw, fixed, axes, kinds, central, xt, gt, ws)
+        rate, evaluated, f_new = _line_search(x, f, g, step, Rd, pd, sw, chain, central, xt, gt, ws)
         if evaluated:  # xt = x + rate (sm - x), the point the search evaluated last
             f = f_new
             for i in range(n):
@@ -625,7 +646,7 @@ def minimize(x, lo, hi, Rd, pd, sw, fixed, axes, kinds, max_iter, central, lw):
         else:
             for i in range(n):
                 x[i] = x[i] - rate * (x[i] - sm[i])
-            f = objective(x, Rd, pd, sw, fixed, axes, kinds, central, g, ws)
+            f = objective(x, Rd, pd, sw, chain, central, g, ws)
         sy = 0.0
         yy = 0.0
         for i in range(n):
@@ -669,18 +690,18 @@ def minimize(x, lo, hi, Rd, pd, sw, fixed, axes, kinds, max_iter, central, lw):
 
 
 @njit(cache=True, error_model="numpy")
-def reference_ik(q_seed, lo, hi, Rd, pd, sw, fixed, axes, kinds, max_iter, central, q, lw):
+def reference_ik(q_seed, lo, hi, Rd, pd, chain, lb, q, lw):
     """The reference's approximate-IK call: clip the seed into [lo, hi], minimise, apply the "stuck" workaround,
-    clip the result. Writes the solution into ``q`` (``lw``: a :func:`solver_workspace`); returns the iterations
+    clip the result. Writes the solution into ``q`` (``lb``: an :class:`LBFGSBSettings`, ``lw``: a
+    :func:`solver_workspace`); returns the iterations
     summed over the solver runs.
 
     The workaround: when the solution equals the (unclipped) seed exactly, the target position is shifted by
     ``STUCK_SHIFT``, the solver runs again, and then once more from there on the original target.
     """
     n = q_seed.shape[0]
-    for i in range(n):
-        q[i] = min(max(q_seed[i], lo[i]), hi[i])
-    it, f = minimize(q, lo, hi, Rd, pd, sw, fixed, axes, kinds, max_iter, central, lw)
+    clamp(q_seed, lo, hi, q)
+    it, f = minimize(q, lo, hi, Rd, pd, chain, lb, lw)
     stuck = True
     for i in range(n):
         if q[i] != q_seed[i]:
@@ -690,9 +711,8 @@ def reference_ik(q_seed, lo, hi, Rd, pd, sw, fixed, axes, kinds, max_iter, centr
         shifted = np.empty(3)
         for k in range(3):
             shifted[k] = pd[k] + STUCK_SHIFT[k]
-        it2, f = minimize(q, lo, hi, Rd, shifted, sw, fixed, axes, kinds, max_iter, central, lw)
-        it3, f = minimize(q, lo, hi, Rd, pd, sw, fixed, axes, kinds, max_iter, central, lw)
+        it2, f = minimize(q, lo, hi, Rd, shifted, chain, lb, lw)
+        it3, f = minimize(q, lo, hi, Rd, pd, chain, lb, lw)
         it += it2 + it3
-    for i in range(n):
-        q[i] = min(max(q[i], lo[i]), hi[i])
+    clamp(q, lo, hi, q)
     return it

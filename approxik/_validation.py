@@ -47,3 +47,30 @@ def check_positive(value, name, allow_zero=False):
         expected = "non-negative" if allow_zero else "positive"
         raise ValueError(f"Expected a finite {expected} {name}, got {value!r}")
     return v
+
+
+def check_weights(weights, n_dims, n_features, name="weights", owner=""):
+    """Return forcing-term weights as a finite float64 array of shape (n_dims, n_features).
+
+    ``weights`` may be flat (dimension-major, ``n_dims * n_features`` values) or already of that shape.
+    ``owner`` (e.g. ``"viapoint/joint"``) names what needs them in the error message.
+
+    Raises
+    ------
+    ValueError
+        If the values are not numbers, have another size or are NaN or infinite.
+    """
+    n = n_dims * n_features
+    where = f" for {owner}" if owner else ""
+    try:
+        w = np.asarray(weights, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"Expected {n} {name} as numbers{where}, got {type(weights).__name__}") from exc
+    if w.shape == (n,):
+        w = w.reshape(n_dims, n_features)
+    if w.shape != (n_dims, n_features):
+        raise ValueError(f"Expected {name}{where} with {n} values (shape ({n},) or ({n_dims}, {n_features})), "
+                         f"got shape {w.shape}")
+    if not np.all(np.isfinite(w)):
+        raise ValueError(f"Expected finite {name}{where}; {int(np.sum(~np.isfinite(w)))} are NaN or infinite")
+    return np.ascontiguousarray(w)

@@ -30,19 +30,19 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
 
-from ._validation import check_positive
-from .rotations import quaternion_exp, quaternion_log, quaternion_multiply
+from ._dmp_kernels import ALPHA, BETA, SUB_STEPS, DMPTables, position_step, quaternion_step
+from ._validation import check_pose, check_positive, check_vector, check_weights
+from .rotations import quaternion_log, quaternion_multiply
 
 __all__ = ["DMPConstants", "dmp_constants", "DMP", "CartesianDMP", "ALPHA", "BETA", "N_FEATURES"]
 
-ALPHA = 25.0
-BETA = 6.25
+#: RBFs per dimension of the reference experiments.
 N_FEATURES = 50
+#: Overlap of neighbouring RBFs (their widths follow from it).
 OVERLAP = 0.8
+#: Phase at t = T.
 FINAL_PHASE = 0.01
-SUB_STEPS = 4
 
 
 class DMPConstants:
@@ -65,6 +65,8 @@ class DMPConstants:
     goal_basis : array, shape (n_phases - 1, 4, 3)
         Fifth-order moving-goal factors at those times: ``g_t = y0 + (g - y0) * B[..., 0]``,
         ``gd_t = (g - y0) * B[..., 1]``, ``gdd_t = (g - y0) * B[..., 2]``.
+    tables : DMPTables
+        The same as the one tuple the compiled episode kernels take.
     """
 
     def __init__(self, execution_time, dt, n_features=N_FEATURES):
@@ -109,6 +111,7 @@ class DMPConstants:
         basis[..., 2] = tau * (60.0 - 180.0 * tau + 120.0 * tau**2) / (T * T)
         basis[self.substep_times >= T] = (1.0, 0.0, 0.0)  # the moving goal rests at g after T
         self.goal_basis = basis
+        self.tables = DMPTables(self.activations, self.goal_basis, self.execution_time, self.dt, self.n_phases)
 
     def phase(self, t):
         """Phase s at time t [s]."""
@@ -130,102 +133,6 @@ def dmp_constants(execution_time, dt, n_features=N_FEATURES):
     if key not in _CONSTANTS:
         _CONSTANTS[key] = DMPConstants(*key)
     return _CONSTANTS[key]
-
-
-# --- compiled kernels --------------------------------------------------------------------------------------------
-@njit(cache=True)
-def forcing_term(activation, weights, out):
-    """``out[d] = sum_i w[d, i] * activation[i]`` with ``activation = s * psi(s) / sum psi(s)`` (n_features,)."""
-    n_dims, n_features = weights.shape
-    for d in range(n_dims):
-        acc = 0.0
-        for i in range(n_features):
-            acc += weights[d, i] * activation[i]
-        out[d] = acc
-
-
-@njit(cache=True)
-def position_step(y, z, k, y0, g, weights, activations, goal_basis, T, dt, f):
-    """Real step ``k`` (1-based) of a position DMP: 4 explicit-Euler sub-steps in place on ``y`` and ``z``.
-
-    Parameters
-    ----------
-    y, z : array, shape (n_dims,)
-        Position (replaced by the measurement before the call) and scaled velocity T * yd.
-    k : int
-        Step index, 1 <= k < n_phases.
-    y0, g : array, shape (n_dims,)
-        Start and goal of the moving goal.
-    weights : array, shape (n_dims, n_features)
-    activations : array, shape (n_phases - 1, 4, n_features)
-        Pre-computed ``s * psi(s) / sum psi(s)`` at the start of every sub-step
-        (:attr:`DMPConstants.activations`).
-    goal_basis : array, shape (n_phases - 1, 4, 3)
-        Pre-computed moving-goal basis (position, velocity, acceleration factors of g - y0).
-    f : array, shape (n_dims,)
-        Scratch.
-    """
-    n_dims = y.shape[0]
-    h = dt / SUB_STEPS
-    for j in range(SUB_STEPS):
-        forcing_term(activations[k - 1, j], weights, f)
-        b0 = goal_basis[k - 1, j, 0]
-        b1 = goal_basis[k - 1, j, 1]
-        b2 = goal_basis[k - 1, j, 2]
-        for d in range(n_dims):
-            a = g[d] - y0[d]
-            gt = y0[d] + a * b0
-            zd = (ALPHA * (BETA * (gt - y[d]) + T * (a * b1) - z[d]) + T * T * (a * b2) + f[d]) / T
-            z_old = z[d]
-            z[d] = z_old + zd * h
-            y[d] = y[d] + z_old / T * h
-
-
-@njit(cache=True)
-def quaternion_step(q, eta, activation, q_goal, weights, T, dt, out):
-    """One quaternion-DMP Euler step from the (measured, unit) quaternion ``q``; ``eta`` updated in place.
-
-    ``activation`` (n_features,) is that of the phase at the start of the step. ``q`` is first flipped into the
-    goal's hemisphere (the log error is sign sensitive). The new orientation is written into ``out`` (4,).
-    """
-    sign = 1.0
-    if q[0] * q_goal[0] + q[1] * q_goal[1] + q[2] * q_goal[2] + q[3] * q_goal[3] < 0.0:
-        sign = -1.0
-    qc = np.empty(4)
-    conj = np.empty(4)
-    for k in range(4):
-        qc[k] = sign * q[k]
-        conj[k] = -qc[k] if k > 0 else qc[k]
-    err = np.empty(4)
-    quaternion_multiply(q_goal, conj, err)
-    log = np.empty(3)
-    quaternion_log(err, log)
-    f = np.empty(3)
-    forcing_term(activation, weights, f)
-    v = np.empty(3)
-    for k in range(3):
-        v[k] = dt / 2.0 * eta[k] / T
-    rot = np.empty(4)
-    quaternion_exp(v, rot)
-    quaternion_multiply(rot, qc, out)
-    for k in range(3):
-        etad = (ALPHA * (BETA * 2.0 * log[k] - eta[k]) + f[k]) / T
-        eta[k] += etad * dt
-
-
-# --- Python API -----------------------------------------------------------------------------------------------------
-def _check_weights(weights, n_dims, n_features, name="weights"):
-    w = np.asarray(weights, dtype=np.float64)
-    if w.shape == (n_dims * n_features,):
-        w = w.reshape(n_dims, n_features)
-    if w.shape != (n_dims, n_features):
-        raise ValueError(
-            f"Expected {name} with {n_dims * n_features} values (shape ({n_dims * n_features},) or "
-            f"({n_dims}, {n_features})), got shape {np.shape(weights)}"
-        )
-    if not np.all(np.isfinite(w)):
-        raise ValueError(f"Expected finite {name}")
-    return np.ascontiguousarray(w)
 
 
 class DMP:
@@ -265,7 +172,7 @@ class DMP:
 
     def set_weights(self, weights):
         """Set the flat, dimension-major weight vector."""
-        self.weights = _check_weights(weights, self.n_dims, self.constants.n_features).ravel().copy()
+        self.weights = check_weights(weights, self.n_dims, self.constants.n_features).ravel().copy()
 
     def configure(self, start=None, goal=None):
         """Set the start (None: the first measured position) and the goal."""
@@ -392,12 +299,10 @@ class CartesianDMP:
 
     def set_weights(self, weights):
         """Set the flat weight vector (position block, then rotation block)."""
-        self.weights = _check_weights(weights, 6, self.constants.n_features).ravel().copy()
+        self.weights = check_weights(weights, 6, self.constants.n_features).ravel().copy()
 
     def configure(self, start=None, goal=None):
         """Set start and goal poses (x, y, z, qw, qx, qy, qz); quaternions are normalised."""
-        from ._validation import check_pose
-
         if start is not None:
             self.start = check_pose(start, "start")
         if goal is not None:
@@ -415,8 +320,6 @@ class CartesianDMP:
 
     def step(self, pose):
         """Advance one step from the measured pose (7,) and return the desired pose."""
-        from ._validation import check_pose
-
         pose = check_pose(pose, "pose")
         if not self.can_step():
             raise RuntimeError("The DMP episode is over; call reset() first")
@@ -505,6 +408,4 @@ def _qlog(q):
 
 
 def _check_state(y, n, name):
-    from ._validation import check_vector
-
     return check_vector(y, n, name)

@@ -17,6 +17,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import _ik_kernels, _lbfgsb
+from ._ik_kernels import IK_EXACT, IK_LBFGSB, IK_LM, LMSettings, NRSettings
+from ._lbfgsb import LBFGSBSettings
 from ._validation import check_pose, check_positive, check_vector
 from .rotations import matrix_from_quaternion
 
@@ -26,6 +28,10 @@ __all__ = ["IKResult", "ApproximateIK", "ExactIK", "METHODS"]
 METHODS = ("lm", "lbfgsb", "scipy")
 #: Iteration cap of the reference's approximate IK (``maxiter`` of its L-BFGS-B).
 REFERENCE_MAX_ITER = 100000
+# placeholders of the compiled episode's solver tuple for the methods a solver does not use (same types)
+_UNUSED_LM = LMSettings(np.ones(6), 1e-5, 1e-5, 1)
+_UNUSED_LB = LBFGSBSettings(np.ones(6), 1, False)
+_UNUSED_NR = NRSettings(1e-5, 1)
 
 
 @dataclass(slots=True)
@@ -55,11 +61,6 @@ class IKResult:
     rotation_error: float
     iterations: int
     distance: float
-
-    @property
-    def converged(self):
-        """Alias of :attr:`success`."""
-        return self.success
 
 
 def _target(pose):
@@ -133,8 +134,11 @@ class ApproximateIK:
     seed : int, optional (default: 0)
         Seed of the restart configurations. The solver stays deterministic: the same call gives the same result.
     gradient_tolerance, function_tolerance : float, optional (default: 1e-4, 1e-8)
-        Stopping rules of ``method="lbfgsb"``.
+        Stopping rules of ``method="scipy"``.
     """
+
+    #: The IK of a policy space it serves (:attr:`approxik.policies.PolicySpace.ik`).
+    kind = "approximate"
 
     def __init__(
         self,
@@ -194,6 +198,19 @@ class ApproximateIK:
         seeds = [0.5 * (robot.lower + robot.upper)]
         seeds += list(rng.uniform(robot.lower, robot.upper, size=(max(self.restarts - 1, 0), robot.n_joints)))
         self._seeds = np.ascontiguousarray(np.array(seeds)[: self.restarts].reshape(self.restarts, robot.n_joints))
+        self._lm = LMSettings(self._sw, self.position_tolerance, self.rotation_tolerance, self.max_iter)
+        self._lb = LBFGSBSettings(self._sw, self.max_iter, self.gradient == "central")
+
+    def accepts(self, result):
+        """The closed loop's acceptance rule of this solver: every result (it is the closest reachable pose)."""
+        return True
+
+    def episode_solver(self):
+        """This solver as the compiled Cartesian episode takes it: (method, LM settings, L-BFGS-B settings,
+        Newton settings)."""
+        if self.method == "scipy":
+            raise ValueError("The compiled episode has no scipy IK; use approxik.oracle.run_cartesian_episode")
+        return (IK_LM if self.method == "lm" else IK_LBFGSB, self._lm, self._lb, _UNUSED_NR)
 
     def _box(self, q):
         lo, hi = self.robot.lower, self.robot.upper
@@ -219,10 +236,8 @@ class ApproximateIK:
         r = self.robot
         pose, q_seed = _as_inputs(pose, q_seed, r.n_joints)
         if self.method == "lm":
-            ok, q, it, E, reached, dp, dr = _ik_kernels.approximate_ik(
-                pose, q_seed, r.lower, r.upper, self._max_step, self._sw, r._fixed, r._axes, r._axis_kind,
-                self.position_tolerance, self.rotation_tolerance, self.max_iter, self._seeds,
-            )
+            ok, q, it, E, reached, dp, dr = _ik_kernels.approximate_ik(pose, q_seed, r.lower, r.upper, self._max_step,
+                                                                       r.chain, self._lm, self._seeds)
             if not ok:
                 _raise_bad(pose, q_seed, r.n_joints)
             return IKResult(q, reached, dp, dr, it, 2.0 * E)
@@ -234,22 +249,20 @@ class ApproximateIK:
             q, it, d, reached = self._solve_compiled(q_seed, lo, hi, Rd, pd)
         else:
             q, it, d, reached = self._solve_scipy(r.clip(q_seed), lo, hi, Rd, pd)
-        dp, dr = _ik_kernels.pose_errors(q, Rd, pd, r._fixed, r._axes, r._axis_kind)
+        dp, dr = _ik_kernels.pose_errors(q, Rd, pd, r.chain)
         return IKResult(q, bool(reached), dp, dr, int(it), float(d))
 
     def _solve_compiled(self, q_seed, lo, hi, Rd, pd):
         r = self.robot
-        central = self.gradient == "central"
         best = None
         total = 0
         lw = _lbfgsb.solver_workspace(r.n_joints)
         for start in [q_seed] + list(self._seeds):
             q = np.empty(r.n_joints)
-            total += _lbfgsb.reference_ik(start, lo, hi, Rd, pd, self._sw, r._fixed, r._axes, r._axis_kind,
-                                          self.max_iter, central, q, lw)
+            total += _lbfgsb.reference_ik(start, lo, hi, Rd, pd, r.chain, self._lb, q, lw)
             if not np.all(np.isfinite(q)):  # the solver ran into NaN (a degenerate start): keep the start
                 q = np.clip(start, lo, hi)
-            d, _ = _ik_kernels.weighted_distance(q, Rd, pd, self._sw, r._fixed, r._axes, r._axis_kind)
+            d, _ = _ik_kernels.weighted_distance(q, Rd, pd, self._sw, r.chain)
             reached = self._reached(q, Rd, pd)
             if best is None or reached or d < best[2]:
                 best = (q, total, float(d), reached)
@@ -261,14 +274,14 @@ class ApproximateIK:
         r = self.robot
         n = r.n_joints
         R, p, J, rv, f, A = np.empty((3, 3)), np.empty(3), np.empty((6, n)), np.empty(3), np.empty(6), np.empty((6, n))
-        _ik_kernels.weighted_residual(q, r._fixed, r._axes, r._axis_kind, Rd, pd, self._sw, R, p, J, rv, f, A)
+        _ik_kernels.weighted_residual(q, r.chain, Rd, pd, self._sw, R, p, J, rv, f, A)
         return bool(_ik_kernels._reached(f, self._sw, self.position_tolerance, self.rotation_tolerance))
 
     def _solve_scipy(self, q0, lo, hi, Rd, pd):
         from scipy.optimize import minimize
 
         r = self.robot
-        args = (Rd, pd, self._sw, r._fixed, r._axes, r._axis_kind)
+        args = (Rd, pd, self._sw, r.chain)
         starts = [q0] + [np.clip(s, lo, hi) for s in self._seeds]
         best = None
         total = 0
@@ -332,12 +345,24 @@ class ExactIK:
         Newton iterations.
     """
 
+    #: The IK of a policy space it serves (:attr:`approxik.policies.PolicySpace.ik`).
+    kind = "exact"
+
     def __init__(self, robot, eps=1e-5, max_iter=150):
         self.robot = robot
         self.eps = check_positive(eps, "eps")
         self.max_iter = int(max_iter)
         if self.max_iter < 1:
             raise ValueError(f"Expected max_iter >= 1, got {max_iter!r}")
+        self._nr = NRSettings(self.eps, self.max_iter)
+
+    def accepts(self, result):
+        """The closed loop's acceptance rule of this solver: only a reached target (``result.success``)."""
+        return bool(result.success)
+
+    def episode_solver(self):
+        """This solver as the compiled Cartesian episode takes it (see :meth:`ApproximateIK.episode_solver`)."""
+        return (IK_EXACT, _UNUSED_LM, _UNUSED_LB, self._nr)
 
     def solve(self, pose, q_seed):
         """Newton-Raphson from ``q_seed`` towards ``pose``.
@@ -357,8 +382,7 @@ class ExactIK:
         """
         r = self.robot
         pose, q_seed = _as_inputs(pose, q_seed, r.n_joints)
-        valid, q, it, ok, dp, dr = _ik_kernels.exact_ik(pose, q_seed, r.lower, r.upper, r._fixed, r._axes,
-                                                        r._axis_kind, self.eps, self.max_iter)
+        valid, q, it, ok, dp, dr = _ik_kernels.exact_ik(pose, q_seed, r.lower, r.upper, r.chain, self._nr)
         if not valid:
             _raise_bad(pose, q_seed, r.n_joints)
         return IKResult(q, ok, dp, dr, it, dp * dp + dr * dr)

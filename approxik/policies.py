@@ -3,40 +3,81 @@
 * ``joint``: a joint-space DMP (7 x 50 = 350 weights) commands joint angles directly.
 * ``cartesian-approx``: a Cartesian DMP (6 x 50 = 300 weights) commands poses; the approximate IK
   (w_pos = 1.0, w_rot = 0.001 by default) turns each into joint angles, warm-started from the measured joints.
-* ``cartesian-exact``: the same Cartesian DMP through the exact IK (eps 1e-5, 150 iterations); when the exact IK
-  fails the command is dropped and the robot holds its previous joints.
+* ``cartesian-exact``: the same Cartesian DMP through the exact IK (eps 1e-5, 150 iterations).
 
-Every step of an episode (101 for T = 1 s, dt = 0.01 s):
+Every step of an episode (101 for T = 1 s, dt = 0.01 s) is the same closed loop, here and in every environment
+(the kinematic episodes below, the PyBullet episode of :mod:`approxik.problems.pouring`, the IK comparison of
+:mod:`approxik.analysis`, the NumPy oracle of :mod:`approxik.oracle`):
 
 1. the measured state is fed to the DMP (joint angles, or the flange pose FK(q));
 2. the DMP steps (the first step returns its input unchanged);
 3. Cartesian spaces: q_cmd = IK(desired pose, warm start = measured joints);
-4. the environment takes a finite command, clipped to the joint limits when the problem clips, and records q.
+4. :func:`apply_command`: the command is accepted when the solver accepts its result (the solver declares its
+   rule: the approximate IK always returns its closest pose, the exact IK only a reached target, see
+   ``accepts`` of :class:`approxik.ik.ApproximateIK` and :class:`approxik.ik.ExactIK`) and every entry is
+   finite; an accepted command is clipped to the joint limits when the problem clips (``spec["clip"]``);
+   otherwise the previous command stands: the robot holds.
 
-The whole episode runs in one compiled kernel.
+The kinematic environment executes a command exactly, so there the measured joints are the last accepted
+command. Each kinematic episode runs in one compiled kernel.
 """
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 
 import numpy as np
 from numba import njit
 
-from ._ik_kernels import _errors_of, lm_solve, nr_solve, pose_target
-from ._kinematics import forward_jacobian, forward_pose
+from ._dmp_kernels import position_step, quaternion_step
+from ._ik_kernels import IK_LBFGSB, IK_LM, lm_solve, nr_solve, pose_errors, pose_target
+from ._kinematics import clamp, forward_pose
 from ._lbfgsb import reference_ik, solver_workspace
-from .dmp import position_step, quaternion_step
 
-__all__ = ["SPACES", "EpisodeTrace", "run_joint_episode", "run_cartesian_episode", "run_cartesian_episode_python",
-           "kernels_compiled"]
+__all__ = ["SPACES", "PolicySpace", "policy_space", "EpisodeTrace", "apply_command", "run_joint_episode",
+           "run_cartesian_episode", "kernels_compiled"]
 
-#: Names of the policy spaces, as used in the CLI, files and recordings.
-SPACES = ("joint", "cartesian-approx", "cartesian-exact")
 
-#: IK kinds of the compiled Cartesian episode.
-IK_APPROX = 0  # approximate IK, Levenberg-Marquardt (approx_method="lm")
-IK_EXACT = 1  # exact IK, KDL Newton-Raphson
-IK_LBFGSB = 2  # approximate IK, the reference's L-BFGS-B (approx_method="lbfgsb")
+@dataclass(frozen=True)
+class PolicySpace:
+    """What a policy space is: which DMP produces the commands and which IK (if any) turns them into joints.
+
+    Attributes
+    ----------
+    name : str
+        As used in the CLI, files and recordings.
+    dmp : {"joint", "cartesian"}
+        A joint-space DMP (one dimension per joint) or a Cartesian DMP (3 position + 3 rotation dimensions).
+    ik : {None, "approximate", "exact"}
+        The IK between the Cartesian DMP and the robot.
+    """
+
+    name: str
+    dmp: str
+    ik: str | None
+
+    def n_dims(self, n_joints):
+        """Dimensions of the DMP (n_joints for the joint space, 6 for the Cartesian spaces)."""
+        return n_joints if self.dmp == "joint" else 6
+
+    def n_weights(self, n_joints, n_features):
+        """Length of the weight vector: n_dims * n_features."""
+        return self.n_dims(n_joints) * n_features
+
+
+_SPACES = {s.name: s for s in (PolicySpace("joint", "joint", None),
+                               PolicySpace("cartesian-approx", "cartesian", "approximate"),
+                               PolicySpace("cartesian-exact", "cartesian", "exact"))}
+#: Names of the policy spaces.
+SPACES = tuple(_SPACES)
+
+
+def policy_space(name):
+    """The :class:`PolicySpace` called ``name``; ValueError naming the known ones otherwise."""
+    try:
+        return _SPACES[name]
+    except (KeyError, TypeError):
+        raise ValueError(f"Unknown policy space {name!r}; expected one of {', '.join(SPACES)}") from None
 
 
 @dataclass
@@ -54,7 +95,7 @@ class EpisodeTrace:
     ik_position_error, ik_rotation_error : array, shape (n_steps,)
         Distance [m] / angle [rad] between the desired pose and the IK solution's pose (zeros for ``joint``).
     ik_failed : array of bool, shape (n_steps,)
-        Steps whose command was dropped (exact IK failed; the robot held its joints).
+        Steps whose command was dropped (:func:`apply_command` refused it; the robot held).
     """
 
     joints: np.ndarray
@@ -70,23 +111,52 @@ class EpisodeTrace:
         return cls(np.empty((n_steps, n_joints)), np.empty((n_steps, 7)), np.empty((n_steps, desired_dim)),
                    np.zeros(n_steps), np.zeros(n_steps), np.zeros(n_steps, dtype=bool))
 
-
-@njit(cache=True)
-def _env_apply(q, cmd, lower, upper, clip):
-    for k in range(q.shape[0]):
-        if not np.isfinite(cmd[k]):
-            return  # the environment ignores non-finite commands
-    for k in range(q.shape[0]):
-        v = cmd[k]
-        if clip:
-            v = min(max(v, lower[k]), upper[k])
-        q[k] = v
+    def arrays(self):
+        """The arrays as the tuple the compiled episodes fill: (joints, poses, desired, ik_position_error,
+        ik_rotation_error, ik_failed)."""
+        return (self.joints, self.poses, self.desired, self.ik_position_error, self.ik_rotation_error,
+                self.ik_failed)
 
 
 @njit(cache=True)
-def joint_episode(W, q_start, goal, lower, upper, clip, activations, goal_basis, T, dt, n_steps,
-                  fixed, axes, kinds, Q, P, D):
-    """Joint-space episode; fills Q (n_steps, n) joints, P (n_steps, 7) poses, D (n_steps, n) commands."""
+def apply_command(candidate, accepted, lower, upper, clip, command):
+    """The closed loop's command rule (step 4 of the module docstring); ``command`` is updated in place.
+
+    Parameters
+    ----------
+    candidate : array, shape (n_joints,)
+        The policy's joint command (joint space) or the IK's solution [rad].
+    accepted : bool
+        The solver's verdict on its result (always True for the joint space and the approximate IK).
+    lower, upper : array, shape (n_joints,)
+        Joint limits [rad].
+    clip : bool
+        Clip an accepted command into the limits.
+    command : array, shape (n_joints,)
+        The command in force; replaced by the candidate when it is taken.
+
+    Returns
+    -------
+    taken : bool
+        False when the candidate was refused (not accepted or not finite) and the previous command stands.
+    """
+    if not accepted:
+        return False
+    for k in range(candidate.shape[0]):
+        if not np.isfinite(candidate[k]):
+            return False
+    if clip:
+        clamp(candidate, lower, upper, command)
+    else:
+        command[:] = candidate
+    return True
+
+
+@njit(cache=True)
+def joint_episode(W, q_start, goal, chain, lower, upper, clip, tables, trace):
+    """Joint-space episode (weights ``W`` (n, n_features)); fills the ``trace`` arrays (joints, poses, commands)."""
+    Q, P, D, _, _, failed = trace
+    activations, goal_basis, T, dt, n_steps = tables
     n = q_start.shape[0]
     q = q_start.copy()
     y0 = q_start.copy()
@@ -99,17 +169,18 @@ def joint_episode(W, q_start, goal, lower, upper, clip, activations, goal_basis,
         if t > 0:
             position_step(y, z, t, y0, goal, W, activations, goal_basis, T, dt, f)
         D[t] = y
-        _env_apply(q, y, lower, upper, clip)
+        failed[t] = not apply_command(y, True, lower, upper, clip, q)
         Q[t] = q
-        forward_pose(q, fixed, axes, kinds, P[t])
+        forward_pose(q, chain, P[t])
 
 
 @njit(cache=True)
-def cartesian_episode(W, x0, goal, q_init, lower, upper, clip, ik_kind, sw, tol_p, tol_r, max_iter, central, eps,
-                      nr_max_iter, activations, goal_basis, T, dt, n_steps, fixed, axes, kinds,
-                      Q, P, D, err_p, err_r, failed):
-    """Cartesian episode through the approximate IK (``ik_kind`` IK_APPROX: LM, IK_LBFGSB: the reference's
-    L-BFGS-B) or the exact IK (IK_EXACT); fills the output arrays."""
+def cartesian_episode(W, x0, goal, q_init, chain, lower, upper, clip, solver, tables, trace):
+    """Cartesian episode (weights ``W`` (6, n_features)) through the IK described by ``solver`` (see
+    :meth:`approxik.ik.ApproximateIK.episode_solver`); fills the ``trace`` arrays."""
+    Q, P, D, err_p, err_r, failed = trace
+    activations, goal_basis, T, dt, n_steps = tables
+    kind, lm, lb, nr = solver
     n = q_init.shape[0]
     q = q_init.copy()
     z = np.zeros(3)
@@ -122,11 +193,8 @@ def cartesian_episode(W, x0, goal, q_init, lower, upper, clip, ik_kind, sw, tol_
     Rd = np.empty((3, 3))
     pd = np.empty(3)
     cmd = np.empty(n)
-    R = np.empty((3, 3))
-    p = np.empty(3)
-    J = np.empty((6, n))
     lw = solver_workspace(n)
-    forward_pose(q, fixed, axes, kinds, pose)
+    forward_pose(q, chain, pose)
     for t in range(n_steps):
         des = D[t]
         for k in range(7):
@@ -139,26 +207,21 @@ def cartesian_episode(W, x0, goal, q_init, lower, upper, clip, ik_kind, sw, tol_
             for k in range(3):
                 des[k] = y[k]
         pose_target(des, Rd, pd)
-        ok = True
-        if ik_kind == IK_APPROX:
-            for k in range(n):
-                cmd[k] = min(max(q[k], lower[k]), upper[k])
-            it, E, reached, err_p[t], err_r[t] = lm_solve(cmd, lower, upper, Rd, pd, sw, fixed, axes, kinds,
-                                                          tol_p, tol_r, max_iter)
-        elif ik_kind == IK_LBFGSB:
-            reference_ik(q, lower, upper, Rd, pd, sw, fixed, axes, kinds, max_iter, central, cmd, lw)
-            forward_jacobian(cmd, fixed, axes, kinds, R, p, J)
-            err_p[t], err_r[t] = _errors_of(R, p, Rd, pd)
+        ok = True  # the approximate IK accepts every result: it returns its closest pose
+        if kind == IK_LM:
+            clamp(q, lower, upper, cmd)
+            it, E, reached, err_p[t], err_r[t] = lm_solve(cmd, lower, upper, Rd, pd, chain, lm)
+        elif kind == IK_LBFGSB:
+            reference_ik(q, lower, upper, Rd, pd, chain, lb, cmd, lw)
+            err_p[t], err_r[t] = pose_errors(cmd, Rd, pd, chain)
         else:
-            for k in range(n):
-                cmd[k] = q[k]
-            it, ok = nr_solve(cmd, lower, upper, Rd, pd, fixed, axes, kinds, eps, nr_max_iter)
-            forward_jacobian(cmd, fixed, axes, kinds, R, p, J)
-            err_p[t], err_r[t] = _errors_of(R, p, Rd, pd)
-        failed[t] = not ok
-        if ok:
-            _env_apply(q, cmd, lower, upper, clip)
-            forward_pose(q, fixed, axes, kinds, pose)  # the measurement of the next step
+            cmd[:] = q
+            it, ok = nr_solve(cmd, lower, upper, Rd, pd, chain, nr)  # the exact IK accepts a reached target
+            err_p[t], err_r[t] = pose_errors(cmd, Rd, pd, chain)
+        if apply_command(cmd, ok, lower, upper, clip, q):
+            forward_pose(q, chain, pose)  # the measurement of the next step
+        else:
+            failed[t] = True
         Q[t] = q
         for k in range(7):
             P[t, k] = pose[k]
@@ -167,8 +230,6 @@ def cartesian_episode(W, x0, goal, q_init, lower, upper, clip, ik_kind, sw, tol_
 def kernels_compiled():
     """Whether the episode kernels are in numba's on-disk cache (False before the first run: the first episodes
     then spend about a minute compiling)."""
-    import os
-
     for kernel in (joint_episode, cartesian_episode):
         try:
             if not os.path.exists(kernel._cache._cache_file._index_path):
@@ -195,11 +256,9 @@ def run_joint_episode(robot, constants, weights, q_start, goal, clip=True):
     -------
     EpisodeTrace
     """
-    c = constants
-    tr = EpisodeTrace.allocate(c.n_phases, robot.n_joints, robot.n_joints)
-    joint_episode(weights, q_start, goal, robot.lower, robot.upper, clip, c.activations, c.goal_basis,
-                  c.execution_time, c.dt, c.n_phases, robot._fixed, robot._axes, robot._axis_kind, tr.joints,
-                  tr.poses, tr.desired)
+    tr = EpisodeTrace.allocate(constants.n_phases, robot.n_joints, robot.n_joints)
+    joint_episode(weights, q_start, goal, robot.chain, robot.lower, robot.upper, clip, constants.tables,
+                  tr.arrays())
     return tr
 
 
@@ -216,55 +275,17 @@ def run_cartesian_episode(robot, constants, weights, x0, goal, q_init, ik, clip=
     q_init : array, shape (n_joints,)
         The robot's joints at reset [rad].
     ik : ApproximateIK or ExactIK
-        The solver and its settings (``restarts`` and ``max_step`` are not used along the trajectory).
+        The solver; its :meth:`episode_solver` gives the compiled loop its method and settings (``restarts`` and
+        ``max_step`` are not used along the trajectory).
     clip : bool, optional (default: True)
 
     Returns
     -------
     EpisodeTrace
     """
-    from .ik import ApproximateIK
-
-    c = constants
-    tr = EpisodeTrace.allocate(c.n_phases, robot.n_joints, 7)
-    central = False
-    if isinstance(ik, ApproximateIK):
-        if ik.method == "scipy":
-            raise ValueError("The compiled episode has no scipy IK; use run_cartesian_episode_python")
-        kind = IK_APPROX if ik.method == "lm" else IK_LBFGSB
-        sw, tol_p, tol_r, max_iter, eps, nr_iter = (ik._sw, ik.position_tolerance, ik.rotation_tolerance,
-                                                    ik.max_iter, 1e-5, 1)
-        central = ik.gradient == "central"
-    else:
-        kind, sw, tol_p, tol_r, max_iter, eps, nr_iter = IK_EXACT, np.ones(6), 1e-5, 1e-5, 1, ik.eps, ik.max_iter
+    tr = EpisodeTrace.allocate(constants.n_phases, robot.n_joints, 7)
     x0 = np.ascontiguousarray(x0, dtype=np.float64)
     goal = np.ascontiguousarray(goal, dtype=np.float64)
-    cartesian_episode(weights, x0, goal, q_init, robot.lower, robot.upper, clip, kind, sw, tol_p, tol_r, max_iter,
-                      central, eps, nr_iter, c.activations, c.goal_basis, c.execution_time, c.dt, c.n_phases, robot._fixed,
-                      robot._axes, robot._axis_kind, tr.joints, tr.poses, tr.desired, tr.ik_position_error,
-                      tr.ik_rotation_error, tr.ik_failed)
-    return tr
-
-
-def run_cartesian_episode_python(robot, constants, weights, x0, goal, q_init, ik, clip=True):
-    """The same episode as :func:`run_cartesian_episode`, stepped from Python with :class:`CartesianDMP` and the
-    solver's own ``solve`` (any method, e.g. ``"lbfgsb"``). Slow; the reference path for tests and baselines."""
-    from .dmp import CartesianDMP
-
-    c = constants
-    dmp = CartesianDMP(c.execution_time, c.dt, c.n_features)
-    dmp.set_weights(weights)
-    dmp.configure(start=x0, goal=goal)
-    tr = EpisodeTrace.allocate(c.n_phases, robot.n_joints, 7)
-    q = np.array(q_init, dtype=np.float64)
-    for t in range(c.n_phases):
-        tr.desired[t] = dmp.step(robot.forward(q))
-        res = ik.solve(tr.desired[t], q)
-        tr.ik_position_error[t], tr.ik_rotation_error[t] = res.position_error, res.rotation_error
-        if res.success or not hasattr(ik, "eps"):  # the approximate IK never fails
-            q = np.clip(res.q, robot.lower, robot.upper) if clip else res.q
-        else:
-            tr.ik_failed[t] = True
-        tr.joints[t] = q
-        tr.poses[t] = robot.forward(q)
+    cartesian_episode(weights, x0, goal, q_init, robot.chain, robot.lower, robot.upper, clip, ik.episode_solver(),
+                      constants.tables, tr.arrays())
     return tr

@@ -46,6 +46,9 @@ class Robot:
         Frames the pose is expressed in (base) and of (tip).
     urdf_path : str
         The URDF the chain was read from.
+    chain : tuple (fixed, axes, axis_kind)
+        The chain as the arrays the compiled kernels take (see :mod:`approxik._kinematics`): fixed transforms
+        (n_joints + 1, 4, 4), joint axes (n_joints, 3) and axis kinds (n_joints,) int64.
     """
 
     def __init__(self, urdf_path, base_link, tip_link, joint_names, fixed, axes, axis_kind, lower, upper):
@@ -54,9 +57,8 @@ class Robot:
         self.tip_link = tip_link
         self.joint_names = tuple(joint_names)
         self.n_joints = len(self.joint_names)
-        self._fixed = np.ascontiguousarray(fixed, dtype=np.float64)
-        self._axes = np.ascontiguousarray(axes, dtype=np.float64)
-        self._axis_kind = np.ascontiguousarray(axis_kind, dtype=np.int64)
+        self.chain = (np.ascontiguousarray(fixed, dtype=np.float64), np.ascontiguousarray(axes, dtype=np.float64),
+                      np.ascontiguousarray(axis_kind, dtype=np.int64))
         self.lower = np.array(lower, dtype=np.float64)
         self.upper = np.array(upper, dtype=np.float64)
         self.lower.setflags(write=False)
@@ -166,7 +168,7 @@ class Robot:
             sign convention of :func:`approxik.rotations.quaternion_from_matrix`.
         """
         pose = np.empty(7)
-        _kinematics.forward_pose(self._check_q(q), self._fixed, self._axes, self._axis_kind, pose)
+        _kinematics.forward_pose(self._check_q(q), self.chain, pose)
         return pose
 
     def forward_batch(self, Q):
@@ -177,7 +179,7 @@ class Robot:
         if not np.all(np.isfinite(Q)):
             raise ValueError("Expected finite joint vectors")
         P = np.empty((Q.shape[0], 7))
-        _kinematics.forward_poses(Q, self._fixed, self._axes, self._axis_kind, P)
+        _kinematics.forward_poses(Q, self.chain, P)
         return P
 
     def forward_transform(self, q):
@@ -185,7 +187,7 @@ class Robot:
         T = np.eye(4)
         R = np.empty((3, 3))
         p = np.empty(3)
-        _kinematics.forward(self._check_q(q), self._fixed, self._axes, self._axis_kind, R, p)
+        _kinematics.forward(self._check_q(q), self.chain, R, p)
         T[:3, :3] = R
         T[:3, 3] = p
         return T
@@ -202,7 +204,7 @@ class Robot:
         R = np.empty((3, 3))
         p = np.empty(3)
         J = np.empty((6, self.n_joints))
-        _kinematics.forward_jacobian(self._check_q(q), self._fixed, self._axes, self._axis_kind, R, p, J)
+        _kinematics.forward_jacobian(self._check_q(q), self.chain, R, p, J)
         return J
 
     def within_limits(self, q, tol=0.0):

@@ -15,7 +15,6 @@ All functions are compiled with numba and can be called from Python or from othe
 """
 import math
 
-import numpy as np
 from numba import njit
 
 __all__ = [
@@ -59,6 +58,24 @@ def matrix_from_quaternion(q, R):
 
 
 @njit(cache=True)
+def _shepperd(R):
+    """Quaternion (w, x, y, z) of a rotation matrix by Shepperd's method: the branch of the largest of trace and
+    diagonal keeps the square root away from zero. Returns the four components (sign as the branch gives it)."""
+    trace = R[0, 0] + R[1, 1] + R[2, 2]
+    if trace > 1e-12:
+        s = 0.5 / math.sqrt(trace + 1.0)
+        return 0.25 / s, (R[2, 1] - R[1, 2]) * s, (R[0, 2] - R[2, 0]) * s, (R[1, 0] - R[0, 1]) * s
+    if R[0, 0] > R[1, 1] and R[0, 0] > R[2, 2]:
+        s = 2.0 * math.sqrt(1.0 + R[0, 0] - R[1, 1] - R[2, 2])
+        return (R[2, 1] - R[1, 2]) / s, 0.25 * s, (R[0, 1] + R[1, 0]) / s, (R[0, 2] + R[2, 0]) / s
+    if R[1, 1] > R[2, 2]:
+        s = 2.0 * math.sqrt(1.0 + R[1, 1] - R[0, 0] - R[2, 2])
+        return (R[0, 2] - R[2, 0]) / s, (R[0, 1] + R[1, 0]) / s, 0.25 * s, (R[1, 2] + R[2, 1]) / s
+    s = 2.0 * math.sqrt(1.0 + R[2, 2] - R[0, 0] - R[1, 1])
+    return (R[1, 0] - R[0, 1]) / s, (R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, 0.25 * s
+
+
+@njit(cache=True)
 def quaternion_from_matrix(R, q):
     """Write the quaternion (w, x, y, z) of rotation matrix ``R`` into ``q`` (KDL sign convention).
 
@@ -69,31 +86,7 @@ def quaternion_from_matrix(R, q):
     q : array, shape (4,)
         Output quaternion (w, x, y, z).
     """
-    trace = R[0, 0] + R[1, 1] + R[2, 2]
-    if trace > 1e-12:
-        s = 0.5 / math.sqrt(trace + 1.0)
-        q[0] = 0.25 / s
-        q[1] = (R[2, 1] - R[1, 2]) * s
-        q[2] = (R[0, 2] - R[2, 0]) * s
-        q[3] = (R[1, 0] - R[0, 1]) * s
-    elif R[0, 0] > R[1, 1] and R[0, 0] > R[2, 2]:
-        s = 2.0 * math.sqrt(1.0 + R[0, 0] - R[1, 1] - R[2, 2])
-        q[0] = (R[2, 1] - R[1, 2]) / s
-        q[1] = 0.25 * s
-        q[2] = (R[0, 1] + R[1, 0]) / s
-        q[3] = (R[0, 2] + R[2, 0]) / s
-    elif R[1, 1] > R[2, 2]:
-        s = 2.0 * math.sqrt(1.0 + R[1, 1] - R[0, 0] - R[2, 2])
-        q[0] = (R[0, 2] - R[2, 0]) / s
-        q[1] = (R[0, 1] + R[1, 0]) / s
-        q[2] = 0.25 * s
-        q[3] = (R[1, 2] + R[2, 1]) / s
-    else:
-        s = 2.0 * math.sqrt(1.0 + R[2, 2] - R[0, 0] - R[1, 1])
-        q[0] = (R[1, 0] - R[0, 1]) / s
-        q[1] = (R[0, 2] + R[2, 0]) / s
-        q[2] = (R[1, 2] + R[2, 1]) / s
-        q[3] = 0.25 * s
+    q[0], q[1], q[2], q[3] = _shepperd(R)
 
 
 @njit(cache=True)
@@ -148,32 +141,7 @@ def log_map(R, out):
     Unlike :func:`rotvec_from_matrix` (KDL's, which returns 0 below 1e-6 rad) this goes through the quaternion
     and keeps full precision for tiny angles, as a least-squares residual needs.
     """
-    # Shepperd's method in scalars (same branches as quaternion_from_matrix), then the sign with w >= 0
-    trace = R[0, 0] + R[1, 1] + R[2, 2]
-    if trace > 1e-12:
-        s = 0.5 / math.sqrt(trace + 1.0)
-        w = 0.25 / s
-        x = (R[2, 1] - R[1, 2]) * s
-        y = (R[0, 2] - R[2, 0]) * s
-        z = (R[1, 0] - R[0, 1]) * s
-    elif R[0, 0] > R[1, 1] and R[0, 0] > R[2, 2]:
-        s = 2.0 * math.sqrt(1.0 + R[0, 0] - R[1, 1] - R[2, 2])
-        w = (R[2, 1] - R[1, 2]) / s
-        x = 0.25 * s
-        y = (R[0, 1] + R[1, 0]) / s
-        z = (R[0, 2] + R[2, 0]) / s
-    elif R[1, 1] > R[2, 2]:
-        s = 2.0 * math.sqrt(1.0 + R[1, 1] - R[0, 0] - R[2, 2])
-        w = (R[0, 2] - R[2, 0]) / s
-        x = (R[0, 1] + R[1, 0]) / s
-        y = 0.25 * s
-        z = (R[1, 2] + R[2, 1]) / s
-    else:
-        s = 2.0 * math.sqrt(1.0 + R[2, 2] - R[0, 0] - R[1, 1])
-        w = (R[1, 0] - R[0, 1]) / s
-        x = (R[0, 2] + R[2, 0]) / s
-        y = (R[1, 2] + R[2, 1]) / s
-        z = 0.25 * s
+    w, x, y, z = _shepperd(R)
     if w < 0.0:
         w, x, y, z = -w, -x, -y, -z
     nv = math.sqrt(x * x + y * y + z * z)
@@ -277,9 +245,3 @@ def left_jacobian_inverse(r, out):
     out[2, 0] = 0.5 * y + c * x * z
     out[2, 1] = -0.5 * x + c * y * z
     out[2, 2] = 1.0 + c * (z * z - th2)
-
-
-def rotation_angle(q_a, q_b):
-    """Angle [rad] in [0, pi] between two orientations given as unit quaternions (w, x, y, z)."""
-    d = abs(float(np.dot(q_a, q_b)))
-    return 2.0 * math.acos(min(1.0, d))

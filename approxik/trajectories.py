@@ -24,9 +24,9 @@ def _line(n):
 
 
 def _viapoint(n):
-    from .problems._kinematic import VIAPOINT
+    from .problems.viapoint import FIELDS  # the trajectories are importable without building the problems
 
-    via = np.asarray(VIAPOINT["viapoints"])
+    via = np.asarray(FIELDS["viapoints"].default)
     t = np.linspace(0.0, 1.0, n)
     P = np.empty((n, 7))
     for k in range(3):

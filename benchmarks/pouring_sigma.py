@@ -25,7 +25,7 @@ SIGMAS = (10.0, 20.0, 30.0, 45.0, 60.0, 90.0)
 def flange_paths(problem, W):
     c = problem.constants
     nf = c.n_features
-    task = problem._pouring
+    task = problem.pouring
     out = []
     for w in W:
         if problem.space == "joint":

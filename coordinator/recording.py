@@ -183,7 +183,7 @@ class Recorder:
             rec.log("/scene/obstacles", rr.Boxes3D(centers=boxes[:, :3], half_sizes=boxes[:, 3:],
                                                    colors=[(200, 80, 80, 160)], fill_mode="solid"), static=True)
         if "sphere" in spec:
-            from approxik.problems._kinematic import pendulum_target
+            from approxik.problems.pendulum import pendulum_target
 
             r = spec["contact_distance"] / 2
             rec.log("/scene/pendulum/bob", rr.Ellipsoids3D(centers=[spec["sphere"]], half_sizes=[[r, r, r]],

@@ -3,11 +3,8 @@ import pytest
 
 import approxik
 from approxik.dmp import DMP, CartesianDMP, dmp_constants
-from approxik.policies import (
-    run_cartesian_episode,
-    run_cartesian_episode_python,
-    run_joint_episode,
-)
+from approxik import oracle
+from approxik.policies import run_cartesian_episode, run_joint_episode
 from approxik.rotations import quaternion_exp, quaternion_multiply
 
 T = np.linspace(0.0, 1.0, 101)
@@ -147,12 +144,25 @@ def test_compiled_episodes_match_the_python_classes():
     for t in range(101):
         q = robot.clip(dmp.step(q))
         np.testing.assert_allclose(trace.joints[t], q, atol=1e-12)
-    # Cartesian: the compiled loop equals the Python loop with the same solvers
+    # ... and the NumPy/pinocchio oracle
+    b = oracle.run_joint_episode(robot, c, w.reshape(7, 50), q0, g)
+    np.testing.assert_allclose(trace.joints, b.joints, atol=1e-12)
+    np.testing.assert_allclose(trace.poses, b.poses, atol=1e-12)
+    # Cartesian: the compiled loop against the oracle (pinocchio kinematics, NumPy DMP, NumPy/scipy solvers)
     x0 = np.array([-0.2, -0.5, 0.8, 0.0, 1.0, 0.0, 0.0])
     xg = np.array([0.2, -0.5, 0.8, 0.0, 1.0, 0.0, 0.0])
     w = rng.normal(0, 100, 300).reshape(6, 50)
-    for ik in (approxik.ApproximateIK(robot), approxik.ApproximateIK(robot, method="lbfgsb"), approxik.ExactIK(robot)):
+    # the exact IK is one Newton iteration in both: the same joints, the same dropped commands
+    ik = approxik.ExactIK(robot)
+    a = run_cartesian_episode(robot, c, w, x0, xg, q0, ik)
+    b = oracle.run_cartesian_episode(robot, c, w, x0, xg, q0, ik)
+    np.testing.assert_allclose(a.joints, b.joints, atol=1e-9)
+    np.testing.assert_array_equal(a.ik_failed, b.ik_failed)
+    assert a.ik_failed.any() and not a.ik_failed.all()  # the hold rule was exercised
+    # the approximate IKs are different optimisers (a 7-joint arm has a null space for each to drift in): the
+    # flange follows the same path to the IK's accuracy, and no command is dropped
+    for ik in (approxik.ApproximateIK(robot), approxik.ApproximateIK(robot, method="lbfgsb")):
         a = run_cartesian_episode(robot, c, w, x0, xg, q0, ik)
-        b = run_cartesian_episode_python(robot, c, w, x0, xg, q0, ik)
-        np.testing.assert_allclose(a.joints, b.joints, atol=1e-5)  # the IK tolerance
-        np.testing.assert_array_equal(a.ik_failed, b.ik_failed)
+        b = oracle.run_cartesian_episode(robot, c, w, x0, xg, q0, ik)
+        np.testing.assert_allclose(a.poses[:, :3], b.poses[:, :3], atol=5e-3)
+        assert not a.ik_failed.any() and not b.ik_failed.any()

@@ -206,7 +206,7 @@ def test_residual_jacobian_matches_finite_differences():
         matrix_from_quaternion(target[3:], Rd)
         pd = target[:3].copy()
         R, p, J, r, f, A = bufs()
-        _ik_kernels.weighted_residual(q, ROBOT._fixed, ROBOT._axes, ROBOT._axis_kind, Rd, pd, sw, R, p, J, r, f, A)
+        _ik_kernels.weighted_residual(q, ROBOT.chain, Rd, pd, sw, R, p, J, r, f, A)
         if np.linalg.norm(r) > 3.0:
             continue  # the log map is not smooth at pi
         h = 1e-7
@@ -214,7 +214,7 @@ def test_residual_jacobian_matches_finite_differences():
             dq = np.zeros(n)
             dq[i] = h
             R2, p2, J2, r2, f2, A2 = bufs()
-            _ik_kernels.weighted_residual(q + dq, ROBOT._fixed, ROBOT._axes, ROBOT._axis_kind, Rd, pd, sw,
+            _ik_kernels.weighted_residual(q + dq, ROBOT.chain, Rd, pd, sw,
                                           R2, p2, J2, r2, f2, A2)
             np.testing.assert_allclose((f2 - f) / h, A[:, i], atol=2e-5)
 

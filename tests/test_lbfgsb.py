@@ -12,7 +12,8 @@ from approxik import ApproximateIK, _ik_kernels, _lbfgsb
 ROBOT = approxik.iiwa14()
 SW = np.sqrt(np.array([1.0, 1.0, 1.0, 1e-3, 1e-3, 1e-3]))
 FIXTURE = os.path.join(os.path.dirname(__file__), "fixtures", "reference_first_generation.json")
-CHAIN = (ROBOT._fixed, ROBOT._axes, ROBOT._axis_kind)
+CHAIN = ROBOT.chain
+LB = _lbfgsb.LBFGSBSettings(SW, 100000, False)
 
 
 def _target(pose):
@@ -39,7 +40,7 @@ def test_objective_is_the_reference_metric_and_its_gradient(central):
         pose = ROBOT.forward(rng.uniform(ROBOT.lower, ROBOT.upper))
         q = rng.uniform(ROBOT.lower, ROBOT.upper)
         Rd, pd = _target(pose)
-        f = _lbfgsb.objective(q, Rd, pd, SW, *CHAIN, central, g, ws)
+        f = _lbfgsb.objective(q, Rd, pd, SW, CHAIN, central, g, ws)
         assert f == pytest.approx(_quaternion_distance(q, pose), rel=1e-9, abs=1e-14)
         numeric = approx_fprime(q, lambda x: _quaternion_distance(x, pose), 1e-7)
         np.testing.assert_allclose(g, numeric, rtol=1e-4, atol=1e-6)
@@ -53,8 +54,8 @@ def test_analytic_and_central_gradients_agree():
         pose = ROBOT.forward(rng.uniform(ROBOT.lower, ROBOT.upper))
         q = rng.uniform(ROBOT.lower, ROBOT.upper)
         Rd, pd = _target(pose)
-        _lbfgsb.objective(q, Rd, pd, SW, *CHAIN, False, ga, ws)
-        _lbfgsb.objective(q, Rd, pd, SW, *CHAIN, True, gc, ws)
+        _lbfgsb.objective(q, Rd, pd, SW, CHAIN, False, ga, ws)
+        _lbfgsb.objective(q, Rd, pd, SW, CHAIN, True, gc, ws)
         np.testing.assert_allclose(gc, ga, rtol=1e-6, atol=1e-9)
 
 
@@ -65,14 +66,14 @@ def test_stopping_rules_and_limits():
         pose = ROBOT.forward(np.clip(q0 + rng.normal(0, 0.3, 7), ROBOT.lower, ROBOT.upper))
         Rd, pd = _target(pose)
         x = q0.copy()
-        it, f = _lbfgsb.minimize(x, ROBOT.lower, ROBOT.upper, Rd, pd, SW, *CHAIN, 100000, False, _lbfgsb.solver_workspace(7))
+        it, f = _lbfgsb.minimize(x, ROBOT.lower, ROBOT.upper, Rd, pd, CHAIN, LB, _lbfgsb.solver_workspace(7))
         g = np.empty(7)
-        assert f == _lbfgsb.objective(x, Rd, pd, SW, *CHAIN, False, g, _lbfgsb.workspace(7))
+        assert f == _lbfgsb.objective(x, Rd, pd, SW, CHAIN, False, g, _lbfgsb.workspace(7))
         # it stopped by one of its rules: projected gradient, small decrease (then it did not reach 1e-5)
         pg = np.max(np.abs(np.clip(x - g, ROBOT.lower, ROBOT.upper) - x))
         assert pg < 1e-4 or it < 100000
         q = np.empty(7)
-        _lbfgsb.reference_ik(q0, ROBOT.lower, ROBOT.upper, Rd, pd, SW, *CHAIN, 100000, False, q, _lbfgsb.solver_workspace(7))
+        _lbfgsb.reference_ik(q0, ROBOT.lower, ROBOT.upper, Rd, pd, CHAIN, LB, q, _lbfgsb.solver_workspace(7))
         assert ROBOT.within_limits(q)
 
 
@@ -99,10 +100,10 @@ def test_stuck_workaround_moves_off_a_stationary_start():
     q0 = np.array([0.3, 0.5, -0.2, -1.0, 0.4, 0.8, 0.1])
     Rd, pd = _target(ROBOT.forward(q0))
     q = np.empty(7)
-    it = _lbfgsb.reference_ik(q0, ROBOT.lower, ROBOT.upper, Rd, pd, SW, *CHAIN, 100000, False, q, _lbfgsb.solver_workspace(7))
+    it = _lbfgsb.reference_ik(q0, ROBOT.lower, ROBOT.upper, Rd, pd, CHAIN, LB, q, _lbfgsb.solver_workspace(7))
     assert it > 0 and not np.array_equal(q, q0)
     x = q0.copy()
-    it_plain, _ = _lbfgsb.minimize(x, ROBOT.lower, ROBOT.upper, Rd, pd, SW, *CHAIN, 100000, False, _lbfgsb.solver_workspace(7))
+    it_plain, _ = _lbfgsb.minimize(x, ROBOT.lower, ROBOT.upper, Rd, pd, CHAIN, LB, _lbfgsb.solver_workspace(7))
     assert it_plain == 0 and np.array_equal(x, q0)
     assert np.linalg.norm(ROBOT.forward(q)[:3] - pd) < 1e-3
 

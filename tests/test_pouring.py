@@ -87,7 +87,7 @@ def test_spec_and_bad_input(approx):
         approxik.make_problem("pouring", "joint", keyframes=[[0.0, 1.0, 2.0]])
     with pytest.raises(ValueError, match="marbles"):
         approxik.make_problem("pouring", "joint", marbles=0)
-    with pytest.raises(ValueError, match="length 300"):
+    with pytest.raises(ValueError, match="300 values"):
         approx.evaluate(np.zeros(350))
     R = np.eye(3)
     where = classify_marbles(approx.spec, np.array([[0.62, 0.15, 0.42], [0.0, 0.0, 0.05], [0.3, 0.0, 0.4]]), R,

@@ -7,7 +7,7 @@ import pytest
 
 import approxik
 from approxik import make_problem, problem_from_spec
-from approxik.problems import _kinematic
+from approxik.problems import _kinematic, obstacle, pendulum, viapoint
 
 FIXTURE = os.path.join(os.path.dirname(__file__), "fixtures", "reference_first_generation.json")
 SPACE_OF = {"joint": "joint", "exactik": "cartesian-exact", "approxik": "cartesian-approx"}
@@ -128,13 +128,13 @@ def test_reward_functions_as_coded():
     assert acc[50] == pytest.approx(100.0) and acc[51] == pytest.approx(100.0)
     via = np.array(spec["viapoints"])[:, 1:]
     expected = -1e-4 * 1.0 - 1e-5 * 200.0 - 100 * np.linalg.norm(via - [0.0, -0.5, 0.8], axis=1).sum()
-    assert _kinematic.viapoint_reward(spec, Q, P) == pytest.approx(expected, rel=1e-12)
+    assert viapoint.viapoint_reward(spec, Q, P) == pytest.approx(expected, rel=1e-12)
     ospec = make_problem("obstacle", "joint").spec
     # resting on the centre obstacle for all 101 steps: 10 * 101 * (1 + overlap with neighbours at 0.2 m: none)
     expected = -0.01 * 1.0 - 1e-5 * 200.0 - 10 * 101 * 1.0 - 100 * np.linalg.norm([0.2, 0.0, 0.0])
-    assert _kinematic.obstacle_reward(ospec, Q, P) == pytest.approx(expected, rel=1e-12)
+    assert obstacle.obstacle_reward(ospec, Q, P) == pytest.approx(expected, rel=1e-12)
     pspec = make_problem("pendulum", "joint").spec
-    assert abs(_kinematic.pendulum_reward(pspec, Q, P) + 0.5) < 1e-12  # no hit: -0.5
+    assert abs(pendulum.pendulum_reward(pspec, Q, P) + 0.5) < 1e-12  # no hit: -0.5
     # a perfect hit: xy speed 1.618 m/s in direction 108 degrees lifts the bob to the target
     direction = np.array([np.cos(0.6 * np.pi), np.sin(0.6 * np.pi), 0.0])
     speed = np.sqrt(2 * 9.81 * 0.5) * 31 / 60
@@ -142,12 +142,12 @@ def test_reward_functions_as_coded():
     P2[:, :3] -= 0.5 * direction
     for t in range(101):
         P2[t, :3] += direction * speed * 0.01 * t
-    assert _kinematic.pendulum_reward(pspec, Q, P2) > -1e-6
+    assert pendulum.pendulum_reward(pspec, Q, P2) > -1e-6
 
 
 def test_bad_inputs():
     p = make_problem("viapoint", "cartesian-approx")
-    with pytest.raises(ValueError, match="length 300"):
+    with pytest.raises(ValueError, match="300 values"):
         p.evaluate(np.zeros(350))
     with pytest.raises(ValueError, match="finite"):
         p.evaluate(np.r_[np.nan, np.zeros(299)])

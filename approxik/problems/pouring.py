@@ -32,54 +32,63 @@ import tempfile
 
 import numpy as np
 
+from ..dmp import DMP, CartesianDMP
+from ..ik import ApproximateIK
+from ..policies import EpisodeTrace, apply_command
+from ..robot import Robot
 from ..rotations import matrix_from_quaternion, quaternion_from_matrix
+from ._kinematic import scene_item
+from ._schema import MAX_SUBSTEPS, Field, ProblemDefinition
 
-__all__ = ["POURING", "PouringScene", "demonstration", "bottle_to_flange", "pouring_reward"]
+__all__ = ["DEFINITION", "POURING", "PouringScene", "demonstration", "bottle_to_flange", "pouring_reward"]
 
-POURING = {
-    "problem": "pouring",
-    "execution_time": 2.0,
-    "dt": 0.02,
-    "n_features": 50,
-    "sim_dt": 0.005,
-    "settle_time": 0.6,
-    "solver_iterations": 20,
-    "table_center": [0.72, 0.0, 0.2],
-    "table_half_extents": [0.3, 0.5, 0.2],
-    "glass_center": [0.62, 0.15, 0.4],  # centre of the glass's bottom, on the table top
-    "glass_radius": 0.045,
-    "glass_height": 0.1,
-    "bottle_radius": 0.03,
-    "bottle_height": 0.12,
-    "bottle_mass": 0.25,
-    "bottle_offset": 0.055,
-    "wall_thickness": 0.004,
-    "marbles": 15,
-    "marble_radius": 0.008,
-    "marble_mass": 0.005,
-    "marble_friction": 0.4,
-    "marble_restitution": 0.05,
-    "marble_rolling_friction": 0.002,
+FIELDS = {
+    "execution_time": Field(2.0, positive=True, upper=60.0, doc="T [s]"),
+    "dt": Field(0.02, positive=True, doc="policy step [s]"),
+    "sim_dt": Field(0.005, positive=True, doc="physics step [s]"),
+    "settle_time": Field(0.6, upper=5.0, doc="longest wait for marbles in flight after the last step [s]"),
+    "solver_iterations": Field(20, integer=True, upper=200, doc="PyBullet solver iterations per physics step"),
+    "table_center": Field([0.72, 0.0, 0.2], shape=(3,), doc="[m]"),
+    "table_half_extents": Field([0.3, 0.5, 0.2], shape=(3,), doc="[m]"),
+    "glass_center": Field([0.62, 0.15, 0.4], shape=(3,), doc="centre of the glass's bottom, on the table top [m]"),
+    "glass_radius": Field(0.045, positive=True, doc="inner radius [m]"),
+    "glass_height": Field(0.1, positive=True, doc="[m]"),
+    "bottle_radius": Field(0.03, positive=True, doc="inner radius [m]"),
+    "bottle_height": Field(0.12, positive=True, doc="[m]"),
+    "bottle_mass": Field(0.25, positive=True, doc="[kg]"),
+    "bottle_offset": Field(0.055, doc="bottle bottom in front of the flange along its z axis [m]"),
+    "wall_thickness": Field(0.004, positive=True, doc="[m]"),
+    "marbles": Field(15, integer=True, upper=60, doc="number of marbles"),
+    "marble_radius": Field(0.008, positive=True, doc="[m]"),
+    "marble_mass": Field(0.005, positive=True, doc="[kg]"),
+    "marble_friction": Field(0.4, doc="lateral friction coefficient"),
+    "marble_restitution": Field(0.05, doc="restitution coefficient"),
+    "marble_rolling_friction": Field(0.002, positive=True, doc="rolling friction coefficient"),
     # boxes: centre (x, y, z) and half extents (hx, hy, hz) [m]
-    "obstacle_boxes": [[0.62, 0.3, 0.52, 0.04, 0.04, 0.12], [0.95, 0.0, 0.7, 0.02, 0.5, 0.3]],
-    "joint_forces": [320.0, 320.0, 176.0, 176.0, 110.0, 40.0, 40.0],
-    "position_gain": 0.3,
+    "obstacle_boxes": Field([[0.62, 0.3, 0.52, 0.04, 0.04, 0.12], [0.95, 0.0, 0.7, 0.02, 0.5, 0.3]], shape=(-1, 6),
+                            max_rows=20, doc="rows (x, y, z, hx, hy, hz) [m]"),
+    "joint_forces": Field([320.0, 320.0, 176.0, 176.0, 110.0, 40.0, 40.0], shape=(7,),
+                          doc="largest joint torques of the position controller [N m]"),
+    "position_gain": Field(0.3, positive=True, doc="PyBullet position gain"),
     # demonstration keyframes: time [s], bottle bottom centre (x, y, z) [m], tilt towards +y [rad]. The
     # demonstration tilts the bottle to 1.8 rad (103 degrees), just past where the marbles start to roll out: it
     # pours a few of them, mostly beside the glass, so the policy search has to learn to tilt further and to aim
     # (with a tilt of 2.0 rad every space pours all 15 within 90 episodes and the scene cannot discriminate)
-    "keyframes": [[0.0, 0.54, -0.08, 0.6, 0.0], [0.6, 0.62, 0.06, 0.6, 0.0], [1.7, 0.62, 0.06, 0.6, 1.8],
-                  [2.0, 0.62, 0.06, 0.6, 1.8]],
-    "collision_reward": -100.0,
-    "fall_reward": -1000.0,
-    "clip": True,
-    "initial_sigma": {"joint": 60.0, "cartesian-approx": 30.0, "cartesian-exact": 30.0},
+    "keyframes": Field([[0.0, 0.54, -0.08, 0.6, 0.0], [0.6, 0.62, 0.06, 0.6, 0.0], [1.7, 0.62, 0.06, 0.6, 1.8],
+                        [2.0, 0.62, 0.06, 0.6, 1.8]], shape=(-1, 5), max_rows=50,
+                       doc="rows (t [s], x, y, z [m], tilt [rad])"),
+    "collision_reward": Field(-100.0, signed=True, doc="return of an episode that ends in a collision"),
+    "fall_reward": Field(-1000.0, signed=True, doc="return of an episode in which a marble falls off the table"),
     # pouring is a rotation task: with the kinematic problems' w_rot = 0.001 the reference's approximate IK stops
     # before it turns the bottle (each step's commanded tilt is below its gradient tolerance), and the closed-loop
     # Cartesian DMP never tilts it. The paper gives no weights for pouring; the reference weights its other
     # orientation task, throwing, with w_rot = 1.0.
-    "rotation_weight": 1.0,
+    "rotation_weight": Field(1.0, doc="w_rot [1/rad^2]"),
 }
+INITIAL_SIGMA = {"joint": 60.0, "cartesian-approx": 30.0, "cartesian-exact": 30.0}
+#: The default spec's problem settings (without the common policy and IK settings).
+POURING = {key: f.default for key, f in FIELDS.items()}
+
 
 #: Bottle orientation in the flange frame: bottle x = flange z, bottle y = -flange y, bottle z = flange x.
 R_FLANGE_BOTTLE = np.array([[0.0, 0.0, 1.0], [0.0, -1.0, 0.0], [1.0, 0.0, 0.0]])
@@ -355,9 +364,6 @@ def pouring_reward(spec, P, bottle_R, bottle_p):
 def start_joints(spec, robot, pose, n_seeds=40):
     """Joints for the demonstration's first flange pose: among IK solutions from fixed random seeds, the one with
     the highest elbow (link_4) that keeps every joint 8 % of its range away from its limits (deterministic)."""
-    from ..ik import ApproximateIK
-    from ..robot import Robot
-
     elbow = Robot.from_urdf(robot.urdf_path, robot.base_link, "link_4")
     ik = ApproximateIK(robot, 1.0, 1.0)
     rng = np.random.default_rng(0)
@@ -378,12 +384,9 @@ def start_joints(spec, robot, pose, n_seeds=40):
 class PouringTask:
     """The pouring problem in one policy space: demonstration, imitated initial weights, physics episodes."""
 
-    def __init__(self, spec, space, robot, constants, approx_ik, exact_ik):
-        from ..dmp import DMP, CartesianDMP
-        from ..ik import ApproximateIK
-
+    def __init__(self, spec, space, robot, constants, ik):
         self.spec, self.space, self.robot, self.constants = spec, space, robot, constants
-        self.approx_ik, self.exact_ik = approx_ik, exact_ik
+        self.ik = ik
         self.demo = demonstration(spec, constants.n_phases)
         self.q_init = start_joints(spec, robot, self.demo[0])
         track = ApproximateIK(robot, 1.0, 1.0)
@@ -412,9 +415,6 @@ class PouringTask:
     def execute(self, weights):
         """One physics episode; returns (EpisodeTrace, info) with info["reward"], ["end"], ["end_step"],
         ["marbles"] (final positions, (15, 3))."""
-        from ..dmp import DMP, CartesianDMP
-        from ..policies import EpisodeTrace
-
         spec, robot, c = self.spec, self.robot, self.constants
         scene = self.scene
         scene.reset(self.q_init)
@@ -428,23 +428,22 @@ class PouringTask:
         else:
             dmp = CartesianDMP(c.execution_time, c.dt, c.n_features)
             dmp.configure(start=self.dmp_start, goal=self.dmp_goal)
-            ik = self.approx_ik if self.space == "cartesian-approx" else self.exact_ik
         dmp.set_weights(weights)
+        ik = self.ik
         q = scene.joints_measured()
         command = q.copy()
         end, end_step = "done", N
         for t in range(N):
-            if self.space == "joint":
+            if ik is None:
                 D[t] = dmp.step(q)
-                command = robot.clip(D[t]) if spec["clip"] else D[t]
+                candidate, accepted = D[t], True
             else:
                 D[t] = dmp.step(robot.forward(q))
                 res = ik.solve(D[t], q)
-                err_p[t], err_r[t], failed[t] = res.position_error, res.rotation_error, False
-                if res.success or self.space == "cartesian-approx":
-                    command = robot.clip(res.q)
-                else:
-                    failed[t] = True  # the exact IK failed: keep the previous command
+                err_p[t], err_r[t] = res.position_error, res.rotation_error
+                candidate, accepted = res.q, ik.accepts(res)
+            # a refused command leaves the previous one in force: the position controller holds it
+            failed[t] = not apply_command(candidate, accepted, robot.lower, robot.upper, spec["clip"], command)
             scene.command(command)
             status = scene.step(scene.substeps)
             q = scene.joints_measured()
@@ -473,3 +472,44 @@ class PouringTask:
         info = {"reward": reward, "end": end, "end_step": end_step, "marbles": marbles,
                 "where": classify_marbles(spec, marbles, R, p)}
         return tr, info
+
+
+def check(spec):
+    """Cross-field checks: physics steps per policy step, increasing keyframe times."""
+    if spec["dt"] / spec["sim_dt"] > MAX_SUBSTEPS:
+        raise ValueError(f"Expected at most {MAX_SUBSTEPS} physics steps per policy step (dt / sim_dt), got "
+                         f"{spec['dt'] / spec['sim_dt']:.0f}")
+    times = [k[0] for k in spec["keyframes"]]
+    if len(times) < 2 or any(b <= a for a, b in zip(times, times[1:])):
+        raise ValueError("Expected at least two keyframes with strictly increasing times")
+
+
+def setup(problem):
+    """The demonstration, the start joints and the weights that imitate the demonstration (the search's start)."""
+    task = PouringTask(problem.spec, problem.space, problem.robot, problem.constants, problem.ik)
+    problem.pouring = task
+    problem.initial_weights = task.initial_weights.copy()
+    problem.q_init = task.q_init
+    problem.x0, problem.goal = task.demo[0], task.demo[-1]
+
+
+def rollout(problem, weights):
+    """One physics episode: (trace, reward, info without the reward)."""
+    trace, info = problem.pouring.execute(weights)
+    return trace, info.pop("reward"), info
+
+
+def scene(spec):
+    """Table, glass and obstacle boxes."""
+    g = np.asarray(spec["glass_center"], dtype=np.float64)
+    boxes = np.asarray(spec["obstacle_boxes"], dtype=np.float64).reshape(-1, 6)
+    return [scene_item("boxes", "table", centers=np.asarray([spec["table_center"]]),
+                       half_sizes=np.asarray([spec["table_half_extents"]]), color=(160, 130, 100)),
+            scene_item("cylinders", "glass", centers=np.asarray([g + [0, 0, spec["glass_height"] / 2]]),
+                       lengths=[spec["glass_height"]], radii=[spec["glass_radius"]], color=(170, 220, 255, 90)),
+            scene_item("boxes", "obstacles", centers=boxes[:, :3], half_sizes=boxes[:, 3:], color=(200, 80, 80, 160))]
+
+
+DEFINITION = ProblemDefinition(
+    name="pouring", fields=FIELDS, initial_sigma=INITIAL_SIGMA, budget=300, thresholds=(10.0, 13.0, 15.0),
+    axes=("linear", None), setup=setup, rollout=rollout, scene=scene, check=check)

@@ -1,0 +1,204 @@
+"""Spec schemas: each problem declares its settings as :class:`Field` entries; :func:`validate` checks a spec
+against them (specs come from the network: every bad spec raises ``ValueError`` naming the key and what was
+expected, and every value is bounded so that one episode costs at most a few seconds and a bounded amount of memory).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+__all__ = ["Field", "ProblemDefinition", "COMMON", "MAX_MAGNITUDE", "MAX_STEPS", "MAX_SUBSTEPS", "validate"]
+
+#: Largest coordinate or penalty magnitude accepted [m or reward units].
+MAX_MAGNITUDE = 1e6
+#: Most policy steps (execution_time / dt + 1).
+MAX_STEPS = 5001
+#: Most physics steps per policy step (dt / sim_dt).
+MAX_SUBSTEPS = 100
+
+
+@dataclass(frozen=True)
+class Field:
+    """One setting of a problem spec.
+
+    The type follows from ``default``: bool, str (one of ``choices``), a number (float, or int when ``integer``) or
+    an array of numbers of ``shape`` (-1: any length, at most ``max_rows`` rows).
+
+    Attributes
+    ----------
+    default : bool, str, float, int or list
+    shape : tuple of int, optional
+        Arrays only.
+    choices : tuple of str, optional
+        Strings only.
+    positive : bool
+        Numbers: > 0 (otherwise >= 0, unless ``signed``).
+    signed : bool
+        Numbers: any sign.
+    integer : bool
+        Numbers: a positive integer.
+    upper : float
+        Numbers: the largest value accepted.
+    max_rows : int
+        Arrays with a free first dimension: most rows.
+    doc : str
+        What it is, with its unit.
+    """
+
+    default: object
+    shape: tuple | None = None
+    choices: tuple | None = None
+    positive: bool = False
+    signed: bool = False
+    integer: bool = False
+    upper: float = MAX_MAGNITUDE
+    max_rows: int = 1000
+    doc: str = ""
+
+    def check(self, key, value):
+        """``value`` normalised (plain Python types) or ValueError."""
+        if self.shape is not None:
+            return _array(key, value, self.shape, self.max_rows)
+        if isinstance(self.default, bool):
+            if not isinstance(value, (bool, np.bool_)):
+                raise ValueError(f"Expected {key} as a bool, got {value!r}")
+            return bool(value)
+        if isinstance(self.default, str):
+            if self.choices is not None and value not in self.choices:
+                raise ValueError(f"Expected {key} in {self.choices}, got {value!r}")
+            if not isinstance(value, str):
+                raise ValueError(f"Expected {key} as a string, got {value!r}")
+            return value
+        if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.integer, np.floating)):
+            raise ValueError(f"Expected {key} as a number, got {value!r}")
+        v = float(value)
+        if self.signed:
+            if not math.isfinite(v) or abs(v) > MAX_MAGNITUDE:
+                raise ValueError(f"Expected a finite {key} of magnitude <= {MAX_MAGNITUDE:g}, got {value!r}")
+            return v
+        if not math.isfinite(v) or v < 0 or (self.positive and v == 0):
+            raise ValueError(f"Expected a finite {'positive' if self.positive else 'non-negative'} {key}, "
+                             f"got {value!r}")
+        if v > self.upper:
+            raise ValueError(f"Expected {key} <= {self.upper:g}, got {value!r}")
+        if self.integer:
+            if v != int(v) or v < 1:
+                raise ValueError(f"Expected {key} as a positive integer, got {value!r}")
+            return int(v)
+        return v
+
+
+def _array(key, value, want, max_rows):
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"Expected {key} as numbers of shape {want}, got {value!r}") from exc
+    ok = arr.ndim == len(want) and all(w in (-1, s) for w, s in zip(want, arr.shape))
+    if not ok or not np.all(np.isfinite(arr)):
+        raise ValueError(f"Expected finite {key} with shape {want} (-1: any), got shape {arr.shape}")
+    if arr.ndim == 2 and arr.shape[0] > max_rows:
+        raise ValueError(f"Expected at most {max_rows} rows of {key}, got {arr.shape[0]}")
+    if np.any(np.abs(arr) > MAX_MAGNITUDE):
+        raise ValueError(f"Expected {key} values of magnitude <= {MAX_MAGNITUDE:g}")
+    return arr.tolist()
+
+
+def pose(default, doc):
+    """A pose field (x, y, z, qw, qx, qy, qz) [m]."""
+    return Field(default, shape=(7,), doc=doc)
+
+
+#: Settings of every problem: the policy (DMP), the IKs and the search's start, with the reference experiments'
+#: values. A problem's own fields may change these defaults.
+COMMON = {
+    "execution_time": Field(1.0, positive=True, upper=60.0, doc="T [s]"),
+    "dt": Field(0.01, positive=True, doc="policy step [s]"),
+    "n_features": Field(50, integer=True, upper=200, doc="RBFs per DMP dimension"),
+    "clip": Field(True, doc="clip commands to the joint limits"),
+    "initial_sigma": Field(1.0, positive=True, upper=1e6, doc="initial CMA-ES step size"),
+    # approximate IK of cartesian-approx: the reference's L-BFGS-B ("lbfgsb"), the precise LM ("lm") or scipy's
+    # L-BFGS-B on pinocchio's kinematics ("scipy", slow: the oracle of the tests)
+    "position_weight": Field(1.0, doc="w_pos [1/m^2]"),
+    "rotation_weight": Field(0.001, doc="w_rot [1/rad^2]"),
+    "approx_method": Field("lbfgsb", choices=("lbfgsb", "lm", "scipy"), doc="approximate IK"),
+    "lbfgsb_max_iter": Field(100000, integer=True, upper=100000,
+                             doc="L-BFGS-B iterations per solve (the reference's cap; its stopping rules end a "
+                                 "solve after tens)"),
+    "ik_gradient": Field("analytic", choices=("analytic", "central"), doc="gradient of the L-BFGS-B objective"),
+    "ik_max_iter": Field(100, integer=True, upper=10000, doc="LM iterations per solve"),
+    "ik_tolerance": Field(1e-5, positive=True, doc="LM tolerance per component [m, rad]"),
+    # exact IK of cartesian-exact (and of the joint space's start/goal)
+    "exact_eps": Field(1e-5, positive=True, doc="exact IK twist tolerance [m, rad]"),
+    "exact_max_iter": Field(150, integer=True, upper=1000, doc="Newton iterations per solve"),
+}
+
+
+def validate(spec, fields, name):
+    """Check a full spec against ``fields`` ({key: Field}); return a normalised copy.
+
+    Besides the fields the spec has its ``problem`` and ``space`` keys (checked by the caller).
+    """
+    known = set(fields) | {"problem", "space"}
+    missing = sorted(known - set(spec))
+    unknown = sorted(set(spec) - known)
+    if missing or unknown:
+        raise ValueError(f"Malformed {name} spec: missing keys {missing}, unknown keys {unknown}")
+    out = {"problem": spec["problem"], "space": spec["space"]}
+    for key, f in fields.items():
+        out[key] = f.check(key, spec[key])
+    if out["dt"] > out["execution_time"]:
+        raise ValueError(f"Expected dt <= execution_time, got dt={out['dt']}, execution_time={out['execution_time']}")
+    if out["execution_time"] / out["dt"] + 1 > MAX_STEPS:
+        raise ValueError(f"Expected at most {MAX_STEPS} steps (execution_time / dt + 1), got "
+                         f"{out['execution_time'] / out['dt'] + 1:.0f}")
+    if out["position_weight"] == 0 and out["rotation_weight"] == 0:
+        raise ValueError("Expected position_weight or rotation_weight > 0")
+    return out
+
+
+@dataclass(frozen=True)
+class ProblemDefinition:
+    """Everything that makes a problem, declared once.
+
+    Attributes
+    ----------
+    name : str
+    fields : dict of str to Field
+        The problem's own settings; :data:`COMMON` adds the policy and IK settings
+        (a problem's field of the same name replaces the common default).
+    initial_sigma : dict of str to float
+        The initial CMA-ES step size per policy space.
+    budget : int
+        Episodes per run in the reference experiments.
+    thresholds : tuple of float
+        Rewards for the report's "episodes to reach" columns.
+    axes : tuple (str, tuple or None)
+        The paper's y scale ("symlog" or "linear") and y limits of the learning curves.
+    setup : callable(Problem) -> None
+        Sets the episode's start: ``x0``, ``goal``, ``q_init`` (and for the kinematic problems ``joint_start``,
+        ``joint_goal``), optionally ``initial_weights``.
+    rollout : callable(Problem, weights) -> (EpisodeTrace, float, dict)
+        One episode: the trace, the reward and problem-specific extras.
+    scene : callable(dict) -> list of dict
+        What a recording draws (plain data, see :func:`approxik.problems._kinematic.scene_item`).
+    check : callable(dict) -> None, optional
+        Cross-field checks of a normalised spec (ValueError).
+    """
+
+    name: str
+    fields: dict
+    initial_sigma: dict
+    budget: int
+    thresholds: tuple
+    axes: tuple
+    setup: Callable
+    rollout: Callable
+    scene: Callable
+    check: Callable | None = None
+
+    def schema(self):
+        """All fields of a spec of this problem: the common ones, then its own."""
+        return {**COMMON, **self.fields}
