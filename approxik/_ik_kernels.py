@@ -54,7 +54,8 @@ class LMSettings(NamedTuple):
 
 class NRSettings(NamedTuple):
     """Settings of :func:`nr_solve` (the exact IK): twist tolerance / singular-value threshold ``eps`` and the
-    Newton iterations ``max_iter``."""
+    Newton iterations ``max_iter``.
+    """
 
     eps: float
     max_iter: int

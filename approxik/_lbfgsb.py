@@ -68,8 +68,9 @@ class LBFGSBSettings(NamedTuple):
 # --- objective -------------------------------------------------------------------------------------------------------
 @njit(cache=True, error_model="numpy")
 def _distance_from(R, p, Rd, pd, sw):
-    """d = w_pos |p - p_des|^2 + w_rot theta^2 with theta = acos((tr(R_des^T R) - 1) / 2), the reference's metric
-    (the angle of its quaternion dot product, in [0, pi])."""
+    """D = w_pos |p - p_des|^2 + w_rot theta^2 with theta = acos((tr(R_des^T R) - 1) / 2), the reference's metric
+    (the angle of its quaternion dot product, in [0, pi]).
+    """
     tr = 0.0
     for i in range(3):
         for j in range(3):
@@ -184,7 +185,8 @@ def workspace(n):
 @njit(cache=True, error_model="numpy")
 def _lu_factor(LU, piv, k):
     """In place LU factorisation of LU[:k, :k] with partial pivoting: the unit lower factor's multipliers below the
-    diagonal, the upper factor on and above it; ``piv[i]`` is the original row of row i."""
+    diagonal, the upper factor on and above it; ``piv[i]`` is the original row of row i.
+    """
     for i in range(k):
         piv[i] = i
     for j in range(k):

@@ -1,11 +1,11 @@
-"""Inverse kinematics: the approximate (weighted, closest-pose) IK and the exact (pseudo-inverse) baseline.
+r"""Inverse kinematics: the approximate (weighted, closest-pose) IK and the exact (pseudo-inverse) baseline.
 
 :class:`ApproximateIK` minimises the weighted pose distance of the paper,
 
-.. math:: d(q) = w_{pos} \\lVert p(q) - p_{des} \\rVert^2 + w_{rot} \\, \\theta(q)^2,
+.. math:: d(q) = w_{pos} \lVert p(q) - p_{des} \rVert^2 + w_{rot} \, \theta(q)^2,
 
-where :math:`\\theta \\in [0, \\pi]` is the angle between the achieved and the desired orientation
-(:math:`\\min(\\theta', 2\\pi - \\theta')` with :math:`\\theta' = 2 \\arccos \\langle q_{cur}, q_{des} \\rangle`),
+where :math:`\theta \in [0, \pi]` is the angle between the achieved and the desired orientation
+(:math:`\min(\theta', 2\pi - \theta')` with :math:`\theta' = 2 \arccos \langle q_{cur}, q_{des} \rangle`),
 subject to the joint limits. It never fails: for an unreachable target it returns the closest reachable pose in
 this metric. :class:`ExactIK` is the "exact" IK of the reference experiments (KDL's Newton-Raphson with a
 truncated-SVD pseudo-inverse and joint clamping); it reports failure and leaves the decision to the caller.
@@ -15,6 +15,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import ArrayLike
+from scipy.optimize import minimize
 
 from . import _ik_kernels, _lbfgsb
 from ._ik_kernels import IK_EXACT, IK_LBFGSB, IK_LM, LMSettings, NRSettings
@@ -201,13 +203,14 @@ class ApproximateIK:
         self._lm = LMSettings(self._sw, self.position_tolerance, self.rotation_tolerance, self.max_iter)
         self._lb = LBFGSBSettings(self._sw, self.max_iter, self.gradient == "central")
 
-    def accepts(self, result):
+    def accepts(self, result: IKResult) -> bool:
         """The closed loop's acceptance rule of this solver: every result (it is the closest reachable pose)."""
         return True
 
     def episode_solver(self):
-        """This solver as the compiled Cartesian episode takes it: (method, LM settings, L-BFGS-B settings,
-        Newton settings)."""
+        """The solver as the compiled Cartesian episode takes it: (method, LM settings, L-BFGS-B settings,
+        Newton settings).
+        """
         if self.method == "scipy":
             raise ValueError("The compiled episode has no scipy IK; use approxik.oracle.run_cartesian_episode")
         return (IK_LM if self.method == "lm" else IK_LBFGSB, self._lm, self._lb, _UNUSED_NR)
@@ -219,7 +222,7 @@ class ApproximateIK:
             hi = np.minimum(hi, q + self.max_step)
         return np.ascontiguousarray(lo), np.ascontiguousarray(hi)
 
-    def solve(self, pose, q_seed):
+    def solve(self, pose: ArrayLike, q_seed: ArrayLike) -> IKResult:
         """Joint angles whose tip pose is closest to ``pose`` in the weighted metric.
 
         Parameters
@@ -278,8 +281,6 @@ class ApproximateIK:
         return bool(_ik_kernels._reached(f, self._sw, self.position_tolerance, self.rotation_tolerance))
 
     def _solve_scipy(self, q0, lo, hi, Rd, pd):
-        from scipy.optimize import minimize
-
         r = self.robot
         args = (Rd, pd, self._sw, r.chain)
         starts = [q0] + [np.clip(s, lo, hi) for s in self._seeds]
@@ -301,7 +302,7 @@ class ApproximateIK:
                 break
         return best[0], total, best[2], best[3]
 
-    def solve_trajectory(self, poses, q_seed):
+    def solve_trajectory(self, poses: ArrayLike, q_seed: ArrayLike) -> list[IKResult]:
         """Solve along a path, each waypoint warm-started from the previous solution.
 
         Parameters
@@ -356,15 +357,15 @@ class ExactIK:
             raise ValueError(f"Expected max_iter >= 1, got {max_iter!r}")
         self._nr = NRSettings(self.eps, self.max_iter)
 
-    def accepts(self, result):
+    def accepts(self, result: IKResult) -> bool:
         """The closed loop's acceptance rule of this solver: only a reached target (``result.success``)."""
         return bool(result.success)
 
     def episode_solver(self):
-        """This solver as the compiled Cartesian episode takes it (see :meth:`ApproximateIK.episode_solver`)."""
+        """The solver as the compiled Cartesian episode takes it (see :meth:`ApproximateIK.episode_solver`)."""
         return (IK_EXACT, _UNUSED_LM, _UNUSED_LB, self._nr)
 
-    def solve(self, pose, q_seed):
+    def solve(self, pose: ArrayLike, q_seed: ArrayLike) -> IKResult:
         """Newton-Raphson from ``q_seed`` towards ``pose``.
 
         Parameters

@@ -52,7 +52,8 @@ class PinocchioChain:
     def pose(self, q):
         """Tip pose (x, y, z, qw, qx, qy, qz) with the sign convention of
         :func:`approxik.rotations.quaternion_from_matrix`: w > 0 when the trace of R is positive, otherwise the
-        component of the largest diagonal entry."""
+        component of the largest diagonal entry.
+        """
         R, p = self.frame(q)
         x, y, z, w = pin.Quaternion(R).coeffs()
         quat = np.array([w, x, y, z])
@@ -77,7 +78,7 @@ def _qmul(a, b):
 
 
 def _qlog(q):
-    """log of a unit quaternion: acos(w) * v / |v| (3,)."""
+    """Log of a unit quaternion: acos(w) * v / |v| (3,)."""
     v = q[1:]
     nv = np.linalg.norm(v)
     if nv < 1e-12:
@@ -86,7 +87,7 @@ def _qlog(q):
 
 
 def _qexp(v):
-    """exp of a pure quaternion (0, v): (cos|v|, sin|v| v / |v|)."""
+    """Exp of a pure quaternion (0, v): (cos|v|, sin|v| v / |v|)."""
     nv = np.linalg.norm(v)
     if nv < 1e-12:
         return np.r_[1.0, v]

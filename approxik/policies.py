@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numba import njit
@@ -33,6 +34,11 @@ from ._dmp_kernels import position_step, quaternion_step
 from ._ik_kernels import IK_LBFGSB, IK_LM, lm_solve, nr_solve, pose_errors, pose_target
 from ._kinematics import clamp, forward_pose
 from ._lbfgsb import reference_ik, solver_workspace
+
+if TYPE_CHECKING:  # annotations only: ik imports this module's neighbours
+    from .dmp import DMPConstants
+    from .ik import ApproximateIK, ExactIK
+    from .robot import Robot
 
 __all__ = ["SPACES", "PolicySpace", "policy_space", "EpisodeTrace", "apply_command", "run_joint_episode",
            "run_cartesian_episode", "kernels_compiled"]
@@ -72,7 +78,7 @@ _SPACES = {s.name: s for s in (PolicySpace("joint", "joint", None),
 SPACES = tuple(_SPACES)
 
 
-def policy_space(name):
+def policy_space(name: str) -> PolicySpace:
     """The :class:`PolicySpace` called ``name``; ValueError naming the known ones otherwise."""
     try:
         return _SPACES[name]
@@ -113,7 +119,8 @@ class EpisodeTrace:
 
     def arrays(self):
         """The arrays as the tuple the compiled episodes fill: (joints, poses, desired, ik_position_error,
-        ik_rotation_error, ik_failed)."""
+        ik_rotation_error, ik_failed).
+        """
         return (self.joints, self.poses, self.desired, self.ik_position_error, self.ik_rotation_error,
                 self.ik_failed)
 
@@ -177,7 +184,8 @@ def joint_episode(W, q_start, goal, chain, lower, upper, clip, tables, trace):
 @njit(cache=True)
 def cartesian_episode(W, x0, goal, q_init, chain, lower, upper, clip, solver, tables, trace):
     """Cartesian episode (weights ``W`` (6, n_features)) through the IK described by ``solver`` (see
-    :meth:`approxik.ik.ApproximateIK.episode_solver`); fills the ``trace`` arrays."""
+    :meth:`approxik.ik.ApproximateIK.episode_solver`); fills the ``trace`` arrays.
+    """
     Q, P, D, err_p, err_r, failed = trace
     activations, goal_basis, T, dt, n_steps = tables
     kind, lm, lb, nr = solver
@@ -227,9 +235,10 @@ def cartesian_episode(W, x0, goal, q_init, chain, lower, upper, clip, solver, ta
             P[t, k] = pose[k]
 
 
-def kernels_compiled():
+def kernels_compiled() -> bool:
     """Whether the episode kernels are in numba's on-disk cache (False before the first run: the first episodes
-    then spend about a minute compiling)."""
+    then spend about a minute compiling).
+    """
     for kernel in (joint_episode, cartesian_episode):
         try:
             if not os.path.exists(kernel._cache._cache_file._index_path):
@@ -239,7 +248,8 @@ def kernels_compiled():
     return True
 
 
-def run_joint_episode(robot, constants, weights, q_start, goal, clip=True):
+def run_joint_episode(robot: Robot, constants: DMPConstants, weights: np.ndarray, q_start: np.ndarray,
+                      goal: np.ndarray, clip: bool = True) -> EpisodeTrace:
     """Execute a joint-space DMP episode.
 
     Parameters
@@ -262,7 +272,9 @@ def run_joint_episode(robot, constants, weights, q_start, goal, clip=True):
     return tr
 
 
-def run_cartesian_episode(robot, constants, weights, x0, goal, q_init, ik, clip=True):
+def run_cartesian_episode(robot: Robot, constants: DMPConstants, weights: np.ndarray, x0: np.ndarray,
+                          goal: np.ndarray, q_init: np.ndarray, ik: ApproximateIK | ExactIK,
+                          clip: bool = True) -> EpisodeTrace:
     """Execute a Cartesian DMP episode through an IK.
 
     Parameters

@@ -10,6 +10,8 @@ import os
 from importlib import resources
 
 import numpy as np
+from numpy.typing import ArrayLike
+import pinocchio as pin
 
 from . import _kinematics
 from ._validation import check_vector
@@ -86,8 +88,6 @@ class Robot:
         ValueError
             If a link is missing, there is no chain from base to tip, or a joint on it is not revolute.
         """
-        import pinocchio as pin
-
         urdf_path = os.fspath(urdf_path)
         if not os.path.isfile(urdf_path):
             raise FileNotFoundError(f"URDF file not found: {urdf_path}")
@@ -153,7 +153,7 @@ class Robot:
     def _check_q(self, q):
         return check_vector(q, self.n_joints, "joint vector q")
 
-    def forward(self, q):
+    def forward(self, q: ArrayLike) -> np.ndarray:
         """Tip pose for joint angles ``q``.
 
         Parameters
@@ -171,7 +171,7 @@ class Robot:
         _kinematics.forward_pose(self._check_q(q), self.chain, pose)
         return pose
 
-    def forward_batch(self, Q):
+    def forward_batch(self, Q: ArrayLike) -> np.ndarray:
         """Tip poses for many joint vectors: ``Q`` (m, n_joints) [rad] -> poses (m, 7)."""
         Q = np.ascontiguousarray(Q, dtype=np.float64)
         if Q.ndim != 2 or Q.shape[1] != self.n_joints:
@@ -182,7 +182,7 @@ class Robot:
         _kinematics.forward_poses(Q, self.chain, P)
         return P
 
-    def forward_transform(self, q):
+    def forward_transform(self, q: ArrayLike) -> np.ndarray:
         """Tip pose as a 4 x 4 homogeneous transform (tip frame -> base frame)."""
         T = np.eye(4)
         R = np.empty((3, 3))
@@ -192,7 +192,7 @@ class Robot:
         T[:3, 3] = p
         return T
 
-    def jacobian(self, q):
+    def jacobian(self, q: ArrayLike) -> np.ndarray:
         """Geometric Jacobian at ``q``.
 
         Returns
@@ -207,19 +207,17 @@ class Robot:
         _kinematics.forward_jacobian(self._check_q(q), self.chain, R, p, J)
         return J
 
-    def within_limits(self, q, tol=0.0):
+    def within_limits(self, q: ArrayLike, tol: float = 0.0) -> bool:
         """True when every joint of ``q`` lies within [lower - tol, upper + tol]."""
         q = np.asarray(q, dtype=np.float64)
         return bool(np.all(q >= self.lower - tol) and np.all(q <= self.upper + tol))
 
-    def clip(self, q):
+    def clip(self, q: ArrayLike) -> np.ndarray:
         """``q`` clipped into the joint limits."""
         return np.minimum(np.maximum(np.asarray(q, dtype=np.float64), self.lower), self.upper)
 
     def pinocchio_model(self):
         """The full pinocchio model of the URDF, for cross-checks (``model, data, base_frame_id, tip_frame_id``)."""
-        import pinocchio as pin
-
         model = pin.buildModelFromUrdf(self.urdf_path)
         return model, model.createData(), model.getFrameId(self.base_link), model.getFrameId(self.tip_link)
 
@@ -233,7 +231,7 @@ class Robot:
 _IIWA14 = None
 
 
-def iiwa14():
+def iiwa14() -> Robot:
     """The KUKA LBR iiwa 14 R820, chain ``link_0`` -> ``link_7`` (flange), reference joint limits.
 
     The kinematics equal pybullet_data's ``kuka_iiwa/model.urdf``; the limits are

@@ -60,7 +60,8 @@ def matrix_from_quaternion(q, R):
 @njit(cache=True)
 def _shepperd(R):
     """Quaternion (w, x, y, z) of a rotation matrix by Shepperd's method: the branch of the largest of trace and
-    diagonal keeps the square root away from zero. Returns the four components (sign as the branch gives it)."""
+    diagonal keeps the square root away from zero. Returns the four components (sign as the branch gives it).
+    """
     trace = R[0, 0] + R[1, 1] + R[2, 2]
     if trace > 1e-12:
         s = 0.5 / math.sqrt(trace + 1.0)
@@ -213,10 +214,10 @@ def quaternion_exp(v, out):
 
 @njit(cache=True)
 def left_jacobian_inverse(r, out):
-    """Inverse left Jacobian of SO(3) at rotation vector ``r``: ``d log(exp(dw) R) / d dw`` at ``dw = 0``.
+    r"""Inverse left Jacobian of SO(3) at rotation vector ``r``: ``d log(exp(dw) R) / d dw`` at ``dw = 0``.
 
-    .. math:: J_l^{-1}(r) = I - [r]_\\times / 2 + c(\\theta) [r]_\\times^2,\\quad
-              c(\\theta) = 1/\\theta^2 - \\cot(\\theta/2) / (2\\theta)
+    .. math:: J_l^{-1}(r) = I - [r]_\times / 2 + c(\theta) [r]_\times^2,\quad
+              c(\theta) = 1/\theta^2 - \cot(\theta/2) / (2\theta)
 
     ``c`` stays finite at ``theta = pi`` (``1/pi^2``) and is expanded in series near 0.
 

@@ -9,6 +9,8 @@
 """
 import numpy as np
 
+from .problems.viapoint import FIELDS
+
 __all__ = ["TRAJECTORIES", "trajectory"]
 
 DOWN = np.array([0.0, 1.0, 0.0, 0.0])  # 180 degrees about x: the flange's z axis points down
@@ -24,8 +26,6 @@ def _line(n):
 
 
 def _viapoint(n):
-    from .problems.viapoint import FIELDS  # the trajectories are importable without building the problems
-
     via = np.asarray(FIELDS["viapoints"].default)
     t = np.linspace(0.0, 1.0, n)
     P = np.empty((n, 7))

@@ -216,3 +216,50 @@ def test_costly_specs_are_refused():
     for key, value in [("marbles", 10**6), ("solver_iterations", 10**6), ("sim_dt", 1e-9), ("settle_time", 1e9)]:
         with pytest.raises(ValueError):
             _validate(dict(default_spec("pouring", "joint"), **{key: value}))
+
+
+# --- the registry ----------------------------------------------------------------------------------------------------
+import json  # noqa: E402
+
+from approxik import problems  # noqa: E402
+
+
+def test_every_definition_declares_a_consistent_schema_and_a_plain_data_scene():
+    for name in approxik.PROBLEMS:
+        d = problems.definition(name)
+        assert d.name == name and d.budget > 0 and len(d.thresholds) == 3
+        assert set(d.initial_sigma) == set(approxik.SPACES)
+        for key, f in d.schema().items():
+            assert f.check(key, f.default) == f.default, key  # every default passes its own field
+        spec = default_spec(name, "joint")
+        assert set(spec) == set(d.schema()) | {"problem", "space"}
+        items = d.scene(spec)
+        assert items and all(item["kind"] in ("points", "spheres", "boxes", "cylinders") for item in items)
+        json.dumps([{k: np.asarray(v).tolist() for k, v in item.items()} for item in items])
+    with pytest.raises(ValueError, match="expected one of viapoint, obstacle, pendulum, pouring"):
+        problems.definition("juggling")
+
+
+def test_a_problem_is_one_module(tmp_path, monkeypatch):
+    # a new problem: reach the goal, reward = minus the final distance; nothing else is touched
+    (tmp_path / "reach.py").write_text(
+        "import numpy as np\n"
+        "from approxik.problems._kinematic import REACHING_FIELDS, REACHING_SIGMA, check_reaching, kinematic_rollout,"
+        " scene_item, setup_from_poses\n"
+        "from approxik.problems._schema import ProblemDefinition\n"
+        "def reward(spec, Q, P):\n"
+        "    return -float(np.linalg.norm(P[-1, :3] - np.asarray(spec['goal'][:3])))\n"
+        "DEFINITION = ProblemDefinition(name='reach', fields=dict(REACHING_FIELDS), initial_sigma=REACHING_SIGMA,"
+        " budget=100, thresholds=(-0.1, -0.05, -0.01), axes=('linear', None), setup=setup_from_poses,"
+        " rollout=kinematic_rollout(reward), scene=lambda spec: [scene_item('points', 'goal',"
+        " positions=[spec['goal'][:3]], radius=0.02, color=(0, 0, 0))], check=check_reaching)\n")
+    monkeypatch.setattr(problems, "__path__", list(problems.__path__) + [str(tmp_path)])
+    registry = problems._discover()
+    assert list(registry)[:4] == ["viapoint", "obstacle", "pendulum", "pouring"] and "reach" in registry
+    monkeypatch.setattr(problems, "_REGISTRY", registry)
+    for space in approxik.SPACES:
+        p = make_problem("reach", space)
+        w = np.zeros(p.n_weights)
+        assert p.evaluate(w) == pytest.approx(-np.linalg.norm(p.rollout(w).poses[-1, :3] - p.goal[:3]))
+        assert p.evaluate(w) > -0.01  # the DMP with zero weights ends at the goal
+    assert problem_from_spec(make_problem("reach", "joint").spec).name == "reach"

@@ -23,6 +23,7 @@ import pkgutil
 from dataclasses import dataclass, field
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from .. import policies
 from .._validation import check_weights
@@ -55,7 +56,7 @@ _REGISTRY = _discover()
 PROBLEMS = tuple(_REGISTRY)
 
 
-def definition(name):
+def definition(name: str) -> ProblemDefinition:
     """The :class:`ProblemDefinition` of problem ``name`` (ValueError naming the known ones otherwise)."""
     try:
         return _REGISTRY[name]
@@ -63,7 +64,7 @@ def definition(name):
         raise ValueError(f"Unknown problem {name!r}; expected one of {', '.join(PROBLEMS)}") from None
 
 
-def default_spec(name, space):
+def default_spec(name: str, space: str) -> dict:
     """The default spec of problem ``name`` in policy space ``space`` (a fresh dict)."""
     d = definition(name)
     policies.policy_space(space)
@@ -128,7 +129,7 @@ class Problem:
         The IK of the policy space.
     """
 
-    def __init__(self, spec):
+    def __init__(self, spec: dict):
         spec = _validate(spec)
         self.spec = spec
         self.name = spec["problem"]
@@ -150,35 +151,36 @@ class Problem:
         self.ik = {None: None, "approximate": self.approx_ik, "exact": self.exact_ik}[self.policy_space.ik]
         self.definition.setup(self)
 
-    def check_weights(self, weights):
+    def check_weights(self, weights: ArrayLike) -> np.ndarray:
         """Return ``weights`` as a finite float64 vector of length ``n_weights`` or raise ValueError."""
         n_dims = self.policy_space.n_dims(self.robot.n_joints)
         return check_weights(weights, n_dims, self.constants.n_features, "weights",
                              f"{self.name}/{self.space}").ravel()
 
-    def execute(self, weights):
+    def execute(self, weights: ArrayLike) -> policies.EpisodeTrace:
         """Run the policy and return the :class:`approxik.policies.EpisodeTrace` (no reward)."""
         return self.definition.rollout(self, self.check_weights(weights))[0]
 
-    def rollout(self, weights):
+    def rollout(self, weights: ArrayLike) -> Rollout:
         """Execute the policy with these weights and compute the reward: a :class:`Rollout`."""
         trace, reward, info = self.definition.rollout(self, self.check_weights(weights))
         return Rollout(**vars(trace), reward=reward, info=info)
 
-    def evaluate(self, weights):
+    def evaluate(self, weights: ArrayLike) -> float:
         """The episode return for these weights (deterministic: same weights, same float, in any process)."""
         return self.definition.rollout(self, self.check_weights(weights))[1]
 
-    def scene(self):
+    def scene(self) -> list[dict]:
         """What a recording draws of this problem: a list of plain-data items (see
-        :func:`approxik.problems._kinematic.scene_item`)."""
+        :func:`approxik.problems._kinematic.scene_item`).
+        """
         return self.definition.scene(self.spec)
 
     def __repr__(self):
         return f"Problem({self.name!r}, {self.space!r}, n_weights={self.n_weights})"
 
 
-def spec_n_weights(spec):
+def spec_n_weights(spec: dict) -> int:
     """Length of the weight vector a spec's policy needs, checking only its problem, space and n_features.
 
     Cheap (no problem is built): used to validate messages before running anything.
@@ -193,7 +195,7 @@ def spec_n_weights(spec):
     return space.n_weights(7, nf)
 
 
-def make_problem(name, space, **overrides):
+def make_problem(name: str, space: str, **overrides) -> Problem:
     """Build a problem by name in a policy space, with optional overrides of its spec.
 
     Parameters
@@ -216,7 +218,7 @@ def make_problem(name, space, **overrides):
     return Problem(spec)
 
 
-def problem_from_spec(spec):
+def problem_from_spec(spec: dict | str | bytes) -> Problem:
     """Rebuild a problem from its ``spec`` (a dict, or its JSON text).
 
     Raises

@@ -33,7 +33,8 @@ def check_reaching(spec):
 def setup_from_poses(problem):
     """Start and goal are poses; the robot starts at the exact IK solution of the start pose from q = 0 (the
     approximate IK's own solution in ``cartesian-approx``). The joint space moves between the exact IK solutions
-    of start and goal."""
+    of start and goal.
+    """
     spec, robot = problem.spec, problem.robot
     zero = np.zeros(robot.n_joints)
     problem.x0 = np.asarray(spec["start"], dtype=np.float64)
@@ -52,7 +53,8 @@ def setup_from_poses(problem):
 
 def setup_from_joints(problem):
     """The robot starts at ``start_joints`` and the joint space moves to ``goal_joints``; the Cartesian DMP moves
-    between their flange poses."""
+    between their flange poses.
+    """
     spec, robot = problem.spec, problem.robot
     q0 = np.asarray(spec["start_joints"], dtype=np.float64)
     qg = np.asarray(spec["goal_joints"], dtype=np.float64)
@@ -76,7 +78,8 @@ def execute(problem, weights):
 
 def kinematic_rollout(reward, info=None):
     """The ``rollout`` of a kinematic problem whose return is ``reward(spec, joints, poses)`` and whose extras are
-    ``info(spec, poses)`` (a dict)."""
+    ``info(spec, poses)`` (a dict).
+    """
     def rollout(problem, weights):
         trace = execute(problem, weights)
         extras = {} if info is None else info(problem.spec, trace.poses)

@@ -26,11 +26,17 @@ the table ends the episode with -1000.
 """
 from __future__ import annotations
 
+import atexit
+import hashlib
+import json
 import math
 import os
+import shutil
 import tempfile
+import warnings
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from ..dmp import DMP, CartesianDMP
 from ..ik import ApproximateIK
@@ -133,9 +139,6 @@ def demonstration(spec, n_steps=None):
 
 def _bottle_urdf(spec, robot_urdf):
     """The robot URDF with the bottle added as a fixed link of link_7 (written once per spec to a temp file)."""
-    import hashlib
-    import json
-
     with open(robot_urdf) as f:
         text = f.read()
     r_in, h, w = spec["bottle_radius"], spec["bottle_height"], spec["wall_thickness"]
@@ -152,10 +155,6 @@ def _bottle_urdf(spec, robot_urdf):
         org = f'<origin xyz="{cx} {cy} {h / 2}" rpy="0 0 {a}"/>'
         pieces.append(f"<collision>{org}<geometry>{box}</geometry></collision>")
         visuals.append(f'<visual>{org}<geometry>{box}</geometry><material name="glass"/></visual>')
-    import warnings
-
-    from scipy.spatial.transform import Rotation
-
     with warnings.catch_warnings():  # R_FLANGE_BOTTLE is a gimbal-lock case; scipy picks a valid triple
         warnings.simplefilter("ignore", UserWarning)
         roll, pitch, yaw = Rotation.from_matrix(R_FLANGE_BOTTLE).as_euler("xyz")  # URDF rpy: fixed axes x, y, z
@@ -182,9 +181,6 @@ _PRIVATE = None
 def _private_dir():
     global _PRIVATE
     if _PRIVATE is None or not os.path.isdir(_PRIVATE):
-        import atexit
-        import shutil
-
         _PRIVATE = tempfile.mkdtemp(prefix="approxik-")
         atexit.register(shutil.rmtree, _PRIVATE, True)
     return _PRIVATE
@@ -194,7 +190,7 @@ class PouringScene:
     """A PyBullet world (DIRECT mode) for one pouring problem spec; ``reset`` rebuilds it identically."""
 
     def __init__(self, spec, robot):
-        import pybullet
+        import pybullet  # here, not at the top: importing it prints a banner, which workers need not show
 
         self.spec = spec
         self.robot = robot
@@ -204,6 +200,7 @@ class PouringScene:
         self.substeps = max(1, int(round(spec["dt"] / spec["sim_dt"])))
 
     def close(self):
+        """Disconnect from the physics server (idempotent)."""
         if self.client is not None:
             try:
                 self.pb.disconnect(self.client)
@@ -286,6 +283,7 @@ class PouringScene:
 
     # -- stepping -------------------------------------------------------------------------------------------------
     def command(self, q):
+        """Set the position controller's targets to the joints ``q`` (n_joints,) [rad]."""
         s = self.spec
         self.pb.setJointMotorControlArray(self.robot_id, self.joints, self.pb.POSITION_CONTROL,
                                           targetPositions=[float(v) for v in q], forces=s["joint_forces"],
@@ -305,10 +303,12 @@ class PouringScene:
         return None
 
     def joints_measured(self):
+        """The robot's joint angles (n_joints,) [rad]."""
         states = self.pb.getJointStates(self.robot_id, self.joints, physicsClientId=self.client)
         return np.array([st[0] for st in states])
 
     def bottle_frame(self):
+        """Rotation (3, 3) and position (3,) [m] of the bottle's frame in the world."""
         st = self.pb.getLinkState(self.robot_id, self.bottle_link, computeForwardKinematics=True,
                                   physicsClientId=self.client)
         pos, quat = np.array(st[4]), st[5]  # URDF link frame (x, y, z, w)
@@ -322,6 +322,7 @@ class PouringScene:
         return all(np.linalg.norm(pb.getBaseVelocity(m, physicsClientId=c)[0]) < speed for m in self.marbles)
 
     def marble_positions(self):
+        """Positions of the marbles (n_marbles, 3) [m]."""
         return np.array([self.pb.getBasePositionAndOrientation(m, physicsClientId=self.client)[0]
                          for m in self.marbles])
 
@@ -363,7 +364,8 @@ def pouring_reward(spec, P, bottle_R, bottle_p):
 
 def start_joints(spec, robot, pose, n_seeds=40):
     """Joints for the demonstration's first flange pose: among IK solutions from fixed random seeds, the one with
-    the highest elbow (link_4) that keeps every joint 8 % of its range away from its limits (deterministic)."""
+    the highest elbow (link_4) that keeps every joint 8 % of its range away from its limits (deterministic).
+    """
     elbow = Robot.from_urdf(robot.urdf_path, robot.base_link, "link_4")
     ik = ApproximateIK(robot, 1.0, 1.0)
     rng = np.random.default_rng(0)
@@ -414,7 +416,8 @@ class PouringTask:
 
     def execute(self, weights):
         """One physics episode; returns (EpisodeTrace, info) with info["reward"], ["end"], ["end_step"],
-        ["marbles"] (final positions, (15, 3))."""
+        ["marbles"] (final positions, (15, 3)).
+        """
         spec, robot, c = self.spec, self.robot, self.constants
         scene = self.scene
         scene.reset(self.q_init)
