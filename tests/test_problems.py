@@ -219,7 +219,6 @@ def test_costly_specs_are_refused():
 
 
 # --- the registry ----------------------------------------------------------------------------------------------------
-import json  # noqa: E402
 
 from approxik import problems  # noqa: E402
 
