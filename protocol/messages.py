@@ -1,7 +1,11 @@
-"""Messages between the coordinator and the workers: plain dataclasses, msgpack on the wire, strict decoding.
+"""Messages between the coordinator and the workers: declared dataclasses, msgpack on the wire, strict decoding.
 
-Every message is a msgpack map with the protocol version ``v`` and a ``kind``. Weight vectors travel as raw
-little-endian float64 bytes together with their length.
+Every message is a msgpack map with the protocol version ``v`` and a ``kind``, followed by the message's fields in
+the order they are declared. Weight vectors travel as raw little-endian float64 bytes together with their length.
+
+Each message class declares its fields once, with :func:`wire` and a field kind (:class:`Text`, :class:`Count`,
+:class:`Number`, ...) that holds the field's bounds. :func:`encode`, :func:`decode` and the validation of decoded
+values are derived from these declarations; no message has an encoder or decoder of its own.
 
 Flow (pull with leases)::
 
@@ -14,8 +18,11 @@ Decoding raises a :class:`ProtocolError` subclass naming what is wrong; nothing 
 """
 from __future__ import annotations
 
+import dataclasses
+import enum
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
+from typing import NamedTuple
 
 import msgpack
 import numpy as np
@@ -26,6 +33,11 @@ __all__ = [
     "VersionMismatch",
     "MalformedMessage",
     "InvalidTask",
+    "EpisodeKey",
+    "Kind",
+    "Status",
+    "STATUS_OK",
+    "STATUS_ERROR",
     "Task",
     "Lease",
     "Wait",
@@ -35,6 +47,7 @@ __all__ = [
     "Ack",
     "encode",
     "decode",
+    "decode_lease_tolerant",
     "encode_weights",
     "decode_weights",
     "new_token",
@@ -42,8 +55,6 @@ __all__ = [
 ]
 
 PROTOCOL_VERSION = 2
-STATUS_OK = "ok"
-STATUS_ERROR = "error"
 
 #: Largest message accepted for decoding [bytes]; larger payloads are refused before they are parsed.
 MAX_MESSAGE_BYTES = 16 * 1024 * 1024
@@ -60,8 +71,50 @@ MAX_LEASE_SECONDS = 7 * 24 * 3600.0
 MAX_WAIT_SECONDS = 60.0
 #: Longest string field (ids, error texts) [characters].
 MAX_TEXT = 4096
+#: Longest experiment name, policy space and spec key [characters].
+MAX_NAME = 64
+#: Longest worker id [characters].
+MAX_WORKER = 128
 #: Length of a lease token (hex characters).
 TOKEN_HEX = 32
+#: Most arrays in a result's trajectory.
+MAX_ARRAYS = 16
+
+
+class Kind(enum.StrEnum):
+    """The ``kind`` of a message on the wire."""
+
+    TASK = "task"
+    LEASE = "lease"
+    WAIT = "wait"
+    REQUEST = "request"
+    RESULT = "result"
+    RESULTS = "results"
+    ACK = "ack"
+
+
+class Status(enum.StrEnum):
+    """The status of a :class:`Result`: the episode was evaluated, or the worker failed to evaluate it."""
+
+    OK = "ok"
+    ERROR = "error"
+
+
+STATUS_OK = Status.OK
+STATUS_ERROR = Status.ERROR
+
+
+class EpisodeKey(NamedTuple):
+    """What identifies an episode: candidate ``index`` of ``generation`` of CMA-ES run ``run`` in ``space``.
+
+    A tuple, so it hashes and compares like ``(space, run, generation, index)``. The attempt is not part of it: all
+    attempts at an episode answer the same question.
+    """
+
+    space: str
+    run: int
+    generation: int
+    index: int
 
 
 class ProtocolError(ValueError):
@@ -77,12 +130,19 @@ class MalformedMessage(ProtocolError):
 
 
 class InvalidTask(ProtocolError):
-    """A well-formed task that cannot be run: unknown problem, weights not matching the problem, non-finite
-    weights. ``key`` holds the task's identifying fields when they could be read, so an error result can be sent."""
+    """A task that cannot be run: unknown problem, weights not matching the problem, non-finite weights, or (from
+    :func:`decode_lease_tolerant`) a malformed task inside an otherwise valid lease.
 
-    def __init__(self, message, key=None):
+    The task's identity is kept as far as it could be read, so that an error result can be sent: ``key`` is its
+    :class:`EpisodeKey` (None unless space, run, generation and index were all readable), ``experiment`` and
+    ``attempt`` its other identifying fields (None where not readable).
+    """
+
+    def __init__(self, message, key=None, experiment=None, attempt=None):
         super().__init__(message)
         self.key = key
+        self.experiment = experiment
+        self.attempt = attempt
 
 
 def encode_weights(weights):
@@ -99,102 +159,6 @@ def decode_weights(data, n):
     return np.frombuffer(data, dtype="<f8").astype(np.float64)
 
 
-@dataclass
-class Task:
-    """One episode to evaluate: candidate ``index`` of ``generation`` of CMA-ES run ``run`` in ``space``.
-
-    ``spec`` is the complete problem spec (see :func:`approxik.problem_from_spec`); ``spec_key`` a short digest of
-    it that workers use to cache built problems.
-    """
-
-    experiment: str
-    space: str
-    run: int
-    generation: int
-    index: int
-    attempt: int
-    spec: dict
-    spec_key: str
-    weights: np.ndarray
-
-    @property
-    def key(self):
-        """(space, run, generation, index): what identifies the episode (the attempt does not)."""
-        return (self.space, self.run, self.generation, self.index)
-
-
-@dataclass
-class Lease:
-    """Tasks leased to one worker until ``deadline_s`` seconds from now.
-
-    ``token`` is an unguessable secret of this lease; the coordinator accepts a result only in a
-    :class:`ResultBatch` that carries the token of the lease holding that task.
-    """
-
-    lease_id: int
-    deadline_s: float
-    tasks: list
-    token: str = ""
-
-
-@dataclass
-class Wait:
-    """No work now; ask again after ``retry_s`` seconds."""
-
-    retry_s: float
-
-
-@dataclass
-class WorkRequest:
-    """A free worker asks for work. ``seconds_per_task`` is its recent average (0 when unknown)."""
-
-    worker: str
-    max_tasks: int = 64
-    seconds_per_task: float = 0.0
-
-
-@dataclass
-class Result:
-    """The outcome of one task. ``trajectory`` optionally holds compact arrays (name -> float32 bytes + shape)."""
-
-    experiment: str
-    space: str
-    run: int
-    generation: int
-    index: int
-    attempt: int
-    status: str
-    reward: float
-    error: str
-    worker: str
-    eval_seconds: float
-    trajectory: dict = field(default_factory=dict)
-
-    @property
-    def key(self):
-        return (self.space, self.run, self.generation, self.index)
-
-
-@dataclass
-class ResultBatch:
-    """The results of one lease, authenticated by the lease's ``token``."""
-
-    worker: str
-    lease_id: int
-    results: list
-    token: str = ""
-
-
-@dataclass
-class Ack:
-    """The coordinator's answer to a :class:`ResultBatch`: results accepted, already known, and refused (not
-    from the holder of the lease that contains the task)."""
-
-    accepted: int
-    duplicates: int
-    rejected: int = 0
-
-
 def new_token():
     """A fresh lease token: 128 random bits as 32 hex characters."""
     import secrets
@@ -202,107 +166,426 @@ def new_token():
     return secrets.token_hex(TOKEN_HEX // 2)
 
 
-# --- encoding --------------------------------------------------------------------------------------------------------
-def _task_fields(t, with_spec):
-    d = {
-        "experiment": t.experiment, "space": t.space, "run": t.run, "generation": t.generation, "index": t.index,
-        "attempt": t.attempt, "spec_key": t.spec_key, "n_weights": int(len(t.weights)),
-        "weights": encode_weights(t.weights),
-    }
-    if with_spec:
-        d["spec"] = t.spec
-    return d
+# --- field kinds -----------------------------------------------------------------------------------------------------
+def _short(value, limit=40):
+    """A bounded description of a value for error messages (never a full repr of attacker-sized data)."""
+    text = str(value) if isinstance(value, (int, float, str)) else type(value).__name__
+    return text if len(text) <= limit else text[:limit] + "..."
 
 
-def _result_fields(r):
-    return {
-        "experiment": r.experiment, "space": r.space, "run": r.run, "generation": r.generation, "index": r.index,
-        "attempt": r.attempt, "status": r.status, "reward": float(r.reward), "error": r.error, "worker": r.worker,
-        "eval_seconds": float(r.eval_seconds), "trajectory": r.trajectory,
-    }
+def _type_names(types):
+    return " or ".join(t.__name__ for t in types)
 
 
-def encode(message):
-    """msgpack bytes of a message dataclass."""
-    v = {"v": PROTOCOL_VERSION}
-    if isinstance(message, Task):
-        v.update(kind="task", **_task_fields(message, True))
-    elif isinstance(message, Lease):
-        specs = {}
-        for t in message.tasks:
-            specs.setdefault(t.spec_key, t.spec)
-        v.update(kind="lease", lease_id=message.lease_id, deadline_s=float(message.deadline_s), specs=specs,
-                 tasks=[_task_fields(t, False) for t in message.tasks], token=message.token)
-    elif isinstance(message, Wait):
-        v.update(kind="wait", retry_s=float(message.retry_s))
-    elif isinstance(message, WorkRequest):
-        v.update(kind="request", worker=message.worker, max_tasks=int(message.max_tasks),
-                 seconds_per_task=float(message.seconds_per_task))
-    elif isinstance(message, Result):
-        v.update(kind="result", **_result_fields(message))
-    elif isinstance(message, ResultBatch):
-        v.update(kind="results", worker=message.worker, lease_id=message.lease_id,
-                 results=[_result_fields(r) for r in message.results], token=message.token)
-    elif isinstance(message, Ack):
-        v.update(kind="ack", accepted=int(message.accepted), duplicates=int(message.duplicates),
-                 rejected=int(message.rejected))
-    else:
-        raise TypeError(f"Not a protocol message: {type(message).__name__}")
-    return msgpack.packb(v, use_bin_type=True)
-
-
-# --- decoding --------------------------------------------------------------------------------------------------------
-def _get(d, name, types, where):
+def _typed(d, name, types, where):
+    """The value of field ``name`` of map ``d`` if it is one of ``types`` (a bool is no int here)."""
     if name not in d:
         raise MalformedMessage(f"{where}: missing field {name!r}")
     value = d[name]
-    if isinstance(value, bool) and bool not in (types if isinstance(types, tuple) else (types,)):
+    if isinstance(value, bool) and bool not in types:
         raise MalformedMessage(f"{where}: field {name!r} must be {_type_names(types)}, got bool")
     if not isinstance(value, types):
         raise MalformedMessage(f"{where}: field {name!r} must be {_type_names(types)}, got {type(value).__name__}")
     return value
 
 
-def _type_names(types):
-    types = types if isinstance(types, tuple) else (types,)
-    return " or ".join(t.__name__ for t in types)
+class _Field:
+    """How one field travels: ``put`` writes it into the wire map, ``take`` reads and validates it.
+
+    ``late`` fields are written after all others (the spec of a task, so the identifying fields come first).
+    """
+
+    late = False
+
+    def put(self, out, name, value, shared):
+        out[name] = self.to_wire(value)
+
+    def to_wire(self, value):
+        return value
+
+    def take(self, d, name, where, shared):
+        return self.check(_typed(d, name, self.types, where), name, where)
+
+    def check(self, value, name, where):
+        return value
 
 
-def _text(d, name, where, limit=MAX_TEXT):
-    value = _get(d, name, str, where)
-    if len(value) > limit:
-        raise MalformedMessage(f"{where}: field {name!r} is longer than {limit} characters")
-    return value
+class Text(_Field):
+    """A string of at most ``limit`` characters."""
+
+    types = (str,)
+
+    def __init__(self, limit=MAX_TEXT):
+        self.limit = limit
+
+    def check(self, value, name, where):
+        if len(value) > self.limit:
+            raise MalformedMessage(f"{where}: field {name!r} is longer than {self.limit} characters")
+        return value
 
 
-def _count(d, name, where, hi=MAX_INT32, lo=0):
-    value = _get(d, name, int, where)
-    if not lo <= value <= hi:
-        raise MalformedMessage(f"{where}: field {name!r} must be in [{lo}, {hi}], got {_short(value)}")
-    return value
+class Count(_Field):
+    """An integer in [lo, hi]."""
+
+    types = (int,)
+
+    def __init__(self, hi=MAX_INT32, lo=0):
+        self.lo, self.hi = lo, hi
+
+    def to_wire(self, value):
+        return int(value)
+
+    def check(self, value, name, where):
+        if not self.lo <= value <= self.hi:
+            raise MalformedMessage(f"{where}: field {name!r} must be in [{self.lo}, {self.hi}], got {_short(value)}")
+        return value
 
 
-def _number(d, name, where, lo=-math.inf, hi=math.inf):
-    """A finite number in [lo, hi]."""
-    value = float(_get(d, name, (int, float), where))
-    if not math.isfinite(value):
-        raise MalformedMessage(f"{where}: field {name!r} must be finite, got {value}")
-    if not lo <= value <= hi:
-        raise MalformedMessage(f"{where}: field {name!r} must be in [{lo}, {hi}], got {value}")
-    return value
+class Number(_Field):
+    """A finite number in [lo, hi], a float once decoded (msgpack may carry a whole number as an integer)."""
+
+    types = (int, float)
+
+    def __init__(self, lo=-math.inf, hi=math.inf):
+        self.lo, self.hi = lo, hi
+
+    def to_wire(self, value):
+        return float(value)
+
+    def check(self, value, name, where):
+        value = float(value)
+        if not math.isfinite(value):
+            raise MalformedMessage(f"{where}: field {name!r} must be finite, got {value}")
+        if not self.lo <= value <= self.hi:
+            raise MalformedMessage(f"{where}: field {name!r} must be in [{self.lo}, {self.hi}], got {value}")
+        return value
 
 
-def _token(d, where):
-    value = _get(d, "token", str, where)
-    if len(value) != TOKEN_HEX or any(c not in "0123456789abcdef" for c in value):
-        raise MalformedMessage(f"{where}: field 'token' must be {TOKEN_HEX} lowercase hex characters")
-    return value
+class Token(_Field):
+    """A lease token: :data:`TOKEN_HEX` lowercase hex characters."""
+
+    types = (str,)
+
+    def check(self, value, name, where):
+        if len(value) != TOKEN_HEX or any(c not in "0123456789abcdef" for c in value):
+            raise MalformedMessage(f"{where}: field {name!r} must be {TOKEN_HEX} lowercase hex characters")
+        return value
 
 
-def _short(value, limit=40):
-    """A bounded description of a value for error messages (never a full repr of attacker-sized data)."""
-    text = str(value) if isinstance(value, (int, float, str)) else type(value).__name__
-    return text if len(text) <= limit else text[:limit] + "..."
+class Choice(_Field):
+    """One value of a string enum; decoded into the enum member."""
+
+    types = (str,)
+
+    def __init__(self, enum_type):
+        self.enum = enum_type
+
+    def to_wire(self, value):
+        return value.value if isinstance(value, enum.Enum) else value
+
+    def check(self, value, name, where):
+        try:
+            return self.enum(value)
+        except ValueError:
+            allowed = " or ".join(repr(m.value) for m in self.enum)
+            raise MalformedMessage(f"{where}: field {name!r} must be {allowed}, got {_short(value)!r}") from None
+
+
+class Weights(_Field):
+    """A float64 vector: its length in ``n_weights`` (at most ``limit``), then its raw little-endian bytes."""
+
+    types = (bytes,)
+
+    def __init__(self, limit=1 << 20):
+        self.length = Count(hi=limit)
+
+    def put(self, out, name, value, shared):
+        out["n_weights"] = int(len(value))
+        out[name] = encode_weights(value)
+
+    def take(self, d, name, where, shared):
+        n = self.length.take(d, "n_weights", where, shared)
+        data = _typed(d, name, self.types, where)
+        if len(data) != 8 * n:
+            raise MalformedMessage(f"{where}: field {name!r} must hold {n} float64 weights ({8 * n} bytes), "
+                                   f"got {len(data)} bytes")
+        return decode_weights(data, n)
+
+
+class Spec(_Field):
+    """A problem spec (a map), named by the text field ``key``.
+
+    Alone, a message carries its spec last. In a list of such messages (:class:`Messages` with ``shared``) each
+    distinct spec travels once, in a table of the enclosing message keyed by ``key``.
+    """
+
+    types = (dict,)
+    late = True
+
+    def __init__(self, key):
+        self.key = key
+
+    def put(self, out, name, value, shared):
+        if shared is None:
+            out[name] = value
+        else:
+            shared.setdefault(out[self.key], value)
+
+    def take(self, d, name, where, shared):
+        if shared is None:
+            return _typed(d, name, self.types, where)
+        key = d.get(self.key)
+        if not isinstance(key, str) or key not in shared or not isinstance(shared[key], dict):
+            raise MalformedMessage(f"{where}: refers to an unknown spec")
+        return shared[key]
+
+
+class Arrays(_Field):
+    """A map of at most ``limit`` named arrays; optional on the wire (missing means none)."""
+
+    types = (dict,)
+
+    def __init__(self, limit=MAX_ARRAYS):
+        self.limit = limit
+
+    def take(self, d, name, where, shared):
+        value = d.get(name, {})
+        if not isinstance(value, dict) or len(value) > self.limit:
+            raise MalformedMessage(f"{where}: field {name!r} must be a map of at most {self.limit} arrays")
+        return value
+
+
+class Messages(_Field):
+    """A list of at most ``limit`` messages of class ``item``, each a map of its fields without ``v`` and
+    ``kind``. With ``shared``, the items' :class:`Spec` fields travel once each in the table ``shared``, written just
+    before the list."""
+
+    types = (list,)
+
+    def __init__(self, item, noun, limit=MAX_TASKS, shared=None):
+        self.item, self.noun, self.limit, self.shared = item, noun, limit, shared
+
+    def put(self, out, name, value, shared):
+        table = {} if self.shared else None
+        items = [_put_fields(m, {}, table) for m in value]
+        if self.shared:
+            out[self.shared] = table
+        out[name] = items
+
+    def take(self, d, name, where, shared, errors=None):
+        raw = _typed(d, name, self.types, where)
+        if len(raw) > self.limit:
+            raise MalformedMessage(f"{where}: more than {self.limit} {self.noun}s")
+        table = _typed(d, self.shared, (dict,), where) if self.shared else None
+        out = []
+        for i, item in enumerate(raw):
+            at = f"{where}, {self.noun} {i}"
+            if errors is None:
+                out.append(_take_fields(self.item, item, at, table))
+                continue
+            try:  # tolerant: one unrunnable item becomes an error, the others are kept
+                out.append(_take_fields(self.item, item, at, table))
+            except InvalidTask as exc:
+                errors.append(exc)
+            except Exception as exc:  # never let one item end the whole message
+                text = str(exc) if isinstance(exc, ProtocolError) else f"{at}: {type(exc).__name__}"
+                errors.append(InvalidTask(text, **_identity(self.item, item)))
+        return out
+
+
+def wire(kind, **kw):
+    """A dataclass field that travels as ``kind``; keywords (``default``, ``default_factory``) as for
+    :func:`dataclasses.field`."""
+    return dataclasses.field(metadata={"wire": kind}, **kw)
+
+
+_CLASSES = {}  # Kind -> message class
+
+
+def message(kind):
+    """Class decorator: a dataclass whose fields are all declared with :func:`wire` becomes the message ``kind``."""
+
+    def register(cls):
+        cls = dataclass(cls)
+        fields = [(f.name, f.metadata["wire"]) for f in dataclasses.fields(cls)]
+        # written in declaration order, late fields last (sorted() is stable)
+        cls._wire_fields = tuple(sorted(fields, key=lambda nf: nf[1].late))
+        cls._kind = Kind(kind)
+        _CLASSES[cls._kind] = cls
+        return cls
+
+    return register
+
+
+def _put_fields(msg, out, shared):
+    for name, kind in type(msg)._wire_fields:
+        kind.put(out, name, getattr(msg, name), shared)
+    return out
+
+
+def _take_fields(cls, d, where, shared, errors=None):
+    if not isinstance(d, dict):
+        raise MalformedMessage(f"{where}: expected a map, got {type(d).__name__}")
+    values = {}
+    for name, kind in cls._wire_fields:
+        if errors is not None and isinstance(kind, Messages):
+            values[name] = kind.take(d, name, where, shared, errors)
+        else:
+            values[name] = kind.take(d, name, where, shared)
+    msg = cls(**values)
+    check = getattr(msg, "check", None)
+    if check is not None:
+        check()
+    return msg
+
+
+def _identity(cls, d):
+    """The identifying fields of a raw task map, each decoded by its declaration or None where unreadable."""
+    kinds = dict(cls._wire_fields)
+    values = {}
+    for name in ("experiment", "attempt", *EpisodeKey._fields):
+        try:
+            values[name] = kinds[name].take(d, name, "", None)
+        except Exception:  # unreadable: unknown
+            values[name] = None
+    key = EpisodeKey(*(values.pop(n) for n in EpisodeKey._fields))
+    return dict(values, key=None if None in key else key)
+
+
+# --- the messages ----------------------------------------------------------------------------------------------------
+@message(Kind.TASK)
+class Task:
+    """One episode to evaluate: candidate ``index`` of ``generation`` of CMA-ES run ``run`` in ``space``.
+
+    ``spec`` is the complete problem spec (see :func:`approxik.problem_from_spec`); ``spec_key`` a short digest of
+    it that workers use to cache built problems.
+    """
+
+    experiment: str = wire(Text(MAX_NAME))
+    space: str = wire(Text(MAX_NAME))
+    run: int = wire(Count())
+    generation: int = wire(Count())
+    index: int = wire(Count())
+    attempt: int = wire(Count())
+    spec: dict = wire(Spec(key="spec_key"))
+    spec_key: str = wire(Text(MAX_NAME))
+    weights: np.ndarray = wire(Weights())
+
+    @property
+    def key(self):
+        """The :class:`EpisodeKey` of this task (the attempt is not part of it)."""
+        return EpisodeKey(self.space, self.run, self.generation, self.index)
+
+    def check(self):
+        """Semantic checks of a decoded task against its problem (needs no problem to be built).
+
+        Raises
+        ------
+        InvalidTask
+        """
+        from approxik.problems import spec_n_weights
+
+        def invalid(text):
+            return InvalidTask(text, self.key, self.experiment, self.attempt)
+
+        space, spec, weights = self.space, self.spec, self.weights
+        if spec.get("space") != space:
+            raise invalid(f"Task space {_short(space)!r} does not match its spec's space "
+                          f"{_short(spec.get('space'))!r}")
+        try:
+            n = spec_n_weights(spec)
+        except ValueError as exc:
+            raise invalid(f"Invalid problem spec: {exc}") from exc
+        if len(weights) != n:
+            raise invalid(f"Weight vector of length {len(weights)} does not match the problem "
+                          f"({spec.get('problem')}/{space} needs {n})")
+        if not np.all(np.isfinite(weights)):
+            raise invalid(f"Non-finite weights ({int(np.sum(~np.isfinite(weights)))} of {n})")
+
+
+@message(Kind.LEASE)
+class Lease:
+    """Tasks leased to one worker until ``deadline_s`` seconds from now.
+
+    ``token`` is an unguessable secret of this lease; the coordinator accepts a result only in a
+    :class:`ResultBatch` that carries the token of the lease holding that task.
+    """
+
+    lease_id: int = wire(Count(MAX_INT63))
+    deadline_s: float = wire(Number(0.0, MAX_LEASE_SECONDS))
+    tasks: list = wire(Messages(Task, "task", shared="specs"))
+    token: str = wire(Token(), default="")
+
+
+@message(Kind.WAIT)
+class Wait:
+    """No work now; ask again after ``retry_s`` seconds."""
+
+    retry_s: float = wire(Number(0.0, MAX_WAIT_SECONDS))
+
+
+@message(Kind.REQUEST)
+class WorkRequest:
+    """A free worker asks for work. ``seconds_per_task`` is its recent average (0 when unknown)."""
+
+    worker: str = wire(Text(MAX_WORKER))
+    max_tasks: int = wire(Count(MAX_TASKS, lo=1), default=64)
+    seconds_per_task: float = wire(Number(0.0, 3600.0), default=0.0)
+
+
+@message(Kind.RESULT)
+class Result:
+    """The outcome of one task. ``trajectory`` optionally holds compact arrays (name -> float32 bytes + shape).
+
+    ``reward`` is finite for every status (0 for an error result).
+    """
+
+    experiment: str = wire(Text(MAX_NAME))
+    space: str = wire(Text(MAX_NAME))
+    run: int = wire(Count())
+    generation: int = wire(Count())
+    index: int = wire(Count())
+    attempt: int = wire(Count())
+    status: Status = wire(Choice(Status))
+    reward: float = wire(Number())
+    error: str = wire(Text())
+    worker: str = wire(Text(MAX_WORKER))
+    eval_seconds: float = wire(Number(0.0, 1e7))
+    trajectory: dict = wire(Arrays(), default_factory=dict)
+
+    @property
+    def key(self):
+        """The :class:`EpisodeKey` of the task this result answers."""
+        return EpisodeKey(self.space, self.run, self.generation, self.index)
+
+
+@message(Kind.RESULTS)
+class ResultBatch:
+    """The results of one lease, authenticated by the lease's ``token``."""
+
+    worker: str = wire(Text(MAX_WORKER))
+    lease_id: int = wire(Count(MAX_INT63))
+    results: list = wire(Messages(Result, "result"))
+    token: str = wire(Token(), default="")
+
+
+@message(Kind.ACK)
+class Ack:
+    """The coordinator's answer to a :class:`ResultBatch`: results accepted, already known, and refused (not
+    from the holder of the lease that contains the task)."""
+
+    accepted: int = wire(Count(MAX_INT63))
+    duplicates: int = wire(Count(MAX_INT63))
+    rejected: int = wire(Count(MAX_INT63), default=0)
+
+
+# --- encoding and decoding -------------------------------------------------------------------------------------------
+def encode(message):
+    """msgpack bytes of a message dataclass (not validated: decoding checks)."""
+    kind = getattr(type(message), "_kind", None)
+    if _CLASSES.get(kind) is not type(message):
+        raise TypeError(f"Not a protocol message: {type(message).__name__}")
+    return msgpack.packb(_put_fields(message, {"v": PROTOCOL_VERSION, "kind": kind.value}, None), use_bin_type=True)
 
 
 def _check_depth(obj, where="message"):
@@ -341,73 +624,12 @@ def _unpack(data):
     return d
 
 
-def _task_key(d):
-    """The identifying fields of a task map as far as they are well-typed (None where not)."""
-    if not isinstance(d, dict):
-        return None
-    out = []
-    for name, types in (("experiment", str), ("space", str), ("run", int), ("generation", int), ("index", int),
-                        ("attempt", int)):
-        v = d.get(name)
-        ok = isinstance(v, types) and not isinstance(v, bool)
-        ok = ok and (len(v) <= 64 if isinstance(v, str) else 0 <= v <= MAX_INT32)
-        out.append(v if ok else None)
-    return tuple(out)
-
-
-def _decode_task(d, spec, where):
-    if not isinstance(d, dict):
-        raise MalformedMessage(f"{where}: expected a map, got {type(d).__name__}")
-    experiment = _text(d, "experiment", where, 64)
-    space = _text(d, "space", where, 64)
-    run = _count(d, "run", where)
-    generation = _count(d, "generation", where)
-    index = _count(d, "index", where)
-    attempt = _count(d, "attempt", where)
-    spec_key = _text(d, "spec_key", where, 64)
-    n = _count(d, "n_weights", where, hi=1 << 20)
-    weights = decode_weights(_get(d, "weights", bytes, where), n)
-    if spec is None:
-        spec = _get(d, "spec", dict, where)
-    key = (experiment, space, run, generation, index, attempt)
-    _check_task(spec, space, weights, key)
-    return Task(experiment, space, run, generation, index, attempt, spec, spec_key, weights)
-
-
-def _check_task(spec, space, weights, key):
-    """Semantic checks of a task against its problem (needs no problem to be built)."""
-    from approxik.problems import spec_n_weights
-
-    if spec.get("space") != space:
-        raise InvalidTask(f"Task space {_short(space)!r} does not match its spec's space "
-                          f"{_short(spec.get('space'))!r}", key)
+def _class_of(d):
+    kind = d.get("kind")
     try:
-        n = spec_n_weights(spec)
-    except ValueError as exc:
-        raise InvalidTask(f"Invalid problem spec: {exc}", key) from exc
-    if len(weights) != n:
-        raise InvalidTask(f"Weight vector of length {len(weights)} does not match the problem "
-                          f"({spec.get('problem')}/{space} needs {n})", key)
-    if not np.all(np.isfinite(weights)):
-        raise InvalidTask(f"Non-finite weights ({int(np.sum(~np.isfinite(weights)))} of {n})", key)
-
-
-def _decode_result(d, where):
-    if not isinstance(d, dict):
-        raise MalformedMessage(f"{where}: expected a map, got {type(d).__name__}")
-    status = _get(d, "status", str, where)
-    if status not in (STATUS_OK, STATUS_ERROR):
-        raise MalformedMessage(f"{where}: status must be 'ok' or 'error', got {_short(status)!r}")
-    reward = _number(d, "reward", where)  # finite for every status
-    trajectory = d.get("trajectory", {})
-    if not isinstance(trajectory, dict) or len(trajectory) > 16:
-        raise MalformedMessage(f"{where}: trajectory must be a map of at most 16 arrays")
-    return Result(
-        _text(d, "experiment", where, 64), _text(d, "space", where, 64), _count(d, "run", where),
-        _count(d, "generation", where), _count(d, "index", where), _count(d, "attempt", where), status, reward,
-        _text(d, "error", where), _text(d, "worker", where, 128), _number(d, "eval_seconds", where, 0.0, 1e7),
-        trajectory,
-    )
+        return _CLASSES[Kind(kind)]
+    except (ValueError, TypeError):  # not a kind, or not even hashable
+        raise MalformedMessage(f"Unknown message kind {_short(kind)!r}") from None
 
 
 def decode(data, expect=None):
@@ -424,10 +646,12 @@ def decode(data, expect=None):
     VersionMismatch, MalformedMessage, InvalidTask
     """
     try:
-        msg = _decode_map(_unpack(data))
+        d = _unpack(data)
+        cls = _class_of(d)
+        msg = _take_fields(cls, d, f"{cls._kind.value} message", None)
     except ProtocolError:
         raise
-    except Exception as exc:  # a case the checks above missed: still only a ProtocolError leaves decode()
+    except Exception as exc:  # a case the checks missed: still only a ProtocolError leaves decode()
         raise MalformedMessage(f"Malformed message ({type(exc).__name__})") from None
     if expect is not None and not isinstance(msg, expect):
         names = expect.__name__ if isinstance(expect, type) else " or ".join(t.__name__ for t in expect)
@@ -435,75 +659,30 @@ def decode(data, expect=None):
     return msg
 
 
-def _lease_spec(specs, td, where, i):
-    key = td.get("spec_key") if isinstance(td, dict) else None
-    if not isinstance(key, str) or key not in specs or not isinstance(specs[key], dict):
-        raise MalformedMessage(f"{where}: task {i} refers to an unknown spec")
-    return specs[key]
-
-
-def _decode_map(d):
-    kind = d.get("kind")
-    where = f"{_short(kind)} message"
-    if kind == "task":
-        return _decode_task(d, None, where)
-    if kind == "lease":
-        specs = _get(d, "specs", dict, where)
-        tasks = _get(d, "tasks", list, where)
-        if len(tasks) > MAX_TASKS:
-            raise MalformedMessage(f"{where}: more than {MAX_TASKS} tasks")
-        tasks = [_decode_task(td, _lease_spec(specs, td, where, i), f"{where}, task {i}")
-                 for i, td in enumerate(tasks)]
-        return Lease(_count(d, "lease_id", where, MAX_INT63),
-                     _number(d, "deadline_s", where, 0.0, MAX_LEASE_SECONDS), tasks, _token(d, where))
-    if kind == "wait":
-        return Wait(_number(d, "retry_s", where, 0.0, MAX_WAIT_SECONDS))
-    if kind == "request":
-        return WorkRequest(_text(d, "worker", where, 128), _count(d, "max_tasks", where, MAX_TASKS, 1),
-                           _number(d, "seconds_per_task", where, 0.0, 3600.0))
-    if kind == "result":
-        return _decode_result(d, where)
-    if kind == "results":
-        results = _get(d, "results", list, where)
-        if len(results) > MAX_TASKS:
-            raise MalformedMessage(f"{where}: more than {MAX_TASKS} results")
-        return ResultBatch(_text(d, "worker", where, 128), _count(d, "lease_id", where, MAX_INT63),
-                           [_decode_result(r, f"{where}, result {i}") for i, r in enumerate(results)],
-                           _token(d, where))
-    if kind == "ack":
-        return Ack(_count(d, "accepted", where, MAX_INT63), _count(d, "duplicates", where, MAX_INT63),
-                   _count(d, "rejected", where, MAX_INT63))
-    raise MalformedMessage(f"Unknown message kind {_short(kind)!r}")
-
-
 def decode_lease_tolerant(data):
-    """Decode a lease, turning each invalid task into an ``(InvalidTask, fields)`` entry instead of failing.
+    """Decode a lease, turning each task that cannot be run into an :class:`InvalidTask` instead of failing.
 
-    Returns (Lease, errors): the lease with its valid tasks, and a list of ``(error, key)`` where ``key`` is the
-    invalid task's (experiment, space, run, generation, index, attempt) as far as readable. Raises for a message
-    that is not a lease at all.
+    Returns
+    -------
+    message : Lease or other message
+        The lease with its valid tasks (any other message is decoded as by :func:`decode`).
+    errors : list of InvalidTask
+        One per task left out, with the task's identity as far as readable (``key``, ``experiment``,
+        ``attempt``), so that the worker can answer it with an error result.
+
+    Raises
+    ------
+    ProtocolError
+        The message is not readable at all, or the lease's own fields are invalid.
     """
+    errors = []
     try:
         d = _unpack(data)
-        if d.get("kind") != "lease":
+        if _class_of(d) is not Lease:
             return decode(data), []
-        where = "lease message"
-        specs = _get(d, "specs", dict, where)
-        raw = _get(d, "tasks", list, where)
-        if len(raw) > MAX_TASKS:
-            raise MalformedMessage(f"{where}: more than {MAX_TASKS} tasks")
-        lease = Lease(_count(d, "lease_id", where, MAX_INT63),
-                      _number(d, "deadline_s", where, 0.0, MAX_LEASE_SECONDS), [], _token(d, where))
+        message = _take_fields(Lease, d, "lease message", None, errors)
     except ProtocolError:
         raise
     except Exception as exc:
         raise MalformedMessage(f"Malformed lease ({type(exc).__name__})") from None
-    errors = []
-    for i, td in enumerate(raw):
-        try:
-            lease.tasks.append(_decode_task(td, _lease_spec(specs, td, where, i), f"{where}, task {i}"))
-        except ProtocolError as exc:
-            errors.append((exc, getattr(exc, "key", None) or _task_key(td)))
-        except Exception as exc:  # never let one task end the worker
-            errors.append((MalformedMessage(f"{where}, task {i}: {type(exc).__name__}"), _task_key(td)))
-    return lease, errors
+    return message, errors

@@ -1,3 +1,4 @@
+import json
 import os
 
 import msgpack
@@ -8,12 +9,14 @@ import approxik
 import protocol
 from protocol import (
     Ack,
+    EpisodeKey,
     InvalidTask,
     Keys,
     Lease,
     MalformedMessage,
     Result,
     ResultBatch,
+    Status,
     Task,
     VersionMismatch,
     Wait,
@@ -119,8 +122,78 @@ def test_lease_with_an_invalid_task_keeps_the_valid_ones():
         decode(encode(lease))
     message, errors = protocol.decode_lease_tolerant(encode(lease))
     assert [t.index for t in message.tasks] == [0, 2]
-    (exc, key), = errors
-    assert isinstance(exc, InvalidTask) and key == ("e1", "joint", 3, 7, 1, 1)
+    exc, = errors
+    assert isinstance(exc, InvalidTask) and exc.key == EpisodeKey("joint", 3, 7, 1)
+    assert (exc.experiment, exc.attempt) == ("e1", 1)
+
+
+def test_a_malformed_task_in_a_lease_keeps_what_identifies_it():
+    lease = msgpack.unpackb(encode(Lease(4, 10.0, [_task(index=0), _task(index=1)], TOKEN)), raw=False)
+    lease["tasks"][0]["weights"] = b"\x00" * 8  # readable identity, unreadable weights
+    lease["tasks"][1]["run"] = "three"  # the episode is not identifiable
+    message, errors = protocol.decode_lease_tolerant(msgpack.packb(lease, use_bin_type=True))
+    assert message.tasks == [] and all(isinstance(e, InvalidTask) for e in errors)
+    assert "task 0: field 'weights'" in str(errors[0]) and errors[0].key == EpisodeKey("joint", 3, 7, 0)
+    assert errors[1].key is None and (errors[1].experiment, errors[1].attempt) == ("e1", 1)
+
+
+def test_one_episode_key_type():
+    t, r = _task(), _result()
+    assert type(t.key) is EpisodeKey and t.key == r.key == ("joint", 3, 7, 5)
+    assert t.key._asdict() == dict(space="joint", run=3, generation=7, index=5)
+    assert {t.key: 1}[("joint", 3, 7, 5)] == 1  # hashes like the plain tuple
+
+
+def test_status_and_kind_are_enums_that_travel_as_strings():
+    back = decode(encode(_result(status=protocol.STATUS_ERROR, reward=0.0, error="boom")))
+    assert back.status is Status.ERROR and back.status == "error" and protocol.STATUS_OK is Status.OK
+    assert msgpack.unpackb(encode(_result(status=Status.OK)), raw=False)["status"] == "ok"
+    assert msgpack.unpackb(encode(Wait(1.0)), raw=False)["kind"] == protocol.Kind.WAIT == "wait"
+    with pytest.raises(MalformedMessage, match="field 'status' must be 'ok' or 'error', got 'maybe'"):
+        decode(encode(_result(status="maybe")))
+
+
+# --- the wire format, pinned -----------------------------------------------------------------------------------------
+with open(os.path.join(os.path.dirname(__file__), "fixtures", "protocol_golden.json")) as _f:
+    GOLDEN = json.load(_f)
+
+_CLASSES = {"task": Task, "lease": Lease, "wait": Wait, "request": WorkRequest, "result": Result,
+            "results": ResultBatch, "ack": Ack}
+
+
+def _build(kind, example):
+    """The message of a fixture example (JSON fields; weights as lists, nested tasks and results as maps)."""
+    if kind == "task":
+        return Task(**dict(example, weights=np.array(example["weights"], dtype=np.float64)))
+    if kind == "lease":
+        return Lease(**dict(example, tasks=[_build("task", t) for t in example["tasks"]]))
+    if kind == "results":
+        return ResultBatch(**dict(example, results=[_build("result", r) for r in example["results"]]))
+    return _CLASSES[kind](**example)
+
+
+def _plain(message):
+    """A message as JSON-like fields, for comparing with a fixture example."""
+    out = {}
+    for name, value in vars(message).items():
+        if isinstance(value, np.ndarray):
+            value = value.tolist()
+        elif isinstance(value, list):
+            value = [_plain(v) for v in value]
+        elif isinstance(value, Status):
+            value = value.value
+        out[name] = value
+    return out
+
+
+def test_golden_bytes_pin_the_wire_format():
+    assert GOLDEN["protocol_version"] == protocol.PROTOCOL_VERSION
+    assert set(GOLDEN["messages"]) == set(_CLASSES) == {k.value for k in protocol.Kind}
+    for kind, entry in GOLDEN["messages"].items():
+        data = bytes.fromhex(entry["hex"])
+        assert encode(_build(kind, entry["example"])) == data, kind
+        back = decode(data)
+        assert type(back) is _CLASSES[kind] and _plain(back) == entry["example"], kind
 
 
 ProtocolErrorAlias = protocol.ProtocolError
@@ -153,7 +226,10 @@ def test_hostile_messages_raise_protocol_errors_only():
         decode(b"\x00" * (MAX_MESSAGE_BYTES + 1))
     lease = msgpack.unpackb(encode(Lease(1, 5.0, [_task()], TOKEN)), raw=False)
     lease["tasks"][0]["spec_key"] = [1, 2]  # unhashable
-    with pytest.raises(MalformedMessage, match="unknown spec"):
+    with pytest.raises(MalformedMessage, match="'spec_key' must be str, got list"):
+        decode(msgpack.packb(lease, use_bin_type=True))
+    lease["tasks"][0]["spec_key"] = "k9"
+    with pytest.raises(MalformedMessage, match="task 0: refers to an unknown spec"):
         decode(msgpack.packb(lease, use_bin_type=True))
     for value in (float("inf"), float("nan"), -1.0, 1e9):
         with pytest.raises(MalformedMessage, match="seconds_per_task"):

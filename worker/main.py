@@ -138,13 +138,12 @@ class Worker:
         return Result(task.experiment, task.space, task.run, task.generation, task.index, task.attempt, status,
                       reward, error, self.worker_id, dt)
 
-    def _error_result(self, exc, key):
-        experiment, space, run, generation, index, attempt = (list(key) + [None] * 6)[:6] if key else [None] * 6
-        try:
-            return Result(str(experiment), str(space), int(run), int(generation), int(index), int(attempt or 0),
-                          STATUS_ERROR, 0.0, f"{type(exc).__name__}: {exc}", self.worker_id, 0.0)
-        except (TypeError, ValueError):
+    def _error_result(self, exc):
+        """The error result answering an :class:`protocol.InvalidTask`, or None when its episode is unknown."""
+        if exc.key is None:
             return None  # not even the task's identity is readable; the lease will expire
+        return Result(exc.experiment or "", *exc.key, exc.attempt or 0, STATUS_ERROR, 0.0,
+                      f"{type(exc).__name__}: {exc}", self.worker_id, 0.0)
 
     # -- messaging ------------------------------------------------------------------------------------------------
     def _get(self, key, payload, timeout):
@@ -252,9 +251,9 @@ class Worker:
                 backoff = 0.05
                 _, lease, bad = reply
                 pending = fetcher.submit(self._request_lease)  # prefetch while this lease runs
-                results = [r for r in (self._error_result(exc, key) for exc, key in bad) if r is not None]
-                for exc, key in bad:
-                    log.warning("invalid task %s: %s", key, exc)
+                results = [r for r in map(self._error_result, bad) if r is not None]
+                for exc in bad:
+                    log.warning("invalid task %s: %s", exc.key, exc)
                 for task in lease.tasks:
                     if self.stop.is_set():
                         break  # the rest is re-queued when the token goes
