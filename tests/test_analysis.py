@@ -74,6 +74,7 @@ def test_recording_holds_curves_scene_and_robot(experiment):
     assert "/service/episodes_per_second" in ents and "/service/live_workers" in ents
 
 
+@pytest.mark.slow
 def test_report_figure_and_table_match_the_episodes(experiment, tmp_path):
     out, cfg = experiment
     fig = str(tmp_path / "fig.png")
@@ -101,6 +102,7 @@ def test_report_figure_and_table_match_the_episodes(experiment, tmp_path):
     assert bad.returncode == 2 and "episodes.parquet" in bad.stderr
 
 
+@pytest.mark.slow
 def test_surface_through_the_service(tmp_path):
     out = str(tmp_path / "s")
     cmd = [sys.executable, "-m", "coordinator", "surface", "--problem", "viapoint", "--space", "joint", "--space",
@@ -137,6 +139,7 @@ def test_surface_through_the_service(tmp_path):
     assert bad.returncode == 2 and "--weight-index" in bad.stderr and not os.path.exists(tmp_path / "bad" / "learn")
 
 
+@pytest.mark.slow
 def test_compare_ik_shows_why_the_approximate_ik_helps(tmp_path):
     from approxik.trajectories import trajectory
     from coordinator.commands import compare_ik
@@ -156,6 +159,7 @@ def test_compare_ik_shows_why_the_approximate_ik_helps(tmp_path):
         trajectory("circle")
 
 
+@pytest.mark.slow
 def test_viewer_url_streams_live(tmp_path):
     """``--viewer-url``: the coordinator streams to a running viewer (here a headless collector on loopback)."""
     import shutil

@@ -157,6 +157,7 @@ def test_bad_options():
             small(**kw).validate()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("args,message", [
     (["--problem", "juggling"], "invalid choice: 'juggling'"),
     (["--problem", "viapoint", "--episodes", "0"], "episodes"),
@@ -178,6 +179,7 @@ def test_cli_bad_input_exits_with_2(tmp_path, args, message):
     assert not (tmp_path / "o").exists()
 
 
+@pytest.mark.slow
 def test_cli_out_that_is_a_file_exits_with_2(tmp_path):
     target = tmp_path / "a-file"
     target.write_text("not a folder")
@@ -194,6 +196,7 @@ def test_outputs_are_readable_by_others(tmp_path):
         assert os.stat(tmp_path / name).st_mode & 0o777 == 0o666 & ~umask, name
 
 
+@pytest.mark.slow
 def test_cli_refuses_a_folder_with_another_experiment(tmp_path):
     out = str(tmp_path / "o")
     base = [sys.executable, "-m", "coordinator", "run", "--problem", "viapoint", "--space", "joint", "--runs", "1",

@@ -17,10 +17,19 @@ def _evaluate_in_child(spec, weights, queue):
     queue.put(approxik.problem_from_spec(spec).evaluate(weights))
 
 
-def test_deterministic_in_one_and_across_processes(approx):
-    w = approx.initial_weights + np.random.default_rng(0).normal(0, approx.initial_sigma, approx.n_weights)
+def _perturbed(approx):
+    return approx.initial_weights + np.random.default_rng(0).normal(0, approx.initial_sigma, approx.n_weights)
+
+
+def test_deterministic_in_one_process(approx):
+    w = _perturbed(approx)
+    assert approx.evaluate(w) == approx.evaluate(w)
+
+
+@pytest.mark.slow
+def test_deterministic_across_processes(approx):
+    w = _perturbed(approx)
     a = approx.evaluate(w)
-    assert approx.evaluate(w) == a
     ctx = mp.get_context("spawn")
     queue = ctx.Queue()
     proc = ctx.Process(target=_evaluate_in_child, args=(approx.spec, w, queue))

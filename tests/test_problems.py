@@ -86,15 +86,25 @@ def _evaluate_in_child(spec, weights, queue):
     queue.put(approxik.problem_from_spec(spec).evaluate(weights))
 
 
-def test_deterministic_across_calls_specs_and_processes():
+def _obstacle_cases():
     rng = np.random.default_rng(4)
-    ctx = mp.get_context("spawn")
     for space in approxik.SPACES:
         p = make_problem("obstacle", space)
-        w = rng.normal(0, p.initial_sigma, p.n_weights)
+        yield p, rng.normal(0, p.initial_sigma, p.n_weights)
+
+
+def test_deterministic_across_calls_and_specs():
+    for p, w in _obstacle_cases():
         a = p.evaluate(w)
         assert p.evaluate(w) == a
         assert problem_from_spec(json.dumps(p.spec)).evaluate(w) == a
+
+
+@pytest.mark.slow
+def test_deterministic_across_processes():
+    ctx = mp.get_context("spawn")
+    for p, w in _obstacle_cases():
+        a = p.evaluate(w)
         queue = ctx.Queue()
         proc = ctx.Process(target=_evaluate_in_child, args=(p.spec, w, queue))
         proc.start()

@@ -259,8 +259,10 @@ _values = st.recursive(_leaf, lambda inner: st.one_of(st.lists(inner, max_size=4
 _FIELDS = sorted({k for m in _valid_messages() for k in msgpack.unpackb(m, raw=False)})
 
 
-#: Examples per fuzz test; a longer run: APPROXIK_FUZZ_EXAMPLES=200000 pytest tests/test_protocol.py -k fuzz
+#: Examples per fuzz test of the slow tier; a longer run: APPROXIK_FUZZ_EXAMPLES=200000 pytest tests/test_protocol.py -k fuzz
 FUZZ_EXAMPLES = int(os.environ.get("APPROXIK_FUZZ_EXAMPLES", "10000"))
+#: Examples per fuzz test of the unit tier (a smoke test of the same properties, about a second each).
+QUICK_FUZZ_EXAMPLES = 400
 _VALID = _valid_messages()
 
 
@@ -290,9 +292,13 @@ _mutations = dict(base=st.sampled_from(range(7)), field=st.sampled_from(_FIELDS)
                   cut=st.integers(0, 4000), noise=st.binary(max_size=64), mode=st.integers(0, 3))
 
 
-@settings(max_examples=FUZZ_EXAMPLES, deadline=None, suppress_health_check=list(HealthCheck))
-@given(**_mutations)
-def test_fuzz_decoders_raise_only_protocol_errors(base, field, value, cut, noise, mode):
+def _fuzz(examples):
+    """The decorators of a fuzz test with this many examples."""
+    return lambda fn: settings(max_examples=examples, deadline=None,
+                               suppress_health_check=list(HealthCheck))(given(**_mutations)(fn))
+
+
+def _decoders_raise_only_protocol_errors(base, field, value, cut, noise, mode):
     data = _mutate(base, field, value, cut, noise, mode)
     if data is None:
         return
@@ -301,6 +307,11 @@ def test_fuzz_decoders_raise_only_protocol_errors(base, field, value, cut, noise
             fn(data)
         except ProtocolError:
             pass
+
+
+test_fuzz_decoders_quick = _fuzz(QUICK_FUZZ_EXAMPLES)(_decoders_raise_only_protocol_errors)
+test_fuzz_decoders_raise_only_protocol_errors = pytest.mark.slow(_fuzz(FUZZ_EXAMPLES)(
+    _decoders_raise_only_protocol_errors))
 
 
 class _Query:
@@ -332,9 +343,7 @@ def coordinator(tmp_path_factory):
     coord.release()
 
 
-@settings(max_examples=FUZZ_EXAMPLES, deadline=None, suppress_health_check=list(HealthCheck))
-@given(**_mutations)
-def test_fuzz_coordinator_handlers_answer_everything(coordinator, base, field, value, cut, noise, mode):
+def _coordinator_handlers_answer_everything(coordinator, base, field, value, cut, noise, mode):
     data = _mutate(base, field, value, cut, noise, mode)
     if data is None:
         return
@@ -345,3 +354,8 @@ def test_fuzz_coordinator_handlers_answer_everything(coordinator, base, field, v
     r = _Query(data, "approxik/fuzz/results")
     coordinator._on_results(r)
     assert len(q.replies) == 1 and len(r.replies) == 1  # every query is answered exactly once
+
+
+test_fuzz_coordinator_handlers_quick = _fuzz(QUICK_FUZZ_EXAMPLES)(_coordinator_handlers_answer_everything)
+test_fuzz_coordinator_handlers_answer_everything = pytest.mark.slow(_fuzz(FUZZ_EXAMPLES)(
+    _coordinator_handlers_answer_everything))

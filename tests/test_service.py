@@ -8,6 +8,7 @@ import threading
 
 import numpy as np
 import pyarrow.parquet as pq
+import pytest
 from conftest import ROOT, client_session, spawn, start_worker, stop, wait_for
 
 import protocol
@@ -15,6 +16,8 @@ from coordinator.experiment import ExperimentConfig
 from coordinator.scheduler import Scheduler
 from coordinator.service import Coordinator
 from protocol import Keys
+
+pytestmark = pytest.mark.slow  # every test starts a router, workers or a coordinator
 
 FIXTURE = os.path.join(os.path.dirname(__file__), "fixtures", "reference_first_generation.json")
 
