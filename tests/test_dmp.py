@@ -33,6 +33,10 @@ def _pose_demo():
 
 
 def test_constants_are_the_reference_ones():
+    # Expected values evaluated from the reference canonical system (approxik.dmp's docstring; bolero's DMP): phase
+    # s(t) = 0.01 ** (t / T), centres c_i = 0.01 ** (i / 49) (c_1 = 0.910298, c_48 = 0.0109854), widths
+    # h_i = -ln(0.8) / (c_{i+1} - c_i) ** 2 (h_0 = 27.732, h_48 = h_49 = 229799.54). tests/test_oracles.py
+    # compares all of them with these formulas.
     c = dmp_constants(1.0, 0.01)
     assert c.n_phases == 101
     np.testing.assert_allclose(c.centers[:3], [1.0, 0.91030, 0.82864], atol=1e-5)
@@ -136,6 +140,7 @@ def test_compiled_episodes_match_the_python_classes():
     c = dmp_constants(1.0, 0.01)
     rng = np.random.default_rng(1)
     # joint space: the kernel equals stepping the DMP class in the closed loop with clipping
+    # the reference joint start and goal (tests/test_ik.py: Q_START, Q_GOAL) to two decimals
     q0 = np.array([-2.5, 0.6, 1.28, -0.84, -0.64, 2.02, 1.54])
     g = np.array([-1.7, 0.55, 1.14, -0.84, -0.55, 1.99, 2.26])
     w = rng.normal(0, 200, 350)

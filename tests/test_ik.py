@@ -8,8 +8,12 @@ from approxik import ApproximateIK, ExactIK, _ik_kernels
 from approxik.rotations import matrix_from_quaternion
 
 ROBOT = approxik.iiwa14()
+# Start and goal of the reference viapoint problem (rock-learning/approxik, evaluation/viapoint_config.py: x0, g).
 X0 = np.array([-0.2, -0.5, 0.8, 0.0, 1.0, 0.0, 0.0])
 G = np.array([0.2, -0.5, 0.8, 0.0, 1.0, 0.0, 0.0])
+# The reference's joint-space start and goal for them (viapoint_config.py, make_joint_dmp: KDL's Newton-Raphson,
+# eps 1e-5, at most 150 iterations, solves x0 from q = 0 and then g from the start joints), rounded to 6 decimals;
+# tests/test_oracles.py checks with pinocchio that they reach x0 and g.
 Q_START = np.array([-2.508305, 0.597590, 1.281440, -0.836910, -0.641904, 2.020247, 1.544395])
 Q_GOAL = np.array([-1.715370, 0.551481, 1.140466, -0.836904, -0.548733, 1.991237, 2.258185])
 
@@ -103,7 +107,8 @@ def test_unreachable_target_approximate_ik_is_closer_than_exact_ik():
         da = _weighted_distance(ROBOT.forward(a.q), target, 1, 0.001)
         de = _weighted_distance(ROBOT.forward(e.q), target, 1, 0.001)
         assert da <= de + 1e-12
-        # the closest position is the stretched arm: 0.901 m from the shoulder towards the target
+        # the closest position is the stretched arm: 0.901 m from the shoulder towards the target (the flange height
+        # at q = 0, 1.261 m, minus the shoulder height 0.1575 + 0.2025 = 0.36 m: the URDF's joint offsets)
         gap = np.linalg.norm(target[:3] - shoulder) - 0.901
         assert a.position_error < gap + 2e-3
 
@@ -166,6 +171,7 @@ def test_local_variant_limits_each_call():
 
 
 def test_reference_bound_violation_case():
+    # seed joints and target of the reference's test/test_bound_violation.py (rock-learning/approxik)
     q = np.array([-0.383964, 1.13772, 0.639001, 0.632084, -0.836381, 2.07997, -3.02979])
     target = np.array([0.506597, -0.39263, 0.781173, 0.00687452, 0.868186, -0.463353, 0.177511])
     for method in ("lm", "lbfgsb", "scipy"):

@@ -67,7 +67,7 @@ def test_upright_bottle_keeps_every_marble():
     p = approxik.make_problem("pouring", "cartesian-approx", keyframes=still)
     r = p.rollout(p.initial_weights)
     assert r.info["end"] == "done"
-    assert r.reward == -15.0 and r.info["where"] == ["bottle"] * 15
+    assert r.reward == -15.0 and r.info["where"] == ["bottle"] * 15  # -1 per marble left in the bottle (README)
 
 
 def test_driving_into_an_obstacle_ends_the_episode_with_minus_100():
@@ -76,7 +76,7 @@ def test_driving_into_an_obstacle_ends_the_episode_with_minus_100():
                       (2.0, vase[0], vase[1], vase[2] + 0.02, 0.0))
     p = approxik.make_problem("pouring", "cartesian-approx", keyframes=into)
     r = p.rollout(p.initial_weights)
-    assert r.info["end"] == "collision" and r.reward == -100.0
+    assert r.info["end"] == "collision" and r.reward == -100.0  # the collision penalty (README, pouring reward)
     assert r.info["end_step"] < 101
 
 
@@ -85,7 +85,7 @@ def test_marble_off_the_table_ends_the_episode_with_minus_1000():
                       (2.0, 0.6, -0.42, 0.6, -2.2))
     p = approxik.make_problem("pouring", "cartesian-approx", keyframes=edge)
     r = p.rollout(p.initial_weights)
-    assert r.info["end"] == "fell" and r.reward == -1000.0
+    assert r.info["end"] == "fell" and r.reward == -1000.0  # a marble off the table (README, pouring reward)
 
 
 def test_spec_and_bad_input(approx):

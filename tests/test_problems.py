@@ -129,6 +129,8 @@ def test_spec_is_plain_data_and_variants_need_no_code():
 
 
 def test_reward_functions_as_coded():
+    # The expected rewards follow the formulas of the README's problem table with the penalties of the default specs
+    # (those of the reference's evaluation/*_config.py): joint speed 1 rad/s summed, acceleration 200 rad/s^2 summed.
     spec = make_problem("viapoint", "joint").spec
     Q = np.zeros((101, 7))
     Q[50:, 0] = 0.01  # one jump of 0.01 rad at step 50

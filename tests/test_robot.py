@@ -38,8 +38,10 @@ def test_iiwa14_matches_pinocchio_fk_and_jacobian():
 def test_iiwa14_facts():
     robot = approxik.iiwa14()
     assert robot.n_joints == 7
+    # the reference experiments' limits (rock-learning/approxik, evaluation/viapoint_config.py: qhi)
     np.testing.assert_allclose(robot.upper, [2.94, 2.08, 2.94, 2.08, 2.94, 2.08, 3.03])
     np.testing.assert_allclose(robot.lower, -robot.upper)
+    # stretched upright: the URDF's joint offsets 0.1575 + 0.2025 + 0.2045 + 0.2155 + 0.1845 + 0.2155 + 0.081 m
     np.testing.assert_allclose(robot.forward(np.zeros(7)), [0, 0, 1.261, 1, 0, 0, 0], atol=1e-11)
     # batch equals single
     Q = np.random.default_rng(1).uniform(robot.lower, robot.upper, (20, 7))
@@ -158,6 +160,7 @@ def test_quaternion_convention_is_kdls():
             assert out[1 + np.argmax(np.diag(R))] > 0
     # near the reference goal orientation (0, 1, 0, 0) the x component stays positive
     robot = approxik.iiwa14()
+    # the reference joint start (tests/test_ik.py: Q_START)
     q_start = np.array([-2.508305, 0.597590, 1.281440, -0.836910, -0.641904, 2.020247, 1.544395])
     assert robot.forward(q_start)[4] > 0.99
 
