@@ -86,15 +86,25 @@ def _evaluate_in_child(spec, weights, queue):
     queue.put(approxik.problem_from_spec(spec).evaluate(weights))
 
 
-def test_deterministic_across_calls_specs_and_processes():
+def _obstacle_cases():
     rng = np.random.default_rng(4)
-    ctx = mp.get_context("spawn")
     for space in approxik.SPACES:
         p = make_problem("obstacle", space)
-        w = rng.normal(0, p.initial_sigma, p.n_weights)
+        yield p, rng.normal(0, p.initial_sigma, p.n_weights)
+
+
+def test_deterministic_across_calls_and_specs():
+    for p, w in _obstacle_cases():
         a = p.evaluate(w)
         assert p.evaluate(w) == a
         assert problem_from_spec(json.dumps(p.spec)).evaluate(w) == a
+
+
+@pytest.mark.slow
+def test_deterministic_across_processes():
+    ctx = mp.get_context("spawn")
+    for p, w in _obstacle_cases():
+        a = p.evaluate(w)
         queue = ctx.Queue()
         proc = ctx.Process(target=_evaluate_in_child, args=(p.spec, w, queue))
         proc.start()
@@ -119,6 +129,8 @@ def test_spec_is_plain_data_and_variants_need_no_code():
 
 
 def test_reward_functions_as_coded():
+    # The expected rewards follow the formulas of the README's problem table with the penalties of the default specs
+    # (those of the reference's evaluation/*_config.py): joint speed 1 rad/s summed, acceleration 200 rad/s^2 summed.
     spec = make_problem("viapoint", "joint").spec
     Q = np.zeros((101, 7))
     Q[50:, 0] = 0.01  # one jump of 0.01 rad at step 50
