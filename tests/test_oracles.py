@@ -73,7 +73,7 @@ def test_rotation_vectors_and_angles_match_scipy():
     rng = np.random.default_rng(RNG_SEED + 2)
     v_kdl, v_log = np.empty(3), np.empty(3)
     qs = _unit_quaternions(rng, 400)
-    for qa, qb in zip(qs[:200], qs[200:]):
+    for qa in qs:
         Rs = _scipy(qa)
         expected = Rs.as_rotvec()  # angle in [0, pi]
         rot.log_map(Rs.as_matrix(), v_log)
@@ -81,7 +81,6 @@ def test_rotation_vectors_and_angles_match_scipy():
         if np.linalg.norm(expected) < math.pi - 1e-6:  # at a half turn the sign of the axis is a convention
             np.testing.assert_allclose(v_log, expected, atol=1e-12)
             np.testing.assert_allclose(v_kdl, expected, atol=1e-9)
-        assert rot.rotation_angle(qa, qb) == pytest.approx((Rs.inv() * _scipy(qb)).magnitude(), abs=1e-7)
     # tiny angles: the log map keeps full relative precision
     for angle in (1e-7, 1e-10, 1e-14):
         axis = np.array([0.36, 0.48, 0.8])
@@ -398,4 +397,4 @@ def test_cartesian_dmp_matches_the_numpy_transcription():
     dmp = CartesianDMP()
     dmp.configure(start=X0, goal=np.r_[G[:3], 0.0, 0.0, 1.0, 0.0])
     P = dmp.open_loop()
-    assert rot.rotation_angle(P[-1, 3:], np.array([0.0, 0.0, 1.0, 0.0])) < 0.05
+    assert 2 * np.arccos(min(1.0, abs(P[-1, 3:] @ [0.0, 0.0, 1.0, 0.0]))) < 0.05  # angle to the goal [rad]
