@@ -32,14 +32,9 @@ from .cmaes import PRESETS
 from .experiment import DEFAULT_EPISODES, ExperimentConfig
 from .scheduler import Scheduler
 from .journal import DiskError
-from .service import (
-    JOURNAL,
-    Coordinator,
-    NamespaceBusy,
-    OutputFolderError,
-    install_signal_handlers,
-    silence,
-)
+from .observers import silence
+from .service import JOURNAL, Coordinator, NamespaceBusy, OutputFolderError
+from protocol.cli import install_stop_handlers as install_signal_handlers
 
 __all__ = ["main", "coordinator_main", "router_main"]
 

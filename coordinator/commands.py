@@ -10,7 +10,8 @@ import approxik
 from protocol.cli import setup_logging
 
 from .cli import EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE, run_embedded
-from .service import JOURNAL, Coordinator, OutputFolderError, install_signal_handlers
+from .service import JOURNAL, Coordinator, OutputFolderError
+from protocol.cli import install_stop_handlers as install_signal_handlers
 
 __all__ = ["report_main", "surface_main", "compare_ik_main"]
 

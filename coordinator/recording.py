@@ -19,10 +19,19 @@ from __future__ import annotations
 
 import logging
 import os
+from urllib.parse import urlparse
 
 import numpy as np
 
-__all__ = ["Recorder", "SPACE_COLORS", "visual_urdf", "next_segment"]
+import approxik
+from approxik.problems._kinematic import pendulum_target
+from approxik.problems.pouring import R_FLANGE_BOTTLE
+from approxik.rotations import matrix_from_quaternion, quaternion_from_matrix
+from protocol.session import tcp_reachable
+
+from .outputs import sem
+
+__all__ = ["Recorder", "SPACE_COLORS", "visual_urdf", "next_segment", "write_surface"]
 
 log = logging.getLogger("approxik.recording")
 
@@ -41,10 +50,6 @@ def next_segment(path):
 
 def _viewer_reachable(url, timeout=3.0):
     """Whether something accepts TCP connections at the host and port of a ``rerun+http://HOST:PORT/...`` URL."""
-    from urllib.parse import urlparse
-
-    from protocol.session import tcp_reachable
-
     parsed = urlparse(url.replace("rerun+", "", 1))
     return tcp_reachable(parsed.hostname or "127.0.0.1", parsed.port or 9876, timeout)
 
@@ -60,8 +65,6 @@ def visual_urdf():
             return path, [f"lbr_iiwa_joint_{i}" for i in range(1, 8)]
     except ImportError:  # pragma: no cover
         pass
-    import approxik
-
     return approxik.IIWA14_URDF, [f"joint_{i}" for i in range(1, 8)]
 
 
@@ -80,7 +83,7 @@ class Recorder:
     """
 
     def __init__(self, path, experiment, viewer=False, connect=None, elapsed_offset=0.0):
-        import rerun as rr
+        import rerun as rr  # here, not at the top: it takes about half a second and most commands never record
 
         self.rr = rr
         self.experiment = experiment
@@ -148,8 +151,6 @@ class Recorder:
     def _log_frame(self, path, pose, label):
         rr = self.rr
         axes = np.eye(3) * 0.08
-        from approxik.rotations import matrix_from_quaternion
-
         R = np.empty((3, 3))
         matrix_from_quaternion(np.asarray(pose[3:], dtype=np.float64) / np.linalg.norm(pose[3:]), R)
         self.rec.log(path, rr.Arrows3D(origins=np.tile(pose[:3], (3, 1)), vectors=(R @ axes).T,
@@ -183,8 +184,6 @@ class Recorder:
             rec.log("/scene/obstacles", rr.Boxes3D(centers=boxes[:, :3], half_sizes=boxes[:, 3:],
                                                    colors=[(200, 80, 80, 160)], fill_mode="solid"), static=True)
         if "sphere" in spec:
-            from approxik.problems._kinematic import pendulum_target
-
             r = spec["contact_distance"] / 2
             rec.log("/scene/pendulum/bob", rr.Ellipsoids3D(centers=[spec["sphere"]], half_sizes=[[r, r, r]],
                                                            colors=[(128, 128, 128)], fill_mode="solid"),
@@ -217,8 +216,6 @@ class Recorder:
 
     def _band(self, space):
         """Mean and standard error over the runs for the episodes every run of ``space`` has reached."""
-        from .outputs import sem
-
         runs = [st for (s, _), st in self.experiment.runs.items() if s == space]
         reached = min(len(st.history) for st in runs)
         start = self._band_done[space]
@@ -233,38 +230,40 @@ class Recorder:
                                   columns=self.rr.Scalars.columns(scalars=values))
         self._band_done[space] = reached
 
-    def improved(self, space, run, episode, reward, rollout):
-        """A new best episode of ``space``: its end-effector path and the robot along it."""
+    def improved(self, space, run, episode, reward, trajectory):
+        """A new best episode of ``space``: its end-effector path and the robot along it, from the ``trajectory``
+        its evaluation returned (:func:`protocol.rollout_trajectory`); only the text event without one."""
         rr, rec = self.rr, self.rec
         self.best[space] = reward
         rec.set_time("episode", sequence=int(episode))
-        color = SPACE_COLORS.get(space, (128, 128, 128))
-        rec.log(f"/scene/paths/{space}", rr.LineStrips3D([rollout.poses[:, :3]], colors=[color], radii=0.004,
-                                                          labels=[f"{space}: {reward:.4g}"]))
         rec.log("/log", rr.TextLog(f"{space} run {run} episode {episode}: best {reward:.6g}", level="INFO"))
-        if "marbles" in rollout.info:  # pouring: where the marbles ended and the bottle's final pose
-            rec.log(f"/scene/marbles/{space}", rr.Points3D(rollout.info["marbles"], radii=0.008, colors=[color]))
-            self._log_bottle(space, rollout)
-        joints = self._joints.get(space)
-        if joints:
-            steps = np.arange(len(rollout.joints))
-            for k, joint in enumerate(joints):
+        if not trajectory:  # e.g. an episode that failed every attempt
+            rec.reset_time()
+            return
+        color = SPACE_COLORS.get(space, (128, 128, 128))
+        rec.log(f"/scene/paths/{space}", rr.LineStrips3D([trajectory["positions"]], colors=[color], radii=0.004,
+                                                          labels=[f"{space}: {reward:.4g}"]))
+        joints = trajectory["joints"]
+        if "marbles" in trajectory:  # pouring: where the marbles ended and the bottle's final pose
+            rec.log(f"/scene/marbles/{space}", rr.Points3D(trajectory["marbles"], radii=0.008, colors=[color]))
+            self._log_bottle(space, joints[-1])
+        robot = self._joints.get(space)
+        if robot:
+            steps = np.arange(len(joints))
+            for k, joint in enumerate(robot):
                 rec.send_columns(f"/robot-{space}/joint_transforms",
                                  indexes=[rr.TimeColumn("step", sequence=steps)],
-                                 columns=joint.compute_transform_columns(rollout.joints[:, k].tolist(), clamp=False))
+                                 columns=joint.compute_transform_columns(joints[:, k].tolist(), clamp=False))
         rec.reset_time()
 
-    def _log_bottle(self, space, rollout):
-        from approxik.problems.pouring import R_FLANGE_BOTTLE
-
+    def _log_bottle(self, space, q):
+        """The bottle at the flange pose of the final joints ``q``."""
         problem = self.experiment.problems[space]
         spec = problem.spec
-        T = problem.robot.forward_transform(rollout.joints[-1])
+        T = problem.robot.forward_transform(q)
         R = T[:3, :3] @ R_FLANGE_BOTTLE
         p = T[:3, 3] + T[:3, :3] @ np.array([0.0, 0.0, spec["bottle_offset"]])
         q = np.empty(4)
-        from approxik.rotations import quaternion_from_matrix
-
         quaternion_from_matrix(R, q)
         centre = p + R[:, 2] * spec["bottle_height"] / 2
         self.rec.log(f"/scene/bottle/{space}", self.rr.Cylinders3D(
@@ -286,9 +285,6 @@ class Recorder:
         rec.log("/service/live_workers", rr.Scalars(float(live_workers)))
         rec.reset_time()
 
-    def event(self, text, level="WARN"):
-        self.rec.log("/log", self.rr.TextLog(text, level=level))
-
     def close(self):
         """Flush and close every sink; a failing live connection is logged, never raised (the file is kept)."""
         try:
@@ -299,3 +295,21 @@ class Recorder:
             self.rec.disconnect()
         except Exception as exc:  # pragma: no cover - rerun raises only for broken sinks
             log.warning("closing the Rerun recording failed (%s)", exc)
+
+
+def write_surface(path, problem, weight_index, offsets, rewards):
+    """The recording of a reward surface (``surface.rrd``): reward vs offset of one weight, one series per space,
+    on the ``offset_index`` timeline."""
+    import rerun as rr
+    import rerun.blueprint as rrb
+
+    rec = rr.RecordingStream(APP_ID, recording_id=f"surface-{problem}-{weight_index}")
+    rec.save(path, default_blueprint=rrb.Blueprint(rrb.TimeSeriesView(origin="/surface", name="Reward surface")))
+    idx = [rr.TimeColumn("offset_index", sequence=np.arange(len(offsets)))]
+    rec.send_columns("/surface/offset", indexes=idx, columns=rr.Scalars.columns(scalars=offsets))
+    for s, r in rewards.items():
+        rec.log(f"/surface/reward/{s}", rr.SeriesLines(colors=[SPACE_COLORS.get(s, (128, 128, 128))], names=s),
+                static=True)
+        rec.send_columns(f"/surface/reward/{s}", indexes=idx, columns=rr.Scalars.columns(scalars=r))
+    rec.flush()
+    rec.disconnect()

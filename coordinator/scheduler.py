@@ -100,7 +100,6 @@ class Scheduler:
         self._retired = OrderedDict()  # lease_id -> LeaseRecord of lost leases (bounded)
         self._next_lease = 1
         self.duplicates = 0
-        self.stale = 0
         self.requeued = 0
         self.rejected = 0
         self._excluding = 0  # outstanding tasks with an exclusion

@@ -1,7 +1,6 @@
 """A parameter sweep: evaluate one weight vector per space with one weight shifted over a range of offsets.
 
-It is a job like :class:`coordinator.experiment.Experiment` (same interface towards the coordinator: tasks,
-records, journal, resume), so its evaluations go through the scheduler and the workers like any other work. The
+It is a job (:class:`coordinator.engine.Job`) like :class:`coordinator.experiment.Experiment`, so its evaluations go through the scheduler and the workers like any other work. The
 paper's reward-surface figure (g) is a sweep of weight 50 of the best policy after 1000 episodes over
 -3000 .. 3000.
 """
@@ -78,16 +77,29 @@ class _SweepState:
         self.rewards = [None] * len(self.X)
         self.records = [None] * len(self.X)
         self.history = []
-        self.best_reward = -np.inf
+        self.best_reward = -np.inf  # a sweep learns nothing: no best sample (best.npz stays empty)
         self.best_weights = None
+        self.best_episode = 0
         self.done = False
         self.experiment_id = sweep.id
+
+    def _task(self, i):
+        return Task(self.experiment_id, self.space, 0, 0, i, 0, self.problem.spec, self.spec_key, self.X[i])
 
     def tasks(self):
         if self.done:
             return []
-        return [Task(self.experiment_id, self.space, 0, 0, i, 0, self.problem.spec, self.spec_key, self.X[i])
-                for i, r in enumerate(self.rewards) if r is None]
+        return [self._task(i) for i, r in enumerate(self.rewards) if r is None]
+
+    def unrecord_by(self, worker):
+        """Forget the rewards ``worker`` delivered (it is no longer trusted); returns their tasks."""
+        if self.done:
+            return []
+        forget = [i for i, info in enumerate(self.records)
+                  if self.rewards[i] is not None and isinstance(info, dict) and info.get("worker") == worker]
+        for i in forget:
+            self.rewards[i] = self.records[i] = None
+        return [self._task(i) for i in forget]
 
     def record(self, index, reward, info):
         self.rewards[index] = float(reward)
@@ -111,7 +123,7 @@ class _SweepState:
 
 
 class Sweep:
-    """All evaluations of a sweep (the job interface of :class:`coordinator.experiment.Experiment`)."""
+    """All evaluations of a sweep (a :class:`coordinator.engine.Job`)."""
 
     def __init__(self, config: SweepConfig):
         if config.problem not in approxik.PROBLEMS:
@@ -146,6 +158,9 @@ class Sweep:
         if rec is not None:
             self.generation_records.append(rec)
         return rec, []
+
+    def unrecord_by(self, worker):
+        return [t for st in self.runs.values() for t in st.unrecord_by(worker)]
 
     def replay(self, records):
         for rec in records:

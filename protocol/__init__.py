@@ -22,6 +22,7 @@ from .messages import (
     encode,
     encode_weights,
     new_token,
+    rollout_trajectory,
 )
 
 __all__ = [
@@ -49,4 +50,5 @@ __all__ = [
     "encode",
     "encode_weights",
     "new_token",
+    "rollout_trajectory",
 ]

@@ -38,6 +38,7 @@ __all__ = [
     "encode_weights",
     "decode_weights",
     "new_token",
+    "rollout_trajectory",
     "MAX_MESSAGE_BYTES",
 ]
 
@@ -62,6 +63,10 @@ MAX_WAIT_SECONDS = 60.0
 MAX_TEXT = 4096
 #: Length of a lease token (hex characters).
 TOKEN_HEX = 32
+#: Most arrays in a result's trajectory, most dimensions and values of one array.
+MAX_TRAJECTORY_ARRAYS = 16
+MAX_TRAJECTORY_NDIM = 4
+MAX_TRAJECTORY_VALUES = 1 << 20
 
 
 class ProtocolError(ValueError):
@@ -104,7 +109,8 @@ class Task:
     """One episode to evaluate: candidate ``index`` of ``generation`` of CMA-ES run ``run`` in ``space``.
 
     ``spec`` is the complete problem spec (see :func:`approxik.problem_from_spec`); ``spec_key`` a short digest of
-    it that workers use to cache built problems.
+    it that workers use to cache built problems. ``trajectory`` asks the worker to return what the recording of a
+    best episode shows (see :func:`rollout_trajectory`) with the result; it is on the wire only when set.
     """
 
     experiment: str
@@ -116,6 +122,7 @@ class Task:
     spec: dict
     spec_key: str
     weights: np.ndarray
+    trajectory: bool = False
 
     @property
     def key(self):
@@ -155,7 +162,8 @@ class WorkRequest:
 
 @dataclass
 class Result:
-    """The outcome of one task. ``trajectory`` optionally holds compact arrays (name -> float32 bytes + shape)."""
+    """The outcome of one task. ``trajectory`` holds the arrays of :func:`rollout_trajectory` (name -> float64
+    array) when the task asked for them, else nothing."""
 
     experiment: str
     space: str
@@ -195,6 +203,18 @@ class Ack:
     rejected: int = 0
 
 
+def rollout_trajectory(rollout):
+    """What the recording of a best episode shows, from an executed episode (an :class:`approxik.Rollout`):
+    ``joints`` (n_steps, 7) [rad], the end-effector ``positions`` (n_steps, 3) [m] and, for pouring, where the
+    ``marbles`` ended (n_marbles, 3) [m]. Workers and the coordinator's own evaluations both use it, so that a
+    recording does not depend on where an episode ran."""
+    out = {"joints": np.asarray(rollout.joints, dtype=np.float64),
+           "positions": np.asarray(rollout.poses, dtype=np.float64)[:, :3]}
+    if "marbles" in rollout.info:
+        out["marbles"] = np.asarray(rollout.info["marbles"], dtype=np.float64)
+    return out
+
+
 def new_token():
     """A fresh lease token: 128 random bits as 32 hex characters."""
     import secrets
@@ -209,16 +229,27 @@ def _task_fields(t, with_spec):
         "attempt": t.attempt, "spec_key": t.spec_key, "n_weights": int(len(t.weights)),
         "weights": encode_weights(t.weights),
     }
+    if t.trajectory:  # absent when off: tasks of runs without a recording are as before on the wire
+        d["trajectory"] = True
     if with_spec:
         d["spec"] = t.spec
     return d
+
+
+def _encode_trajectory(trajectory):
+    """name -> {"shape": [...], "data": float64 little-endian bytes}."""
+    out = {}
+    for name, values in trajectory.items():
+        a = np.asarray(values, dtype="<f8")
+        out[str(name)] = {"shape": list(a.shape), "data": np.ascontiguousarray(a).tobytes()}
+    return out
 
 
 def _result_fields(r):
     return {
         "experiment": r.experiment, "space": r.space, "run": r.run, "generation": r.generation, "index": r.index,
         "attempt": r.attempt, "status": r.status, "reward": float(r.reward), "error": r.error, "worker": r.worker,
-        "eval_seconds": float(r.eval_seconds), "trajectory": r.trajectory,
+        "eval_seconds": float(r.eval_seconds), "trajectory": _encode_trajectory(r.trajectory),
     }
 
 
@@ -369,9 +400,12 @@ def _decode_task(d, spec, where):
     weights = decode_weights(_get(d, "weights", bytes, where), n)
     if spec is None:
         spec = _get(d, "spec", dict, where)
+    trajectory = d.get("trajectory", False)
+    if not isinstance(trajectory, bool):
+        raise MalformedMessage(f"{where}: field 'trajectory' must be bool, got {type(trajectory).__name__}")
     key = (experiment, space, run, generation, index, attempt)
     _check_task(spec, space, weights, key)
-    return Task(experiment, space, run, generation, index, attempt, spec, spec_key, weights)
+    return Task(experiment, space, run, generation, index, attempt, spec, spec_key, weights, trajectory)
 
 
 def _check_task(spec, space, weights, key):
@@ -399,15 +433,39 @@ def _decode_result(d, where):
     if status not in (STATUS_OK, STATUS_ERROR):
         raise MalformedMessage(f"{where}: status must be 'ok' or 'error', got {_short(status)!r}")
     reward = _number(d, "reward", where)  # finite for every status
-    trajectory = d.get("trajectory", {})
-    if not isinstance(trajectory, dict) or len(trajectory) > 16:
-        raise MalformedMessage(f"{where}: trajectory must be a map of at most 16 arrays")
+    trajectory = _decode_trajectory(d.get("trajectory", {}), where)
     return Result(
         _text(d, "experiment", where, 64), _text(d, "space", where, 64), _count(d, "run", where),
         _count(d, "generation", where), _count(d, "index", where), _count(d, "attempt", where), status, reward,
         _text(d, "error", where), _text(d, "worker", where, 128), _number(d, "eval_seconds", where, 0.0, 1e7),
         trajectory,
     )
+
+
+def _decode_trajectory(t, where):
+    """name -> float64 array from a result's trajectory map, every array within the limits."""
+    if not isinstance(t, dict) or len(t) > MAX_TRAJECTORY_ARRAYS:
+        raise MalformedMessage(f"{where}: trajectory must be a map of at most {MAX_TRAJECTORY_ARRAYS} arrays")
+    out = {}
+    for name, entry in t.items():
+        if not isinstance(name, str) or len(name) > 64:
+            raise MalformedMessage(f"{where}: trajectory names must be strings of at most 64 characters")
+        at = f"{where}, trajectory {name!r}"
+        if not isinstance(entry, dict):
+            raise MalformedMessage(f"{at}: expected a map, got {type(entry).__name__}")
+        shape = _get(entry, "shape", list, at)
+        if len(shape) > MAX_TRAJECTORY_NDIM or not all(isinstance(n, int) and not isinstance(n, bool) and
+                                                       0 <= n <= MAX_TRAJECTORY_VALUES for n in shape):
+            raise MalformedMessage(f"{at}: shape must be at most {MAX_TRAJECTORY_NDIM} sizes in "
+                                   f"[0, {MAX_TRAJECTORY_VALUES}]")
+        size = math.prod(shape)
+        if size > MAX_TRAJECTORY_VALUES:
+            raise MalformedMessage(f"{at}: more than {MAX_TRAJECTORY_VALUES} values")
+        data = _get(entry, "data", bytes, at)
+        if len(data) != 8 * size:
+            raise MalformedMessage(f"{at}: expected {size} float64 values ({8 * size} bytes), got {len(data)} bytes")
+        out[name] = np.frombuffer(data, dtype="<f8").astype(np.float64).reshape(shape)
+    return out
 
 
 def decode(data, expect=None):

@@ -252,7 +252,7 @@ def coordinator(tmp_path_factory):
 
     cfg = ExperimentConfig(problem="viapoint", spaces=["joint"], runs=1, episodes=42)
     coord = Coordinator(cfg, str(tmp_path_factory.mktemp("fuzz")), progress=False)
-    yield coord
+    yield coord.server
     coord.release()
 
 

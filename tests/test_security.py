@@ -8,7 +8,8 @@ from test_service import Served, rewards_in_process, table
 
 import protocol
 from coordinator.experiment import ExperimentConfig
-from coordinator.service import Coordinator, NamespaceBusy, OutputFolderError
+from coordinator.server import NamespaceBusy, Server
+from coordinator.service import Coordinator, OutputFolderError
 from protocol import Keys
 
 pytestmark = pytest.mark.slow
@@ -45,7 +46,7 @@ def test_workers_ignore_a_fake_coordinator(tmp_path, router, processes):
     keys = Keys("sec2")
     served = Served(cfg, tmp_path / "dist", router, "sec2")
     with client_session(router) as probe:
-        assert wait_for(lambda: bool(Coordinator._live_coordinators(probe, keys)), timeout=60)
+        assert wait_for(lambda: bool(Server.live_coordinators(probe, keys)), timeout=60)
     start_worker(router, "sec2", "w0", processes)
     assert wait_for(lambda: served.accepted > 0, timeout=120)
     spec = served.coord.experiment.problems["joint"].spec
@@ -81,7 +82,7 @@ def test_second_coordinator_in_a_namespace_refuses_to_start(tmp_path, router):
     first = Served(cfg, tmp_path / "a", router, "sec3")
     keys = Keys("sec3")
     with client_session(router) as probe:
-        assert wait_for(lambda: bool(Coordinator._live_coordinators(probe, keys)), timeout=60)
+        assert wait_for(lambda: bool(Server.live_coordinators(probe, keys)), timeout=60)
     second = Coordinator(cfg, str(tmp_path / "b"), progress=False)
     with client_session(router) as s, pytest.raises(NamespaceBusy, match="another coordinator"):
         second.serve(s, keys)

@@ -13,6 +13,7 @@ from conftest import ROOT, client_session, spawn, start_worker, stop, wait_for
 import protocol
 from coordinator.experiment import ExperimentConfig
 from coordinator.scheduler import Scheduler
+from coordinator.server import Server
 from coordinator.service import Coordinator
 from protocol import Keys
 
@@ -47,7 +48,7 @@ class Served:
     def wait_serving(self, endpoint, timeout=60):
         """Block until the coordinator's liveliness token is visible (its queryables are declared just before)."""
         with client_session(endpoint) as probe:
-            assert wait_for(lambda: bool(Coordinator._live_coordinators(probe, self.keys, timeout=1.0)),
+            assert wait_for(lambda: bool(Server.live_coordinators(probe, self.keys, timeout=1.0)),
                             timeout=timeout)
 
     def wait(self, timeout=240):

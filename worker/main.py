@@ -125,18 +125,24 @@ class Worker:
     def evaluate(self, task):
         """Run one task; never raises (errors become error results)."""
         t0 = time.perf_counter()
+        trajectory = {}
         try:
-            reward = float(self._problem(task).evaluate(task.weights))
+            problem = self._problem(task)
+            if task.trajectory:  # the same reward as evaluate(), plus what the recording shows
+                rollout = problem.rollout(task.weights)
+                reward, trajectory = float(rollout.reward), protocol.rollout_trajectory(rollout)
+            else:
+                reward = float(problem.evaluate(task.weights))
             status, error = STATUS_OK, ""
         except Exception as exc:  # a bad spec or a crash inside the rollout: report it, keep serving
-            reward, status, error = 0.0, STATUS_ERROR, f"{type(exc).__name__}: {exc}"
+            reward, status, error, trajectory = 0.0, STATUS_ERROR, f"{type(exc).__name__}: {exc}", {}
             log.warning("task %s failed: %s", task.key, error)
         dt = time.perf_counter() - t0
         self.evaluated += 1
         # running average of the evaluation time, for the coordinator's batch sizes
         self.seconds_per_task = dt if self.seconds_per_task == 0 else 0.8 * self.seconds_per_task + 0.2 * dt
         return Result(task.experiment, task.space, task.run, task.generation, task.index, task.attempt, status,
-                      reward, error, self.worker_id, dt)
+                      reward, error, self.worker_id, dt, trajectory)
 
     def _error_result(self, exc, key):
         experiment, space, run, generation, index, attempt = (list(key) + [None] * 6)[:6] if key else [None] * 6
