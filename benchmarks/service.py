@@ -23,7 +23,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import zenoh  # noqa: E402
 from _table import print_table  # noqa: E402
 
-from coordinator.cli import _start_router, free_port  # noqa: E402
+from coordinator.launcher import free_port, start_router  # noqa: E402
 from coordinator.experiment import ExperimentConfig  # noqa: E402
 from coordinator.service import Coordinator  # noqa: E402
 from protocol import Keys  # noqa: E402
@@ -69,7 +69,7 @@ def main():
     parser.add_argument("--spaces", nargs="*", default=["joint", "cartesian-approx"])
     args = parser.parse_args()
     port = free_port()
-    router = _start_router(port)
+    router = start_router(port)
     endpoint = f"tcp/127.0.0.1:{port}"
     env = dict(os.environ, OPENBLAS_NUM_THREADS="1")
     rows = []

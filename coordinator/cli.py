@@ -1,4 +1,5 @@
-"""Command line: ``approxik run`` (embedded router + workers + coordinator), ``approxik-coordinator``,
+"""``approxik``: experiments on this machine (``run``), reward surfaces (``surface``), reports (``report``), IK
+comparisons (``compare-ik``); ``approxik coordinator`` and ``approxik router`` are ``approxik-coordinator`` and
 ``approxik-router``.
 
 Exit codes: 0 done, 2 bad input (nothing written), 3 done but some episodes failed every attempt (they are listed
@@ -8,308 +9,43 @@ in ``summary.json``), 130 interrupted by SIGINT/SIGTERM (checkpoint and partial 
 from __future__ import annotations
 
 import argparse
-import json
-import logging
 import os
-import socket
-import subprocess
 import sys
-import threading
-import time
-import uuid
 
-from protocol import Keys, check_namespace
-from protocol.cli import add_log_argument, setup_logging
-from protocol.session import (
-    SessionInterrupted,
-    SessionRefused,
-    add_zenoh_arguments,
-    open_session_waiting,
-    zenoh_config,
+import numpy as np
+
+import approxik
+from approxik.analysis import plot_compare_ik, plot_surface, report
+from approxik.ik_comparison import compare_ik
+from approxik.trajectories import trajectory
+from protocol.cli import add_log_argument, install_stop_handlers, setup_logging
+
+from . import router
+from .experiment import ExperimentConfig
+from .launcher import run_embedded
+from .main import main as coordinator_main
+from .options import (
+    EXIT_INTERRUPTED,
+    EXIT_OK,
+    EXIT_USAGE,
+    add_cma_argument,
+    add_experiment_arguments,
+    fail,
+    prepare,
+    serve_and_finish,
 )
+from .recording import write_surface
+from .service import JOURNAL, Coordinator, OutputFolderError
+from .sweep import Sweep, SweepConfig, parse_offsets
 
-from .cmaes import PRESETS
-from .experiment import DEFAULT_EPISODES, ExperimentConfig
-from .scheduler import Scheduler
-from .journal import DiskError
-from .observers import silence
-from .service import JOURNAL, Coordinator, NamespaceBusy, OutputFolderError
-from protocol.cli import install_stop_handlers as install_signal_handlers
-
-__all__ = ["main", "coordinator_main", "router_main"]
-
-log = logging.getLogger("approxik")
-
-EXIT_OK, EXIT_ERROR, EXIT_USAGE, EXIT_FAILED_EPISODES, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
-
-
-def _override(text):
-    if "=" not in text:
-        raise argparse.ArgumentTypeError(f"expected KEY=VALUE (VALUE as JSON), got {text!r}")
-    key, value = text.split("=", 1)
-    try:
-        return key.strip(), json.loads(value)
-    except json.JSONDecodeError:
-        return key.strip(), value  # a bare string
-
-
-def add_cma_argument(group):
-    """``--cma {reference,pycma}``: the CMA-ES update rules."""
-    group.add_argument("--cma", choices=PRESETS, default="reference",
-                       help="CMA-ES update rules: 'reference' (the paper's experiments, default) or 'pycma' "
-                            "(pycma's own defaults)")
-
-
-def add_experiment_arguments(parser):
-    """The experiment options shared by ``approxik run`` and ``approxik-coordinator``."""
-    g = parser.add_argument_group("experiment")
-    g.add_argument("--problem", required=True, choices=("viapoint", "obstacle", "pendulum", "pouring"),
-                   help="viapoint, obstacle, pendulum or pouring")
-    g.add_argument("--space", action="append", dest="spaces", metavar="SPACE",
-                   help="policy space (repeatable; default: joint, cartesian-approx, cartesian-exact)")
-    g.add_argument("--runs", type=int, default=30, help="runs 0..R-1 per space, run r seeded with r (default: 30)")
-    g.add_argument("--episodes", type=int, default=None,
-                   help="episodes per run (default: the problem's budget: viapoint 2000, obstacle 2000, pendulum "
-                        "600, pouring 300)")
-    g.add_argument("--popsize", type=int, default=21, help="CMA-ES population size (default: 21)")
-    add_cma_argument(g)
-    g.add_argument("--set", action="append", type=_override, default=[], metavar="KEY=VALUE",
-                   help="override a problem setting, VALUE as JSON (e.g. --set penalty_vel=0)")
-    g.add_argument("--out", default=None, help="output folder (default: out/<problem>)")
-    g.add_argument("--resume", action="store_true", help="continue the experiment in --out")
-    g.add_argument("--resume-if-present", action="store_true",
-                   help="continue the experiment in --out if it has one, else start it (for restarting services)")
-    g.add_argument("--repair-journal", action="store_true",
-                   help="with --resume: if a record in the middle of the journal is damaged, keep a copy of the "
-                        "file and continue from the records before the damage")
-    g.add_argument("--failure-reward", type=float, default=-1e6,
-                   help="reward of an episode that failed --max-attempts times (default: -1e6)")
-    g.add_argument("--max-attempts", type=int, default=3, help="attempts per episode (default: 3)")
-    s = parser.add_argument_group("scheduling")
-    s.add_argument("--lease-timeout", type=float, default=60.0,
-                   help="seconds before a silent worker's lease is re-queued (default: 60)")
-    s.add_argument("--verify", type=float, default=0.0, metavar="FRACTION",
-                   help="share of episodes evaluated again by another worker before they count; a worker whose "
-                        "reward differs is no longer trusted (default: 0)")
-    s.add_argument("--batch", type=int, default=None,
-                   help="tasks per lease (default: adaptive, about 0.1 s of work per lease)")
-    s.add_argument("--no-progress", action="store_true", help="no progress bar")
-    r = parser.add_argument_group("recording")
-    r.add_argument("--no-recording", action="store_true", help="do not write recording.rrd")
-    r.add_argument("--viewer", action="store_true", help="also stream live to a newly spawned Rerun viewer")
-    r.add_argument("--viewer-url", metavar="URL",
-                   help="also stream live to a running Rerun viewer, e.g. rerun+http://127.0.0.1:9876/proxy")
-    add_log_argument(s)
-
-
-def experiment_config(args):
-    """ExperimentConfig from parsed arguments; raises ValueError on bad input."""
-    for key, flag in (("problem", "--problem"), ("space", "--space"), ("spaces", "--space")):
-        if key in dict(args.set):
-            raise ValueError(f"--set {key}=... is not a problem setting; use {flag}")
-    if args.out is not None and os.path.exists(args.out) and not os.path.isdir(args.out):
-        raise ValueError(f"--out {args.out} is a file; expected a folder (it is created when missing)")
-    episodes = args.episodes if args.episodes is not None else DEFAULT_EPISODES.get(args.problem, 2000)
-    cfg = ExperimentConfig(problem=args.problem, spaces=args.spaces or ["joint", "cartesian-approx", "cartesian-exact"],
-                           runs=args.runs, episodes=episodes, popsize=args.popsize, overrides=dict(args.set),
-                           failure_reward=args.failure_reward, max_attempts=args.max_attempts, cma=args.cma)
-    cfg.validate()
-    if not (0 < args.lease_timeout <= 7 * 24 * 3600):
-        raise ValueError(f"Expected --lease-timeout in (0, 604800] seconds, got {args.lease_timeout}")
-    if not (0.0 <= args.verify <= 1.0):
-        raise ValueError(f"Expected --verify in [0, 1], got {args.verify}")
-    if args.batch is not None and args.batch < 1:
-        raise ValueError(f"Expected --batch >= 1, got {args.batch}")
-    return cfg
-
-
-def _make_coordinator(args, cfg):
-    out = args.out or os.path.join("out", cfg.problem)
-    scheduler = Scheduler(max_attempts=cfg.max_attempts, lease_timeout=args.lease_timeout, batch_size=args.batch)
-    resume = args.resume or (args.resume_if_present and os.path.exists(os.path.join(out, JOURNAL)))
-    return Coordinator(cfg, out, resume=resume, scheduler=scheduler, progress=not args.no_progress,
-                       repair_journal=args.repair_journal, verify=args.verify,
-                       record=not args.no_recording, viewer=args.viewer, viewer_url=args.viewer_url)
-
-
-def _finish(coord, status, out=sys.stdout):
-    data = coord.finish(status)
-    this = data["this_process"]
-    lines = [f"{status}: {data['episodes']} episodes in {data['wall_seconds']:.1f} s "
-             f"({data['episodes_per_second']:.0f} episodes/s) -> {coord.out_dir}"]
-    if data["processes"] > 1:
-        lines[0] += (f" (this process: {this['episodes']} episodes in {this['wall_seconds']:.1f} s, "
-                     f"{this['episodes_per_second']:.0f} episodes/s)")
-    for space, s in data["spaces"].items():
-        last = s["best_so_far"].get(str(coord.config.episodes)) or (list(s["best_so_far"].values()) or [None])[-1]
-        if last:
-            lines.append(f"  {space:17s} best-so-far {last['mean']:.4g} +- {last['sem']:.2g} (mean +- s.e.m. over "
-                         f"{s['runs']} runs)")
-    failed = data["failed_episodes"]
-    if failed:
-        lines.append(f"  {len(failed)} episode(s) failed every attempt and got --failure-reward "
-                     f"{coord.config.failure_reward if hasattr(coord.config, 'failure_reward') else ''} "
-                     f"(listed in summary.json)")
-    say("\n".join(lines), out)
-    if status != "done":
-        return EXIT_INTERRUPTED
-    return EXIT_FAILED_EPISODES if failed else EXIT_OK
-
-
-def say(text, out=None):
-    """Print a line to ``out`` (stdout); a closed pipe (``| head``, a killed ``| tee``) is not an error."""
-    out = sys.stdout if out is None else out
-    try:
-        print(text, file=out, flush=True)
-    except OSError:
-        silence(out)
-
-
-def _prepare(parser, args):
-    setup_logging(parser, args.log_level)
-    from approxik.policies import kernels_compiled
-
-    first_run = not kernels_compiled()
-    try:
-        cfg = experiment_config(args)
-        if first_run:
-            say(f"{parser.prog}: first run: compiling the numerical kernels (about a minute, once per "
-                "installation)", sys.stderr)
-        return cfg, _make_coordinator(args, cfg)
-    except (ValueError, OutputFolderError) as exc:
-        print(f"{parser.prog}: error: {exc}", file=sys.stderr)
-        raise SystemExit(EXIT_USAGE)
-    except OSError as exc:  # e.g. --out not writable
-        print(f"{parser.prog}: error: {exc}", file=sys.stderr)
-        raise SystemExit(EXIT_USAGE)
-
-
-# --- approxik-coordinator ----------------------------------------------------------------------------------------------
-def coordinator_main(argv=None):
-    """Run an experiment whose rollouts are done by ``approxik-worker`` processes connected to a router."""
-    parser = argparse.ArgumentParser(prog="approxik-coordinator",
-                                     description="Run an experiment whose rollouts are done by approxik-worker "
-                                                 "processes connected to a router.")
-    add_zenoh_arguments(parser, "client", "tcp/127.0.0.1:7447")
-    add_experiment_arguments(parser)
-    args = parser.parse_args(argv)
-    try:
-        keys = Keys(args.namespace)
-    except ValueError as exc:
-        parser.error(str(exc))
-    cfg, coord = _prepare(parser, args)
-    install_signal_handlers(coord.stop_requested)
-    try:
-        session = open_session_waiting("client", args, coord.stop_requested, prog=parser.prog)
-    except FileNotFoundError as exc:
-        print(f"{parser.prog}: error: {exc}", file=sys.stderr)
-        return EXIT_USAGE
-    except SessionInterrupted:
-        return _finish(coord, "interrupted")
-    except SessionRefused as exc:
-        coord.release()
-        print(f"{parser.prog}: error: {exc}", file=sys.stderr)
-        return EXIT_USAGE
-    return _serve_and_finish(parser, coord, lambda: _serve_session(coord, session, keys))
-
-
-def _serve_session(coord, session, keys):
-    with session:
-        return coord.serve(session, keys)
-
-
-def _serve_and_finish(parser, coord, serve):
-    """Run ``serve()`` and write the outputs; the service's own failures end with one clear line."""
-    try:
-        return _finish(coord, serve())
-    except NamespaceBusy as exc:
-        coord.release()
-        print(f"{parser.prog}: error: {exc}", file=sys.stderr)
-        return EXIT_USAGE
-    except DiskError as exc:
-        coord.release()
-        print(f"{parser.prog}: error: {exc}. Every completed generation is in {coord.journal_path}: fix the disk "
-              "and run the same command with --resume to continue.", file=sys.stderr)
-        return EXIT_ERROR
-
-
-# --- approxik run ------------------------------------------------------------------------------------------------------
-def free_port():
-    """A TCP port on 127.0.0.1 that was free a moment ago."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _start_router(port, timeout=20.0):
-    cmd = [sys.executable, "-m", "coordinator.router", "--listen", f"tcp/127.0.0.1:{port}"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True, text=True)
-    line = []
-    reader = threading.Thread(target=lambda: line.append(proc.stdout.readline()), daemon=True)
-    reader.start()
-    reader.join(timeout)
-    if not line or "listening" not in line[0]:
-        proc.kill()
-        err = proc.stderr.read() if proc.poll() is not None else ""
-        raise RuntimeError(f"the Zenoh router did not start on port {port}: {err.strip()}")
-    return proc
-
-
-def _start_workers(n, endpoint, namespace, log_level):
-    procs = []
-    for i in range(n):
-        cmd = [sys.executable, "-m", "worker", "--connect", endpoint, "--namespace", namespace,
-               "--id", f"{namespace}-w{i}", "--log-level", log_level]
-        procs.append(subprocess.Popen(cmd, start_new_session=True))
-    return procs
-
-
-def _stop(procs, timeout=10.0):
-    for p in procs:
-        if p.poll() is None:
-            p.terminate()
-    deadline = time.monotonic() + timeout
-    for p in procs:
-        try:
-            p.wait(max(0.1, deadline - time.monotonic()))
-        except subprocess.TimeoutExpired:
-            p.kill()
-            p.wait()
-
-
-def run_embedded(coord, workers, log_level="WARNING"):
-    """Evaluate ``coord``'s job on this machine: in-process (``workers == 0``) or through a router on a free
-    loopback port and ``workers`` worker processes, all shut down at the end. Returns the status."""
-    if workers == 0:
-        return coord.run_in_process()
-    namespace = check_namespace(f"run-{uuid.uuid4().hex[:8]}")
-    router = None
-    procs = []
-    try:
-        for attempt in range(3):
-            port = free_port()
-            try:
-                router = _start_router(port)
-                break
-            except RuntimeError:
-                if attempt == 2:
-                    raise
-        endpoint = f"tcp/127.0.0.1:{port}"
-        procs = _start_workers(workers, endpoint, namespace, log_level)
-        import zenoh
-
-        with zenoh.open(zenoh_config("client", [endpoint])) as session:
-            return coord.serve(session, Keys(namespace))
-    finally:
-        _stop(procs)
-        if router is not None:
-            _stop([router])
+__all__ = ["main"]
 
 
 def run_main(args, parser):
-    cfg, coord = _prepare(parser, args)
-    install_signal_handlers(coord.stop_requested)
-    return _serve_and_finish(parser, coord, lambda: run_embedded(coord, args.workers, args.log_level))
+    """``approxik run``: an experiment on this machine (router and workers started for it)."""
+    _, coord = prepare(parser, args)
+    install_stop_handlers(coord.stop_requested)
+    return serve_and_finish(parser, coord, lambda: run_embedded(coord, args.workers, args.log_level))
 
 
 def main(argv=None):
@@ -354,27 +90,113 @@ def main(argv=None):
     if argv and argv[0] == "coordinator":
         return coordinator_main(argv[1:])
     if argv and argv[0] == "router":
-        return router_main(argv[1:])
+        return router.main(argv[1:])
     args = parser.parse_args(argv)
     if args.command == "run":
         if args.workers < 0:
             run.error(f"--workers must be >= 0, got {args.workers}")
         return run_main(args, run)
-    from . import commands
-
     if args.command == "report":
-        return commands.report_main(args, rep)
+        return report_main(args, rep)
     if args.command == "surface":
-        return commands.surface_main(args, srf)
+        return surface_main(args, srf)
     if args.command == "compare-ik":
-        return commands.compare_ik_main(args, cik)
+        return compare_ik_main(args, cik)
     return EXIT_USAGE  # pragma: no cover
 
 
-def router_main(argv=None):
-    from .router import main as _router
+def report_main(args, parser):
+    """``approxik report``: the learning-curve figure and the Markdown table of an output folder."""
+    try:
+        png, svg, md, text = report(args.output_dir, args.out, args.thresholds)
+    except (FileNotFoundError, ValueError, KeyError) as exc:
+        return fail(parser, exc)
+    print(text)
+    print(f"wrote {png}, {svg}, {md}")
+    return EXIT_OK
 
-    return _router(argv)
+
+def _coordinator(cfg, out, job=None, progress=True, record=False):
+    resume = os.path.exists(os.path.join(out, JOURNAL))
+    return Coordinator(cfg, out, resume=resume, progress=progress, record=record, job=job)
+
+
+def _run(coord, args):
+    """Run a coordinator's job on this machine and write its outputs; True when it finished."""
+    install_stop_handlers(coord.stop_requested)
+    status = run_embedded(coord, args.workers, args.log_level)
+    coord.finish(status)
+    return status == "done"
+
+
+def surface_main(args, parser):
+    """``approxik surface``: learn ``--episodes`` episodes (run ``--run``), keep the best policy of every space,
+    sweep one weight."""
+    setup_logging(parser, args.log_level)
+    spaces = args.spaces or ["joint", "cartesian-approx", "cartesian-exact"]
+    out = args.out or os.path.join("out", f"surface-{args.problem}")
+    try:
+        offsets = parse_offsets(args.offsets)
+        if args.workers < 0:
+            raise ValueError(f"--workers must be >= 0, got {args.workers}")
+        if args.run < 0:
+            raise ValueError(f"--run must be >= 0, got {args.run}")
+        learn_cfg = ExperimentConfig(problem=args.problem, spaces=spaces, runs=args.run + 1,
+                                     episodes=args.episodes, cma=args.cma).validate()
+        for s in spaces:  # checked before the learning phase, not after it
+            n = approxik.make_problem(args.problem, s).n_weights
+            if not 0 <= args.weight_index < n:
+                raise ValueError(f"Expected --weight-index in [0, {n - 1}] for {s}, got {args.weight_index}")
+        os.makedirs(out, exist_ok=True)
+        learn = _coordinator(learn_cfg, os.path.join(out, "learn"), progress=not args.no_progress)
+    except (ValueError, OutputFolderError) as exc:
+        return fail(parser, exc)
+    if not _run(learn, args):
+        return EXIT_INTERRUPTED
+    base = {s: learn.experiment.runs[(s, args.run)].best_weights.tolist() for s in spaces}
+    try:
+        sweep_cfg = SweepConfig(problem=args.problem, spaces=spaces, weight_index=args.weight_index,
+                                offsets=offsets.tolist(), base_weights=base)
+        sweep = Sweep(sweep_cfg)
+        # one folder per sweep, so that other weights or offsets can be swept after the same learning phase
+        sweep_dir = os.path.join(out, f"sweep-w{args.weight_index}-{sweep.id[:8]}")
+        coord = _coordinator(sweep_cfg, sweep_dir, job=sweep, progress=not args.no_progress)
+    except (ValueError, OutputFolderError) as exc:
+        return fail(parser, exc)
+    if not _run(coord, args):
+        return EXIT_INTERRUPTED
+    rewards = {s: np.array(sweep.runs[(s, 0)].rewards) for s in spaces}
+    png, svg = plot_surface(args.problem, args.weight_index, offsets, rewards, os.path.join(out, "surface.png"))
+    write_surface(os.path.join(out, "surface.rrd"), args.problem, args.weight_index, offsets, rewards)
+    np.savez(os.path.join(out, "surface.npz"), offsets=offsets, **{s: r for s, r in rewards.items()})
+    for s in spaces:
+        r = rewards[s]
+        rough = np.abs(np.diff(r, 2)).mean()
+        print(f"{s:17s} reward at offset 0: {r[np.argmin(np.abs(offsets))]:.4g}, range {r.min():.4g} .. "
+              f"{r.max():.4g}, mean |second difference| {rough:.3g}")
+    print(f"wrote {png}, {svg}, {os.path.join(out, 'surface.rrd')}")
+    return EXIT_OK
+
+
+def compare_ik_main(args, parser):
+    """``approxik compare-ik``: approximate vs exact IK along a built-in trajectory (a figure and a table)."""
+    try:
+        poses = trajectory(args.trajectory, args.steps)
+    except ValueError as exc:
+        return fail(parser, exc)
+    results = compare_ik(poses)
+    path = args.out or os.path.join("out", f"compare-ik-{args.trajectory}.png")
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    png, svg = plot_compare_ik(args.trajectory, poses, results, path)
+    print(f"| {args.trajectory} ({len(poses)} waypoints) | mean position error (m) | max (m) | mean rotation error "
+          "(rad) | not reached | largest joint step (rad) |")
+    print("|---|---|---|---|---|---|")
+    for label, r in results.items():
+        step = np.abs(np.diff(r["joints"], axis=0)).max()
+        print(f"| {label} | {r['position_error'].mean():.4f} | {r['position_error'].max():.4f} | "
+              f"{r['rotation_error'].mean():.4f} | {100 * r['failed'].mean():.0f} % | {step:.3f} |")
+    print(f"wrote {png}, {svg}")
+    return EXIT_OK
 
 
 if __name__ == "__main__":

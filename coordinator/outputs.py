@@ -6,6 +6,8 @@ import platform
 
 import numpy as np
 
+from approxik.analysis import best_so_far_curves, sem
+
 from .journal import atomic_write
 
 __all__ = ["episode_table", "write_episodes", "summary", "write_summary", "SUMMARY_EPISODES", "sem"]
@@ -55,27 +57,6 @@ def write_episodes(path, config, records):
     pq.write_table(table, sink)
     atomic_write(path, sink.getvalue().to_pybytes())
     return cols
-
-
-def sem(values):
-    """Standard error of the mean (std with ddof = 1 over sqrt(n)); 0 for a single value."""
-    values = np.asarray(values, dtype=np.float64)
-    if len(values) < 2:
-        return 0.0
-    return float(np.std(values, ddof=1) / np.sqrt(len(values)))
-
-
-def best_so_far_curves(cols, space):
-    """Best-so-far reward per run of one space: array (n_runs, n_episodes) (runs of unequal length cut)."""
-    runs = {}
-    for s, run, ep, b in zip(cols["space"], cols["run"], cols["episode"], cols["best_so_far"]):
-        if s == space:
-            runs.setdefault(run, []).append((ep, b))
-    if not runs:
-        return np.zeros((0, 0))
-    curves = [np.array([b for _, b in sorted(v)]) for _, v in sorted(runs.items())]
-    n = min(len(c) for c in curves)
-    return np.array([c[:n] for c in curves])
 
 
 def summary(config, cols, wall_seconds, status, counters, versions=None, cma_effective=None):

@@ -24,12 +24,11 @@ from urllib.parse import urlparse
 import numpy as np
 
 import approxik
+from approxik.analysis import sem
 from approxik.problems._kinematic import pendulum_target
 from approxik.problems.pouring import R_FLANGE_BOTTLE
 from approxik.rotations import matrix_from_quaternion, quaternion_from_matrix
 from protocol.session import tcp_reachable
-
-from .outputs import sem
 
 __all__ = ["Recorder", "SPACE_COLORS", "visual_urdf", "next_segment", "write_surface"]
 

@@ -1,10 +1,17 @@
 """``approxik-router``: a Zenoh router (a Python session in router mode) that coordinator and workers connect to."""
 import argparse
-import signal
 import sys
 import threading
 
-from protocol.session import add_zenoh_arguments, open_session, session_endpoints
+from protocol.cli import (
+    add_log_argument,
+    add_zenoh_arguments,
+    install_stop_handlers,
+    setup_logging,
+)
+from protocol.session import open_session, session_endpoints
+
+__all__ = ["main"]
 
 
 def main(argv=None):
@@ -13,10 +20,11 @@ def main(argv=None):
     # loopback unless told otherwise: a router that other machines can reach is a decision (see "Securing a
     # cluster" in the README)
     add_zenoh_arguments(parser, "router", "tcp/127.0.0.1:7447")
+    add_log_argument(parser)
     args = parser.parse_args(argv)
+    setup_logging(parser, args.log_level)
     stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    install_stop_handlers(stop)
     try:
         session = open_session("router", args)
     except FileNotFoundError as exc:

@@ -1,4 +1,4 @@
-"""One way to open a Zenoh session for every approxik process, and the command-line options that configure it.
+"""One way to open a Zenoh session for every approxik process (its command-line options: :mod:`protocol.cli`).
 
 Coordinator and workers are clients of a router; the router listens. Multicast scouting and shared memory are
 always off and every endpoint is explicit; ``--zenoh-config FILE`` passes a complete Zenoh JSON5 configuration (TLS,
@@ -11,7 +11,7 @@ import socket
 import sys
 import threading
 
-__all__ = ["add_zenoh_arguments", "zenoh_config", "open_session", "open_session_waiting", "session_endpoints",
+__all__ = ["zenoh_config", "open_session", "open_session_waiting", "session_endpoints",
            "tcp_reachable", "SessionInterrupted", "SessionRefused"]
 
 log = logging.getLogger("approxik.session")
@@ -56,19 +56,6 @@ def _reachable(endpoint, timeout=1.0):
     except ValueError:
         return False
     return proto in ("tcp", "tls") and tcp_reachable(host.strip("[]"), port, timeout)
-
-
-def add_zenoh_arguments(parser, mode, default_endpoint=None):
-    """Add ``--connect`` (clients) or ``--listen`` (router), ``--zenoh-config`` and ``--namespace`` to a parser."""
-    flag = "--listen" if mode == "router" else "--connect"
-    env = "APPROXIK_LISTEN" if mode == "router" else "APPROXIK_CONNECT"
-    default = os.environ.get(env, default_endpoint)
-    parser.add_argument(flag, dest="endpoints", action="append", metavar="ENDPOINT",
-                        help=f"Zenoh endpoint, e.g. tcp/127.0.0.1:7447 (repeatable; default: ${env} or {default})")
-    parser.add_argument("--zenoh-config", metavar="FILE", help="a Zenoh JSON5 configuration file")
-    parser.add_argument("--namespace", default=os.environ.get("APPROXIK_NAMESPACE", "default"),
-                        help="key-expression namespace shared by one coordinator and its workers (default: default)")
-    parser.set_defaults(_default_endpoint=default)
 
 
 def zenoh_config(mode, endpoints=None, config_file=None, wait_for_router=False):
@@ -118,7 +105,7 @@ def session_endpoints(args):
 
 
 def open_session(mode, args, wait_for_router=False):
-    """Open a session from parsed command-line ``args`` (see :func:`add_zenoh_arguments`)."""
+    """Open a session from parsed command-line ``args`` (see :func:`protocol.cli.add_zenoh_arguments`)."""
     import zenoh
 
     return zenoh.open(zenoh_config(mode, session_endpoints(args), args.zenoh_config, wait_for_router))

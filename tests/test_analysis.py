@@ -139,7 +139,7 @@ def test_surface_through_the_service(tmp_path):
 
 def test_compare_ik_shows_why_the_approximate_ik_helps(tmp_path):
     from approxik.trajectories import trajectory
-    from coordinator.commands import compare_ik
+    from approxik.ik_comparison import compare_ik
 
     for name in ("line", "viapoint", "spiral"):
         poses = trajectory(name)

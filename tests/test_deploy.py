@@ -35,14 +35,14 @@ def _services():
 def _parsers():
     import argparse
 
-    from coordinator import cli, router
-    from protocol.session import add_zenoh_arguments
+    from coordinator import options, router
+    from protocol.cli import add_zenoh_arguments
     from worker import main as worker_main
 
     def coordinator_parser():
         p = argparse.ArgumentParser(prog="approxik-coordinator")
         add_zenoh_arguments(p, "client")
-        cli.add_experiment_arguments(p)
+        options.add_experiment_arguments(p)
         return p
 
     def worker_parser():
@@ -163,7 +163,8 @@ def test_sessions_use_no_shared_memory_and_the_config_file_endpoints():
     import argparse
     import json
 
-    from protocol.session import add_zenoh_arguments, session_endpoints, zenoh_config
+    from protocol.cli import add_zenoh_arguments
+    from protocol.session import session_endpoints, zenoh_config
 
     cfg = zenoh_config("client", ["tcp/127.0.0.1:1"])
     assert json.loads(cfg.get_json("transport/shared_memory/enabled")) is False

@@ -230,7 +230,7 @@ def test_damaged_journal_refuses_resume_unless_repaired(tmp_path):
 def test_disk_errors_name_the_file_and_say_how_to_continue(tmp_path, capsys):
     import errno
 
-    from coordinator import cli
+    from coordinator import options
     from coordinator.journal import DiskError
 
     cfg = small(runs=1, episodes=42, spaces=["joint"])
@@ -253,6 +253,6 @@ def test_disk_errors_name_the_file_and_say_how_to_continue(tmp_path, capsys):
 
     coord = Coordinator(cfg, str(tmp_path / "b"), progress=False)
     coord.journal._f = Full()
-    assert cli._serve_and_finish(Parser(), coord, coord.run_in_process) == cli.EXIT_ERROR
+    assert options.serve_and_finish(Parser(), coord, coord.run_in_process) == options.EXIT_ERROR
     err = capsys.readouterr().err
     assert "No space left on device" in err and "--resume" in err and "checkpoint.journal" in err

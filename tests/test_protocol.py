@@ -55,6 +55,44 @@ def test_round_trips():
         assert decode(encode(msg)) == msg
 
 
+def test_tasks_ask_for_trajectories_only_when_set():
+    assert "trajectory" not in msgpack.unpackb(encode(_task()), raw=False)  # off: as before on the wire
+    assert decode(encode(_task())).trajectory is False
+    assert decode(encode(_task(trajectory=True))).trajectory is True
+    lease = decode(encode(Lease(1, 30.0, [_task(trajectory=True), _task(index=6)], TOKEN)))
+    assert [t.trajectory for t in lease.tasks] == [True, False]
+    raw = msgpack.unpackb(encode(_task()), raw=False)
+    raw["trajectory"] = 1
+    with pytest.raises(MalformedMessage, match="'trajectory' must be bool"):
+        decode(msgpack.packb(raw, use_bin_type=True))
+
+
+def test_result_trajectories_round_trip_and_are_bounded():
+    joints = np.linspace(0, 1, 101 * 7).reshape(101, 7)
+    r = _result(trajectory={"joints": joints, "positions": joints[:, :3].copy()})
+    back = decode(encode(r))
+    assert set(back.trajectory) == {"joints", "positions"}
+    np.testing.assert_array_equal(back.trajectory["joints"], joints)  # float64, bit for bit
+    assert back.trajectory["positions"].shape == (101, 3) and decode(encode(_result())).trajectory == {}
+    good = msgpack.unpackb(encode(r), raw=False)
+    for bad, match in [({"joints": {"shape": [101, 7], "data": b"\0" * 8}}, "expected 707 float64 values"),
+                       ({"joints": {"shape": [-1], "data": b""}}, "shape must be"),
+                       ({"joints": {"shape": [1 << 11, 1 << 10], "data": b""}}, "more than"),
+                       ({"joints": [1, 2]}, "expected a map"),
+                       ({f"a{i}": {"shape": [0], "data": b""} for i in range(17)}, "at most 16 arrays")]:
+        data = dict(good, trajectory=bad)
+        with pytest.raises(MalformedMessage, match=match):
+            decode(msgpack.packb(data, use_bin_type=True))
+
+
+def test_rollout_trajectory_holds_what_the_recording_shows():
+    problem = approxik.make_problem("viapoint", "joint")
+    rollout = problem.rollout(np.zeros(problem.n_weights))
+    t = protocol.rollout_trajectory(rollout)
+    assert set(t) == {"joints", "positions"} and t["positions"].shape == (len(rollout.joints), 3)
+    assert rollout.reward == problem.evaluate(np.zeros(problem.n_weights))  # what a worker then reports
+
+
 def test_weights_travel_as_raw_little_endian_float64():
     t = _task()
     raw = msgpack.unpackb(encode(t), raw=False)

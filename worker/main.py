@@ -35,13 +35,13 @@ from protocol import (
     Wait,
     WorkRequest,
 )
-from protocol.cli import add_log_argument, install_stop_handlers, setup_logging
-from protocol.session import (
-    SessionInterrupted,
-    SessionRefused,
+from protocol.cli import (
+    add_log_argument,
     add_zenoh_arguments,
-    open_session_waiting,
+    install_stop_handlers,
+    setup_logging,
 )
+from protocol.session import SessionInterrupted, SessionRefused, open_session_waiting
 
 __all__ = ["Worker", "main"]
 

@@ -1,6 +1,9 @@
-"""Figures and tables: learning curves (the paper's figures a-c), reward surfaces (figure g), IK comparisons.
+"""Figures and tables from result files: learning curves (the paper's figures a-c), reward surfaces (figure g),
+IK comparisons, and the statistics they share with ``summary.json``.
 
-matplotlib is an optional dependency (``pip install approxik[report]``); it is imported only here.
+Pure: it reads an output folder (``episodes.parquet``, ``summary.json``) or arrays and writes figures and
+``report.md``. matplotlib is an optional dependency (``pip install approxik[report]``), imported only when a
+figure is drawn.
 """
 from __future__ import annotations
 
@@ -8,11 +11,10 @@ import json
 import os
 
 import numpy as np
+import pyarrow.parquet as pq
 
-from .outputs import best_so_far_curves, sem
-
-__all__ = ["report", "report_table", "plot_learning_curves", "plot_surface", "plot_compare_ik",
-           "DEFAULT_THRESHOLDS", "TABLE_EPISODES"]
+__all__ = ["report", "report_table", "plot_learning_curves", "plot_surface", "plot_compare_ik", "load",
+           "episodes_to_reach", "best_so_far_curves", "sem", "DEFAULT_THRESHOLDS", "TABLE_EPISODES"]
 
 SPACE_COLORS = {"joint": "#1f77b4", "cartesian-approx": "#2ca02c", "cartesian-exact": "#d62728"}
 SPACE_LABELS = {"joint": "joint space", "cartesian-approx": "Cartesian, approximate IK",
@@ -27,8 +29,29 @@ PAPER_AXES = {"viapoint": ("symlog", (-100, -5)), "obstacle": ("symlog", None), 
               "pouring": ("linear", None)}
 
 
+def sem(values):
+    """Standard error of the mean (std with ddof = 1 over sqrt(n)); 0 for a single value."""
+    values = np.asarray(values, dtype=np.float64)
+    if len(values) < 2:
+        return 0.0
+    return float(np.std(values, ddof=1) / np.sqrt(len(values)))
+
+
+def best_so_far_curves(cols, space):
+    """Best-so-far reward per run of one space: array (n_runs, n_episodes) (runs of unequal length cut)."""
+    runs = {}
+    for s, run, ep, b in zip(cols["space"], cols["run"], cols["episode"], cols["best_so_far"]):
+        if s == space:
+            runs.setdefault(run, []).append((ep, b))
+    if not runs:
+        return np.zeros((0, 0))
+    curves = [np.array([b for _, b in sorted(v)]) for _, v in sorted(runs.items())]
+    n = min(len(c) for c in curves)
+    return np.array([c[:n] for c in curves])
+
+
 def _plt():
-    try:
+    try:  # here, not at the top: matplotlib is optional and slow to import
         import matplotlib
 
         matplotlib.use("Agg")
@@ -50,8 +73,6 @@ def _save(plt, fig, path):
 
 def load(out_dir):
     """(summary dict, episode columns) of an experiment's output folder."""
-    import pyarrow.parquet as pq
-
     path = os.path.join(out_dir, "episodes.parquet")
     if not os.path.isfile(path):
         raise FileNotFoundError(f"No episodes.parquet in {out_dir}: is it an approxik output folder?")
@@ -134,10 +155,9 @@ def report(out_dir, fig_path=None, thresholds=None):
     png, svg = plot_learning_curves(summary, cols, fig_path)
     text = report_table(summary, cols, thresholds)
     md = os.path.join(out_dir, "report.md")
-    from .journal import atomic_write
-
     link = os.path.relpath(png, os.path.dirname(os.path.abspath(md)))
-    atomic_write(md, f"# Report\n\n![learning curves]({link})\n\n{text}")
+    with open(md, "w") as f:
+        f.write(f"# Report\n\n![learning curves]({link})\n\n{text}")
     return png, svg, md, text
 
 

@@ -1,0 +1,189 @@
+"""What ``approxik run`` and ``approxik-coordinator`` share: the experiment options, building the coordinator
+from them, and how a run ends (the summary lines and the exit code).
+
+Exit codes: 0 done, 2 bad input (nothing written), 3 done but some episodes failed every attempt (they are listed
+in ``summary.json``), 130 interrupted by SIGINT/SIGTERM (checkpoint and partial outputs written, resume with
+``--resume``), 1 other errors.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+from approxik.policies import kernels_compiled
+from protocol.cli import add_log_argument, setup_logging
+
+from .cmaes import PRESETS
+from .experiment import DEFAULT_EPISODES, ExperimentConfig
+from .journal import DiskError
+from .observers import silence
+from .scheduler import Scheduler
+from .service import JOURNAL, Coordinator, NamespaceBusy, OutputFolderError
+
+__all__ = ["EXIT_OK", "EXIT_ERROR", "EXIT_USAGE", "EXIT_FAILED_EPISODES", "EXIT_INTERRUPTED", "add_cma_argument",
+           "add_experiment_arguments", "experiment_config", "make_coordinator", "prepare", "finish",
+           "serve_and_finish", "say", "fail"]
+
+EXIT_OK, EXIT_ERROR, EXIT_USAGE, EXIT_FAILED_EPISODES, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
+
+
+def _override(text):
+    if "=" not in text:
+        raise argparse.ArgumentTypeError(f"expected KEY=VALUE (VALUE as JSON), got {text!r}")
+    key, value = text.split("=", 1)
+    try:
+        return key.strip(), json.loads(value)
+    except json.JSONDecodeError:
+        return key.strip(), value  # a bare string
+
+
+def add_cma_argument(group):
+    """``--cma {reference,pycma}``: the CMA-ES update rules."""
+    group.add_argument("--cma", choices=PRESETS, default="reference",
+                       help="CMA-ES update rules: 'reference' (the paper's experiments, default) or 'pycma' "
+                            "(pycma's own defaults)")
+
+
+def add_experiment_arguments(parser):
+    """The experiment options shared by ``approxik run`` and ``approxik-coordinator``."""
+    g = parser.add_argument_group("experiment")
+    g.add_argument("--problem", required=True, choices=("viapoint", "obstacle", "pendulum", "pouring"),
+                   help="viapoint, obstacle, pendulum or pouring")
+    g.add_argument("--space", action="append", dest="spaces", metavar="SPACE",
+                   help="policy space (repeatable; default: joint, cartesian-approx, cartesian-exact)")
+    g.add_argument("--runs", type=int, default=30, help="runs 0..R-1 per space, run r seeded with r (default: 30)")
+    g.add_argument("--episodes", type=int, default=None,
+                   help="episodes per run (default: the problem's budget: viapoint 2000, obstacle 2000, pendulum "
+                        "600, pouring 300)")
+    g.add_argument("--popsize", type=int, default=21, help="CMA-ES population size (default: 21)")
+    add_cma_argument(g)
+    g.add_argument("--set", action="append", type=_override, default=[], metavar="KEY=VALUE",
+                   help="override a problem setting, VALUE as JSON (e.g. --set penalty_vel=0)")
+    g.add_argument("--out", default=None, help="output folder (default: out/<problem>)")
+    g.add_argument("--resume", action="store_true", help="continue the experiment in --out")
+    g.add_argument("--resume-if-present", action="store_true",
+                   help="continue the experiment in --out if it has one, else start it (for restarting services)")
+    g.add_argument("--repair-journal", action="store_true",
+                   help="with --resume: if a record in the middle of the journal is damaged, keep a copy of the "
+                        "file and continue from the records before the damage")
+    g.add_argument("--failure-reward", type=float, default=-1e6,
+                   help="reward of an episode that failed --max-attempts times (default: -1e6)")
+    g.add_argument("--max-attempts", type=int, default=3, help="attempts per episode (default: 3)")
+    s = parser.add_argument_group("scheduling")
+    s.add_argument("--lease-timeout", type=float, default=60.0,
+                   help="seconds before a silent worker's lease is re-queued (default: 60)")
+    s.add_argument("--verify", type=float, default=0.0, metavar="FRACTION",
+                   help="share of episodes evaluated again by another worker before they count; a worker whose "
+                        "reward differs is no longer trusted (default: 0)")
+    s.add_argument("--batch", type=int, default=None,
+                   help="tasks per lease (default: adaptive, about 0.1 s of work per lease)")
+    s.add_argument("--no-progress", action="store_true", help="no progress bar")
+    r = parser.add_argument_group("recording")
+    r.add_argument("--no-recording", action="store_true", help="do not write recording.rrd")
+    r.add_argument("--viewer", action="store_true", help="also stream live to a newly spawned Rerun viewer")
+    r.add_argument("--viewer-url", metavar="URL",
+                   help="also stream live to a running Rerun viewer, e.g. rerun+http://127.0.0.1:9876/proxy")
+    add_log_argument(s)
+
+
+def experiment_config(args):
+    """ExperimentConfig from parsed arguments; raises ValueError on bad input."""
+    for key, flag in (("problem", "--problem"), ("space", "--space"), ("spaces", "--space")):
+        if key in dict(args.set):
+            raise ValueError(f"--set {key}=... is not a problem setting; use {flag}")
+    if args.out is not None and os.path.exists(args.out) and not os.path.isdir(args.out):
+        raise ValueError(f"--out {args.out} is a file; expected a folder (it is created when missing)")
+    episodes = args.episodes if args.episodes is not None else DEFAULT_EPISODES.get(args.problem, 2000)
+    cfg = ExperimentConfig(problem=args.problem, spaces=args.spaces or ["joint", "cartesian-approx", "cartesian-exact"],
+                           runs=args.runs, episodes=episodes, popsize=args.popsize, overrides=dict(args.set),
+                           failure_reward=args.failure_reward, max_attempts=args.max_attempts, cma=args.cma)
+    cfg.validate()
+    if not (0 < args.lease_timeout <= 7 * 24 * 3600):
+        raise ValueError(f"Expected --lease-timeout in (0, 604800] seconds, got {args.lease_timeout}")
+    if not (0.0 <= args.verify <= 1.0):
+        raise ValueError(f"Expected --verify in [0, 1], got {args.verify}")
+    if args.batch is not None and args.batch < 1:
+        raise ValueError(f"Expected --batch >= 1, got {args.batch}")
+    return cfg
+
+
+def make_coordinator(args, cfg):
+    """The Coordinator of parsed experiment arguments (resuming with --resume or --resume-if-present)."""
+    out = args.out or os.path.join("out", cfg.problem)
+    scheduler = Scheduler(max_attempts=cfg.max_attempts, lease_timeout=args.lease_timeout, batch_size=args.batch)
+    resume = args.resume or (args.resume_if_present and os.path.exists(os.path.join(out, JOURNAL)))
+    return Coordinator(cfg, out, resume=resume, scheduler=scheduler, progress=not args.no_progress,
+                       repair_journal=args.repair_journal, verify=args.verify,
+                       record=not args.no_recording, viewer=args.viewer, viewer_url=args.viewer_url)
+
+
+def finish(coord, status, out=sys.stdout):
+    """Write the outputs, print the summary lines; returns the exit code."""
+    data = coord.finish(status)
+    this = data["this_process"]
+    lines = [f"{status}: {data['episodes']} episodes in {data['wall_seconds']:.1f} s "
+             f"({data['episodes_per_second']:.0f} episodes/s) -> {coord.out_dir}"]
+    if data["processes"] > 1:
+        lines[0] += (f" (this process: {this['episodes']} episodes in {this['wall_seconds']:.1f} s, "
+                     f"{this['episodes_per_second']:.0f} episodes/s)")
+    for space, s in data["spaces"].items():
+        last = s["best_so_far"].get(str(coord.config.episodes)) or (list(s["best_so_far"].values()) or [None])[-1]
+        if last:
+            lines.append(f"  {space:17s} best-so-far {last['mean']:.4g} +- {last['sem']:.2g} (mean +- s.e.m. over "
+                         f"{s['runs']} runs)")
+    failed = data["failed_episodes"]
+    if failed:
+        lines.append(f"  {len(failed)} episode(s) failed every attempt and got --failure-reward "
+                     f"{coord.config.failure_reward if hasattr(coord.config, 'failure_reward') else ''} "
+                     f"(listed in summary.json)")
+    say("\n".join(lines), out)
+    if status != "done":
+        return EXIT_INTERRUPTED
+    return EXIT_FAILED_EPISODES if failed else EXIT_OK
+
+
+def say(text, out=None):
+    """Print a line to ``out`` (stdout); a closed pipe (``| head``, a killed ``| tee``) is not an error."""
+    out = sys.stdout if out is None else out
+    try:
+        print(text, file=out, flush=True)
+    except OSError:
+        silence(out)
+
+
+def prepare(parser, args):
+    """Logging, the ExperimentConfig and the Coordinator from parsed arguments; bad input ends the process with exit
+    code 2 and one line naming it."""
+    setup_logging(parser, args.log_level)
+    first_run = not kernels_compiled()
+    try:
+        cfg = experiment_config(args)
+        if first_run:
+            say(f"{parser.prog}: first run: compiling the numerical kernels (about a minute, once per "
+                "installation)", sys.stderr)
+        return cfg, make_coordinator(args, cfg)
+    except (ValueError, OutputFolderError, OSError) as exc:  # OSError: e.g. --out not writable
+        raise SystemExit(fail(parser, exc))
+
+
+def serve_and_finish(parser, coord, serve):
+    """Run ``serve()`` and write the outputs; the service's own failures end with one clear line."""
+    try:
+        return finish(coord, serve())
+    except NamespaceBusy as exc:
+        coord.release()
+        print(f"{parser.prog}: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except DiskError as exc:
+        coord.release()
+        print(f"{parser.prog}: error: {exc}. Every completed generation is in {coord.journal_path}: fix the disk "
+              "and run the same command with --resume to continue.", file=sys.stderr)
+        return EXIT_ERROR
+
+
+def fail(parser, message):
+    """Print ``<prog>: error: message`` to stderr; returns the usage exit code."""
+    print(f"{parser.prog}: error: {message}", file=sys.stderr)
+    return EXIT_USAGE

@@ -1,0 +1,237 @@
+"""The coordinator's pieces on their own: the output folder, the engine (in-process, no Zenoh), the observers and
+the server's handlers (fake queries, no Zenoh)."""
+import io
+import threading
+
+import numpy as np
+import pytest
+
+import protocol
+from approxik.problems import Problem
+from coordinator.engine import Engine, Job, Observer, evaluate_locally
+from coordinator.experiment import Experiment, ExperimentConfig
+from coordinator.folder import JOURNAL, OutputFolder, OutputFolderError
+from coordinator.observers import ProgressBar, Recording
+from coordinator.scheduler import Scheduler
+from coordinator.server import Server
+from coordinator.sweep import Sweep, SweepConfig
+
+
+def small(**kw):
+    d = dict(problem="viapoint", spaces=["joint"], runs=1, episodes=42, popsize=21)
+    d.update(kw)
+    return ExperimentConfig(**d)
+
+
+class Events(Observer):
+    """Collects what an engine tells its observers."""
+
+    def __init__(self):
+        self.episodes, self.generations, self.closed = [], [], False
+
+    def episode(self, engine, key, reward, trajectory):
+        self.episodes.append((key, reward, trajectory))
+
+    def generation(self, engine, record):
+        self.generations.append(record)
+
+    def close(self, engine):
+        self.closed = True
+
+
+# -- output folder ----------------------------------------------------------------------------------------------------
+def test_folder_lock_header_and_resume_checks(tmp_path):
+    cfg = small()
+    job_id = cfg.experiment_id
+    folder = OutputFolder(str(tmp_path), job_id, cfg)
+    assert folder.records == [] and folder.previous == {}
+    folder.open_journal()
+    with pytest.raises(OutputFolderError, match="in use by another coordinator"):
+        OutputFolder(str(tmp_path), job_id, cfg, resume=True)
+    folder.append({"space": "joint", "run": 0, "generation": 0, "digest": "d", "rewards": [1.0], "info": [{}]})
+    folder.journal.close()
+    folder.release()
+    with pytest.raises(OutputFolderError, match="already holds this experiment"):
+        OutputFolder(str(tmp_path), job_id, cfg)
+    with pytest.raises(OutputFolderError, match="not this one"):
+        OutputFolder(str(tmp_path), "another", cfg, resume=True)
+    with pytest.raises(OutputFolderError, match="no experiment journal"):
+        OutputFolder(str(tmp_path / "empty"), job_id, cfg, resume=True)
+    again = OutputFolder(str(tmp_path), job_id, cfg, resume=True)  # refusals released the lock
+    assert [r["rewards"] for r in again.records] == [[1.0]]  # the header is not a generation record
+    again.release()
+    assert (tmp_path / JOURNAL).exists()
+
+
+# -- engine -----------------------------------------------------------------------------------------------------------
+def test_engine_runs_a_job_in_process_and_tells_its_observers():
+    exp = Experiment(small())
+    journal, events = [], Events()
+    engine = Engine(exp, Scheduler(), journal=journal, observers=[events])
+    assert isinstance(exp, Job)
+    first = exp.runs[("joint", 0)].X.copy()
+    assert engine.run_in_process(threading.Event()) == "done" and engine.done
+    assert journal == exp.generation_records and len(journal) == 2 == len(events.generations)
+    assert len(events.episodes) == 42 and engine.episodes_this_process == 42
+    assert all(t == {} for _, _, t in events.episodes)  # no recording: tasks do not ask for trajectories
+    expected = [exp.problems["joint"].evaluate(x) for x in first]
+    assert journal[0]["rewards"] == expected
+    engine.close()
+    assert events.closed
+
+
+def test_engine_stops_when_asked():
+    engine = Engine(Experiment(small()), Scheduler())
+    stop = threading.Event()
+    stop.set()
+    assert engine.run_in_process(stop) == "interrupted" and engine.episodes_done == 0
+
+
+def test_in_process_trajectories_are_the_workers_and_keep_the_reward():
+    exp = Experiment(small())
+    events = Events()
+    engine = Engine(exp, Scheduler(), trajectories=True, observers=[events])
+    x = exp.runs[("joint", 0)].X[0].copy()
+    engine.run_in_process(threading.Event())
+    (key, reward, trajectory), *_ = events.episodes
+    assert key == ("joint", 0, 0, 0) and reward == exp.problems["joint"].evaluate(x)
+    rollout = exp.problems["joint"].rollout(x)
+    np.testing.assert_array_equal(trajectory["joints"], rollout.joints)
+    np.testing.assert_array_equal(trajectory["positions"], rollout.poses[:, :3])
+    task = protocol.Task("e", "joint", 0, 0, 0, 1, exp.problems["joint"].spec, "k", x, trajectory=True)
+    result = protocol.decode(protocol.encode(evaluate_locally(exp.problems["joint"], task, "w")))
+    np.testing.assert_array_equal(result.trajectory["joints"], rollout.joints)  # the same through the wire
+
+
+def test_engine_verification_distrusts_a_lying_worker():
+    exp = Experiment(small(episodes=21))
+    engine = Engine(exp, Scheduler(batch_size=21), verify=1.0)
+    lease_id, _, tasks, token = engine.scheduler.lease("liar", 21, 0.0, 2, 0.0)
+    for t in tasks:
+        res = protocol.Result(t.experiment, t.space, t.run, t.generation, t.index, t.attempt, "ok", -0.001, "",
+                              "liar", 0.0)
+        assert engine.handle_result(res, lease_id, token) == "accepted"  # held for a second opinion
+    assert engine.episodes_done == 0 and engine.scheduler.queued == 21
+    lease_id, _, tasks, token = engine.scheduler.lease("honest", 21, 0.0, 2, 0.0)
+    problem = exp.problems["joint"]
+    for t in tasks:
+        engine.handle_result(evaluate_locally(problem, t, "honest"), lease_id, token)
+    assert engine.untrusted == {"liar"}
+    while engine.scheduler.queued:  # second opinions that only "honest" could give: the engine's own
+        engine.verify_locally("honest")
+    assert engine.done and engine.counters["verified"] >= 1
+    assert engine.counters["mismatches"] >= 1
+    assert {i["worker"] for i in exp.generation_records[0]["info"]} <= {"honest", "coordinator"}
+
+
+def test_a_sweep_is_a_job_and_forgets_an_untrusted_workers_rewards():
+    cfg = SweepConfig(problem="viapoint", spaces=["joint"], weight_index=3, offsets=[-1.0, 0.0, 1.0],
+                      base_weights={"joint": [0.0] * 350})
+    sweep = Sweep(cfg)
+    assert isinstance(sweep, Job)
+    engine = Engine(sweep, Scheduler(batch_size=2))
+    lease_id, _, tasks, token = engine.scheduler.lease("w", 2, 0.0, 1, 0.0)
+    for t in tasks:
+        engine.handle_result(evaluate_locally(sweep.problems["joint"], t, "w"), lease_id, token)
+    assert [t.index for t in sweep.unrecord_by("w")] == [0, 1]
+    assert sweep.runs[("joint", 0)].rewards == [None, None, None]
+
+
+# -- observers --------------------------------------------------------------------------------------------------------
+def test_progress_bar_counts_episodes():
+    stream = io.StringIO()
+    bar = ProgressBar("viapoint", ["joint"], stream=stream)
+    engine = Engine(Experiment(small()), Scheduler(), observers=[bar])
+    engine.run_in_process(threading.Event())
+    assert bar.bar.n == 42 and "workers 0" in bar.postfix(engine)
+    engine.close()
+    assert "42/42" in stream.getvalue()
+
+
+class FakeRecorder:
+    def __init__(self, spaces):
+        self.best = {s: -np.inf for s in spaces}
+        self.improvements, self.generations = [], 0
+
+    def generation(self, space, run, generation, best_so_far):
+        self.generations += 1
+
+    def improved(self, space, run, episode, reward, trajectory):
+        self.best[space] = reward
+        self.improvements.append((space, episode, reward, trajectory))
+
+    def service(self, elapsed, rate, workers):
+        pass
+
+    def close(self):
+        pass
+
+
+def test_recording_shows_the_returned_trajectory_and_runs_no_rollout(monkeypatch):
+    exp = Experiment(small(runs=2))
+    recorder = FakeRecorder(["joint"])
+    engine = Engine(exp, Scheduler(), trajectories=True)
+    engine.observers.append(Recording(recorder, engine))
+    returned = {}
+
+    def evaluating(problem, task, worker):  # stands in for the workers: what they returned, by episode
+        result = evaluate_locally(problem, task, worker)
+        returned[task.key] = result.trajectory
+        return result
+
+    rollouts = [0]
+    original = Problem.rollout
+
+    def counting(self, weights):
+        rollouts[0] += 1
+        return original(self, weights)
+
+    monkeypatch.setattr(Problem, "rollout", counting)
+    while not engine.done:
+        lease_id, _, tasks, token = engine.scheduler.lease("w", 1 << 30, 0.0, 1, 0.0)
+        for t in tasks:
+            engine.handle_result(evaluating(exp.problems["joint"], t, "w"), lease_id, token)
+    assert rollouts[0] == 84  # one per episode, none for the recording
+    assert recorder.generations == 4 and recorder.improvements
+    for space, episode, reward, trajectory in recorder.improvements:
+        (key,) = [k for k, t in returned.items() if t is trajectory]  # the trajectory a worker returned
+        assert exp.runs[(space, key[1])].history[episode - 1] == reward  # ... for the improving episode
+
+
+# -- server -----------------------------------------------------------------------------------------------------------
+class Query:
+    """What the server's handlers use of a Zenoh query."""
+
+    def __init__(self, message, key="approxik/t/lease"):
+        payload = protocol.encode(message)
+        self.payload = type("P", (), {"to_bytes": lambda _: payload})()
+        self.key_expr = key
+        self.replies = []
+
+    def reply(self, key, data):
+        self.replies.append(protocol.decode(data))
+
+    def reply_err(self, data):
+        self.replies.append(data)
+
+    def drop(self):
+        pass
+
+
+def test_server_leases_tasks_that_ask_for_trajectories_and_applies_results():
+    exp = Experiment(small(episodes=21))
+    engine = Engine(exp, Scheduler(batch_size=21), trajectories=True)
+    server = Server(engine)
+    held = []
+    q = Query(protocol.WorkRequest("w0", 64, 0.0))
+    server._on_lease(q, held, 0.0)
+    assert server._serve_held(held, 0.0, 1.0) == [] and "w0" in engine.live_workers
+    (lease,) = q.replies
+    assert isinstance(lease, protocol.Lease) and all(t.trajectory for t in lease.tasks)
+    results = [evaluate_locally(exp.problems["joint"], t, "w0") for t in lease.tasks]
+    r = Query(protocol.ResultBatch("w0", lease.lease_id, results, lease.token), "approxik/t/results")
+    server._on_results(r)
+    assert r.replies[0] == protocol.Ack(21, 0, 0) and engine.done
+    idle = Query(protocol.WorkRequest("w0", 64, 0.0))
+    server._on_lease(idle, held, 0.0)
+    assert server._serve_held(held, 0.0, 1.0) == [] and isinstance(idle.replies[0], protocol.Wait)
