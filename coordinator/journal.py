@@ -7,6 +7,7 @@ ignores and appending truncates. ``fsync`` (protection against a crash of the ma
 ``fsync_interval`` seconds and on close.
 """
 import os
+import shutil
 import struct
 import tempfile
 import time
@@ -134,8 +135,6 @@ def repair_journal(path):
 
     Returns (records, valid_length, copy path).
     """
-    import shutil
-
     records, pos, _ = scan_journal(path)
     n = 1
     while os.path.exists(f"{path}.damaged-{n}"):

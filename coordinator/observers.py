@@ -6,6 +6,7 @@ import sys
 import time
 
 import numpy as np
+from tqdm import tqdm
 
 from .engine import Observer
 
@@ -41,12 +42,8 @@ class ProgressBar(Observer):
     def _start(self, engine):
         self._want = False
         try:
-            from tqdm import tqdm
-
             self.bar = tqdm(total=engine.job.total_episodes, initial=engine.episodes_done - 1, unit="ep",
                             dynamic_ncols=True, desc=self.desc, file=self.stream)
-        except ImportError:  # pragma: no cover
-            self.bar = None
         except OSError:
             self._drop()
 

@@ -3,11 +3,17 @@ from __future__ import annotations
 
 import json
 import platform
+from importlib.metadata import PackageNotFoundError, version
 
+import msgpack
 import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
 
+import approxik
 from approxik.analysis import best_so_far_curves, sem
 
+from .cmaes import cma
 from .journal import atomic_write
 
 __all__ = ["episode_table", "write_episodes", "summary", "write_summary", "SUMMARY_EPISODES", "sem"]
@@ -45,9 +51,6 @@ def episode_table(config, records):
 
 def write_episodes(path, config, records):
     """Write ``episodes.parquet`` atomically."""
-    import pyarrow as pa
-    import pyarrow.parquet as pq
-
     cols = episode_table(config, records)
     types = {"run": pa.int32(), "generation": pa.int32(), "candidate": pa.int32(), "episode": pa.int32(),
              "reward": pa.float64(), "best_so_far": pa.float64(), "eval_seconds": pa.float64(),
@@ -62,8 +65,6 @@ def write_episodes(path, config, records):
 def summary(config, cols, wall_seconds, status, counters, versions=None, cma_effective=None):
     """The summary dict: options, versions, the effective CMA-ES settings, per-space statistics, timing and fault
     counters."""
-    import approxik
-
     spaces = {}
     for space in config.spaces:
         curves = best_so_far_curves(cols, space)
@@ -99,14 +100,6 @@ def summary(config, cols, wall_seconds, status, counters, versions=None, cma_eff
 
 
 def _versions():
-    from importlib.metadata import PackageNotFoundError, version
-
-    import msgpack
-
-    import approxik
-
-    from .cmaes import cma
-
     v = {"python": platform.python_version(), "approxik": approxik.__version__, "numpy": np.__version__,
          "cma": cma.__version__, "msgpack": ".".join(map(str, msgpack.version))}
     for dist in ("eclipse-zenoh", "numba", "scipy", "pybullet", "pin", "rerun-sdk"):

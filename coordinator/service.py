@@ -94,10 +94,6 @@ class Coordinator:
         return self.engine.untrusted
 
     @property
-    def live_workers(self):
-        return self.engine.live_workers
-
-    @property
     def verify(self):
         return self.engine.verify
 

@@ -22,6 +22,9 @@ import sys
 import threading
 import time
 from collections import OrderedDict
+from concurrent.futures import ThreadPoolExecutor
+
+import zenoh
 
 import protocol
 from protocol import (
@@ -84,8 +87,6 @@ class Worker:
 
     # -- the coordinator this worker follows ----------------------------------------------------------------------
     def _on_coordinator(self, sample):
-        import zenoh
-
         zid = str(sample.key_expr).rsplit("/", 1)[-1]
         if sample.kind == zenoh.SampleKind.PUT:
             if zid not in self._coordinators:
@@ -109,7 +110,7 @@ class Worker:
         return self._last_spec[1]
 
     def _problem(self, task):
-        import approxik
+        import approxik  # here, not at the top: it takes over half a second, which `--help` need not wait for
 
         key = self._digest(task.spec)  # never the sender's spec_key: a wrong key must not poison the cache
         p = self._problems.get(key)
@@ -156,8 +157,6 @@ class Worker:
     def _get(self, key, payload, timeout):
         """The followed coordinator's reply to a query: (payload, None), (None, error text) or (None, "no
         coordinator"). Replies of every other session are ignored and counted."""
-        import zenoh
-
         zid = self.followed()
         if zid is None:
             return None, "no coordinator"
@@ -233,8 +232,6 @@ class Worker:
         While a lease is evaluated the next one is already requested and the previous results are being sent
         (by two helper threads), so messaging overlaps with the rollouts.
         """
-        from concurrent.futures import ThreadPoolExecutor
-
         token = self.session.liveliness().declare_token(self.keys.worker_alive(self.worker_id))
         watch = self.session.liveliness().declare_subscriber(self.keys.coordinators_alive, self._on_coordinator,
                                                              history=True)
