@@ -266,7 +266,7 @@ class RunState:
 
 
 class Experiment:
-    """All runs of an experiment and the rewards they received."""
+    """All runs of an experiment and the rewards they received (a :class:`coordinator.engine.Job`)."""
 
     def __init__(self, config):
         self.config = config.validate()

@@ -184,6 +184,10 @@ class Worker:
     def _send_results(self, lease, results):
         lease_id, token = lease
         payload = protocol.encode(ResultBatch(self.worker_id, lease_id, results, token))
+        if len(payload) > protocol.MAX_MESSAGE_BYTES and len(results) > 1:
+            # trajectories make results large: a big lease's results go in several batches the coordinator accepts
+            half = len(results) // 2
+            return self._send_results(lease, results[:half]) & self._send_results(lease, results[half:])
         for attempt in range(5):
             data, err = self._get(self.keys.results, payload, timeout=10.0)
             if data is not None:
