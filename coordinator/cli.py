@@ -1,10 +1,6 @@
 """``approxik``: experiments on this machine (``run``), reward surfaces (``surface``), reports (``report``), IK
 comparisons (``compare-ik``); ``approxik coordinator`` and ``approxik router`` are ``approxik-coordinator`` and
-``approxik-router``.
-
-Exit codes: 0 done, 2 bad input (nothing written), 3 done but some episodes failed every attempt (they are listed
-in ``summary.json``), 130 interrupted by SIGINT/SIGTERM (checkpoint and partial outputs written, resume with
-``--resume``), 1 other errors.
+``approxik-router``. Exit codes: see :mod:`coordinator.options`.
 """
 from __future__ import annotations
 
@@ -22,6 +18,7 @@ from protocol.cli import add_log_argument, install_stop_handlers, setup_logging
 
 from . import router
 from .experiment import ExperimentConfig
+from .folder import JOURNAL, OutputFolderError
 from .launcher import run_embedded
 from .main import main as coordinator_main
 from .options import (
@@ -35,7 +32,7 @@ from .options import (
     serve_and_finish,
 )
 from .recording import write_surface
-from .service import JOURNAL, Coordinator, OutputFolderError
+from .service import Coordinator
 from .sweep import Sweep, SweepConfig, parse_offsets
 
 __all__ = ["main"]

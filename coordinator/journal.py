@@ -183,9 +183,3 @@ class Journal:
                     self._f.close()
                 except OSError:
                     pass
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()

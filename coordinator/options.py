@@ -17,10 +17,12 @@ from protocol.cli import add_log_argument, setup_logging
 
 from .cmaes import PRESETS
 from .experiment import DEFAULT_EPISODES, ExperimentConfig
+from .folder import JOURNAL, OutputFolderError
 from .journal import DiskError
 from .observers import silence
 from .scheduler import Scheduler
-from .service import JOURNAL, Coordinator, NamespaceBusy, OutputFolderError
+from .server import NamespaceBusy
+from .service import Coordinator
 
 __all__ = ["EXIT_OK", "EXIT_ERROR", "EXIT_USAGE", "EXIT_FAILED_EPISODES", "EXIT_INTERRUPTED", "add_cma_argument",
            "add_experiment_arguments", "experiment_config", "make_coordinator", "prepare", "finish",

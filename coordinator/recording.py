@@ -1,4 +1,5 @@
-"""The Rerun recording of an experiment (``recording.rrd`` in its output folder), written by the coordinator.
+"""The Rerun recording of an experiment (``recording.rrd`` in its output folder), written by the coordinator, and
+of a reward surface (``surface.rrd``, :func:`write_surface`).
 
 Entities and timelines:
 
@@ -10,8 +11,9 @@ Entities and timelines:
   radius, start and goal frames, the pendulum bob and its target), static;
 * ``/robot-<space>/...``: the robot (URDF with meshes), animated on the ``step`` timeline along the best episode of
   the space so far, and ``/scene/paths/<space>``: that episode's end-effector path, in the space's colour; both are
-  logged again (at the ``episode`` of the improvement) whenever a run of the space finds a better episode;
-* ``/log``: text events (improvements, failures).
+  logged again (at the ``episode`` of the improvement) whenever a run of the space finds a better episode, from the
+  trajectory its evaluation returned (see :func:`protocol.rollout_trajectory`);
+* ``/log``: text events (improvements).
 
 The default blueprint shows the learning curves and the 3D view side by side.
 """

@@ -15,13 +15,13 @@ import time
 
 from .engine import Engine
 from .experiment import Experiment, ExperimentConfig
-from .folder import JOURNAL, RECORDING, OutputFolder, OutputFolderError
+from .folder import RECORDING, OutputFolder, OutputFolderError
 from .observers import ProgressBar, Recording
 from .recording import Recorder, next_segment
 from .scheduler import Scheduler
-from .server import NamespaceBusy, Server
+from .server import Server
 
-__all__ = ["Coordinator", "OutputFolderError", "NamespaceBusy", "JOURNAL"]
+__all__ = ["Coordinator", "OutputFolderError"]
 
 
 class Coordinator:
