@@ -26,10 +26,7 @@ from protocol import Task
 
 from . import cmaes
 
-__all__ = ["ExperimentConfig", "RunState", "Experiment", "DEFAULT_EPISODES"]
-
-#: Episodes per run of the reference experiments.
-DEFAULT_EPISODES = {"viapoint": 2000, "obstacle": 2000, "pendulum": 600, "pouring": 300}
+__all__ = ["ExperimentConfig", "RunState", "Experiment"]
 
 
 @dataclass
@@ -266,7 +263,7 @@ class RunState:
 
 
 class Experiment:
-    """All runs of an experiment and the rewards they received."""
+    """All runs of an experiment and the rewards they received (a :class:`coordinator.engine.Job`)."""
 
     def __init__(self, config):
         self.config = config.validate()

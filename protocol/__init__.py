@@ -25,6 +25,7 @@ from .messages import (
     encode,
     encode_weights,
     new_token,
+    rollout_trajectory,
 )
 
 __all__ = [
@@ -55,4 +56,5 @@ __all__ = [
     "encode",
     "encode_weights",
     "new_token",
+    "rollout_trajectory",
 ]

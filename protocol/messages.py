@@ -34,6 +34,7 @@ __all__ = [
     "MalformedMessage",
     "InvalidTask",
     "EpisodeKey",
+    "rollout_trajectory",
     "Kind",
     "Status",
     "STATUS_OK",
@@ -77,8 +78,11 @@ MAX_NAME = 64
 MAX_WORKER = 128
 #: Length of a lease token (hex characters).
 TOKEN_HEX = 32
-#: Most arrays in a result's trajectory.
-MAX_ARRAYS = 16
+#: Most arrays in a result's trajectory, most dimensions and values of one array, longest array name.
+MAX_TRAJECTORY_ARRAYS = 16
+MAX_TRAJECTORY_NDIM = 4
+MAX_TRAJECTORY_VALUES = 1 << 20
+MAX_ARRAY_NAME = 64
 
 
 class Kind(enum.StrEnum):
@@ -340,19 +344,64 @@ class Spec(_Field):
         return shared[key]
 
 
+class Flag(_Field):
+    """A bool that is on the wire only when true (missing means false), so that messages without it keep their
+    bytes."""
+
+    types = (bool,)
+
+    def put(self, out, name, value, shared):
+        if value:
+            out[name] = True
+
+    def take(self, d, name, where, shared):
+        value = d.get(name, False)
+        if not isinstance(value, bool):
+            raise MalformedMessage(f"{where}: field {name!r} must be bool, got {type(value).__name__}")
+        return value
+
+
 class Arrays(_Field):
-    """A map of at most ``limit`` named arrays; optional on the wire (missing means none)."""
+    """A map of at most :data:`MAX_TRAJECTORY_ARRAYS` named float64 arrays, each ``{"shape": [...], "data":
+    little-endian bytes}`` on the wire (at most :data:`MAX_TRAJECTORY_NDIM` dimensions and
+    :data:`MAX_TRAJECTORY_VALUES` values); optional on the wire (missing means none)."""
 
     types = (dict,)
 
-    def __init__(self, limit=MAX_ARRAYS):
-        self.limit = limit
+    def to_wire(self, value):
+        out = {}
+        for key, values in value.items():
+            a = np.ascontiguousarray(values, dtype="<f8")
+            out[str(key)] = {"shape": list(a.shape), "data": a.tobytes()}
+        return out
 
     def take(self, d, name, where, shared):
         value = d.get(name, {})
-        if not isinstance(value, dict) or len(value) > self.limit:
-            raise MalformedMessage(f"{where}: field {name!r} must be a map of at most {self.limit} arrays")
-        return value
+        if not isinstance(value, dict) or len(value) > MAX_TRAJECTORY_ARRAYS:
+            raise MalformedMessage(f"{where}: field {name!r} must be a map of at most {MAX_TRAJECTORY_ARRAYS} "
+                                   "arrays")
+        out = {}
+        for key, entry in value.items():
+            if not isinstance(key, str) or len(key) > MAX_ARRAY_NAME:
+                raise MalformedMessage(f"{where}: {name} names must be strings of at most {MAX_ARRAY_NAME} "
+                                       "characters")
+            at = f"{where}, {name} {_short(key)!r}"
+            if not isinstance(entry, dict):
+                raise MalformedMessage(f"{at}: expected a map, got {type(entry).__name__}")
+            shape = _typed(entry, "shape", (list,), at)
+            if len(shape) > MAX_TRAJECTORY_NDIM or not all(
+                    isinstance(n, int) and not isinstance(n, bool) and 0 <= n <= MAX_TRAJECTORY_VALUES for n in shape):
+                raise MalformedMessage(f"{at}: shape must be at most {MAX_TRAJECTORY_NDIM} sizes in "
+                                       f"[0, {MAX_TRAJECTORY_VALUES}]")
+            size = math.prod(shape)
+            if size > MAX_TRAJECTORY_VALUES:
+                raise MalformedMessage(f"{at}: more than {MAX_TRAJECTORY_VALUES} values")
+            data = _typed(entry, "data", (bytes,), at)
+            if len(data) != 8 * size:
+                raise MalformedMessage(f"{at}: expected {size} float64 values ({8 * size} bytes), got "
+                                       f"{len(data)} bytes")
+            out[key] = np.frombuffer(data, dtype="<f8").astype(np.float64).reshape(shape)
+        return out
 
 
 class Messages(_Field):
@@ -458,7 +507,8 @@ class Task:
     """One episode to evaluate: candidate ``index`` of ``generation`` of CMA-ES run ``run`` in ``space``.
 
     ``spec`` is the complete problem spec (see :func:`approxik.problem_from_spec`); ``spec_key`` a short digest of
-    it that workers use to cache built problems.
+    it that workers use to cache built problems. ``trajectory`` asks the worker to return what the recording of a
+    best episode shows (see :func:`rollout_trajectory`) with the result; it is on the wire only when set.
     """
 
     experiment: str = wire(Text(MAX_NAME))
@@ -470,6 +520,7 @@ class Task:
     spec: dict = wire(Spec(key="spec_key"))
     spec_key: str = wire(Text(MAX_NAME))
     weights: np.ndarray = wire(Weights())
+    trajectory: bool = wire(Flag(), default=False)
 
     @property
     def key(self):
@@ -535,7 +586,8 @@ class WorkRequest:
 
 @message(Kind.RESULT)
 class Result:
-    """The outcome of one task. ``trajectory`` optionally holds compact arrays (name -> float32 bytes + shape).
+    """The outcome of one task. ``trajectory`` holds the arrays of :func:`rollout_trajectory` (name -> float64
+    array) when the task asked for them, else nothing.
 
     ``reward`` is finite for every status (0 for an error result).
     """
@@ -577,6 +629,18 @@ class Ack:
     accepted: int = wire(Count(MAX_INT63))
     duplicates: int = wire(Count(MAX_INT63))
     rejected: int = wire(Count(MAX_INT63), default=0)
+
+
+def rollout_trajectory(rollout):
+    """What the recording of a best episode shows, from an executed episode (an :class:`approxik.Rollout`):
+    ``joints`` (n_steps, 7) [rad], the end-effector ``positions`` (n_steps, 3) [m] and, for pouring, where the
+    ``marbles`` ended (n_marbles, 3) [m]. Workers and the coordinator's own evaluations both use it, so that a
+    recording does not depend on where an episode ran."""
+    out = {"joints": np.asarray(rollout.joints, dtype=np.float64),
+           "positions": np.asarray(rollout.poses, dtype=np.float64)[:, :3]}
+    if "marbles" in rollout.info:
+        out["marbles"] = np.asarray(rollout.info["marbles"], dtype=np.float64)
+    return out
 
 
 # --- encoding and decoding -------------------------------------------------------------------------------------------

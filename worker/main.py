@@ -22,6 +22,9 @@ import sys
 import threading
 import time
 from collections import OrderedDict
+from concurrent.futures import ThreadPoolExecutor
+
+import zenoh
 
 import protocol
 from protocol import (
@@ -35,13 +38,13 @@ from protocol import (
     Wait,
     WorkRequest,
 )
-from protocol.cli import add_log_argument, install_stop_handlers, setup_logging
-from protocol.session import (
-    SessionInterrupted,
-    SessionRefused,
+from protocol.cli import (
+    add_log_argument,
     add_zenoh_arguments,
-    open_session_waiting,
+    install_stop_handlers,
+    setup_logging,
 )
+from protocol.session import SessionInterrupted, SessionRefused, open_session_waiting
 
 __all__ = ["Worker", "main"]
 
@@ -84,8 +87,6 @@ class Worker:
 
     # -- the coordinator this worker follows ----------------------------------------------------------------------
     def _on_coordinator(self, sample):
-        import zenoh
-
         zid = str(sample.key_expr).rsplit("/", 1)[-1]
         if sample.kind == zenoh.SampleKind.PUT:
             if zid not in self._coordinators:
@@ -109,7 +110,7 @@ class Worker:
         return self._last_spec[1]
 
     def _problem(self, task):
-        import approxik
+        import approxik  # here, not at the top: it takes over half a second, which `--help` need not wait for
 
         key = self._digest(task.spec)  # never the sender's spec_key: a wrong key must not poison the cache
         p = self._problems.get(key)
@@ -125,18 +126,24 @@ class Worker:
     def evaluate(self, task):
         """Run one task; never raises (errors become error results)."""
         t0 = time.perf_counter()
+        trajectory = {}
         try:
-            reward = float(self._problem(task).evaluate(task.weights))
+            problem = self._problem(task)
+            if task.trajectory:  # the same reward as evaluate(), plus what the recording shows
+                rollout = problem.rollout(task.weights)
+                reward, trajectory = float(rollout.reward), protocol.rollout_trajectory(rollout)
+            else:
+                reward = float(problem.evaluate(task.weights))
             status, error = STATUS_OK, ""
         except Exception as exc:  # a bad spec or a crash inside the rollout: report it, keep serving
-            reward, status, error = 0.0, STATUS_ERROR, f"{type(exc).__name__}: {exc}"
+            reward, status, error, trajectory = 0.0, STATUS_ERROR, f"{type(exc).__name__}: {exc}", {}
             log.warning("task %s failed: %s", task.key, error)
         dt = time.perf_counter() - t0
         self.evaluated += 1
         # running average of the evaluation time, for the coordinator's batch sizes
         self.seconds_per_task = dt if self.seconds_per_task == 0 else 0.8 * self.seconds_per_task + 0.2 * dt
         return Result(task.experiment, task.space, task.run, task.generation, task.index, task.attempt, status,
-                      reward, error, self.worker_id, dt)
+                      reward, error, self.worker_id, dt, trajectory)
 
     def _error_result(self, exc):
         """The error result answering an :class:`protocol.InvalidTask`, or None when its episode is unknown."""
@@ -149,8 +156,6 @@ class Worker:
     def _get(self, key, payload, timeout):
         """The followed coordinator's reply to a query: (payload, None), (None, error text) or (None, "no
         coordinator"). Replies of every other session are ignored and counted."""
-        import zenoh
-
         zid = self.followed()
         if zid is None:
             return None, "no coordinator"
@@ -178,6 +183,10 @@ class Worker:
     def _send_results(self, lease, results):
         lease_id, token = lease
         payload = protocol.encode(ResultBatch(self.worker_id, lease_id, results, token))
+        if len(payload) > protocol.MAX_MESSAGE_BYTES and len(results) > 1:
+            # trajectories make results large: a big lease's results go in several batches the coordinator accepts
+            half = len(results) // 2
+            return self._send_results(lease, results[:half]) & self._send_results(lease, results[half:])
         for attempt in range(5):
             data, err = self._get(self.keys.results, payload, timeout=10.0)
             if data is not None:
@@ -226,8 +235,6 @@ class Worker:
         While a lease is evaluated the next one is already requested and the previous results are being sent
         (by two helper threads), so messaging overlaps with the rollouts.
         """
-        from concurrent.futures import ThreadPoolExecutor
-
         token = self.session.liveliness().declare_token(self.keys.worker_alive(self.worker_id))
         watch = self.session.liveliness().declare_subscriber(self.keys.coordinators_alive, self._on_coordinator,
                                                              history=True)
