@@ -67,6 +67,10 @@ class Job(Protocol):
         """Store one episode's reward; returns (journal record of the completed generation or None, new tasks).
         Raises ValueError or KeyError for an episode that is not outstanding."""
 
+    def poll(self, timeout=0.0) -> list:
+        """Tasks that became ready since the last call (an experiment's next generations, asked by its strategy
+        pool); waits up to ``timeout`` seconds for the first."""
+
     def unrecord_by(self, worker) -> list:
         """Forget the rewards of the current generations that ``worker`` delivered; returns their tasks."""
 
@@ -185,8 +189,7 @@ class Engine:
         if rec is not None:
             if self.journal is not None:
                 self.journal.append(rec)
-            if new_tasks:
-                self._queue(new_tasks)
+            self._queue(list(new_tasks) + self.job.poll())
             for observer in self.observers:
                 observer.generation(self, rec)
 
@@ -223,6 +226,13 @@ class Engine:
             self._record(outcome.key, failure_reward,
                          {"status": "failed", "worker": "", "eval_seconds": 0.0, "attempts": len(outcome.errors),
                           "error": outcome.errors[-1][:500]})
+
+    def pump(self, timeout=0.0):
+        """Queue the tasks the job has made ready (the next generations of runs whose strategies live in engine
+        processes); returns how many."""
+        tasks = self.job.poll(timeout)
+        self._queue(tasks)
+        return len(tasks)
 
     def handle_result(self, result, lease_id=None, token=None):
         """Apply one worker result (a :class:`protocol.Result`) claimed to answer lease ``lease_id`` with
@@ -303,8 +313,9 @@ class Engine:
             if stop.is_set():
                 return "interrupted"
             lease = self.scheduler.lease(IN_PROCESS, 1 << 30, 0.0, 1, time.monotonic())
-            if lease is None:
-                raise RuntimeError("No tasks queued but the experiment is not done")  # pragma: no cover
+            if lease is None:  # every run waits for its next generation from the strategy pool
+                self.pump(timeout=1.0)
+                continue
             lease_id, _, tasks, token = lease
             for task in tasks:
                 deliver(evaluate_locally(self.job.problems[task.space], task, IN_PROCESS), lease_id, token)

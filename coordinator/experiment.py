@@ -25,6 +25,7 @@ import approxik
 from protocol import Task
 
 from . import cmaes
+from .strategies import Strategies, candidates_digest, make_pool
 
 __all__ = ["ExperimentConfig", "RunState", "Experiment"]
 
@@ -114,35 +115,17 @@ class ExperimentConfig:
         return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
-def single_threaded_blas():
-    """Context in which BLAS/LAPACK use one thread.
-
-    CMA-ES's eigendecompositions give results that differ in the last bits with the number of BLAS threads, which
-    would make runs depend on the environment (OPENBLAS_NUM_THREADS) of the coordinator process.
-    """
-    global _BLAS
-    if _BLAS is None:
-        from threadpoolctl import ThreadpoolController
-
-        _BLAS = ThreadpoolController()  # scanning the loaded libraries is slow: do it once
-    return _BLAS.limit(limits=1, user_api="blas")
-
-
-_BLAS = None
-
-
 def spec_key(spec):
     """Short digest of a problem spec, used by workers to cache built problems."""
     return hashlib.sha256(json.dumps(spec, sort_keys=True, separators=(",", ":")).encode()).hexdigest()[:16]
 
 
-def candidates_digest(X):
-    """Digest of a generation's candidate matrix (checks that a replay reproduces the recorded asks)."""
-    return hashlib.sha256(np.ascontiguousarray(X, dtype="<f8").tobytes()).hexdigest()[:16]
-
-
 class RunState:
-    """One CMA-ES run: its optimizer, the current generation's candidates and the rewards received so far."""
+    """One CMA-ES run's bookkeeping: the current generation's candidates and the rewards received so far.
+
+    Its strategy lives in a pool (:mod:`coordinator.strategies`): after a generation completes, the run waits
+    (``X`` is None) until the pool has asked its successor.
+    """
 
     def __init__(self, experiment_id, config, space, run, problem):
         self.experiment_id = experiment_id
@@ -152,21 +135,6 @@ class RunState:
         self.episodes = config.episodes
         self.problem = problem
         self.spec_key = spec_key(problem.spec)
-        opts = {
-            "popsize": config.popsize,
-            "seed": run + 1,  # pycma treats 0 as "seed from the clock"; sampling uses randn below anyway
-            "randn": np.random.RandomState(run).randn,
-            "verbose": -9,
-            "verb_log": 0,
-            "verb_disp": 0,
-            "tolfun": 0,
-            "tolfunhist": 0,
-            "tolx": 0,
-            "tolstagnation": 10**9,
-        }
-        opts.update(config.cma_options)
-        with single_threaded_blas():
-            self.es = cmaes.make_strategy(config.cma, problem.initial_weights, problem.initial_sigma, opts)
         self.generation = -1
         self.X = None
         self.rewards = None
@@ -176,7 +144,6 @@ class RunState:
         self.best_weights = None
         self.best_episode = 0
         self.done = False
-        self._next_generation()
 
     @property
     def n_generations(self):
@@ -185,21 +152,21 @@ class RunState:
     def _size(self, generation):
         return min(self.popsize, self.episodes - generation * self.popsize)
 
-    def _next_generation(self):
-        self.generation += 1
-        if self.generation >= self.n_generations:
+    def receive(self, generation, X):
+        """The pool asked ``generation``'s candidates (None: the run is complete)."""
+        self.generation = generation
+        if X is None or generation >= self.n_generations:
             self.done = True
             self.X = None
             return
-        with single_threaded_blas():
-            self.X = np.array(self.es.ask())
-        n = self._size(self.generation)
+        self.X = np.asarray(X)
+        n = self._size(generation)
         self.rewards = [None] * n
         self.records = [None] * n
 
     def tasks(self):
         """Tasks for the candidates of the current generation that have no reward yet."""
-        if self.done:
+        if self.done or self.X is None:
             return []
         return [
             Task(self.experiment_id, self.space, self.run, self.generation, i, 0, self.problem.spec, self.spec_key,
@@ -220,7 +187,7 @@ class RunState:
     def unrecord_by(self, worker):
         """Forget the rewards of the current generation that ``worker`` delivered (it is no longer trusted);
         returns their tasks, to be evaluated again."""
-        if self.done:
+        if self.done or self.X is None:
             return []
         tasks = []
         for i, info in enumerate(self.records):
@@ -231,47 +198,81 @@ class RunState:
                                   self.spec_key, self.X[i]))
         return tasks
 
-    def finish_generation(self):
-        """Tell CMA-ES (when another generation follows) and move on; returns the journal record."""
+    def finish_generation(self, best_row=None):
+        """Close the current generation (the run then waits for its successor); returns the journal record.
+
+        ``best_row`` replaces ``X`` (not kept in a replay) as the source of the best candidate.
+        """
+        X = self.X
         rec = {
             "space": self.space, "run": self.run, "generation": self.generation,
-            "digest": candidates_digest(self.X), "rewards": list(self.rewards), "info": list(self.records),
+            "digest": candidates_digest(X) if X is not None else None, "rewards": list(self.rewards),
+            "info": list(self.records),
         }
         i = int(np.argmax(self.rewards))
         if self.rewards[i] > self.best_reward:  # the best sample ever evaluated, as the reference reports it
             self.best_reward = float(self.rewards[i])
-            self.best_weights = self.X[i].copy()
+            self.best_weights = (X[i] if best_row is None else best_row).copy()
             self.best_episode = len(self.history) + i + 1
         self.history.extend(self.rewards)
-        if self.generation + 1 < self.n_generations:
-            with single_threaded_blas():
-                self.es.tell(list(self.X), [-r for r in self.rewards])
-        self._next_generation()
+        self.X = None
+        if self.generation + 1 >= self.n_generations:
+            self.done = True
         return rec
 
-    def replay(self, rec):
-        """Re-apply a journal record of the current generation (resume)."""
-        if rec["generation"] != self.generation or len(rec["rewards"]) != len(self.rewards):
+    def replay(self, rec, best_row):
+        """Re-apply a journal record of the current generation (resume); the pool has replayed the strategy."""
+        if rec["generation"] != self.generation + 1 or len(rec["rewards"]) != self._size(rec["generation"]):
             raise ValueError(f"Journal record {rec['space']}/{rec['run']}/{rec['generation']} does not follow "
                              f"generation {self.generation}")
-        if rec["digest"] != candidates_digest(self.X):
-            raise ValueError(f"Replaying {self.space}/{self.run} generation {self.generation} asked other candidates "
-                             "than recorded (different library versions?); cannot resume")
+        self.generation = rec["generation"]
         self.rewards = list(rec["rewards"])
         self.records = list(rec["info"])
-        return self.finish_generation()
+        self.finish_generation(best_row)
 
 
 class Experiment:
-    """All runs of an experiment and the rewards they received (a :class:`coordinator.engine.Job`)."""
+    """All runs of an experiment and the rewards they received (a :class:`coordinator.engine.Job`).
 
-    def __init__(self, config):
+    Parameters
+    ----------
+    config : ExperimentConfig
+    engines : int, optional (default: 0)
+        Processes the CMA-ES strategies are sharded over (0: this process); results do not depend on it.
+    """
+
+    def __init__(self, config, engines=0):
         self.config = config.validate()
         self.id = config.experiment_id
         self.problems = {s: approxik.make_problem(config.problem, s, **config.overrides) for s in config.spaces}
         self.runs = {(s, r): RunState(self.id, config, s, r, self.problems[s])
                      for s in config.spaces for r in range(config.runs)}
         self.generation_records = []
+        starts = {key: (self.problems[key[0]].initial_weights, self.problems[key[0]].initial_sigma)
+                  for key in self.runs}
+        self._pool_config = {"cma": config.cma, "cma_options": config.cma_options, "popsize": config.popsize,
+                             "episodes": config.episodes}
+        self.pool = make_pool(self._pool_config, starts, engines)
+        try:
+            for key, X in self.pool.start().items():
+                self.runs[key].receive(0, X)
+        except BaseException:
+            self.close()
+            raise
+
+    def cma_effective(self):
+        """Per space, the update-rule settings its strategies run with (see :func:`coordinator.cmaes.effective_options`;
+        the same for every run of a space)."""
+        out = {}
+        for space, problem in self.problems.items():
+            probe = Strategies(self._pool_config, {(space, 0): (problem.initial_weights, problem.initial_sigma)})
+            out[space] = cmaes.effective_options(probe.es[(space, 0)])
+        return out
+
+    @property
+    def engines(self):
+        """Engine processes of the strategies (0: this process)."""
+        return self.pool.engines
 
     @property
     def total_episodes(self):
@@ -289,16 +290,34 @@ class Experiment:
         return tasks
 
     def record(self, space, run, generation, index, reward, info):
-        """Store one episode's reward; returns (journal record or None, new tasks)."""
+        """Store one episode's reward; returns (journal record or None, new tasks). A completed generation's
+        rewards go to the pool; its successor's tasks come from :meth:`poll`."""
         state = self.runs[(space, run)]
-        if generation != state.generation or state.done:
+        if generation != state.generation or state.done or state.X is None:
             raise ValueError(f"Result for {space}/{run}/{generation}/{index} does not belong to the current "
                              f"generation {state.generation}")
+        rewards = state.rewards
         rec = state.record(index, reward, info)
         if rec is None:
             return None, []
         self.generation_records.append(rec)
-        return rec, state.tasks()
+        if not state.done:
+            self.pool.tell((space, run), generation, rewards)
+        return rec, []
+
+    def poll(self, timeout=0.0):
+        """Tasks of the generations the pool has asked since the last call (waits up to ``timeout`` seconds for
+        the first)."""
+        tasks = []
+        for key, generation, X in self.pool.collect(timeout):
+            state = self.runs[key]
+            state.receive(generation, X)
+            tasks.extend(state.tasks())
+        return tasks
+
+    def set_notify(self, callback):
+        """Call ``callback()`` (from any thread) when :meth:`poll` has new tasks."""
+        self.pool.set_notify(callback)
 
     def unrecord_by(self, worker):
         """Tasks whose rewards from ``worker`` in the current generations were forgotten (see RunState)."""
@@ -306,12 +325,29 @@ class Experiment:
 
     def replay(self, records):
         """Apply journal records (in their written order) to rebuild every run's state."""
+        by_run = {}
         for rec in records:
-            state = self.runs.get((rec["space"], rec["run"]))
-            if state is None:
+            key = (rec["space"], rec["run"])
+            if key not in self.runs:
                 raise ValueError(f"Journal record for unknown run {rec['space']}/{rec['run']}")
-            state.replay(rec)
-            self.generation_records.append(rec)
+            if rec["generation"] != len(by_run.get(key, [])):
+                raise ValueError(f"Journal record {rec['space']}/{rec['run']}/{rec['generation']} does not follow "
+                                 f"generation {len(by_run.get(key, [])) - 1}")
+            by_run.setdefault(key, []).append(rec)
+        replayed = self.pool.replay(by_run)
+        for key, recs in by_run.items():
+            state = self.runs[key]
+            X, best_rows = replayed[key]
+            state.generation = -1
+            for rec, row in zip(recs, best_rows):
+                state.replay(rec, row)
+            if not state.done:
+                state.receive(state.generation + 1, X)
+        self.generation_records.extend(records)
 
     def episodes_done(self):
         return sum(len(r.history) for r in self.runs.values())
+
+    def close(self):
+        """End the engine processes."""
+        self.pool.close()

@@ -16,7 +16,6 @@ import time
 
 import numpy as np
 
-from . import cmaes
 from .journal import Journal, JournalDamaged, atomic_write, read_journal, repair_journal
 from .outputs import summary, write_episodes, write_summary
 
@@ -166,10 +165,7 @@ class OutputFolder:
         cols = write_episodes(self.file(EPISODES), self.config, job.generation_records)
         before = self.previous.get("counters", {})
         total = {k: int(v) + int(before.get(k, 0)) for k, v in counters.items()}
-        effective = {}
-        for (space, _), state in job.runs.items():
-            if space not in effective and hasattr(state, "es"):  # a sweep has no optimiser
-                effective[space] = cmaes.effective_options(state.es)
+        effective = job.cma_effective() if hasattr(job, "cma_effective") else {}  # a sweep has no optimiser
         data = summary(self.config, cols, self.elapsed_before + wall, status, total, cma_effective=effective)
         data["processes"] = int(self.previous.get("processes", 0)) + 1
         data["this_process"] = {"episodes": episodes_this_process, "wall_seconds": wall,

@@ -23,6 +23,7 @@ from .journal import DiskError
 from .observers import silence
 from .scheduler import Scheduler
 from .server import NamespaceBusy
+from .strategies import default_engines
 from .service import Coordinator
 
 __all__ = ["EXIT_OK", "EXIT_ERROR", "EXIT_USAGE", "EXIT_FAILED_EPISODES", "EXIT_INTERRUPTED", "add_cma_argument",
@@ -81,6 +82,9 @@ def add_experiment_arguments(parser):
                         "reward differs is no longer trusted (default: 0)")
     s.add_argument("--batch", type=int, default=None,
                    help="tasks per lease (default: adaptive, about 0.1 s of work per lease)")
+    s.add_argument("--engines", type=int, default=None,
+                   help="processes the CMA-ES runs are sharded over; results do not depend on it (default: one "
+                        f"per core beside the router's, here {default_engines()}; 0: in the coordinator's process)")
     s.add_argument("--no-progress", action="store_true", help="no progress bar")
     r = parser.add_argument_group("recording")
     r.add_argument("--no-recording", action="store_true", help="do not write recording.rrd")
@@ -108,6 +112,8 @@ def experiment_config(args):
         raise ValueError(f"Expected --verify in [0, 1], got {args.verify}")
     if args.batch is not None and args.batch < 1:
         raise ValueError(f"Expected --batch >= 1, got {args.batch}")
+    if args.engines is not None and not 0 <= args.engines <= 256:
+        raise ValueError(f"Expected --engines in [0, 256], got {args.engines}")
     return cfg
 
 
@@ -118,6 +124,7 @@ def make_coordinator(args, cfg):
     resume = args.resume or (args.resume_if_present and os.path.exists(os.path.join(out, JOURNAL)))
     return Coordinator(cfg, out, resume=resume, scheduler=scheduler, progress=not args.no_progress,
                        repair_journal=args.repair_journal, verify=args.verify,
+                       engines=default_engines() if args.engines is None else args.engines,
                        record=not args.no_recording, viewer=args.viewer, viewer_url=args.viewer_url)
 
 

@@ -56,6 +56,8 @@ class Server:
         alive_sub = session.liveliness().declare_subscriber(keys.workers_alive, lambda s: inbox.put(("alive", s)),
                                                             history=True)
         token = session.liveliness().declare_token(keys.coordinator_alive(session.zid()))
+        if hasattr(engine.job, "set_notify"):  # wake the loop when engine processes have asked new generations
+            engine.job.set_notify(lambda: inbox.put(("engine", None)))
         held = []  # (arrival time, query, request)
         try:
             while not engine.done and not stop.is_set():
@@ -80,6 +82,7 @@ class Server:
                     if kind in ("lease", "results"):
                         self._reply_err(item, "internal error")
                 engine.handle_lost(self.scheduler.expire(now))
+                engine.pump()  # outside the handlers: a failed engine process ends the serve loop
                 held = self._serve_held(held, now, hold_s)
             status = "done" if engine.done else "interrupted"
             for _, q, _ in held:  # release workers waiting for work
@@ -96,6 +99,8 @@ class Server:
                     self._reply(item, keys.lease, Wait(1.0))
             return status
         finally:
+            if hasattr(engine.job, "set_notify"):
+                engine.job.set_notify(None)
             for entity in (lease_q, result_q, alive_sub, token):
                 try:
                     entity.undeclare()

@@ -45,14 +45,22 @@ class Coordinator:
         Resume past a damaged journal record (a copy of the file is kept).
     verify : float
         Share of episodes evaluated a second time by another worker (see :class:`coordinator.engine.Engine`).
+    engines : int
+        Processes the CMA-ES strategies are sharded over (0: this process; see :mod:`coordinator.strategies`).
+        Results do not depend on it.
     """
 
     def __init__(self, config: ExperimentConfig, out_dir, resume=False, scheduler=None, progress=True,
-                 record=False, viewer=False, viewer_url=None, job=None, repair_journal=False, verify=0.0):
+                 record=False, viewer=False, viewer_url=None, job=None, repair_journal=False, verify=0.0, engines=0):
         self.config = config
         self.out_dir = out_dir
-        self.experiment = job if job is not None else Experiment(config)
-        self.folder = OutputFolder(out_dir, self.experiment.id, config, resume=resume, repair_journal=repair_journal)
+        self.experiment = job if job is not None else Experiment(config, engines=engines)
+        try:
+            self.folder = OutputFolder(out_dir, self.experiment.id, config, resume=resume,
+                                       repair_journal=repair_journal)
+        except BaseException:
+            self._close_job()
+            raise
         recording = bool(record or viewer or viewer_url)
         try:
             self.experiment.replay(self.folder.records)
@@ -138,5 +146,12 @@ class Coordinator:
         return data
 
     def release(self):
-        """Give up the output folder's lock (another coordinator may resume it from here on)."""
+        """End the job's engine processes and give up the output folder's lock (another coordinator may resume it
+        from here on)."""
+        self._close_job()
         self.folder.release()
+
+    def _close_job(self):
+        close = getattr(self.experiment, "close", None)
+        if close is not None:
+            close()

@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from coordinator import cmaes
-from coordinator.experiment import ExperimentConfig, RunState
+from coordinator.experiment import ExperimentConfig
+from coordinator.strategies import Strategies
 
 
 class TranscribedReferenceCMAES:
@@ -143,7 +144,7 @@ def test_run_state_uses_the_preset():
 
     problem = approxik.make_problem("viapoint", "joint")
     for preset in cmaes.PRESETS:
-        cfg = ExperimentConfig(problem="viapoint", spaces=["joint"], runs=1, episodes=42, cma=preset)
-        state = RunState(cfg.experiment_id, cfg, "joint", 0, problem)
-        assert cmaes.effective_options(state.es)["AdaptSigma"] == (
+        strategies = Strategies({"cma": preset, "cma_options": {}, "popsize": 21, "episodes": 42},
+                                {("joint", 0): (problem.initial_weights, problem.initial_sigma)})
+        assert cmaes.effective_options(strategies.es[("joint", 0)])["AdaptSigma"] == (
             "ReferenceCSA" if preset == "reference" else "CMAAdaptSigmaTPA")

@@ -21,8 +21,8 @@ def small(**kw):
     return ExperimentConfig(**d)
 
 
-def run_in_process(cfg, out, resume=False, stop_after=None):
-    coord = Coordinator(cfg, str(out), resume=resume, progress=False)
+def run_in_process(cfg, out, resume=False, stop_after=None, engines=0):
+    coord = Coordinator(cfg, str(out), resume=resume, progress=False, engines=engines)
     if stop_after is not None:
         original = coord.handle_result
         count = [0]

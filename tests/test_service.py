@@ -36,8 +36,8 @@ def table(out):
 class Served:
     """A coordinator serving in a background thread."""
 
-    def __init__(self, cfg, out, endpoint, namespace, **sched):
-        self.coord = Coordinator(cfg, str(out), progress=False,
+    def __init__(self, cfg, out, endpoint, namespace, engines=0, **sched):
+        self.coord = Coordinator(cfg, str(out), progress=False, engines=engines,
                                  scheduler=Scheduler(max_attempts=cfg.max_attempts, **sched))
         self.session = client_session(endpoint)
         self.keys = Keys(namespace)
@@ -97,7 +97,8 @@ def test_killed_worker_frozen_worker_and_late_joiner(tmp_path, router, processes
     expected = rewards_in_process(cfg, tmp_path / "local")
     w0 = start_worker(router, "t2", "w0", processes)
     w1 = start_worker(router, "t2", "w1", processes)
-    served = Served(cfg, tmp_path / "dist", router, "t2", lease_timeout=1.5, batch_size=4)
+    # the strategies in 2 engine processes: the faults and the sharding change nothing
+    served = Served(cfg, tmp_path / "dist", router, "t2", engines=2, lease_timeout=1.5, batch_size=4)
     assert wait_for(lambda: {"w0", "w1"} <= served.workers_with_results(), timeout=180)
     w0.send_signal(signal.SIGKILL)  # dies holding a lease: re-queued through liveliness
     assert wait_for(lambda: served.coord.counters["lost_leases"] >= 1, timeout=120)
@@ -193,7 +194,7 @@ def test_resume_after_killing_the_coordinator(tmp_path, router, processes):
     start_worker(router, "t5", "w0", processes)
     out = str(tmp_path / "dist")
     cmd = ["-m", "coordinator", "coordinator", "--connect", router, "--namespace", "t5", "--out", out, *args]
-    coord = spawn(cmd)
+    coord = spawn(cmd + ["--engines", "2"])  # killed with 2 engine processes, resumed with none
     processes.append(coord)
     journal = os.path.join(out, "checkpoint.journal")
     from coordinator.journal import read_journal
@@ -202,7 +203,7 @@ def test_resume_after_killing_the_coordinator(tmp_path, router, processes):
     coord.send_signal(signal.SIGKILL)
     coord.wait()
     assert not os.path.exists(os.path.join(out, "summary.json"))
-    resumed = spawn(cmd + ["--resume"])
+    resumed = spawn(cmd + ["--resume", "--engines", "0"])
     processes.append(resumed)
     assert resumed.wait(240) == 0
     assert table(out)["reward"] == expected["reward"]
