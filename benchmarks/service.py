@@ -1,4 +1,5 @@
-"""Service benchmark: episodes per second in-process, with 1 worker and with 2 workers, measured in one run.
+"""Service benchmark: episodes per second in-process, with 1 worker and with 2 workers, measured in one run; with
+``--capacity``, the coordinator's capacity with synthetic workers.
 
 For each space (viapoint, ``joint`` and ``cartesian-approx``) the same experiment (``--runs`` runs x
 ``--episodes`` episodes, all runs concurrent) is evaluated
@@ -10,24 +11,38 @@ Workers are started and warmed up (problems built, kernels loaded) before the cl
 coordinator's serve loop from the first lease to the last result. The last column is the CPU time of the
 coordinator (CMA-ES ask/tell, scheduling, journal) and the router relative to the CPU time of the workers: on a
 2-core machine it is what keeps 2 workers from being twice as fast as one. Run: ``python benchmarks/service.py``.
+
+``--capacity`` measures what router + coordinator can serve: synthetic workers (``approxik-worker``'s loop with an
+instant, deterministic reward instead of a rollout: ``-|w|^2 / n``) answer every task, so the episodes per second
+are the coordinator's limit. Tables: 1..N engine processes with a fixed number of synthetic workers; 1..64
+synthetic workers with the default engines; 1 and 2 real workers on ``cartesian-approx`` (viapoint) with the
+workers' messaging share (CPU time outside rollouts / CPU time). ``--json`` prints the figures as JSON instead
+(``{"capacity": {"<engines>": episodes_per_s}, "scaling": {"<workers>": episodes_per_s}, "real": {...}}``).
 """
 import argparse
+import json
 import os
+import signal
 import subprocess
 import sys
 import tempfile
+import threading
 import time
+
 
 sys.path.insert(0, os.path.dirname(__file__))
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import zenoh  # noqa: E402
 from _table import print_table  # noqa: E402
 
-from coordinator.launcher import free_port, start_router  # noqa: E402
+import protocol  # noqa: E402
 from coordinator.experiment import ExperimentConfig  # noqa: E402
+from coordinator.launcher import free_port, start_router  # noqa: E402
 from coordinator.service import Coordinator  # noqa: E402
+from coordinator.strategies import default_engines  # noqa: E402
 from protocol import Keys  # noqa: E402
 from protocol.session import zenoh_config  # noqa: E402
+from worker.main import Worker  # noqa: E402
 
 
 def cpu_seconds(pid):
@@ -37,10 +52,10 @@ def cpu_seconds(pid):
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def timed_serve(cfg, session, namespace, pids=()):
+def timed_serve(cfg, session, namespace, pids=(), engines=0):
     """Episodes per second and the CPU seconds of this process and of ``pids`` during the serve loop."""
     with tempfile.TemporaryDirectory() as out:
-        coord = Coordinator(cfg, out, progress=False)
+        coord = Coordinator(cfg, out, progress=False, engines=engines)
         before = [cpu_seconds(p) for p in pids]
         c0 = time.process_time()
         t0 = time.perf_counter()
@@ -62,12 +77,179 @@ def in_process(cfg):
         return coord.experiment.total_episodes / dt
 
 
+class SyntheticWorker(Worker):
+    """The worker loop with an instant, deterministic reward (no problem is built, no rollout)."""
+
+    def evaluate(self, task):
+        w = task.weights
+        self.evaluated += 1
+        self.seconds_per_task = 1e-6  # reported with the next request: the scheduler sizes leases by it
+        return protocol.Result(task.experiment, task.space, task.run, task.generation, task.index, task.attempt,
+                               protocol.STATUS_OK, -float(w @ w) / len(w), "", self.worker_id, 0.0)
+
+
+def synthetic_host(endpoint, namespace, count, prefix):
+    """Run ``count`` synthetic workers (one Zenoh session each) in this process until SIGTERM."""
+    import zenoh
+
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    sessions, threads, workers = [], [], []
+    for i in range(count):
+        session = zenoh.open(zenoh_config("client", [endpoint]))
+        worker = SyntheticWorker(session, Keys(namespace), f"{prefix}-{i}", max_tasks=256)
+        worker.stop = stop
+        sessions.append(session)
+        workers.append(worker)
+        threads.append(threading.Thread(target=worker.run, daemon=True))
+    for t in threads:
+        t.start()
+    stop.wait()
+    for t in threads:
+        t.join(30)
+    for session in sessions:
+        session.close()
+
+
+def start_synthetic(endpoint, namespace, n_workers, env, hosts=4):
+    """``n_workers`` synthetic workers spread over at most ``hosts`` processes."""
+    procs = []
+    per = [n_workers // hosts + (i < n_workers % hosts) for i in range(min(hosts, n_workers))]
+    for h, count in enumerate(per):
+        procs.append(subprocess.Popen([sys.executable, os.path.abspath(__file__), "--synthetic-host", endpoint,
+                                       namespace, str(count), f"s{h}"], env=env))
+    return procs
+
+
+def stop_all(procs):
+    for p in procs:
+        p.terminate()
+    for p in procs:
+        try:
+            p.wait(30)
+        except subprocess.TimeoutExpired:
+            p.kill()
+
+
+def capacity(args):
+    """The coordinator's capacity with synthetic workers, and 1 vs 2 real workers on cartesian-approx."""
+    port = free_port()
+    router = start_router(port)
+    endpoint = f"tcp/127.0.0.1:{port}"
+    env = dict(os.environ, OPENBLAS_NUM_THREADS="1")
+    spaces = ["joint", "cartesian-approx"]
+    cfg = ExperimentConfig(problem="viapoint", spaces=spaces, runs=args.runs, episodes=args.episodes)
+    warm = ExperimentConfig(problem="viapoint", spaces=spaces, runs=2, episodes=42)
+    out = {"capacity": {}, "scaling": {}, "real": {}}
+    n_total = cfg.total_episodes if hasattr(cfg, "total_episodes") else len(spaces) * args.runs * args.episodes
+    try:
+        with zenoh.open(zenoh_config("client", [endpoint])) as session:
+            # 1..N engines, a fixed number of synthetic workers
+            for engines in range(0, args.max_engines + 1):
+                ns = f"cap-e{engines}"
+                procs = start_synthetic(endpoint, ns, args.capacity_workers, env)
+                try:
+                    timed_serve(warm, session, ns, engines=engines)
+                    out["capacity"][str(engines)] = timed_serve(cfg, session, ns, engines=engines)[0]
+                finally:
+                    stop_all(procs)
+            # 1..64 synthetic workers, the default engines
+            engines = default_engines()
+            for n in args.workers:
+                ns = f"cap-w{n}"
+                procs = start_synthetic(endpoint, ns, n, env)
+                try:
+                    timed_serve(warm, session, ns, engines=engines)
+                    out["scaling"][str(n)] = timed_serve(cfg, session, ns, engines=engines)[0]
+                finally:
+                    stop_all(procs)
+            # 1 vs 2 real workers, cartesian-approx, in the same run
+            real = ExperimentConfig(problem="viapoint", spaces=["cartesian-approx"], runs=args.real_runs,
+                                    episodes=args.real_episodes)
+            warm_real = ExperimentConfig(problem="viapoint", spaces=["cartesian-approx"], runs=2, episodes=42)
+            in_process(warm_real)
+            with tempfile.TemporaryDirectory() as folder:  # the rollouts' own CPU time, without messaging
+                coord = Coordinator(real, folder, progress=False)
+                c0 = time.process_time()
+                coord.finish(coord.run_in_process())
+                rollout_cpu = (time.process_time() - c0) / (real.runs * real.episodes)
+            for n in (1, 2):
+                ns = f"cap-real{n}"
+                workers = [subprocess.Popen([sys.executable, "-m", "worker", "--connect", endpoint, "--namespace", ns,
+                                             "--id", f"r{i}"], env=env) for i in range(n)]
+                try:
+                    timed_serve(warm_real, session, ns, engines=engines)
+                    before = [cpu_seconds(w.pid) for w in workers]
+                    with tempfile.TemporaryDirectory() as folder:
+                        coord = Coordinator(real, folder, progress=False, engines=engines)
+                        t0 = time.perf_counter()
+                        status = coord.serve(session, Keys(ns))
+                        dt = time.perf_counter() - t0
+                        coord.finish(status)
+                    cpu = sum(cpu_seconds(w.pid) - b for w, b in zip(workers, before))
+                    # the workers' CPU beyond the rollouts': decoding leases, encoding and sending results, Zenoh
+                    rollouts = rollout_cpu * real.runs * real.episodes
+                    out["real"][str(n)] = {"episodes_per_s": real.runs * real.episodes / dt,
+                                           "worker_cpu_s": cpu, "rollout_cpu_s": rollouts,
+                                           "messaging_share": max(0.0, (cpu - rollouts) / cpu)}
+                finally:
+                    stop_all(workers)
+    finally:
+        router.terminate()
+        router.wait(10)
+    out["setup"] = {"problem": "viapoint", "spaces": spaces, "runs": args.runs, "episodes": args.episodes,
+                    "episodes_per_measurement": n_total, "capacity_workers": args.capacity_workers,
+                    "default_engines": default_engines(), "cores": os.cpu_count()}
+    return out
+
+
+def print_capacity(out):
+    cap, scal, real = out["capacity"], out["scaling"], out["real"]
+    one = cap.get("1")
+    print_table(["engines (0: in the serve loop's process)", "episodes / s", "vs 1 engine"],
+                [[e, f"{v:.0f}", f"{v / one:.2f} x"] for e, v in cap.items()],
+                title=f"Coordinator capacity ({out['setup']['capacity_workers']} synthetic workers, "
+                      f"{out['setup']['cores']} cores)")
+    first = next(iter(scal.values()))
+    print_table(["synthetic workers", "episodes / s", "vs 1 worker"],
+                [[n, f"{v:.0f}", f"{v / first:.2f} x"] for n, v in scal.items()],
+                title=f"Scaling with synthetic workers ({out['setup']['default_engines']} engine(s))")
+    if real:
+        print_table(["real workers (cartesian-approx)", "episodes / s", "vs 1 worker", "worker messaging share"],
+                    [[n, f"{r['episodes_per_s']:.0f}", f"{r['episodes_per_s'] / real['1']['episodes_per_s']:.2f} x",
+                      f"{100 * r['messaging_share']:.1f} %"] for n, r in real.items()],
+                    title="Real workers in the same run")
+
+
 def main():
+    if len(sys.argv) > 1 and sys.argv[1] == "--synthetic-host":
+        endpoint, namespace, count, prefix = sys.argv[2:6]
+        return synthetic_host(endpoint, namespace, int(count), prefix)
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--runs", type=int, default=20)
-    parser.add_argument("--episodes", type=int, default=420)
+    parser.add_argument("--runs", type=int, default=None, help="runs per space (default: 20, --capacity: 10)")
+    parser.add_argument("--episodes", type=int, default=None, help="episodes per run (default: 420, --capacity: 1050)")
     parser.add_argument("--spaces", nargs="*", default=["joint", "cartesian-approx"])
+    parser.add_argument("--capacity", action="store_true", help="measure the coordinator with synthetic workers")
+    parser.add_argument("--json", action="store_true", help="with --capacity: print the figures as JSON")
+    parser.add_argument("--max-engines", type=int, default=2, help="--capacity: 0..N engines (default: 2)")
+    parser.add_argument("--capacity-workers", type=int, default=8,
+                        help="--capacity: synthetic workers of the engines table (default: 8)")
+    parser.add_argument("--workers", type=int, nargs="*", default=[1, 2, 4, 8, 16, 32, 64],
+                        help="--capacity: synthetic worker counts of the scaling table")
+    parser.add_argument("--real-runs", type=int, default=6)
+    parser.add_argument("--real-episodes", type=int, default=210)
     args = parser.parse_args()
+    if args.capacity:
+        args.runs = args.runs or 10
+        args.episodes = args.episodes or 1050
+        out = capacity(args)
+        if args.json:
+            print(json.dumps(out, indent=1))
+        else:
+            print_capacity(out)
+        return None
+    args.runs = args.runs or 20
+    args.episodes = args.episodes or 420
     port = free_port()
     router = start_router(port)
     endpoint = f"tcp/127.0.0.1:{port}"

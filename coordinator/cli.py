@@ -52,7 +52,7 @@ def main(argv=None):
     run = sub.add_parser("run", help="run an experiment on this machine (router and workers started for you)",
                          description="Run an experiment: a Zenoh router on a free loopback port, N worker "
                                      "processes and the coordinator; everything is shut down at the end.")
-    add_experiment_arguments(run)
+    add_experiment_arguments(run, embedded=True)
     run.add_argument("--workers", type=int, default=os.cpu_count() or 1,
                      help="worker processes (default: one per core; 0 evaluates in this process)")
     rep = sub.add_parser("report", help="learning-curve figure (PNG + SVG) and Markdown table of an output folder")

@@ -50,8 +50,9 @@ def add_cma_argument(group):
                             "(pycma's own defaults)")
 
 
-def add_experiment_arguments(parser):
-    """The experiment options shared by ``approxik run`` and ``approxik-coordinator``."""
+def add_experiment_arguments(parser, embedded=False):
+    """The experiment options shared by ``approxik run`` (``embedded``: the workers run on this machine) and
+    ``approxik-coordinator``."""
     g = parser.add_argument_group("experiment")
     g.add_argument("--problem", required=True, choices=PROBLEMS, help=", ".join(PROBLEMS))
     g.add_argument("--space", action="append", dest="spaces", metavar="SPACE",
@@ -82,9 +83,12 @@ def add_experiment_arguments(parser):
                         "reward differs is no longer trusted (default: 0)")
     s.add_argument("--batch", type=int, default=None,
                    help="tasks per lease (default: adaptive, about 0.1 s of work per lease)")
-    s.add_argument("--engines", type=int, default=None,
-                   help="processes the CMA-ES runs are sharded over; results do not depend on it (default: one "
-                        f"per core beside the router's, here {default_engines()}; 0: in the coordinator's process)")
+    engines = 0 if embedded else default_engines()
+    s.add_argument("--engines", type=int, default=engines,
+                   help="processes the CMA-ES runs are sharded over, 0: in the coordinator's process; results do "
+                        "not depend on it (default: " + ("0: the cores are the workers'" if embedded else
+                                                         f"one per core beside the serve loop's and the router's, "
+                                                         f"here {engines}") + ")")
     s.add_argument("--no-progress", action="store_true", help="no progress bar")
     r = parser.add_argument_group("recording")
     r.add_argument("--no-recording", action="store_true", help="do not write recording.rrd")
@@ -112,7 +116,7 @@ def experiment_config(args):
         raise ValueError(f"Expected --verify in [0, 1], got {args.verify}")
     if args.batch is not None and args.batch < 1:
         raise ValueError(f"Expected --batch >= 1, got {args.batch}")
-    if args.engines is not None and not 0 <= args.engines <= 256:
+    if not 0 <= args.engines <= 256:
         raise ValueError(f"Expected --engines in [0, 256], got {args.engines}")
     return cfg
 
@@ -124,7 +128,7 @@ def make_coordinator(args, cfg):
     resume = args.resume or (args.resume_if_present and os.path.exists(os.path.join(out, JOURNAL)))
     return Coordinator(cfg, out, resume=resume, scheduler=scheduler, progress=not args.no_progress,
                        repair_journal=args.repair_journal, verify=args.verify,
-                       engines=default_engines() if args.engines is None else args.engines,
+                       engines=args.engines,
                        record=not args.no_recording, viewer=args.viewer, viewer_url=args.viewer_url)
 
 

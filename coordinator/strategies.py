@@ -32,9 +32,10 @@ log = logging.getLogger("approxik.coordinator")
 
 
 def default_engines(cpu_count=None):
-    """Engine processes for this machine: one per core beside the one the router and the serve loop share."""
+    """Engine processes of a coordinator on its own machine: one per core beside the serve loop's and the
+    router's (none on 2 cores: there an engine process only adds a round trip per generation)."""
     n = cpu_count or os.cpu_count() or 1
-    return max(1, n - 1)
+    return max(0, n - 2)
 
 
 _BLAS = None
