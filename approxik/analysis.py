@@ -89,7 +89,8 @@ def episodes_to_reach(curves, threshold):
 
 def report_table(summary, cols, thresholds=None):
     """The Markdown report: mean +- s.e.m. of the best-so-far reward at selected episodes and the median
-    episodes to reach each threshold, per space."""
+    episodes to reach each threshold, per space.
+    """
     options = summary["options"]
     spaces = options["spaces"]
     budget = min(best_so_far_curves(cols, s).shape[1] for s in spaces)
@@ -145,7 +146,8 @@ def plot_learning_curves(summary, cols, path):
 
 def report(out_dir, fig_path=None, thresholds=None):
     """Write the learning-curve figure (PNG + SVG) and ``report.md`` for an output folder; returns the paths
-    and the Markdown text."""
+    and the Markdown text.
+    """
     summary, cols = load(out_dir)
     fig_path = fig_path or os.path.join(out_dir, "learning_curves.png")
     png, svg = plot_learning_curves(summary, cols, fig_path)

@@ -55,7 +55,8 @@ def main():
             r, length, t = measure(problem, W, kw)
             dr = np.abs(r - ref_r) / np.abs(ref_r)
             dl = np.abs(length - ref_l) / ref_l
-            figures[f"{problem}/{name}"] = {"reward_rel_median": float(np.median(dr)), "reward_rel_max": float(dr.max()),
+            figures[f"{problem}/{name}"] = {"reward_rel_median": float(np.median(dr)),
+                                            "reward_rel_max": float(dr.max()),
                                             "path_rel_median": float(np.median(dl)), "path_rel_max": float(dl.max()),
                                             "mean_reward": float(r.mean()), "mean_path_rad": float(length.mean())}
             rows.append([problem, name, f"{100 * np.median(dr):.3f} %", f"{100 * dr.max():.2f} %",

@@ -3,9 +3,9 @@
 Every space runs as one compiled episode kernel; ``cartesian-approx`` gets one row per approximate-IK method (the
 reference's L-BFGS-B with analytic gradient, the default; the same with the reference's central differences; the
 LM). The ratio baseline, measured in the same run, is the straightforward path: ``cartesian-approx`` with the
-NumPy DMP, pinocchio kinematics and scipy's L-BFGS-B approximate IK of :mod:`approxik.oracle` (``approx_method="scipy"``). The last column
-compares each row with the joint-space episode of the same problem. Weights are drawn like the first CMA-ES
-generation (the space's sigma).
+NumPy DMP, pinocchio kinematics and scipy's L-BFGS-B approximate IK of :mod:`approxik.oracle`
+(``approx_method="scipy"``). The last column compares each row with the joint-space episode of the same problem.
+Weights are drawn like the first CMA-ES generation (the space's sigma).
 
 Run: ``python benchmarks/rollout.py [--episodes 50] [--baseline-episodes 5]``.
 """

@@ -1,3 +1,4 @@
+"""``python -m coordinator``: the ``approxik`` command."""
 import sys
 
 from .cli import main

@@ -128,7 +128,8 @@ def _run(coord, args):
 
 def surface_main(args, parser):
     """``approxik surface``: learn ``--episodes`` episodes (run ``--run``), keep the best policy of every space,
-    sweep one weight."""
+    sweep one weight.
+    """
     setup_logging(parser, args.log_level)
     spaces = args.spaces or ["joint", "cartesian-approx", "cartesian-exact"]
     out = args.out or os.path.join("out", f"surface-{args.problem}")

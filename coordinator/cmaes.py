@@ -93,6 +93,7 @@ class ReferenceCSA(cma.sigma_adaptation.CMAAdaptSigmaBase):
         self.is_initialized = False
 
     def initialize(self, es, reset=False):
+        """The reference's constants for ``es``'s dimension and population (once, or again with ``reset``)."""
         if self.is_initialized and not reset:
             return self
         k = ReferenceConstants(es.N, es.sp.popsize)
@@ -103,6 +104,7 @@ class ReferenceCSA(cma.sigma_adaptation.CMAAdaptSigmaBase):
         return self
 
     def initialize_settings(self, es, reset=False):
+        """The name pycma calls :meth:`initialize` by."""
         return self.initialize(es, reset=reset)
 
     def _update_ps(self, es):
@@ -115,22 +117,25 @@ class ReferenceCSA(cma.sigma_adaptation.CMAAdaptSigmaBase):
         self._ps_updated_iteration = es.countiter
 
     def hsig(self, es):
+        """The reference's h_sigma: stall the rank-one update while the evolution path is long."""
         self._update_ps(es)
         n = len(self.ps)
         norm2 = float(np.dot(self.ps, self.ps))
         return norm2 / n / math.sqrt(1 - (1 - self.cs) ** (2 * es.countiter)) < 2 + 4.0 / (n + 1)
 
     def update2(self, es, **kwargs):
+        """The step-size factor of this generation (the reference's rule: squared length, no 1/2, capped at 0.6)."""
         self._update_ps(es)
         n = len(self.ps)
         return math.exp(min(0.6, self.cs / self.damps * (float(np.dot(self.ps, self.ps)) / n - 1)))
 
     def check_consistency(self, es):
+        """Nothing to check (pycma's hook)."""
         pass
 
 
 def preset_options(preset, n, popsize):
-    """pycma options of a preset for ``n`` weights and population size ``popsize``.
+    """Pycma options of a preset for ``n`` weights and population size ``popsize``.
 
     Parameters
     ----------

@@ -65,11 +65,13 @@ class Job(Protocol):
 
     def record(self, space, run, generation, index, reward, info) -> tuple:
         """Store one episode's reward; returns (journal record of the completed generation or None, new tasks).
-        Raises ValueError or KeyError for an episode that is not outstanding."""
+        Raises ValueError or KeyError for an episode that is not outstanding.
+        """
 
     def poll(self, timeout=0.0) -> list:
         """Tasks that became ready since the last call (an experiment's next generations, asked by its strategy
-        pool); waits up to ``timeout`` seconds for the first."""
+        pool); waits up to ``timeout`` seconds for the first.
+        """
 
     def unrecord_by(self, worker) -> list:
         """Forget the rewards of the current generations that ``worker`` delivered; returns their tasks."""
@@ -90,7 +92,8 @@ class Observer:
 
     def episode(self, engine, key, reward, trajectory):
         """The reward of episode ``key`` = (space, run, generation, index) was recorded; ``trajectory`` is what
-        its evaluation returned (:func:`protocol.rollout_trajectory`, empty when the task did not ask or failed)."""
+        its evaluation returned (:func:`protocol.rollout_trajectory`, empty when the task did not ask or failed).
+        """
 
     def generation(self, engine, record):
         """A generation completed (its journal ``record`` is written, the next generation's tasks are queued)."""
@@ -101,7 +104,8 @@ class Observer:
 
 def evaluate_locally(problem, task, worker):
     """Evaluate ``task`` in this process like a worker does: a :class:`protocol.Result` from ``worker``, with the
-    trajectory when the task asks for it."""
+    trajectory when the task asks for it.
+    """
     t0 = time.perf_counter()
     if task.trajectory:
         rollout = problem.rollout(task.weights)
@@ -229,14 +233,16 @@ class Engine:
 
     def pump(self, timeout=0.0):
         """Queue the tasks the job has made ready (the next generations of runs whose strategies live in engine
-        processes); returns how many."""
+        processes); returns how many.
+        """
         tasks = self.job.poll(timeout)
         self._queue(tasks)
         return len(tasks)
 
     def handle_result(self, result, lease_id=None, token=None):
         """Apply one worker result (a :class:`protocol.Result`) claimed to answer lease ``lease_id`` with
-        ``token``; returns the outcome status."""
+        ``token``; returns the outcome status.
+        """
         if result.experiment != self.job.id:
             self.counters["stale"] += 1
             return "stale"
@@ -307,7 +313,8 @@ class Engine:
     def run_in_process(self, stop, deliver=None):
         """Evaluate every task in this process (no Zenoh) until the job is done or ``stop`` (an Event) is set;
         each result goes to ``deliver(result, lease_id, token)`` (default: :meth:`handle_result`). Returns "done"
-        or "interrupted"."""
+        or "interrupted".
+        """
         deliver = deliver or self.handle_result
         while not self.done:
             if stop.is_set():
@@ -323,7 +330,8 @@ class Engine:
 
     def trajectory(self, space, weights):
         """The trajectory of an episode with ``weights`` in ``space``, evaluated here (for a recording that starts
-        after the episode was evaluated: the history of a resumed job)."""
+        after the episode was evaluated: the history of a resumed job).
+        """
         return rollout_trajectory(self.job.problems[space].rollout(weights))
 
     def close(self):

@@ -4,8 +4,8 @@ Each run is a pycma CMA-ES (update rules of the ``cma`` preset, see :mod:`coordi
 problem's ``initial_weights``, step size = its ``initial_sigma`` and a private sampling stream
 ``numpy.random.RandomState(run).randn``, so run r's first generation equals the reference implementation's run r
 (exactly with the reference preset, which starts from C = I; pycma's own preset spreads the initial eigenvalues by
-up to 1e-4). CMA-ES is told -reward in candidate order. With E episodes a run has ceil(E / popsize) generations; the last one is evaluated only up to
-episode E and never told, like the reference's budget.
+up to 1e-4). CMA-ES is told -reward in candidate order. With E episodes a run has ceil(E / popsize) generations; the
+last one is evaluated only up to episode E and never told, like the reference's budget.
 
 The state of every run is a pure function of the rewards it has been told, so an experiment is resumed by
 replaying its journal: the same asks, the same tells, bit-identical CMA-ES states, without pickling megabytes of
@@ -96,10 +96,12 @@ class ExperimentConfig:
         return self
 
     def to_dict(self):
+        """The options as plain data (JSON-ready)."""
         return asdict(self)
 
     @classmethod
     def from_dict(cls, d):
+        """Options from :meth:`to_dict`'s data; ValueError for unknown keys."""
         known = {f.name for f in fields(cls)}
         unknown = sorted(set(d) - known)
         if unknown:
@@ -186,7 +188,8 @@ class RunState:
 
     def unrecord_by(self, worker):
         """Forget the rewards of the current generation that ``worker`` delivered (it is no longer trusted);
-        returns their tasks, to be evaluated again."""
+        returns their tasks, to be evaluated again.
+        """
         if self.done or self.X is None:
             return []
         tasks = []
@@ -262,7 +265,8 @@ class Experiment:
 
     def cma_effective(self):
         """Per space, the update-rule settings its strategies run with (see :func:`coordinator.cmaes.effective_options`;
-        the same for every run of a space)."""
+        the same for every run of a space).
+        """
         out = {}
         for space, problem in self.problems.items():
             probe = Strategies(self._pool_config, {(space, 0): (problem.initial_weights, problem.initial_sigma)})
@@ -291,7 +295,8 @@ class Experiment:
 
     def record(self, space, run, generation, index, reward, info):
         """Store one episode's reward; returns (journal record or None, new tasks). A completed generation's
-        rewards go to the pool; its successor's tasks come from :meth:`poll`."""
+        rewards go to the pool; its successor's tasks come from :meth:`poll`.
+        """
         state = self.runs[(space, run)]
         if generation != state.generation or state.done or state.X is None:
             raise ValueError(f"Result for {space}/{run}/{generation}/{index} does not belong to the current "
@@ -307,7 +312,8 @@ class Experiment:
 
     def poll(self, timeout=0.0):
         """Tasks of the generations the pool has asked since the last call (waits up to ``timeout`` seconds for
-        the first)."""
+        the first).
+        """
         tasks = []
         for key, generation, X in self.pool.collect(timeout):
             state = self.runs[key]
@@ -346,6 +352,7 @@ class Experiment:
         self.generation_records.extend(records)
 
     def episodes_done(self):
+        """Episodes of completed generations."""
         return sum(len(r.history) for r in self.runs.values())
 
     def close(self):

@@ -34,7 +34,8 @@ LOCK = ".coordinator.lock"
 
 class OutputFolderError(ValueError):
     """The output folder holds another experiment, or a finished one, or resume was asked without a journal, or
-    another coordinator uses it, or its journal is damaged."""
+    another coordinator uses it, or its journal is damaged.
+    """
 
 
 def lock_folder(out_dir):
@@ -154,11 +155,13 @@ class OutputFolder:
         return float(self.previous.get("wall_seconds", 0.0))
 
     def file(self, name):
+        """The path of file ``name`` in the folder."""
         return os.path.join(self.path, name)
 
     def write_outputs(self, job, status, wall, counters, episodes_this_process):
         """Close the journal and write ``best.npz``, ``episodes.parquet`` and ``summary.json`` (counters and wall
-        time accumulated over the processes that ran the job); returns the summary dict."""
+        time accumulated over the processes that ran the job); returns the summary dict.
+        """
         if self.journal is not None:
             self.journal.close()
         self._write_best(job)

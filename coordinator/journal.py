@@ -25,7 +25,8 @@ class DiskError(OSError):
 
 class JournalDamaged(ValueError):
     """A record before the end of the journal is damaged (not a torn last record): resuming would drop intact
-    records after it."""
+    records after it.
+    """
 
     def __init__(self, path, offset, intact_after):
         self.path, self.offset, self.intact_after = path, offset, intact_after
@@ -172,6 +173,7 @@ class Journal:
             raise DiskError(exc.errno, f"cannot write the journal {self.path}: {exc.strerror or exc}") from exc
 
     def close(self):
+        """Flush and close the file (idempotent)."""
         if not self._f.closed:
             try:
                 self._f.flush()

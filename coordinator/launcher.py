@@ -1,5 +1,6 @@
 """A local cluster for ``approxik run`` and ``approxik surface``: a Zenoh router on a free loopback port and worker
-processes, started for one job and shut down after it."""
+processes, started for one job and shut down after it.
+"""
 from __future__ import annotations
 
 import socket
@@ -24,7 +25,8 @@ def free_port():
 
 def start_router(port, timeout=20.0):
     """An ``approxik-router`` process listening on ``tcp/127.0.0.1:port``, once it says so; RuntimeError when it
-    does not within ``timeout`` seconds."""
+    does not within ``timeout`` seconds.
+    """
     cmd = [sys.executable, "-m", "coordinator.router", "--listen", f"tcp/127.0.0.1:{port}"]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True, text=True)
     line = []
@@ -64,7 +66,8 @@ def stop(procs, timeout=10.0):
 
 def run_embedded(coord, workers, log_level="WARNING"):
     """Evaluate ``coord``'s job on this machine: in-process (``workers == 0``) or through a router on a free
-    loopback port and ``workers`` worker processes, all shut down at the end. Returns the status."""
+    loopback port and ``workers`` worker processes, all shut down at the end. Returns the status.
+    """
     if workers == 0:
         return coord.run_in_process()
     import zenoh  # here, not at the top: in-process runs never need it

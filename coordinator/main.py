@@ -1,5 +1,6 @@
 """``approxik-coordinator``: run an experiment whose rollouts are done by ``approxik-worker`` processes connected
-to a router (exit codes: see :mod:`coordinator.options`)."""
+to a router (exit codes: see :mod:`coordinator.options`).
+"""
 from __future__ import annotations
 
 import argparse

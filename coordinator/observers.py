@@ -15,7 +15,8 @@ __all__ = ["ProgressBar", "Recording", "silence"]
 
 def silence(stream):
     """Point a standard stream whose reader is gone (a closed pipe) at /dev/null, so that writing, including the
-    interpreter's final flush, no longer raises."""
+    interpreter's final flush, no longer raises.
+    """
     try:
         devnull = os.open(os.devnull, os.O_WRONLY)
         os.dup2(devnull, stream.fileno())
@@ -52,6 +53,7 @@ class ProgressBar(Observer):
         silence(self.stream or sys.stderr)
 
     def postfix(self, engine):
+        """The bar's text after the counts: each space's best reward so far."""
         parts = []
         for space in self.spaces:
             vals = [b for (s, _), b in engine.best.items() if s == space and np.isfinite(b)]
@@ -61,6 +63,7 @@ class ProgressBar(Observer):
         return ", ".join(parts)
 
     def episode(self, engine, key, reward, trajectory):
+        """Advance the bar by one episode."""
         if self.bar is None and self._want:
             self._start(engine)
         if self.bar is None:
@@ -75,6 +78,7 @@ class ProgressBar(Observer):
             self._drop()
 
     def close(self, engine):
+        """Close the bar with the final counts."""
         if self.bar is None:
             return
         try:
@@ -112,6 +116,7 @@ class Recording(Observer):
             self._generation(engine, rec, lambda state: engine.trajectory(rec["space"], state.best_weights))
 
     def episode(self, engine, key, reward, trajectory):
+        """Keep the trajectory of the episode until its generation is complete."""
         space, run, _, index = key
         kept = self._kept.setdefault((space, run), {})
         if trajectory and reward > self.recorder.best[space]:
@@ -120,6 +125,7 @@ class Recording(Observer):
             kept.pop(index, None)  # e.g. a re-evaluation after a worker lost the coordinator's trust
 
     def generation(self, engine, record):
+        """Log the generation's band and a new best episode with its trajectory."""
         kept = self._kept.pop((record["space"], record["run"]), {})
         # a new best of the space is the best candidate of this generation: the space's best only grows
         self._generation(engine, record, lambda state: kept.get(int(np.argmax(record["rewards"]))))
@@ -141,4 +147,5 @@ class Recording(Observer):
             self.recorder.service(elapsed, rate, len(engine.live_workers))
 
     def close(self, engine):
+        """Close the recording."""
         self.recorder.close()

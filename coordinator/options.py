@@ -52,7 +52,8 @@ def add_cma_argument(group):
 
 def add_experiment_arguments(parser, embedded=False):
     """The experiment options shared by ``approxik run`` (``embedded``: the workers run on this machine) and
-    ``approxik-coordinator``."""
+    ``approxik-coordinator``.
+    """
     g = parser.add_argument_group("experiment")
     g.add_argument("--problem", required=True, choices=PROBLEMS, help=", ".join(PROBLEMS))
     g.add_argument("--space", action="append", dest="spaces", metavar="SPACE",
@@ -168,7 +169,8 @@ def say(text, out=None):
 
 def prepare(parser, args):
     """Logging, the ExperimentConfig and the Coordinator from parsed arguments; bad input ends the process with exit
-    code 2 and one line naming it."""
+    code 2 and one line naming it.
+    """
     setup_logging(parser, args.log_level)
     first_run = not kernels_compiled()
     try:

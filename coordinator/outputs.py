@@ -64,7 +64,8 @@ def write_episodes(path, config, records):
 
 def summary(config, cols, wall_seconds, status, counters, versions=None, cma_effective=None):
     """The summary dict: options, versions, the effective CMA-ES settings, per-space statistics, timing and fault
-    counters."""
+    counters.
+    """
     spaces = {}
     for space in config.spaces:
         curves = best_so_far_curves(cols, space)
@@ -111,4 +112,5 @@ def _versions():
 
 
 def write_summary(path, data):
+    """Write ``summary.json`` atomically (sorted keys, indented)."""
     atomic_write(path, json.dumps(data, indent=2, sort_keys=True) + "\n")

@@ -56,7 +56,8 @@ def _viewer_reachable(url, timeout=3.0):
 
 def visual_urdf():
     """A URDF with meshes for display: pybullet_data's KUKA iiwa (same kinematics as the shipped model), or the
-    shipped URDF (cylinders) when pybullet_data is missing. Returns (path, joint names in chain order)."""
+    shipped URDF (cylinders) when pybullet_data is missing. Returns (path, joint names in chain order).
+    """
     try:
         import pybullet_data
 
@@ -113,6 +114,7 @@ class Recorder:
 
     # -- layout and static content --------------------------------------------------------------------------------
     def blueprint(self):
+        """The viewer layout: learning curves, the scene with the robots, the service's rates."""
         import rerun.blueprint as rrb
 
         return rrb.Blueprint(
@@ -222,7 +224,8 @@ class Recorder:
 
     def improved(self, space, run, episode, reward, trajectory):
         """A new best episode of ``space``: its end-effector path and the robot along it, from the ``trajectory``
-        its evaluation returned (:func:`protocol.rollout_trajectory`); only the text event without one."""
+        its evaluation returned (:func:`protocol.rollout_trajectory`); only the text event without one.
+        """
         rr, rec = self.rr, self.rec
         self.best[space] = reward
         rec.set_time("episode", sequence=int(episode))
@@ -289,7 +292,8 @@ class Recorder:
 
 def write_surface(path, problem, weight_index, offsets, rewards):
     """The recording of a reward surface (``surface.rrd``): reward vs offset of one weight, one series per space,
-    on the ``offset_index`` timeline."""
+    on the ``offset_index`` timeline.
+    """
     import rerun as rr
     import rerun.blueprint as rrb
 

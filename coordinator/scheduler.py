@@ -29,6 +29,8 @@ __all__ = ["Scheduler", "LeaseRecord", "Outcome"]
 
 @dataclass
 class LeaseRecord:
+    """A lease: its id, holder, the keys it still holds, its deadline (monotonic seconds) and token."""
+
     lease_id: int
     worker: str
     keys: list
@@ -107,7 +109,8 @@ class Scheduler:
     # -- queue --------------------------------------------------------------------------------------------------
     def add(self, tasks, exclude=(), front=False):
         """Queue new tasks (objects with a ``key``), optionally never to be leased to the workers in ``exclude``
-        and at the front of the queue."""
+        and at the front of the queue.
+        """
         exclude = frozenset(exclude)
         for t in tasks:
             if t.key in self._tasks:
@@ -122,7 +125,8 @@ class Scheduler:
 
     def take_excluded(self, worker):
         """Remove and return a queued task that ``worker`` may not get (for the caller to evaluate itself when no
-        other worker is there), or None."""
+        other worker is there), or None.
+        """
         for key in list(self._queue):
             st = self._tasks[key]
             if worker in st.exclude:
@@ -217,7 +221,8 @@ class Scheduler:
 
     def holds(self, key, lease_id, token):
         """Whether ``(lease_id, token)`` is a lease that contains task ``key``: the task's current lease, or a lost
-        earlier lease of it (whose holder may still deliver)."""
+        earlier lease of it (whose holder may still deliver).
+        """
         rec = self._leases.get(lease_id) or self._retired.get(lease_id)
         if rec is None or not token or rec.token != token:
             return False

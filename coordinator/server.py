@@ -160,7 +160,8 @@ class Server:
 
     def _serve_held(self, held, now, hold_s):
         """Answer the held lease requests that can be answered: a lease when there is work for the worker, a Wait
-        after ``hold_s``; returns those still held."""
+        after ``hold_s``; returns those still held.
+        """
         engine, untrusted = self.engine, self.engine.untrusted
         remaining = []
         for arrived, q, req in held:

@@ -136,7 +136,8 @@ class Coordinator:
 
     def finish(self, status):
         """Write ``best.npz``, ``episodes.parquet`` and ``summary.json`` (also after an interruption), close the
-        progress bar and the recording and release the folder; returns the summary dict."""
+        progress bar and the recording and release the folder; returns the summary dict.
+        """
         wall = time.perf_counter() - self.engine.t0
         counters = dict(self.engine.counters, requeued=self.scheduler.requeued)
         data = self.folder.write_outputs(self.experiment, status, wall, counters,
@@ -147,7 +148,8 @@ class Coordinator:
 
     def release(self):
         """End the job's engine processes and give up the output folder's lock (another coordinator may resume it
-        from here on)."""
+        from here on).
+        """
         self._close_job()
         self.folder.release()
 

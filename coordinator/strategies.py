@@ -33,7 +33,8 @@ log = logging.getLogger("approxik.coordinator")
 
 def default_engines(cpu_count=None):
     """Engine processes of a coordinator on its own machine: one per core beside the serve loop's and the
-    router's (none on 2 cores: there an engine process only adds a round trip per generation)."""
+    router's (none on 2 cores: there an engine process only adds a round trip per generation).
+    """
     n = cpu_count or os.cpu_count() or 1
     return max(0, n - 2)
 
@@ -103,7 +104,8 @@ class Strategies:
 
     def tell(self, key, generation, rewards):
         """Give generation ``generation``'s rewards (maximised); returns the next generation's candidates, or None
-        after the last generation."""
+        after the last generation.
+        """
         if generation + 1 >= self.n_generations:
             self.X.pop(key, None)
             return None
@@ -156,7 +158,8 @@ class LocalPool:
 
     def tell(self, key, generation, rewards):
         """Generation ``generation`` of run ``key`` is complete; its successor becomes available from
-        :meth:`collect`."""
+        :meth:`collect`.
+        """
         self._ready.append((key, generation + 1, self._strategies.tell(key, generation, rewards)))
         if self._notify is not None:
             self._notify()
@@ -247,7 +250,8 @@ class ProcessPool:
 
     def _gather(self, op, payloads):
         """Send ``op`` to every engine (with its payload) and return their merged answers. Synchronous: only
-        before the first :meth:`tell` (the receiver thread owns the pipes from then on)."""
+        before the first :meth:`tell` (the receiver thread owns the pipes from then on).
+        """
         for conn, payload in zip(self._conns, payloads):
             conn.send((op,) if payload is None else (op, payload))
         out = {}
@@ -268,7 +272,8 @@ class ProcessPool:
 
     def replay(self, records):
         """Replay each run's journal records ({key: [record, ...]}) on its engine; returns {key: (X, best_rows)}.
-        Raises ValueError when a replay asks other candidates than recorded."""
+        Raises ValueError when a replay asks other candidates than recorded.
+        """
         if not records:
             return {}
         return self._gather("replay", [{k: v for k, v in records.items() if self.owner[k] == e}
@@ -295,7 +300,8 @@ class ProcessPool:
 
     def tell(self, key, generation, rewards):
         """Send generation ``generation``'s rewards of run ``key`` to its engine; the next generation arrives
-        through :meth:`collect`."""
+        through :meth:`collect`.
+        """
         if self._receiver is None:
             self._receiver = threading.Thread(target=self._receive, name="engines", daemon=True)
             self._receiver.start()
@@ -306,7 +312,8 @@ class ProcessPool:
 
     def collect(self, timeout=0.0):
         """Asked generations that are ready: a list of (key, generation, X or None); waits up to ``timeout``
-        seconds for the first one. Raises RuntimeError when an engine failed."""
+        seconds for the first one. Raises RuntimeError when an engine failed.
+        """
         with self._cond:
             if not self._ready and not self._errors and timeout > 0:
                 self._cond.wait(timeout)

@@ -1,8 +1,8 @@
 """A parameter sweep: evaluate one weight vector per space with one weight shifted over a range of offsets.
 
-It is a job (:class:`coordinator.engine.Job`) like :class:`coordinator.experiment.Experiment`, so its evaluations go through the scheduler and the workers like any other work. The
-paper's reward-surface figure (g) is a sweep of weight 50 of the best policy after 1000 episodes over
--3000 .. 3000.
+It is a job (:class:`coordinator.engine.Job`) like :class:`coordinator.experiment.Experiment`, so its evaluations go
+through the scheduler and the workers like any other work. The paper's reward-surface figure (g) is a sweep of
+weight 50 of the best policy after 1000 episodes over -3000 .. 3000.
 """
 from __future__ import annotations
 
@@ -57,6 +57,7 @@ class SweepConfig:
         return len(self.offsets)
 
     def to_dict(self):
+        """The options as plain data (JSON-ready)."""
         return asdict(self)
 
     @property
@@ -96,6 +97,7 @@ class _SweepState:
         return []
 
     def unrecord_by(self, worker):
+        """Tasks whose rewards from ``worker`` were forgotten."""
         """Forget the rewards ``worker`` delivered (it is no longer trusted); returns their tasks."""
         if self.done:
             return []
@@ -152,9 +154,11 @@ class Sweep:
         return all(st.done for st in self.runs.values())
 
     def pending_tasks(self):
+        """Tasks without a reward yet."""
         return [t for st in self.runs.values() for t in st.tasks()]
 
     def record(self, space, run, generation, index, reward, info):
+        """Store one episode's reward; returns (journal record or None, no new tasks)."""
         state = self.runs[(space, run)]
         if generation != 0 or state.done:
             raise ValueError(f"Result for {space}/{run}/{generation}/{index} does not belong to this sweep")
@@ -164,12 +168,15 @@ class Sweep:
         return rec, []
 
     def unrecord_by(self, worker):
+        """Tasks whose rewards from ``worker`` were forgotten."""
         return [t for st in self.runs.values() for t in st.unrecord_by(worker)]
 
     def replay(self, records):
+        """Re-apply journal records (resume)."""
         for rec in records:
             self.runs[(rec["space"], rec["run"])].replay(rec)
             self.generation_records.append(rec)
 
     def episodes_done(self):
+        """Episodes with a reward."""
         return sum(len(st.history) for st in self.runs.values())

@@ -96,7 +96,8 @@ def zenoh_config(mode, endpoints=None, config_file=None, wait_for_router=False):
 def session_endpoints(args):
     """The endpoints a session from ``args`` uses: ``--connect``/``--listen`` flags; else those of the
     ``--zenoh-config`` file (None: the file decides); else ``$APPROXIK_CONNECT``/``$APPROXIK_LISTEN`` or the
-    default."""
+    default.
+    """
     if args.endpoints:
         return list(args.endpoints)
     if args.zenoh_config:

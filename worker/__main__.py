@@ -1,3 +1,4 @@
+"""``python -m worker``: the ``approxik-worker`` command."""
 import sys
 
 from .main import main

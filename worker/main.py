@@ -155,7 +155,8 @@ class Worker:
     # -- messaging ------------------------------------------------------------------------------------------------
     def _get(self, key, payload, timeout):
         """The followed coordinator's reply to a query: (payload, None), (None, error text) or (None, "no
-        coordinator"). Replies of every other session are ignored and counted."""
+        coordinator"). Replies of every other session are ignored and counted.
+        """
         zid = self.followed()
         if zid is None:
             return None, "no coordinator"
