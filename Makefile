@@ -3,7 +3,7 @@ PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 
-.PHONY: run test bench install clean
+.PHONY: run test test-unit test-nojit bench install clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -26,6 +26,15 @@ run: install
 
 test: install
 	OPENBLAS_NUM_THREADS=1 $(BIN)/python -m pytest -q
+
+# The unit tier: no processes started, no packages built (well under a minute once the kernels are compiled).
+test-unit: install
+	OPENBLAS_NUM_THREADS=1 $(BIN)/python -m pytest -q -m "not slow"
+
+# The kernel tests with numba's JIT off: the kernels run as plain Python, which checks their Python semantics
+# (bounds and types are enforced, integer division by zero raises) against the same expectations.
+test-nojit: install
+	NUMBA_DISABLE_JIT=1 OPENBLAS_NUM_THREADS=1 $(BIN)/python -m pytest -q -m "kernels and not slow"
 
 bench: install
 	OPENBLAS_NUM_THREADS=1 $(BIN)/python benchmarks/ik.py

@@ -10,6 +10,9 @@ from approxik.policies import (
 )
 from approxik.rotations import quaternion_exp, quaternion_multiply
 
+# Also run with NUMBA_DISABLE_JIT=1 (make test-nojit): the kernels as plain Python.
+pytestmark = pytest.mark.kernels
+
 T = np.linspace(0.0, 1.0, 101)
 MIN_JERK = 10 * T**3 - 15 * T**4 + 6 * T**5
 

@@ -1,3 +1,4 @@
+import numba
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -6,6 +7,9 @@ from hypothesis import strategies as st
 import approxik
 from approxik import ApproximateIK, ExactIK, _ik_kernels
 from approxik.rotations import matrix_from_quaternion
+
+# Also run with NUMBA_DISABLE_JIT=1 (make test-nojit): the kernels as plain Python.
+pytestmark = pytest.mark.kernels
 
 ROBOT = approxik.iiwa14()
 # Start and goal of the reference viapoint problem (rock-learning/approxik, evaluation/viapoint_config.py: x0, g).
@@ -64,7 +68,12 @@ def test_reachable_targets_are_reached(method):
             np.testing.assert_allclose(ROBOT.forward(res.q)[:3], target[:3], atol=2e-5)
 
 
-@settings(max_examples=60, deadline=None)
+#: As plain Python (NUMBA_DISABLE_JIT=1) a solve is about 100 times slower, and a singular seed can keep the
+#: reference L-BFGS-B busy for its 100000 iterations: there fewer examples and a capped iteration count.
+NO_JIT = bool(numba.config.DISABLE_JIT)
+
+
+@settings(max_examples=20 if NO_JIT else 60, deadline=None)
 @given(
     q_target=st.lists(st.floats(-3.5, 3.5), min_size=7, max_size=7),
     q_seed=st.lists(st.floats(-4.0, 4.0), min_size=7, max_size=7),
@@ -75,7 +84,8 @@ def test_reachable_targets_are_reached(method):
 def test_results_never_leave_the_joint_limits(q_target, q_seed, offset, method, max_step):
     target = ROBOT.forward(ROBOT.clip(q_target))
     target[:3] += offset  # often unreachable
-    ik = ApproximateIK(ROBOT, method=method, max_step=max_step, restarts=2)
+    max_iter = 1000 if NO_JIT and method == "lbfgsb" else None
+    ik = ApproximateIK(ROBOT, method=method, max_step=max_step, restarts=2, max_iter=max_iter)
     res = ik.solve(target, np.array(q_seed))
     assert np.all(res.q >= ROBOT.lower) and np.all(res.q <= ROBOT.upper)
     if max_step is not None:

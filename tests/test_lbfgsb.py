@@ -2,12 +2,16 @@
 import json
 import os
 
+import numba
 import numpy as np
 import pytest
 from scipy.optimize import approx_fprime
 
 import approxik
 from approxik import ApproximateIK, _ik_kernels, _lbfgsb
+
+# Also run with NUMBA_DISABLE_JIT=1 (make test-nojit): the kernels as plain Python.
+pytestmark = pytest.mark.kernels
 
 ROBOT = approxik.iiwa14()
 SW = np.sqrt(np.array([1.0, 1.0, 1.0, 1e-3, 1e-3, 1e-3]))
@@ -181,6 +185,8 @@ def test_learned_policies_against_scipy_and_as_learned(problem):
     assert np.median(rel) < np.median(np.abs(r_lm - r_oracle) / np.abs(r_oracle))
 
 
+@pytest.mark.skipif(numba.config.DISABLE_JIT, reason="300 solves of up to 4000 iterations: about 10 minutes as "
+                                                   "plain Python")
 def test_degenerate_starts_never_raise():
     # from q = 0 (a singular configuration) some targets give a zero curvature in the Cauchy step: IEEE semantics
     # as in the C++ reference (inf/NaN, no exception), and the API returns joints within the limits

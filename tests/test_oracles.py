@@ -17,6 +17,9 @@ from approxik import ApproximateIK
 from approxik import rotations as rot
 from approxik.dmp import DMP, CartesianDMP, dmp_constants
 
+# Also run with NUMBA_DISABLE_JIT=1 (make test-nojit): the kernels as plain Python.
+pytestmark = pytest.mark.kernels
+
 ROBOT = approxik.iiwa14()
 RNG_SEED = 20161101  # any seed; fixed so that a failure can be replayed
 

@@ -12,6 +12,10 @@ from approxik.rotations import (
 )
 
 
+# Also run with NUMBA_DISABLE_JIT=1 (make test-nojit): the kernels as plain Python.
+pytestmark = pytest.mark.kernels
+
+
 def _pin_relative(robot, q_full_of_chain, model, data, fb, ft):
     pin.framesForwardKinematics(model, data, q_full_of_chain)
     return data.oMf[fb].inverse() * data.oMf[ft]
