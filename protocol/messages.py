@@ -1,7 +1,9 @@
 """Messages between the coordinator and the workers: declared dataclasses, msgpack on the wire, strict decoding.
 
 Every message is a msgpack map with the protocol version ``v`` and a ``kind``, followed by the message's fields in
-the order they are declared. Weight vectors travel as raw little-endian float64 bytes together with their length.
+the order they are declared (a task's spec last). Weight vectors travel as raw little-endian float64 bytes after their
+length ``n_weights``; the tasks of a lease share one table ``specs`` of their distinct problem specs, written before
+the tasks. ``tests/fixtures/protocol_golden.json`` pins the exact bytes.
 
 Each message class declares its fields once, with :func:`wire` and a field kind (:class:`Text`, :class:`Count`,
 :class:`Number`, ...) that holds the field's bounds. :func:`encode`, :func:`decode` and the validation of decoded
@@ -259,6 +261,20 @@ class Number(_Field):
         if not self.lo <= value <= self.hi:
             raise MalformedMessage(f"{where}: field {name!r} must be in [{self.lo}, {self.hi}], got {value}")
         return value
+
+
+class Flag(_Field):
+    """A boolean that travels only when true (absent means false): adding one to a message keeps the bytes of the
+    messages that do not set it, and messages written before it existed decode."""
+
+    types = (bool,)
+
+    def put(self, out, name, value, shared):
+        if value:
+            out[name] = True
+
+    def take(self, d, name, where, shared):
+        return _typed(d, name, self.types, where) if name in d else False
 
 
 class Token(_Field):

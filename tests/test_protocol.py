@@ -153,6 +153,19 @@ def test_status_and_kind_are_enums_that_travel_as_strings():
         decode(encode(_result(status="maybe")))
 
 
+def test_a_flag_travels_only_when_set():
+    from protocol.messages import Flag
+
+    out = {}
+    Flag().put(out, "record", False, None)
+    assert out == {}
+    Flag().put(out, "record", True, None)
+    assert out == {"record": True} and Flag().take(out, "record", "task message", None) is True
+    assert Flag().take({}, "record", "task message", None) is False
+    with pytest.raises(MalformedMessage, match="field 'record' must be bool, got int"):
+        Flag().take({"record": 1}, "record", "task message", None)
+
+
 # --- the wire format, pinned -----------------------------------------------------------------------------------------
 with open(os.path.join(os.path.dirname(__file__), "fixtures", "protocol_golden.json")) as _f:
     GOLDEN = json.load(_f)
