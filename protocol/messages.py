@@ -1,7 +1,9 @@
 """Messages between the coordinator and the workers: declared dataclasses, msgpack on the wire, strict decoding.
 
 Every message is a msgpack map with the protocol version ``v`` and a ``kind``, followed by the message's fields in
-the order they are declared. Weight vectors travel as raw little-endian float64 bytes together with their length.
+the order they are declared (a task's spec last). Weight vectors travel as raw little-endian float64 bytes after their
+length ``n_weights``; the tasks of a lease share one table ``specs`` of their distinct problem specs, written before
+the tasks. ``tests/fixtures/protocol_golden.json`` pins the exact bytes.
 
 Each message class declares its fields once, with :func:`wire` and a field kind (:class:`Text`, :class:`Count`,
 :class:`Number`, ...) that holds the field's bounds. :func:`encode`, :func:`decode` and the validation of decoded
@@ -265,6 +267,21 @@ class Number(_Field):
         return value
 
 
+class Flag(_Field):
+    """A boolean that travels only when true (absent means false): adding one to a message keeps the bytes of the
+    messages that do not set it, and messages written before it existed decode.
+    """
+
+    types = (bool,)
+
+    def put(self, out, name, value, shared):
+        if value:
+            out[name] = True
+
+    def take(self, d, name, where, shared):
+        return _typed(d, name, self.types, where) if name in d else False
+
+
 class Token(_Field):
     """A lease token: :data:`TOKEN_HEX` lowercase hex characters."""
 
@@ -346,7 +363,8 @@ class Spec(_Field):
 
 class Flag(_Field):
     """A bool that is on the wire only when true (missing means false), so that messages without it keep their
-    bytes."""
+    bytes.
+    """
 
     types = (bool,)
 
@@ -364,7 +382,8 @@ class Flag(_Field):
 class Arrays(_Field):
     """A map of at most :data:`MAX_TRAJECTORY_ARRAYS` named float64 arrays, each ``{"shape": [...], "data":
     little-endian bytes}`` on the wire (at most :data:`MAX_TRAJECTORY_NDIM` dimensions and
-    :data:`MAX_TRAJECTORY_VALUES` values); optional on the wire (missing means none)."""
+    :data:`MAX_TRAJECTORY_VALUES` values); optional on the wire (missing means none).
+    """
 
     types = (dict,)
 
@@ -407,7 +426,8 @@ class Arrays(_Field):
 class Messages(_Field):
     """A list of at most ``limit`` messages of class ``item``, each a map of its fields without ``v`` and
     ``kind``. With ``shared``, the items' :class:`Spec` fields travel once each in the table ``shared``, written just
-    before the list."""
+    before the list.
+    """
 
     types = (list,)
 
@@ -444,7 +464,8 @@ class Messages(_Field):
 
 def wire(kind, **kw):
     """A dataclass field that travels as ``kind``; keywords (``default``, ``default_factory``) as for
-    :func:`dataclasses.field`."""
+    :func:`dataclasses.field`.
+    """
     return dataclasses.field(metadata={"wire": kind}, **kw)
 
 
@@ -624,7 +645,8 @@ class ResultBatch:
 @message(Kind.ACK)
 class Ack:
     """The coordinator's answer to a :class:`ResultBatch`: results accepted, already known, and refused (not
-    from the holder of the lease that contains the task)."""
+    from the holder of the lease that contains the task).
+    """
 
     accepted: int = wire(Count(MAX_INT63))
     duplicates: int = wire(Count(MAX_INT63))
@@ -635,7 +657,8 @@ def rollout_trajectory(rollout):
     """What the recording of a best episode shows, from an executed episode (an :class:`approxik.Rollout`):
     ``joints`` (n_steps, 7) [rad], the end-effector ``positions`` (n_steps, 3) [m] and, for pouring, where the
     ``marbles`` ended (n_marbles, 3) [m]. Workers and the coordinator's own evaluations both use it, so that a
-    recording does not depend on where an episode ran."""
+    recording does not depend on where an episode ran.
+    """
     out = {"joints": np.asarray(rollout.joints, dtype=np.float64),
            "positions": np.asarray(rollout.poses, dtype=np.float64)[:, :3]}
     if "marbles" in rollout.info:
@@ -645,7 +668,7 @@ def rollout_trajectory(rollout):
 
 # --- encoding and decoding -------------------------------------------------------------------------------------------
 def encode(message):
-    """msgpack bytes of a message dataclass (not validated: decoding checks)."""
+    """Msgpack bytes of a message dataclass (not validated: decoding checks)."""
     kind = getattr(type(message), "_kind", None)
     if _CLASSES.get(kind) is not type(message):
         raise TypeError(f"Not a protocol message: {type(message).__name__}")

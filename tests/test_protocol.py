@@ -191,6 +191,19 @@ def test_status_and_kind_are_enums_that_travel_as_strings():
         decode(encode(_result(status="maybe")))
 
 
+def test_a_flag_travels_only_when_set():
+    from protocol.messages import Flag
+
+    out = {}
+    Flag().put(out, "record", False, None)
+    assert out == {}
+    Flag().put(out, "record", True, None)
+    assert out == {"record": True} and Flag().take(out, "record", "task message", None) is True
+    assert Flag().take({}, "record", "task message", None) is False
+    with pytest.raises(MalformedMessage, match="field 'record' must be bool, got int"):
+        Flag().take({"record": 1}, "record", "task message", None)
+
+
 # --- the wire format, pinned -----------------------------------------------------------------------------------------
 with open(os.path.join(os.path.dirname(__file__), "fixtures", "protocol_golden.json")) as _f:
     GOLDEN = json.load(_f)
@@ -297,7 +310,8 @@ _values = st.recursive(_leaf, lambda inner: st.one_of(st.lists(inner, max_size=4
 _FIELDS = sorted({k for m in _valid_messages() for k in msgpack.unpackb(m, raw=False)})
 
 
-#: Examples per fuzz test of the slow tier; a longer run: APPROXIK_FUZZ_EXAMPLES=200000 pytest tests/test_protocol.py -k fuzz
+#: Examples per fuzz test of the slow tier; a longer run:
+#: APPROXIK_FUZZ_EXAMPLES=200000 pytest tests/test_protocol.py -k fuzz
 FUZZ_EXAMPLES = int(os.environ.get("APPROXIK_FUZZ_EXAMPLES", "10000"))
 #: Examples per fuzz test of the unit tier (a smoke test of the same properties, about a second each).
 QUICK_FUZZ_EXAMPLES = 400
