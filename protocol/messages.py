@@ -361,24 +361,6 @@ class Spec(_Field):
         return shared[key]
 
 
-class Flag(_Field):
-    """A bool that is on the wire only when true (missing means false), so that messages without it keep their
-    bytes.
-    """
-
-    types = (bool,)
-
-    def put(self, out, name, value, shared):
-        if value:
-            out[name] = True
-
-    def take(self, d, name, where, shared):
-        value = d.get(name, False)
-        if not isinstance(value, bool):
-            raise MalformedMessage(f"{where}: field {name!r} must be bool, got {type(value).__name__}")
-        return value
-
-
 class Arrays(_Field):
     """A map of at most :data:`MAX_TRAJECTORY_ARRAYS` named float64 arrays, each ``{"shape": [...], "data":
     little-endian bytes}`` on the wire (at most :data:`MAX_TRAJECTORY_NDIM` dimensions and
