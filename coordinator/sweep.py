@@ -92,12 +92,7 @@ class _SweepState:
             return []
         return [self._task(i) for i, r in enumerate(self.rewards) if r is None]
 
-    def poll(self, timeout=0.0):
-        """A sweep's tasks are all known at the start: nothing becomes ready later."""
-        return []
-
     def unrecord_by(self, worker):
-        """Tasks whose rewards from ``worker`` were forgotten."""
         """Forget the rewards ``worker`` delivered (it is no longer trusted); returns their tasks."""
         if self.done:
             return []
@@ -166,6 +161,10 @@ class Sweep:
         if rec is not None:
             self.generation_records.append(rec)
         return rec, []
+
+    def poll(self, timeout=0.0):
+        """A sweep's tasks are all known at the start: nothing becomes ready later."""
+        return []
 
     def unrecord_by(self, worker):
         """Tasks whose rewards from ``worker`` were forgotten."""
