@@ -29,12 +29,15 @@ import tempfile
 import threading
 import time
 
+import numpy as np
+
 
 sys.path.insert(0, os.path.dirname(__file__))
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import zenoh  # noqa: E402
 from _table import print_table  # noqa: E402
 
+import approxik  # noqa: E402
 import protocol  # noqa: E402
 from coordinator.experiment import ExperimentConfig  # noqa: E402
 from coordinator.launcher import free_port, start_router  # noqa: E402
@@ -131,6 +134,43 @@ def stop_all(procs):
             p.kill()
 
 
+def unit_costs(repeats=200):
+    """What one generation of CMA-ES and one message cost in this process: {"cma_ms_per_generation": {n: ms},
+    "protocol_us": {...}} (median of ``repeats``)."""
+    from coordinator.strategies import Strategies
+
+    out = {"cma_ms_per_generation": {}, "protocol_us": {}}
+    for n in (350, 300):
+        for preset in ("reference", "pycma"):
+            st = Strategies({"cma": preset, "cma_options": {}, "popsize": 21, "episodes": 21 * 10**6},
+                            {("s", 0): (np.zeros(n), 1.0)})
+            X = st.ask(("s", 0))
+            times = []
+            for g in range(repeats):
+                t0 = time.perf_counter()
+                X = st.tell(("s", 0), g, [-float(x @ x) for x in X])
+                times.append(time.perf_counter() - t0)
+            out["cma_ms_per_generation"][f"{preset} n={n}"] = 1e3 * float(np.median(times))
+    problem_spec = approxik.make_problem("viapoint", "cartesian-approx").spec
+    tasks = [protocol.Task("e" * 16, "cartesian-approx", 0, 0, i, 1, problem_spec, "k" * 16, np.zeros(300))
+             for i in range(32)]
+    lease = protocol.Lease(1, 60.0, tasks, protocol.new_token())
+    results = protocol.ResultBatch("w", 1, [protocol.Result("e" * 16, "cartesian-approx", 0, 0, i, 1,
+                                                            protocol.STATUS_OK, -1.0, "", "w", 0.002)
+                                            for i in range(32)], lease.token)
+    for name, fn in (("encode lease of 32 tasks", lambda: protocol.encode(lease)),
+                     ("decode lease of 32 tasks", (lambda data: lambda: protocol.decode(data))(protocol.encode(lease))),
+                     ("encode 32 results", lambda: protocol.encode(results)),
+                     ("decode 32 results", (lambda data: lambda: protocol.decode(data))(protocol.encode(results)))):
+        times = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            fn()
+            times.append(time.perf_counter() - t0)
+        out["protocol_us"][name] = 1e6 * float(np.median(times))
+    return out
+
+
 def capacity(args):
     """The coordinator's capacity with synthetic workers, and 1 vs 2 real workers on cartesian-approx."""
     port = free_port()
@@ -140,7 +180,7 @@ def capacity(args):
     spaces = ["joint", "cartesian-approx"]
     cfg = ExperimentConfig(problem="viapoint", spaces=spaces, runs=args.runs, episodes=args.episodes)
     warm = ExperimentConfig(problem="viapoint", spaces=spaces, runs=2, episodes=42)
-    out = {"capacity": {}, "scaling": {}, "real": {}}
+    out = {"capacity": {}, "scaling": {}, "real": {}, "costs": unit_costs()}
     n_total = cfg.total_episodes if hasattr(cfg, "total_episodes") else len(spaces) * args.runs * args.episodes
     try:
         with zenoh.open(zenoh_config("client", [endpoint])) as session:
@@ -167,33 +207,29 @@ def capacity(args):
             real = ExperimentConfig(problem="viapoint", spaces=["cartesian-approx"], runs=args.real_runs,
                                     episodes=args.real_episodes)
             warm_real = ExperimentConfig(problem="viapoint", spaces=["cartesian-approx"], runs=2, episodes=42)
-            in_process(warm_real)
-            with tempfile.TemporaryDirectory() as folder:  # the rollouts' own CPU time, without messaging
-                coord = Coordinator(real, folder, progress=False)
-                c0 = time.process_time()
-                coord.finish(coord.run_in_process())
-                rollout_cpu = (time.process_time() - c0) / (real.runs * real.episodes)
             for n in (1, 2):
                 ns = f"cap-real{n}"
                 workers = [subprocess.Popen([sys.executable, "-m", "worker", "--connect", endpoint, "--namespace", ns,
-                                             "--id", f"r{i}"], env=env) for i in range(n)]
+                                             "--id", f"r{i}", "--log-level", "INFO"], env=env,
+                                            stderr=subprocess.PIPE, text=True) for i in range(n)]
                 try:
                     timed_serve(warm_real, session, ns, engines=engines)
-                    before = [cpu_seconds(w.pid) for w in workers]
                     with tempfile.TemporaryDirectory() as folder:
                         coord = Coordinator(real, folder, progress=False, engines=engines)
                         t0 = time.perf_counter()
                         status = coord.serve(session, Keys(ns))
                         dt = time.perf_counter() - t0
                         coord.finish(status)
-                    cpu = sum(cpu_seconds(w.pid) - b for w, b in zip(workers, before))
-                    # the workers' CPU beyond the rollouts': decoding leases, encoding and sending results, Zenoh
-                    rollouts = rollout_cpu * real.runs * real.episodes
-                    out["real"][str(n)] = {"episodes_per_s": real.runs * real.episodes / dt,
-                                           "worker_cpu_s": cpu, "rollout_cpu_s": rollouts,
-                                           "messaging_share": max(0.0, (cpu - rollouts) / cpu)}
+                    out["real"][str(n)] = {"episodes_per_s": real.runs * real.episodes / dt}
                 finally:
                     stop_all(workers)
+                # each worker logs its CPU time inside and outside the rollouts when it stops
+                shares = []
+                for w in workers:
+                    for line in w.stderr.read().splitlines():
+                        if "outside rollouts" in line:
+                            shares.append(float(line.rsplit("(", 1)[1].split("%")[0]) / 100.0)
+                out["real"][str(n)]["messaging_share"] = max(shares) if shares else float("nan")
     finally:
         router.terminate()
         router.wait(10)
@@ -205,6 +241,9 @@ def capacity(args):
 
 def print_capacity(out):
     cap, scal, real = out["capacity"], out["scaling"], out["real"]
+    print_table(["cost", "median"], [[k, f"{v:.2f} ms"] for k, v in out["costs"]["cma_ms_per_generation"].items()]
+                + [[k, f"{v:.0f} us"] for k, v in out["costs"]["protocol_us"].items()],
+                title="CMA-ES tell + ask of one generation of 21, and messages (one process)")
     one = cap.get("1")
     print_table(["engines (0: in the serve loop's process)", "episodes / s", "vs 1 engine"],
                 [[e, f"{v:.0f}", f"{v / one:.2f} x"] for e, v in cap.items()],
@@ -218,7 +257,8 @@ def print_capacity(out):
         print_table(["real workers (cartesian-approx)", "episodes / s", "vs 1 worker", "worker messaging share"],
                     [[n, f"{r['episodes_per_s']:.0f}", f"{r['episodes_per_s'] / real['1']['episodes_per_s']:.2f} x",
                       f"{100 * r['messaging_share']:.1f} %"] for n, r in real.items()],
-                    title="Real workers in the same run")
+                    title="Real workers in the same run (worker messaging share: the largest worker's CPU time outside "
+                      "rollouts, over its life)")
 
 
 def main():
@@ -234,7 +274,7 @@ def main():
     parser.add_argument("--max-engines", type=int, default=2, help="--capacity: 0..N engines (default: 2)")
     parser.add_argument("--capacity-workers", type=int, default=8,
                         help="--capacity: synthetic workers of the engines table (default: 8)")
-    parser.add_argument("--workers", type=int, nargs="*", default=[1, 2, 4, 8, 16, 32, 64],
+    parser.add_argument("--workers", type=int, nargs="*", default=[1, 2, 4, 8, 16, 32, 64, 100],
                         help="--capacity: synthetic worker counts of the scaling table")
     parser.add_argument("--real-runs", type=int, default=6)
     parser.add_argument("--real-episodes", type=int, default=210)

@@ -23,11 +23,13 @@ def free_port():
         return s.getsockname()[1]
 
 
-def start_router(port, timeout=20.0):
-    """An ``approxik-router`` process listening on ``tcp/127.0.0.1:port``, once it says so; RuntimeError when it
-    does not within ``timeout`` seconds.
+def start_router(port, timeout=20.0, peers=()):
+    """An ``approxik-router`` process listening on ``tcp/127.0.0.1:port`` (and connected to the routers
+    ``peers``), once it says so; RuntimeError when it does not within ``timeout`` seconds.
     """
     cmd = [sys.executable, "-m", "coordinator.router", "--listen", f"tcp/127.0.0.1:{port}"]
+    for peer in peers:
+        cmd += ["--peer", peer]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True, text=True)
     line = []
     reader = threading.Thread(target=lambda: line.append(proc.stdout.readline()), daemon=True)

@@ -20,6 +20,10 @@ def main(argv=None):
     # loopback unless told otherwise: a router that other machines can reach is a decision (see "Securing a
     # cluster" in the README)
     add_zenoh_arguments(parser, "router", "tcp/127.0.0.1:7447")
+    parser.add_argument("--peer", dest="peers", action="append", metavar="ENDPOINT",
+                        help="another router to connect to, e.g. tcp/10.0.0.1:7447 (repeatable): routers form a mesh "
+                             "in which the clients of every router reach each other (one router per machine or "
+                             "site)")
     add_log_argument(parser)
     args = parser.parse_args(argv)
     setup_logging(parser, args.log_level)
@@ -35,7 +39,8 @@ def main(argv=None):
         return 1
     with session:
         endpoints = session_endpoints(args) or ["the endpoints of " + args.zenoh_config]
-        print("approxik-router: listening on " + ", ".join(endpoints), flush=True)
+        peers = f"; peers {', '.join(args.peers)}" if args.peers else ""
+        print("approxik-router: listening on " + ", ".join(endpoints) + peers, flush=True)
         stop.wait()
     return 0
 

@@ -58,7 +58,7 @@ def _reachable(endpoint, timeout=1.0):
     return proto in ("tcp", "tls") and tcp_reachable(host.strip("[]"), port, timeout)
 
 
-def zenoh_config(mode, endpoints=None, config_file=None, wait_for_router=False):
+def zenoh_config(mode, endpoints=None, config_file=None, wait_for_router=False, peers=None):
     """A ``zenoh.Config`` for ``mode`` ("client" or "router").
 
     Parameters
@@ -70,6 +70,8 @@ def zenoh_config(mode, endpoints=None, config_file=None, wait_for_router=False):
         A Zenoh JSON5 configuration to start from.
     wait_for_router : bool, optional (default: False)
         Clients only: keep trying to connect for ever (``connect/timeout_ms = -1``) instead of failing at once.
+    peers : list of str, optional
+        Routers only: other routers to connect to (a router mesh: clients of any router reach every other one).
     """
     import zenoh
 
@@ -88,6 +90,10 @@ def zenoh_config(mode, endpoints=None, config_file=None, wait_for_router=False):
     if endpoints:
         key = "listen/endpoints" if mode == "router" else "connect/endpoints"
         config.insert_json5(key, json.dumps(list(endpoints)))
+    if peers:
+        if mode != "router":
+            raise ValueError("Only a router connects to peer routers; clients use their endpoints")
+        config.insert_json5("connect/endpoints", json.dumps(list(peers)))
     if mode == "client" and wait_for_router:
         config.insert_json5("connect/timeout_ms", "-1")
     return config
@@ -109,7 +115,8 @@ def open_session(mode, args, wait_for_router=False):
     """Open a session from parsed command-line ``args`` (see :func:`protocol.cli.add_zenoh_arguments`)."""
     import zenoh
 
-    return zenoh.open(zenoh_config(mode, session_endpoints(args), args.zenoh_config, wait_for_router))
+    return zenoh.open(zenoh_config(mode, session_endpoints(args), args.zenoh_config, wait_for_router,
+                                   getattr(args, "peers", None)))
 
 
 def open_session_waiting(mode, args, stop, wait_for_router=True, interval=5.0, prog="approxik", out=sys.stderr,

@@ -236,3 +236,23 @@ def test_embedded_run_command(tmp_path):
     summary = json.load(open(os.path.join(out, "summary.json")))
     assert summary["status"] == "done" and set(summary["spaces"]) == {"joint", "cartesian-approx",
                                                                         "cartesian-exact"}
+
+
+def test_a_router_mesh_serves_workers_of_another_router(tmp_path, processes):
+    # two routers (as on two machines): the coordinator on the first, the workers on the second
+    from coordinator.launcher import free_port, start_router
+
+    first, second = free_port(), free_port()
+    a = start_router(first)
+    processes.append(a)
+    b = start_router(second, peers=[f"tcp/127.0.0.1:{first}"])
+    processes.append(b)
+    cfg = ExperimentConfig(problem="viapoint", spaces=["joint"], runs=2, episodes=42)
+    expected = rewards_in_process(cfg, tmp_path / "local")
+    for i in range(2):
+        start_worker(f"tcp/127.0.0.1:{second}", "mesh", f"w{i}", processes)
+    served = Served(cfg, tmp_path / "dist", f"tcp/127.0.0.1:{first}", "mesh")
+    data = served.wait()
+    assert data["status"] == "done"
+    got = table(tmp_path / "dist")
+    assert got["reward"] == expected["reward"] and set(got["worker"]) <= {"w0", "w1"}

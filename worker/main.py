@@ -81,6 +81,7 @@ class Worker:
         self.stop = threading.Event()
         self.seconds_per_task = 0.0
         self.evaluated = 0
+        self.rollout_cpu = 0.0  # CPU seconds of the evaluating thread inside evaluate()
         self.pinned = coordinator
         self._coordinators = OrderedDict()  # live coordinator ids, in the order they appeared
         self.foreign_replies = 0
@@ -126,6 +127,7 @@ class Worker:
     def evaluate(self, task):
         """Run one task; never raises (errors become error results)."""
         t0 = time.perf_counter()
+        c0 = time.thread_time()
         trajectory = {}
         try:
             problem = self._problem(task)
@@ -139,6 +141,7 @@ class Worker:
             reward, status, error, trajectory = 0.0, STATUS_ERROR, f"{type(exc).__name__}: {exc}", {}
             log.warning("task %s failed: %s", task.key, error)
         dt = time.perf_counter() - t0
+        self.rollout_cpu += time.thread_time() - c0
         self.evaluated += 1
         # running average of the evaluation time, for the coordinator's batch sizes
         self.seconds_per_task = dt if self.seconds_per_task == 0 else 0.8 * self.seconds_per_task + 0.2 * dt
@@ -236,6 +239,7 @@ class Worker:
         While a lease is evaluated the next one is already requested and the previous results are being sent
         (by two helper threads), so messaging overlaps with the rollouts.
         """
+        cpu0 = time.process_time()
         token = self.session.liveliness().declare_token(self.keys.worker_alive(self.worker_id))
         watch = self.session.liveliness().declare_subscriber(self.keys.coordinators_alive, self._on_coordinator,
                                                              history=True)
@@ -274,6 +278,11 @@ class Worker:
             fetcher.shutdown(wait=True, cancel_futures=True)
             token.undeclare()
             watch.undeclare()
+            cpu = time.process_time() - cpu0
+            # what the messaging costs this worker: its CPU time outside the rollouts
+            log.info("worker %s: %d tasks, %.2f s CPU in rollouts of %.2f s CPU (%.1f %% outside rollouts)",
+                     self.worker_id, self.evaluated, self.rollout_cpu, cpu,
+                     100.0 * max(0.0, cpu - self.rollout_cpu) / cpu if cpu > 0 else 0.0)
 
 
 def main(argv=None):
