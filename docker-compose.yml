@@ -10,13 +10,15 @@
 # Results land in ./out/<problem>/ (episodes.parquet, summary.json, best.npz, recording.rrd, the checkpoint
 # journal), owned by UID:GID; re-running the same command resumes an interrupted experiment.
 # Workers on other machines join with:  approxik-worker --connect tcp/<this host>:7447
+# or, with this file on the other machine:  ROUTER=tcp/<this host>:7447 docker compose up --no-deps --scale worker=16 worker
+# (ROUTER: the router the coordinator and the workers connect to; TAG: the image tag, default latest)
 # The router may equally be the official image: eclipse/zenoh:<eclipse-zenoh version> with
 # command ["-l", "tcp/0.0.0.0:7447", "--no-multicast-scouting"].
 name: approxik
 
 services:
   router:
-    image: approxik:0.1.0
+    image: approxik:${TAG:-latest}
     build: .
     init: true
     command: ["approxik-router", "--listen", "tcp/0.0.0.0:7447"]
@@ -25,12 +27,12 @@ services:
     restart: on-failure
 
   coordinator:
-    image: approxik:0.1.0
+    image: approxik:${TAG:-latest}
     build: .
     init: true            # forwards SIGTERM to Python: clean shutdown with a checkpoint
     user: "${UID:-1000}:${GID:-1000}"
     environment:
-      APPROXIK_CONNECT: tcp/router:7447
+      APPROXIK_CONNECT: ${ROUTER:-tcp/router:7447}
       APPROXIK_NAMESPACE: ${NAMESPACE:-default}
     depends_on:
       - router
@@ -42,11 +44,11 @@ services:
     restart: "no"         # its exit is the experiment's end (bad input must not loop); re-run to resume
 
   worker:
-    image: approxik:0.1.0
+    image: approxik:${TAG:-latest}
     build: .
     init: true
     environment:
-      APPROXIK_CONNECT: tcp/router:7447
+      APPROXIK_CONNECT: ${ROUTER:-tcp/router:7447}
       APPROXIK_NAMESPACE: ${NAMESPACE:-default}
     depends_on:
       - router

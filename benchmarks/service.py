@@ -55,18 +55,25 @@ def cpu_seconds(pid):
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def timed_serve(cfg, session, namespace, pids=(), engines=0):
-    """Episodes per second and the CPU seconds of this process and of ``pids`` during the serve loop."""
+def timed_serve(cfg, session, namespace, pids=(), engines=0, engine_cpu=None):
+    """Episodes per second and the CPU seconds of this process and of ``pids`` during the serve loop (with
+    ``engine_cpu`` a list: the engine processes' CPU seconds are appended to it)."""
     with tempfile.TemporaryDirectory() as out:
         coord = Coordinator(cfg, out, progress=False, engines=engines)
+        assert coord.experiment.engines == engines
+        engine_pids = [proc.pid for proc in getattr(coord.experiment.pool, "_procs", [])]
         before = [cpu_seconds(p) for p in pids]
+        engines_before = [cpu_seconds(p) for p in engine_pids]
         c0 = time.process_time()
         t0 = time.perf_counter()
         status = coord.serve(session, Keys(namespace))
         dt = time.perf_counter() - t0
         own = time.process_time() - c0
         others = [cpu_seconds(p) - b for p, b in zip(pids, before)]
+        if engine_cpu is not None:
+            engine_cpu.append(sum(cpu_seconds(p) - b for p, b in zip(engine_pids, engines_before)))
         coord.finish(status)
+        assert status == "done", status
         return coord.experiment.total_episodes / dt, own, others
 
 
@@ -185,12 +192,25 @@ def capacity(args):
     try:
         with zenoh.open(zenoh_config("client", [endpoint])) as session:
             # 1..N engines, a fixed number of synthetic workers
+            out["cpu_us_per_episode"] = {}
             for engines in range(0, args.max_engines + 1):
                 ns = f"cap-e{engines}"
                 procs = start_synthetic(endpoint, ns, args.capacity_workers, env)
                 try:
                     timed_serve(warm, session, ns, engines=engines)
-                    out["capacity"][str(engines)] = timed_serve(cfg, session, ns, engines=engines)[0]
+                    trials = []
+                    for _ in range(args.repeats):  # the machine is noisy: the median of a few runs
+                        engine_cpu = []
+                        rate, own, others = timed_serve(cfg, session, ns, [router.pid] + [p.pid for p in procs],
+                                                        engines=engines, engine_cpu=engine_cpu)
+                        # where the CPU goes, per episode: the serve loop's process, the engines, router, workers
+                        trials.append((rate, {"serve": 1e6 * own / n_total, "engines": 1e6 * engine_cpu[0] / n_total,
+                                              "router": 1e6 * others[0] / n_total,
+                                              "synthetic workers": 1e6 * sum(others[1:]) / n_total}))
+                    trials.sort(key=lambda t: t[0])
+                    rate, cpu = trials[len(trials) // 2]
+                    out["capacity"][str(engines)] = rate
+                    out["cpu_us_per_episode"][str(engines)] = cpu
                 finally:
                     stop_all(procs)
             # 1..64 synthetic workers, the default engines
@@ -200,7 +220,8 @@ def capacity(args):
                 procs = start_synthetic(endpoint, ns, n, env)
                 try:
                     timed_serve(warm, session, ns, engines=engines)
-                    out["scaling"][str(n)] = timed_serve(cfg, session, ns, engines=engines)[0]
+                    rates = sorted(timed_serve(cfg, session, ns, engines=engines)[0] for _ in range(args.repeats))
+                    out["scaling"][str(n)] = rates[len(rates) // 2]
                 finally:
                     stop_all(procs)
             # 1 vs 2 real workers, cartesian-approx, in the same run
@@ -249,6 +270,12 @@ def print_capacity(out):
                 [[e, f"{v:.0f}", f"{v / one:.2f} x"] for e, v in cap.items()],
                 title=f"Coordinator capacity ({out['setup']['capacity_workers']} synthetic workers, "
                       f"{out['setup']['cores']} cores)")
+    cpu = out.get("cpu_us_per_episode", {})
+    if cpu:
+        parts = list(next(iter(cpu.values())))
+        print_table(["engines"] + [f"{p} us / episode" for p in parts] + ["total"],
+                    [[e] + [f"{c[p]:.0f}" for p in parts] + [f"{sum(c.values()):.0f}"] for e, c in cpu.items()],
+                    title="CPU time per episode in the capacity runs")
     first = next(iter(scal.values()))
     print_table(["synthetic workers", "episodes / s", "vs 1 worker"],
                 [[n, f"{v:.0f}", f"{v / first:.2f} x"] for n, v in scal.items()],
@@ -276,7 +303,8 @@ def main():
                         help="--capacity: synthetic workers of the engines table (default: 8)")
     parser.add_argument("--workers", type=int, nargs="*", default=[1, 2, 4, 8, 16, 32, 64, 100],
                         help="--capacity: synthetic worker counts of the scaling table")
-    parser.add_argument("--real-runs", type=int, default=6)
+    parser.add_argument("--repeats", type=int, default=3, help="--capacity: runs per figure (the median counts)")
+    parser.add_argument("--real-runs", type=int, default=20)
     parser.add_argument("--real-episodes", type=int, default=210)
     args = parser.parse_args()
     if args.capacity:

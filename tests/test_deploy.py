@@ -79,7 +79,12 @@ def test_compose_services_and_commands():
         assert svc.get("init") is True, f"{name}: needs init: true for signals"
     worker = services["worker"]
     assert "container_name" not in worker and "ports" not in worker  # scalable with --scale worker=N
-    assert worker["environment"]["APPROXIK_CONNECT"] == "tcp/router:7447"
+    # the compose network's router unless ROUTER names another one (workers of another machine)
+    assert _substitute(worker["environment"]["APPROXIK_CONNECT"]) == "tcp/router:7447"
+    assert _substitute(worker["environment"]["APPROXIK_CONNECT"], {"ROUTER": "tcp/10.0.0.1:7447"}) == \
+        "tcp/10.0.0.1:7447"
+    # no version in the compose file: the package's version lives in approxik/__init__.py only
+    assert {svc["image"] for svc in services.values()} == {"approxik:${TAG:-latest}"}
     assert services["router"]["ports"] == ["7447:7447"]
     # the coordinator's exit is the experiment's end: it is never restarted (exit 2 would loop)
     assert services["coordinator"]["restart"] == "no"
