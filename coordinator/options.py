@@ -83,7 +83,7 @@ def add_experiment_arguments(parser, embedded=False):
                    help="share of episodes evaluated again by another worker before they count; a worker whose "
                         "reward differs is no longer trusted (default: 0)")
     s.add_argument("--batch", type=int, default=None,
-                   help="tasks per lease (default: adaptive, about 0.1 s of work per lease)")
+                   help="tasks per lease (default: adaptive, about 0.3 s of work per lease)")
     engines = 0 if embedded else default_engines()
     s.add_argument("--engines", type=int, default=engines,
                    help="processes the CMA-ES runs are sharded over, 0: in the coordinator's process; results do "

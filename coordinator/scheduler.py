@@ -76,8 +76,9 @@ class Scheduler:
     lease_timeout : float, optional (default: 60.0)
         Lease duration [s]: a worker that has not answered by then is taken as lost. A lease never carries more
         predicted work than a fifth of it.
-    target_lease_seconds : float, optional (default: 0.1)
-        Adaptive batching: a lease carries about this much work for the requesting worker [s].
+    target_lease_seconds : float, optional (default: 0.3)
+        Adaptive batching: a lease carries about this much work for the requesting worker [s] (measured: a
+        Cartesian worker spends 4.7 % of its CPU outside rollouts with 0.1 s, 2.5 % with 0.3 s).
     batch_size : int, optional
         A fixed number of tasks per lease instead of the adaptive rule (still capped by the lease timeout).
     max_losses : int, optional (default: 100)
@@ -87,7 +88,7 @@ class Scheduler:
     #: Lost leases remembered so that their holder's late results are still accepted.
     RETIRED_LEASES = 4096
 
-    def __init__(self, max_attempts=3, lease_timeout=60.0, target_lease_seconds=0.1, batch_size=None,
+    def __init__(self, max_attempts=3, lease_timeout=60.0, target_lease_seconds=0.3, batch_size=None,
                  max_losses=100):
         self.max_attempts = int(max_attempts)
         self.lease_timeout = float(lease_timeout)

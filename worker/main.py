@@ -239,6 +239,8 @@ class Worker:
         While a lease is evaluated the next one is already requested and the previous results are being sent
         (by two helper threads), so messaging overlaps with the rollouts.
         """
+        import approxik  # noqa: F401 - loaded now, not inside the first lease: the statistics below count serving
+
         cpu0 = time.process_time()
         token = self.session.liveliness().declare_token(self.keys.worker_alive(self.worker_id))
         watch = self.session.liveliness().declare_subscriber(self.keys.coordinators_alive, self._on_coordinator,
