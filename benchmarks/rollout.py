@@ -67,8 +67,8 @@ def main():
     if rows:
         print_table(["problem", "space", "IK", "median ms / episode", "baseline ms / episode", "baseline / this",
                      "this / joint"], rows, title=f"Rollout benchmark ({args.episodes} episodes each, one process)")
-    print("\nBaseline: the straightforward path, cartesian-approx with the Cartesian DMP stepped from Python and "
-          "scipy's L-BFGS-B approximate IK (approx_method='scipy'), measured in the same run.")
+    print("\nBaseline: the straightforward path, cartesian-approx through approxik.oracle (NumPy DMP, pinocchio "
+          "kinematics, scipy's L-BFGS-B approximate IK; approx_method='scipy'), measured in the same run.")
     if args.pouring_episodes > 0:
         rows = []
         for space in approxik.SPACES:
