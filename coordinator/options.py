@@ -23,7 +23,7 @@ from .journal import DiskError
 from .observers import silence
 from .scheduler import Scheduler
 from .server import NamespaceBusy
-from .strategies import default_engines
+from .strategies import EngineFailed, default_engines
 from .service import Coordinator
 
 __all__ = ["EXIT_OK", "EXIT_ERROR", "EXIT_USAGE", "EXIT_FAILED_EPISODES", "EXIT_INTERRUPTED", "add_cma_argument",
@@ -195,6 +195,11 @@ def serve_and_finish(parser, coord, serve):
         coord.release()
         print(f"{parser.prog}: error: {exc}. Every completed generation is in {coord.journal_path}: fix the disk "
               "and run the same command with --resume to continue.", file=sys.stderr)
+        return EXIT_ERROR
+    except EngineFailed as exc:
+        coord.release()
+        print(f"{parser.prog}: error: {exc}. Every completed generation is in {coord.journal_path}: run the same "
+              "command with --resume to continue (with any --engines).", file=sys.stderr)
         return EXIT_ERROR
 
 

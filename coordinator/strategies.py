@@ -26,9 +26,14 @@ import numpy as np
 
 from . import cmaes
 
-__all__ = ["LocalPool", "ProcessPool", "make_pool", "default_engines", "candidates_digest", "single_threaded_blas"]
+__all__ = ["EngineFailed", "LocalPool", "ProcessPool", "make_pool", "default_engines", "candidates_digest",
+           "single_threaded_blas"]
 
 log = logging.getLogger("approxik.coordinator")
+
+
+class EngineFailed(RuntimeError):
+    """An engine process ended or failed; the journal holds every completed generation (resume with any N)."""
 
 
 def default_engines(cpu_count=None):
@@ -259,7 +264,7 @@ class ProcessPool:
             try:
                 answer = conn.recv()
             except (EOFError, OSError):
-                raise RuntimeError(f"engine process {e} ended unexpectedly (exit code "
+                raise EngineFailed(f"engine process {e} ended unexpectedly (exit code "
                                    f"{self._procs[e].exitcode})") from None
             if answer[0] == "error":
                 raise ValueError(answer[1])
@@ -308,17 +313,17 @@ class ProcessPool:
         try:
             self._conns[self.owner[key]].send(("tell", key, generation, [float(r) for r in rewards]))
         except (BrokenPipeError, OSError):
-            raise RuntimeError(f"engine process {self.owner[key]} ended unexpectedly") from None
+            raise EngineFailed(f"engine process {self.owner[key]} ended unexpectedly") from None
 
     def collect(self, timeout=0.0):
         """Asked generations that are ready: a list of (key, generation, X or None); waits up to ``timeout``
-        seconds for the first one. Raises RuntimeError when an engine failed.
+        seconds for the first one. Raises :class:`EngineFailed` when an engine failed.
         """
         with self._cond:
             if not self._ready and not self._errors and timeout > 0:
                 self._cond.wait(timeout)
             if self._errors:
-                raise RuntimeError(self._errors[0])
+                raise EngineFailed(self._errors[0])
             out = list(self._ready)
             self._ready.clear()
         return out

@@ -94,3 +94,29 @@ def test_results_do_not_depend_on_the_number_of_engines_nor_change_across_a_resu
     assert sorted(best_a.files) == sorted(best_b.files)
     for name in best_a.files:
         assert np.array_equal(best_a[name], best_b[name])
+
+
+def test_a_killed_engine_ends_the_run_with_its_journal_intact(tmp_path):
+    import signal
+
+    from coordinator.service import Coordinator
+    from coordinator.strategies import EngineFailed
+
+    cfg = small(runs=2, episodes=63)
+    run_in_process(cfg, tmp_path / "e0")
+    coord = Coordinator(cfg, str(tmp_path / "killed"), progress=False, engines=1)
+    original, count = coord.handle_result, [0]
+
+    def counting(result, *lease):
+        count[0] += 1
+        if count[0] == 60:  # mid-run: the engine process is killed
+            os.kill(coord.experiment.pool._procs[0].pid, signal.SIGKILL)
+        return original(result, *lease)
+
+    coord.handle_result = counting
+    with pytest.raises(EngineFailed, match="engine process 0"):
+        coord.run_in_process()
+    coord.release()
+    done, _ = run_in_process(cfg, tmp_path / "killed", resume=True)
+    assert done["status"] == "done"
+    assert table(tmp_path / "killed") == table(tmp_path / "e0")
