@@ -18,6 +18,8 @@ import numpy as np
 
 from protocol import STATUS_OK, Result, rollout_trajectory
 
+from .scheduler import OutcomeStatus
+
 __all__ = ["Job", "Observer", "Engine", "evaluate_locally"]
 
 log = logging.getLogger("approxik.coordinator")
@@ -198,7 +200,7 @@ class Engine:
                 observer.generation(self, rec)
 
     def _apply(self, outcome):
-        if outcome.status == "accepted":
+        if outcome.status == OutcomeStatus.ACCEPTED:
             r = outcome.result
             self.counters["accepted"] += 1
             if outcome.key in self._held:
@@ -210,19 +212,19 @@ class Engine:
                 self._record(outcome.key, r.reward, {"status": "ok", "worker": r.worker,
                                                      "eval_seconds": r.eval_seconds, "attempts": outcome.attempts},
                              r.trajectory)
-        elif outcome.status == "duplicate":
+        elif outcome.status == OutcomeStatus.DUPLICATE:
             self.counters["duplicates"] += 1
-        elif outcome.status == "rejected":
+        elif outcome.status == OutcomeStatus.REJECTED:
             self.counters["rejected"] += 1
             self.warn_once("rejected", "rejected a result for %s from %r: not from the holder of its lease "
                            "(counted in summary.json as 'rejected')", "/".join(map(str, outcome.key)),
                            outcome.result.worker)
-        elif outcome.status == "requeued":
+        elif outcome.status == OutcomeStatus.REQUEUED:
             self.counters["requeued_lost"] += 1
-        elif outcome.status == "retry":
+        elif outcome.status == OutcomeStatus.RETRY:
             self.counters["retries"] += 1
             log.warning("task %s will be retried: %s", "/".join(map(str, outcome.key)), outcome.errors[-1])
-        elif outcome.status == "failed":
+        elif outcome.status == OutcomeStatus.FAILED:
             self.counters["failed"] += 1
             failure_reward = self.job.config.failure_reward
             log.error("task %s failed %d times (%s); recorded with reward %g", "/".join(map(str, outcome.key)),
@@ -245,12 +247,12 @@ class Engine:
         """
         if result.experiment != self.job.id:
             self.counters["stale"] += 1
-            return "stale"
+            return OutcomeStatus.STALE
         if result.worker in self.untrusted:
             self.counters["untrusted_results"] += 1
-            return "rejected"
+            return OutcomeStatus.REJECTED
         outcome = self.scheduler.complete(result, result.status == STATUS_OK, lease_id, token)
-        if outcome.status == "retry" and result.status != STATUS_OK:
+        if outcome.status == OutcomeStatus.RETRY and result.status != STATUS_OK:
             log.warning("worker %s: %s", result.worker, result.error)
         self._apply(outcome)
         return outcome.status

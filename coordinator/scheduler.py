@@ -18,13 +18,26 @@ Pure bookkeeping without I/O or clocks of its own (every call gets ``now``), so 
 """
 from __future__ import annotations
 
+import enum
 import math
 from collections import OrderedDict, deque
 from dataclasses import dataclass, field
 
 from protocol import new_token
 
-__all__ = ["Scheduler", "LeaseRecord", "Outcome"]
+__all__ = ["Scheduler", "LeaseRecord", "Outcome", "OutcomeStatus"]
+
+
+class OutcomeStatus(enum.StrEnum):
+    """What became of a result or a lost lease (a string enum: each member equals its value)."""
+
+    ACCEPTED = "accepted"  # ok, the first result of an outstanding task
+    DUPLICATE = "duplicate"  # not outstanding: already done or never queued
+    REJECTED = "rejected"  # not from a holder of the task's lease
+    RETRY = "retry"  # an attempt failed; queued again
+    REQUEUED = "requeued"  # lost without counting an attempt; queued again
+    FAILED = "failed"  # no attempts left
+    STALE = "stale"  # a result for another experiment (the engine's verdict, before the scheduler)
 
 
 @dataclass
@@ -251,10 +264,10 @@ class Scheduler:
         st = self._tasks.get(key)
         if st is None:
             self.duplicates += 1
-            return Outcome(key, "duplicate", result)
+            return Outcome(key, OutcomeStatus.DUPLICATE, result)
         if not self.holds(key, lease_id, token):
             self.rejected += 1
-            return Outcome(key, "rejected", result, attempts=st.handouts)
+            return Outcome(key, OutcomeStatus.REJECTED, result, attempts=st.handouts)
         if st.lease_id is None and key in self._queue:
             # a late answer from an earlier, lost lease: still the first result, so take it
             self._queue.remove(key)
@@ -263,7 +276,7 @@ class Scheduler:
             del self._tasks[key]
             if st.exclude:
                 self._excluding -= 1
-            return Outcome(key, "accepted", result, attempts=st.handouts, task=st.task)
+            return Outcome(key, OutcomeStatus.ACCEPTED, result, attempts=st.handouts, task=st.task)
         st.errors.append(result.error)
         st.failures += 1
         return self._retry_or_fail(key)
@@ -276,11 +289,12 @@ class Scheduler:
                 self._excluding -= 1
             if key in self._queue:
                 self._queue.remove(key)
-            return Outcome(key, "failed", None, list(st.errors), st.handouts)
+            return Outcome(key, OutcomeStatus.FAILED, None, list(st.errors), st.handouts)
         if key not in self._queue:
             self._queue.appendleft(key)
             self.requeued += 1
-        return Outcome(key, "retry" if counted else "requeued", None, list(st.errors), st.handouts)
+        status = OutcomeStatus.RETRY if counted else OutcomeStatus.REQUEUED
+        return Outcome(key, status, None, list(st.errors), st.handouts)
 
     def _retire(self, rec, lost_keys):
         rec.lost_keys = set(lost_keys)
