@@ -165,10 +165,11 @@ def unit_costs(repeats=200):
     results = protocol.ResultBatch("w", 1, [protocol.Result("e" * 16, "cartesian-approx", 0, 0, i, 1,
                                                             protocol.STATUS_OK, -1.0, "", "w", 0.002)
                                             for i in range(32)], lease.token)
+    lease_bytes, result_bytes = protocol.encode(lease), protocol.encode(results)
     for name, fn in (("encode lease of 32 tasks", lambda: protocol.encode(lease)),
-                     ("decode lease of 32 tasks", (lambda data: lambda: protocol.decode(data))(protocol.encode(lease))),
+                     ("decode lease of 32 tasks", lambda: protocol.decode(lease_bytes)),
                      ("encode 32 results", lambda: protocol.encode(results)),
-                     ("decode 32 results", (lambda data: lambda: protocol.decode(data))(protocol.encode(results)))):
+                     ("decode 32 results", lambda: protocol.decode(result_bytes))):
         times = []
         for _ in range(repeats):
             t0 = time.perf_counter()
@@ -188,7 +189,7 @@ def capacity(args):
     cfg = ExperimentConfig(problem="viapoint", spaces=spaces, runs=args.runs, episodes=args.episodes)
     warm = ExperimentConfig(problem="viapoint", spaces=spaces, runs=2, episodes=42)
     out = {"capacity": {}, "scaling": {}, "real": {}, "costs": unit_costs()}
-    n_total = cfg.total_episodes if hasattr(cfg, "total_episodes") else len(spaces) * args.runs * args.episodes
+    n_total = len(spaces) * args.runs * args.episodes  # episodes per measurement
     try:
         with zenoh.open(zenoh_config("client", [endpoint])) as session:
             # 1..N engines, a fixed number of synthetic workers

@@ -201,27 +201,26 @@ class RunState:
                                   self.spec_key, self.X[i]))
         return tasks
 
-    def finish_generation(self, best_row=None):
-        """Close the current generation (the run then waits for its successor); returns the journal record.
-
-        ``best_row`` replaces ``X`` (not kept in a replay) as the source of the best candidate.
-        """
-        X = self.X
+    def finish_generation(self):
+        """Close the current generation (the run then waits for its successor); returns the journal record."""
         rec = {
             "space": self.space, "run": self.run, "generation": self.generation,
-            "digest": candidates_digest(X) if X is not None else None, "rewards": list(self.rewards),
-            "info": list(self.records),
+            "digest": candidates_digest(self.X), "rewards": list(self.rewards), "info": list(self.records),
         }
+        self._close(self.X[int(np.argmax(self.rewards))])
+        return rec
+
+    def _close(self, best_row):
+        """Book the completed generation's rewards; ``best_row`` is the candidate of its best reward."""
         i = int(np.argmax(self.rewards))
         if self.rewards[i] > self.best_reward:  # the best sample ever evaluated, as the reference reports it
             self.best_reward = float(self.rewards[i])
-            self.best_weights = (X[i] if best_row is None else best_row).copy()
+            self.best_weights = np.array(best_row, dtype=np.float64)
             self.best_episode = len(self.history) + i + 1
         self.history.extend(self.rewards)
         self.X = None
         if self.generation + 1 >= self.n_generations:
             self.done = True
-        return rec
 
     def replay(self, rec, best_row):
         """Re-apply a journal record of the current generation (resume); the pool has replayed the strategy."""
@@ -231,7 +230,7 @@ class RunState:
         self.generation = rec["generation"]
         self.rewards = list(rec["rewards"])
         self.records = list(rec["info"])
-        self.finish_generation(best_row)
+        self._close(best_row)
 
 
 class Experiment:

@@ -14,6 +14,7 @@ outputs do not change with N, so a folder written with one N resumes with any ot
 """
 from __future__ import annotations
 
+import hashlib
 import logging
 import multiprocessing
 import os
@@ -63,8 +64,6 @@ def single_threaded_blas():
 
 def candidates_digest(X):
     """Digest of a generation's candidate matrix (checks that a replay reproduces the recorded asks)."""
-    import hashlib
-
     return hashlib.sha256(np.ascontiguousarray(X, dtype="<f8").tobytes()).hexdigest()[:16]
 
 

@@ -15,7 +15,8 @@ import numpy as np
 import approxik
 from protocol import Task
 
-from .experiment import candidates_digest, spec_key
+from .experiment import spec_key
+from .strategies import candidates_digest
 
 __all__ = ["SweepConfig", "Sweep", "parse_offsets"]
 
