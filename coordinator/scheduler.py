@@ -92,6 +92,9 @@ class Scheduler:
     target_lease_seconds : float, optional (default: 0.3)
         Adaptive batching: a lease carries about this much work for the requesting worker [s] (measured: a
         Cartesian worker spends 4.7 % of its CPU outside rollouts with 0.1 s, 2.5 % with 0.3 s).
+    min_lease_seconds : float, optional (default: 0.02)
+        The queue is shared out among the workers only in leases of at least this much work [s]: splitting a
+        few milliseconds of work over many workers costs more in messages than it gains in parallelism.
     batch_size : int, optional
         A fixed number of tasks per lease instead of the adaptive rule (still capped by the lease timeout).
     max_losses : int, optional (default: 100)
@@ -102,12 +105,13 @@ class Scheduler:
     RETIRED_LEASES = 4096
 
     def __init__(self, max_attempts=3, lease_timeout=60.0, target_lease_seconds=0.3, batch_size=None,
-                 max_losses=100):
+                 max_losses=100, min_lease_seconds=0.02):
         self.max_attempts = int(max_attempts)
         self.lease_timeout = float(lease_timeout)
         if not (math.isfinite(self.lease_timeout) and self.lease_timeout > 0):
             raise ValueError(f"Expected a finite lease_timeout > 0, got {lease_timeout!r}")
         self.target_lease_seconds = float(target_lease_seconds)
+        self.min_lease_seconds = float(min_lease_seconds)
         self.batch_size = None if batch_size is None else int(batch_size)
         self.max_losses = int(max_losses)
         self._queue = deque()  # keys, oldest first
@@ -189,8 +193,11 @@ class Scheduler:
             n = int(min(self.target_lease_seconds / seconds_per_task, 1 << 20))
         else:
             n = 1  # unknown speed: start small, the worker reports its speed with the next request
-        # leave work for the others (workers prefetch one lease ahead): at most half an even share of the queue
+        # leave work for the others (workers prefetch one lease ahead): at most half an even share of the queue,
+        # unless that share is less than min_lease_seconds of work
         share = math.ceil(len(self._queue) / (2 * max(1, n_workers)))
+        if seconds_per_task > 0:
+            share = max(share, int(min(self.min_lease_seconds / seconds_per_task, 1 << 20)))
         return max(1, min(n, max_tasks, share, fit))
 
     def lease(self, worker, max_tasks, seconds_per_task, n_workers, now):

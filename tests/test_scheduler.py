@@ -64,7 +64,13 @@ def test_adaptive_batch_sizes():
     assert s.batch_for(256, 0.0, 1) == 1  # unknown speed
     assert s.batch_for(256, 0.001, 1) == 200  # 0.2 s of work
     assert s.batch_for(256, 0.0001, 1) == 200  # 2000 wanted: half the queue (the worker prefetches a lease)
-    assert s.batch_for(256, 0.0001, 2) == 100  # and half of an even share with two workers
+    assert s.batch_for(256, 0.001, 2) == 100  # and half of an even share with two workers
+    assert s.batch_for(256, 0.001, 8) == 25
+    assert s.batch_for(256, 0.001, 100) == 20  # but never less than min_lease_seconds (0.02 s) of work
+    assert s.batch_for(256, 0.0001, 2) == 200
+    fine = Scheduler(target_lease_seconds=0.2, min_lease_seconds=0.0)
+    fine.add(tasks(400))
+    assert fine.batch_for(256, 0.0001, 100) == 2  # without the floor: half an even share of 100 workers
     assert s.batch_for(256, 0.1, 1) == 2
     assert s.batch_for(256, 1.0, 1) == 1
     assert s.batch_for(8, 0.001, 1) == 8  # the worker's own limit
