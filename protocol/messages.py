@@ -23,6 +23,7 @@ from __future__ import annotations
 import dataclasses
 import enum
 import math
+import re
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -185,9 +186,12 @@ def _type_names(types):
 
 def _typed(d, name, types, where):
     """The value of field ``name`` of map ``d`` if it is one of ``types`` (a bool is no int here)."""
-    if name not in d:
-        raise MalformedMessage(f"{where}: missing field {name!r}")
-    value = d[name]
+    try:
+        value = d[name]
+    except KeyError:
+        raise MalformedMessage(f"{where}: missing field {name!r}") from None
+    if type(value) in types:  # what msgpack returns: exact built-in types (the fast path of every decode)
+        return value
     if isinstance(value, bool) and bool not in types:
         raise MalformedMessage(f"{where}: field {name!r} must be {_type_names(types)}, got bool")
     if not isinstance(value, types):
@@ -282,13 +286,16 @@ class Flag(_Field):
         return _typed(d, name, self.types, where) if name in d else False
 
 
+_HEX = re.compile(r"[0-9a-f]*")
+
+
 class Token(_Field):
     """A lease token: :data:`TOKEN_HEX` lowercase hex characters."""
 
     types = (str,)
 
     def check(self, value, name, where):
-        if len(value) != TOKEN_HEX or any(c not in "0123456789abcdef" for c in value):
+        if len(value) != TOKEN_HEX or not _HEX.fullmatch(value):
             raise MalformedMessage(f"{where}: field {name!r} must be {TOKEN_HEX} lowercase hex characters")
         return value
 
@@ -300,16 +307,17 @@ class Choice(_Field):
 
     def __init__(self, enum_type):
         self.enum = enum_type
+        self._members = {m.value: m for m in enum_type}
 
     def to_wire(self, value):
         return value.value if isinstance(value, enum.Enum) else value
 
     def check(self, value, name, where):
-        try:
-            return self.enum(value)
-        except ValueError:
+        member = self._members.get(value)
+        if member is None:
             allowed = " or ".join(repr(m.value) for m in self.enum)
-            raise MalformedMessage(f"{where}: field {name!r} must be {allowed}, got {_short(value)!r}") from None
+            raise MalformedMessage(f"{where}: field {name!r} must be {allowed}, got {_short(value)!r}")
+        return member
 
 
 class Weights(_Field):
@@ -553,7 +561,7 @@ class Task:
         if len(weights) != n:
             raise invalid(f"Weight vector of length {len(weights)} does not match the problem "
                           f"({spec.get('problem')}/{space} needs {n})")
-        if not np.all(np.isfinite(weights)):
+        if not np.isfinite(weights).all():
             raise invalid(f"Non-finite weights ({int(np.sum(~np.isfinite(weights)))} of {n})")
 
 
@@ -659,18 +667,15 @@ def encode(message):
 
 def _check_depth(obj, where="message"):
     """Refuse maps and lists nested deeper than MAX_DEPTH (iteratively: no recursion on hostile input)."""
+    # msgpack map keys are never containers (a list is unhashable), so only values are walked
     stack = [(obj, 1)]
     while stack:
         value, depth = stack.pop()
-        if isinstance(value, dict):
-            items = list(value.keys()) + list(value.values())
-        elif isinstance(value, list):
-            items = value
-        else:
-            continue
         if depth > MAX_DEPTH:
             raise MalformedMessage(f"{where}: nested deeper than {MAX_DEPTH} levels")
-        stack.extend((v, depth + 1) for v in items if isinstance(v, (dict, list)))
+        for v in (value.values() if type(value) is dict else value):
+            if type(v) is dict or type(v) is list:
+                stack.append((v, depth + 1))
 
 
 def _unpack(data):
