@@ -14,10 +14,13 @@ coordinator (CMA-ES ask/tell, scheduling, journal) and the router relative to th
 
 ``--capacity`` measures what router + coordinator can serve: synthetic workers (``approxik-worker``'s loop with an
 instant, deterministic reward instead of a rollout: ``-|w|^2 / n``) answer every task, so the episodes per second
-are the coordinator's limit. Tables: 1..N engine processes with a fixed number of synthetic workers; 1..64
+are the coordinator's limit. Tables: the strategy pool alone (CMA-ES of every run in 0..N engine processes, fed
+rewards directly: what sharding gives when nothing else needs the cores); 0..N engine processes with a fixed
+number of synthetic workers, and where the CPU goes per episode; 1..100
 synthetic workers with the default engines; 1 and 2 real workers on ``cartesian-approx`` (viapoint) with the
 workers' messaging share (CPU time outside rollouts / CPU time). ``--json`` prints the figures as JSON instead
-(``{"capacity": {"<engines>": episodes_per_s}, "scaling": {"<workers>": episodes_per_s}, "real": {...}}``).
+(``{"capacity": {"<engines>": episodes_per_s}, "scaling": {"<workers>": episodes_per_s}, "engine_tier": {...},
+"real": {...}}``).
 """
 import argparse
 import json
@@ -143,7 +146,8 @@ def stop_all(procs):
 
 def unit_costs(repeats=200):
     """What one generation of CMA-ES and one message cost in this process: {"cma_ms_per_generation": {n: ms},
-    "protocol_us": {...}} (median of ``repeats``)."""
+    "protocol_us": {...}}. CMA-ES: the mean over ``repeats`` generations (it includes the eigendecompositions,
+    every 11-12 generations, which a median would leave out); messages: the median of ``repeats``."""
     from coordinator.strategies import Strategies
 
     out = {"cma_ms_per_generation": {}, "protocol_us": {}}
@@ -157,7 +161,7 @@ def unit_costs(repeats=200):
                 t0 = time.perf_counter()
                 X = st.tell(("s", 0), g, [-float(x @ x) for x in X])
                 times.append(time.perf_counter() - t0)
-            out["cma_ms_per_generation"][f"{preset} n={n}"] = 1e3 * float(np.median(times))
+            out["cma_ms_per_generation"][f"{preset} n={n}"] = 1e3 * float(np.mean(times))
     problem_spec = approxik.make_problem("viapoint", "cartesian-approx").spec
     tasks = [protocol.Task("e" * 16, "cartesian-approx", 0, 0, i, 1, problem_spec, "k" * 16, np.zeros(300))
              for i in range(32)]
@@ -179,6 +183,51 @@ def unit_costs(repeats=200):
     return out
 
 
+def engine_tier(max_engines, runs, generations=60, repeats=3):
+    """Episodes per second of the strategy pool alone (no Zenoh, no workers): this process tells each run its
+    rewards (-|x|^2 of its candidates) as soon as the run's next generation arrives, for 0..``max_engines`` engines;
+    {"<engines>": {"episodes_per_s": ..., "engines_cpu_us_per_episode": ..., "driver_cpu_us_per_episode": ...}}
+    (the median of ``repeats`` by rate). Viapoint's sizes: ``runs`` runs of 350 weights (joint) and of 300
+    (cartesian-approx).
+    """
+    from coordinator.strategies import make_pool
+
+    config = {"cma": "reference", "cma_options": {}, "popsize": 21, "episodes": 21 * generations}
+    starts = {(space, r): (np.zeros(n), 1.0) for space, n in (("joint", 350), ("cartesian-approx", 300))
+              for r in range(runs)}
+    out = {}
+    for engines in range(max_engines + 1):
+        trials = []
+        for _ in range(repeats):
+            pool = make_pool(config, starts, engines)
+            try:
+                pids = [proc.pid for proc in getattr(pool, "_procs", [])]
+                X = pool.start()
+                before = [cpu_seconds(p) for p in pids]
+                c0, t0 = time.process_time(), time.perf_counter()
+                episodes, running = 0, len(X)
+                for key, x in X.items():
+                    pool.tell(key, 0, [-float(v @ v) for v in x])
+                    episodes += len(x)
+                while running:
+                    for key, generation, x in pool.collect(timeout=1.0):
+                        if x is None:
+                            running -= 1
+                            continue
+                        pool.tell(key, generation, [-float(v @ v) for v in x])
+                        episodes += len(x)
+                dt = time.perf_counter() - t0
+                driver = time.process_time() - c0
+                engines_cpu = sum(cpu_seconds(p) - b for p, b in zip(pids, before))
+            finally:
+                pool.close()
+            trials.append({"episodes_per_s": episodes / dt, "engines_cpu_us_per_episode": 1e6 * engines_cpu / episodes,
+                           "driver_cpu_us_per_episode": 1e6 * driver / episodes})
+        trials.sort(key=lambda t: t["episodes_per_s"])
+        out[str(engines)] = trials[len(trials) // 2]
+    return out
+
+
 def capacity(args):
     """The coordinator's capacity with synthetic workers, and 1 vs 2 real workers on cartesian-approx."""
     port = free_port()
@@ -188,7 +237,8 @@ def capacity(args):
     spaces = ["joint", "cartesian-approx"]
     cfg = ExperimentConfig(problem="viapoint", spaces=spaces, runs=args.runs, episodes=args.episodes)
     warm = ExperimentConfig(problem="viapoint", spaces=spaces, runs=2, episodes=42)
-    out = {"capacity": {}, "scaling": {}, "real": {}, "costs": unit_costs()}
+    out = {"capacity": {}, "scaling": {}, "real": {}, "costs": unit_costs(),
+           "engine_tier": engine_tier(args.max_engines, args.runs)}
     n_total = len(spaces) * args.runs * args.episodes  # episodes per measurement
     try:
         with zenoh.open(zenoh_config("client", [endpoint])) as session:
@@ -263,9 +313,16 @@ def capacity(args):
 
 def print_capacity(out):
     cap, scal, real = out["capacity"], out["scaling"], out["real"]
-    print_table(["cost", "median"], [[k, f"{v:.2f} ms"] for k, v in out["costs"]["cma_ms_per_generation"].items()]
+    print_table(["cost", "time"], [[k, f"{v:.2f} ms"] for k, v in out["costs"]["cma_ms_per_generation"].items()]
                 + [[k, f"{v:.0f} us"] for k, v in out["costs"]["protocol_us"].items()],
-                title="CMA-ES tell + ask of one generation of 21, and messages (one process)")
+                title="CMA-ES tell + ask of one generation of 21 (mean), and messages (median; one process)")
+    tier = out["engine_tier"]
+    print_table(["engines (0: in this process)", "episodes / s", "vs 1 engine", "engines CPU us / episode",
+                 "driver CPU us / episode"],
+                [[e, f"{t['episodes_per_s']:.0f}", f"{t['episodes_per_s'] / tier['1']['episodes_per_s']:.2f} x",
+                  f"{t['engines_cpu_us_per_episode']:.0f}", f"{t['driver_cpu_us_per_episode']:.0f}"]
+                 for e, t in tier.items()],
+                title="Strategy pool alone (CMA-ES of all runs, no Zenoh, no workers)")
     one = cap.get("1")
     print_table(["engines (0: in the serve loop's process)", "episodes / s", "vs 1 engine"],
                 [[e, f"{v:.0f}", f"{v / one:.2f} x"] for e, v in cap.items()],
@@ -274,9 +331,13 @@ def print_capacity(out):
     cpu = out.get("cpu_us_per_episode", {})
     if cpu:
         parts = list(next(iter(cpu.values())))
-        print_table(["engines"] + [f"{p} us / episode" for p in parts] + ["total"],
-                    [[e] + [f"{c[p]:.0f}" for p in parts] + [f"{sum(c.values()):.0f}"] for e, c in cpu.items()],
-                    title="CPU time per episode in the capacity runs")
+        cores = out["setup"]["cores"]
+        print_table(["engines"] + [f"{p} us / episode" for p in parts] + ["total", f"{cores} cores / total"],
+                    [[e] + [f"{c[p]:.0f}" for p in parts] + [f"{sum(c.values()):.0f}",
+                                                            f"{cores * 1e6 / sum(c.values()):.0f} / s"]
+                     for e, c in cpu.items()],
+                    title="CPU time per episode in the capacity runs (last column: the rate at which the "
+                          "machine's cores would be busy)")
     first = next(iter(scal.values()))
     print_table(["synthetic workers", "episodes / s", "vs 1 worker"],
                 [[n, f"{v:.0f}", f"{v / first:.2f} x"] for n, v in scal.items()],
@@ -299,6 +360,8 @@ def main():
     parser.add_argument("--spaces", nargs="*", default=["joint", "cartesian-approx"])
     parser.add_argument("--capacity", action="store_true", help="measure the coordinator with synthetic workers")
     parser.add_argument("--json", action="store_true", help="with --capacity: print the figures as JSON")
+    parser.add_argument("--from-json", metavar="FILE", default=None,
+                        help="print the tables of figures saved by --capacity --json (measures nothing)")
     parser.add_argument("--max-engines", type=int, default=2, help="--capacity: 0..N engines (default: 2)")
     parser.add_argument("--capacity-workers", type=int, default=8,
                         help="--capacity: synthetic workers of the engines table (default: 8)")
@@ -308,6 +371,10 @@ def main():
     parser.add_argument("--real-runs", type=int, default=20)
     parser.add_argument("--real-episodes", type=int, default=210)
     args = parser.parse_args()
+    if args.from_json:
+        with open(args.from_json) as f:
+            print_capacity(json.load(f))
+        return None
     if args.capacity:
         args.runs = args.runs or 10
         args.episodes = args.episodes or 1050

@@ -88,7 +88,7 @@ def add_experiment_arguments(parser, embedded=False):
     s.add_argument("--engines", type=int, default=engines,
                    help="processes the CMA-ES runs are sharded over, 0: in the coordinator's process; results do "
                         "not depend on it (default: " + ("0: the cores are the workers'" if embedded else
-                                                         f"one per core beside the serve loop's and the router's, "
+                                                         f"one per core beside the router's, 2 to 4, "
                                                          f"here {engines}") + ")")
     s.add_argument("--no-progress", action="store_true", help="no progress bar")
     r = parser.add_argument_group("recording")

@@ -38,11 +38,18 @@ class EngineFailed(RuntimeError):
 
 
 def default_engines(cpu_count=None):
-    """Engine processes of a coordinator on its own machine: one per core beside the serve loop's and the
-    router's (none on 2 cores: there an engine process only adds a round trip per generation).
+    """Engine processes of a coordinator on its own machine: one per core beside the router's, at least 2 and
+    at most 4 (none on 1 core).
+
+    Measured on 2 cores (``benchmarks/service.py --capacity``): 2 engines serve the most episodes per second, one
+    engine fewer than none (it adds a round trip per generation and no core). One serve loop feeds about two
+    engines' worth of episodes (about 70 us per episode against an engine's 120-130), so more than 4 engines
+    would only cost memory.
     """
     n = cpu_count or os.cpu_count() or 1
-    return max(0, n - 2)
+    if n < 2:
+        return 0
+    return min(4, max(2, n - 1))
 
 
 _BLAS = None
