@@ -141,6 +141,7 @@ class RunState:
         self.X = None
         self.rewards = None
         self.records = None
+        self.missing = 0
         self.history = []  # per-episode rewards of this run, in episode order
         self.best_reward = -np.inf
         self.best_weights = None
@@ -165,6 +166,7 @@ class RunState:
         n = self._size(generation)
         self.rewards = [None] * n
         self.records = [None] * n
+        self.missing = n  # rewards still to come in this generation
 
     def tasks(self):
         """Tasks for the candidates of the current generation that have no reward yet."""
@@ -182,7 +184,8 @@ class RunState:
             raise ValueError(f"Reward for {self.space}/{self.run}/{self.generation}/{index} recorded twice")
         self.rewards[index] = float(reward)
         self.records[index] = info
-        if any(r is None for r in self.rewards):
+        self.missing -= 1
+        if self.missing:
             return None
         return self.finish_generation()
 
@@ -197,6 +200,7 @@ class RunState:
             if self.rewards[i] is not None and isinstance(info, dict) and info.get("worker") == worker:
                 self.rewards[i] = None
                 self.records[i] = None
+                self.missing += 1
                 tasks.append(Task(self.experiment_id, self.space, self.run, self.generation, i, 0, self.problem.spec,
                                   self.spec_key, self.X[i]))
         return tasks

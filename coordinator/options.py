@@ -85,11 +85,11 @@ def add_experiment_arguments(parser, embedded=False):
     s.add_argument("--batch", type=int, default=None,
                    help="tasks per lease (default: adaptive, about 0.3 s of work per lease)")
     engines = 0 if embedded else default_engines()
+    default = ("0: the cores are the workers'" if embedded
+               else f"one per core beside the serve loop's and the router's, at most 4, here {engines}")
     s.add_argument("--engines", type=int, default=engines,
                    help="processes the CMA-ES runs are sharded over, 0: in the coordinator's process; results do "
-                        "not depend on it (default: " + ("0: the cores are the workers'" if embedded else
-                                                         f"one per core beside the router's, 2 to 4, "
-                                                         f"here {engines}") + ")")
+                        f"not depend on it (default: {default})")
     s.add_argument("--no-progress", action="store_true", help="no progress bar")
     r = parser.add_argument_group("recording")
     r.add_argument("--no-recording", action="store_true", help="do not write recording.rrd")

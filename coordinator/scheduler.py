@@ -42,11 +42,13 @@ class OutcomeStatus(enum.StrEnum):
 
 @dataclass
 class LeaseRecord:
-    """A lease: its id, holder, the keys it still holds, its deadline (monotonic seconds) and token."""
+    """A lease: its id, holder, the keys it still holds (a dict used as an ordered set: in lease order, removal
+    in constant time), its deadline (monotonic seconds) and token.
+    """
 
     lease_id: int
     worker: str
-    keys: list
+    keys: dict
     deadline: float
     token: str = ""
 
@@ -226,7 +228,7 @@ class Scheduler:
             tasks.append(st.task)
         self._queue.extendleft(reversed(skipped))  # they keep their place for the other workers
         token = new_token()
-        self._leases[lease_id] = LeaseRecord(lease_id, worker, keys, now + self.lease_timeout, token)
+        self._leases[lease_id] = LeaseRecord(lease_id, worker, dict.fromkeys(keys), now + self.lease_timeout, token)
         return lease_id, self.lease_timeout, tasks, token
 
     # -- results ------------------------------------------------------------------------------------------------
@@ -234,7 +236,7 @@ class Scheduler:
         st = self._tasks[key]
         rec = self._leases.get(st.lease_id)
         if rec is not None:
-            rec.keys = [k for k in rec.keys if k != key]
+            rec.keys.pop(key, None)
             if not rec.keys:
                 del self._leases[rec.lease_id]
         st.lease_id = None

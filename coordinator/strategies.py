@@ -38,18 +38,16 @@ class EngineFailed(RuntimeError):
 
 
 def default_engines(cpu_count=None):
-    """Engine processes of a coordinator on its own machine: one per core beside the router's, at least 2 and
-    at most 4 (none on 1 core).
+    """Engine processes of a coordinator on its own machine: one per core beside the serve loop's and the
+    router's, at most 4.
 
-    Measured on 2 cores (``benchmarks/service.py --capacity``): 2 engines serve the most episodes per second, one
-    engine fewer than none (it adds a round trip per generation and no core). One serve loop feeds about two
-    engines' worth of episodes (about 70 us per episode against an engine's 120-130), so more than 4 engines
-    would only cost memory.
+    Measured on 2 cores (``benchmarks/service.py --capacity``): there engines cannot add CPU; 2 engines serve about
+    as many episodes per second as none, one engine fewer (a round trip per generation and no core of its own).
+    One serve loop feeds about two engines' worth of episodes (about 70 us per episode against an engine's
+    120-130), so more than 4 engines per coordinator would only cost memory.
     """
     n = cpu_count or os.cpu_count() or 1
-    if n < 2:
-        return 0
-    return min(4, max(2, n - 1))
+    return min(4, max(0, n - 2))
 
 
 _BLAS = None

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import functools
 import math
 import re
 from dataclasses import dataclass
@@ -533,7 +534,7 @@ class Task:
     weights: np.ndarray = wire(Weights())
     trajectory: bool = wire(Flag(), default=False)
 
-    @property
+    @functools.cached_property  # the scheduler asks for it several times per task; the fields it names never change
     def key(self):
         """The :class:`EpisodeKey` of this task (the attempt is not part of it)."""
         return EpisodeKey(self.space, self.run, self.generation, self.index)

@@ -71,7 +71,7 @@ def test_a_replay_that_asks_other_candidates_is_refused_by_the_engine():
     finally:
         pool.close()
     assert Strategies(config, {key: (np.zeros(5), 1.0)}).n_generations == 10
-    assert [default_engines(n) for n in (1, 2, 3, 4, 5, 16, 200)] == [0, 2, 2, 3, 4, 4, 4]
+    assert [default_engines(n) for n in (1, 2, 3, 4, 5, 16, 200)] == [0, 0, 1, 2, 3, 4, 4]
 
 
 def test_results_do_not_depend_on_the_number_of_engines_nor_change_across_a_resume(tmp_path):
