@@ -75,6 +75,9 @@ class Job(Protocol):
         pool); waits up to ``timeout`` seconds for the first.
         """
 
+    def set_notify(self, callback) -> None:
+        """Call ``callback()`` (from any thread) whenever :meth:`poll` has new tasks; None: stop calling."""
+
     def unrecord_by(self, worker) -> list:
         """Forget the rewards of the current generations that ``worker`` delivered; returns their tasks."""
 

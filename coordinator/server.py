@@ -56,8 +56,7 @@ class Server:
         alive_sub = session.liveliness().declare_subscriber(keys.workers_alive, lambda s: inbox.put(("alive", s)),
                                                             history=True)
         token = session.liveliness().declare_token(keys.coordinator_alive(session.zid()))
-        if hasattr(engine.job, "set_notify"):  # wake the loop when engine processes have asked new generations
-            engine.job.set_notify(lambda: inbox.put(("engine", None)))
+        engine.job.set_notify(lambda: inbox.put(("engine", None)))  # wake the loop when new tasks are ready
         held = []  # (arrival time, query, request)
         try:
             while not engine.done and not stop.is_set():
@@ -99,8 +98,7 @@ class Server:
                     self._reply(item, keys.lease, Wait(1.0))
             return status
         finally:
-            if hasattr(engine.job, "set_notify"):
-                engine.job.set_notify(None)
+            engine.job.set_notify(None)
             for entity in (lease_q, result_q, alive_sub, token):
                 try:
                     entity.undeclare()

@@ -167,6 +167,9 @@ class Sweep:
         """A sweep's tasks are all known at the start: nothing becomes ready later."""
         return []
 
+    def set_notify(self, callback):
+        """Nothing becomes ready later, so ``callback`` is never called."""
+
     def unrecord_by(self, worker):
         """Tasks whose rewards from ``worker`` were forgotten."""
         return [t for st in self.runs.values() for t in st.unrecord_by(worker)]
