@@ -11,7 +11,10 @@
 # journal), owned by UID:GID; re-running the same command resumes an interrupted experiment.
 # Workers on other machines join with:  approxik-worker --connect tcp/<this host>:7447
 # or, with this file on the other machine:  ROUTER=tcp/<this host>:7447 docker compose up --no-deps --scale worker=16 worker
-# (ROUTER: the router the coordinator and the workers connect to; TAG: the image tag, default latest)
+# or with a router of their own meshed with this one (one router per machine, for many machines):
+#   PEER=tcp/<this host>:7447 docker compose up --scale worker=16 router worker
+# (ROUTER: the router the coordinator and the workers connect to; PEER: another router this one connects to;
+# TAG: the image tag, default latest)
 # The router may equally be the official image: eclipse/zenoh:<eclipse-zenoh version> with
 # command ["-l", "tcp/0.0.0.0:7447", "--no-multicast-scouting"].
 name: approxik
@@ -21,7 +24,7 @@ services:
     image: approxik:${TAG:-latest}
     build: .
     init: true
-    command: ["approxik-router", "--listen", "tcp/0.0.0.0:7447"]
+    command: approxik-router --listen tcp/0.0.0.0:7447 ${PEER:+--peer $PEER}
     ports:
       - "7447:7447"     # only needed for workers outside this compose network
     restart: on-failure

@@ -11,11 +11,11 @@ from protocol.cli import (
 )
 from protocol.session import open_session, session_endpoints
 
-__all__ = ["main"]
+__all__ = ["main", "build_parser"]
 
 
-def main(argv=None):
-    """Run a Zenoh router until SIGINT/SIGTERM."""
+def build_parser():
+    """The command line of ``approxik-router``."""
     parser = argparse.ArgumentParser(prog="approxik-router", description=main.__doc__)
     # loopback unless told otherwise: a router that other machines can reach is a decision (see "Securing a
     # cluster" in the README)
@@ -25,6 +25,12 @@ def main(argv=None):
                              "in which the clients of every router reach each other (one router per machine or "
                              "site)")
     add_log_argument(parser)
+    return parser
+
+
+def main(argv=None):
+    """Run a Zenoh router until SIGINT/SIGTERM."""
+    parser = build_parser()
     args = parser.parse_args(argv)
     setup_logging(parser, args.log_level)
     stop = threading.Event()

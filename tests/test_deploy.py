@@ -53,14 +53,9 @@ def _parsers():
         p.add_argument("--log-level")
         return p
 
-    def router_parser():
-        p = argparse.ArgumentParser(prog="approxik-router")
-        add_zenoh_arguments(p, "router")
-        return p
-
     assert callable(worker_main.main) and callable(router.main)
     return {"approxik-coordinator": coordinator_parser, "approxik-worker": worker_parser,
-            "approxik-router": router_parser}
+            "approxik-router": router.build_parser}
 
 
 def test_compose_services_and_commands():
@@ -102,6 +97,15 @@ def test_compose_experiment_variables():
     args = parser.parse_args(shlex.split(_substitute(command, env))[1:])
     assert (args.problem, args.runs, args.episodes, args.cma, args.spaces) == ("obstacle", 5, 400, "pycma", ["joint"])
     assert args.out == "/out/obstacle" and args.set == [("penalty_vel", 0)]
+
+
+def test_compose_router_meshes_with_the_router_of_another_machine():
+    command = _services()["router"]["command"]
+    parser = _parsers()["approxik-router"]()
+    alone = parser.parse_args(shlex.split(_substitute(command))[1:])
+    assert alone.endpoints == ["tcp/0.0.0.0:7447"] and alone.peers is None
+    meshed = parser.parse_args(shlex.split(_substitute(command, {"PEER": "tcp/10.0.0.1:7447"}))[1:])
+    assert meshed.endpoints == ["tcp/0.0.0.0:7447"] and meshed.peers == ["tcp/10.0.0.1:7447"]
 
 
 def test_compose_file_is_valid_compose():
