@@ -1,18 +1,23 @@
-"""Several machines on one: the coordinator and its router in one Linux network namespace, the workers and their
-router in another, the two routers meshed over a virtual Ethernet link (optionally with a delay on it).
+"""Several machines on one: the coordinator and its router in one Linux network namespace ("host" A), workers and
+their own routers in others (B1, B2, ...), each joined to A by a virtual Ethernet link, the routers meshed.
 
-Scenarios, each the same experiment (viapoint, ``cartesian-approx``, ``--runs`` x ``--episodes``) after a warm-up:
+Scenarios, each an experiment run to the end by ``approxik-coordinator`` in A after a warm-up:
 
-* ``one host``: router, coordinator and workers in namespace A (the workers connect to A's router);
-* ``two hosts``: router A (10.77.0.1) with the coordinator, router B (10.77.0.2, ``--peer tcp/10.77.0.1:7447``)
-  with the workers; leases and results cross the link;
+* ``one host``: router, coordinator and ``--workers`` real workers in A (viapoint, ``cartesian-approx``,
+  ``--runs`` x ``--episodes``);
+* ``two hosts``: the same workers in B1, connected to B1's router, which peers with A's
+  (``approxik-router --peer tcp/10.77.1.1:7447``): leases and results cross the link and a second router;
 * ``two hosts, D ms``: the same with ``tc netem`` adding D ms to each direction of the link (``--delay-ms``, where
-  the kernel has netem).
+  the kernel has netem);
+* with ``--synthetic N``: N synthetic workers (instant reward, see ``benchmarks/service.py``) in A, then spread
+  over ``--hosts`` worker hosts with a router each (viapoint, ``joint`` and ``cartesian-approx``, 10 runs x 1050
+  episodes): the coordinator's capacity through a router mesh.
 
 The console scripts run as users run them (``approxik-router``, ``approxik-coordinator``, ``approxik-worker``,
 from this interpreter's environment). The table gives each scenario's episodes per second (from the coordinator's
-``summary.json``) and its status. Needs root (``ip netns``); the namespaces are removed at the end.
-Run: ``sudo python benchmarks/multihost.py``.
+``summary.json``, the whole run) and its status. Needs root (``ip netns``); the namespaces are removed at the end.
+All namespaces share this machine's cores: the figures measure the routers and the links, not more CPU.
+Run: ``sudo python benchmarks/multihost.py [--synthetic 100 --hosts 4]``.
 """
 import argparse
 import json
@@ -27,9 +32,21 @@ import time
 sys.path.insert(0, os.path.dirname(__file__))
 from _table import print_table  # noqa: E402
 
-NS_A, NS_B = "approxik-a", "approxik-b"
-IP_A, IP_B = "10.77.0.1", "10.77.0.2"
+NS_A = "approxik-a"
 PORT = 7447
+
+
+def ns_b(i):
+    return f"approxik-b{i}"
+
+
+def ip_a(i):
+    """A's address on the link to worker host i."""
+    return f"10.77.{i}.1"
+
+
+def ip_b(i):
+    return f"10.77.{i}.2"
 
 
 def sh(*cmd, check=True):
@@ -44,23 +61,25 @@ def script(name):
     return path
 
 
-def make_hosts():
-    """Namespaces A and B joined by a veth pair, each with its address and loopback up."""
-    remove_hosts()
+def make_hosts(n_hosts):
+    """Namespace A and worker hosts B1..Bn, each Bi joined to A by a veth pair on subnet 10.77.i.0/24."""
+    remove_hosts(n_hosts)
     sh("ip", "netns", "add", NS_A)
-    sh("ip", "netns", "add", NS_B)
-    sh("ip", "link", "add", "ax-a", "type", "veth", "peer", "name", "ax-b")
-    sh("ip", "link", "set", "ax-a", "netns", NS_A)
-    sh("ip", "link", "set", "ax-b", "netns", NS_B)
-    for ns, dev, ip in ((NS_A, "ax-a", IP_A), (NS_B, "ax-b", IP_B)):
-        sh("ip", "netns", "exec", ns, "ip", "addr", "add", f"{ip}/24", "dev", dev)
-        sh("ip", "netns", "exec", ns, "ip", "link", "set", dev, "up")
-        sh("ip", "netns", "exec", ns, "ip", "link", "set", "lo", "up")
+    sh("ip", "netns", "exec", NS_A, "ip", "link", "set", "lo", "up")
+    for i in range(1, n_hosts + 1):
+        sh("ip", "netns", "add", ns_b(i))
+        sh("ip", "link", "add", f"ax-a{i}", "type", "veth", "peer", "name", f"ax-b{i}")
+        sh("ip", "link", "set", f"ax-a{i}", "netns", NS_A)
+        sh("ip", "link", "set", f"ax-b{i}", "netns", ns_b(i))
+        for ns, dev, ip in ((NS_A, f"ax-a{i}", ip_a(i)), (ns_b(i), f"ax-b{i}", ip_b(i))):
+            sh("ip", "netns", "exec", ns, "ip", "addr", "add", f"{ip}/24", "dev", dev)
+            sh("ip", "netns", "exec", ns, "ip", "link", "set", dev, "up")
+        sh("ip", "netns", "exec", ns_b(i), "ip", "link", "set", "lo", "up")
 
 
-def set_delay(ms):
-    """Add ``ms`` milliseconds to each direction of the link (0: none)."""
-    for ns, dev in ((NS_A, "ax-a"), (NS_B, "ax-b")):
+def set_delay(ms, host=1):
+    """Add ``ms`` milliseconds to each direction of the link to worker host ``host`` (0: none)."""
+    for ns, dev in ((NS_A, f"ax-a{host}"), (ns_b(host), f"ax-b{host}")):
         sh("ip", "netns", "exec", ns, "tc", "qdisc", "del", "dev", dev, "root", check=False)
         if ms > 0:
             done = sh("ip", "netns", "exec", ns, "tc", "qdisc", "add", "dev", dev, "root", "netem", "delay",
@@ -70,8 +89,8 @@ def set_delay(ms):
                                  "run without --delay-ms")
 
 
-def remove_hosts():
-    for ns in (NS_A, NS_B):
+def remove_hosts(n_hosts):
+    for ns in [NS_A] + [ns_b(i) for i in range(1, n_hosts + 1)]:
         sh("ip", "netns", "del", ns, check=False)
 
 
@@ -93,49 +112,57 @@ def stop(procs):
             p.wait()
 
 
-def wait_listening(ns, ip, port, timeout=60.0):
-    """Wait until something listens on ip:port inside ``ns``."""
+def wait_listening(ns, port=PORT, timeout=60.0):
+    """Wait until something listens on ``port`` inside ``ns``."""
     t_end = time.monotonic() + timeout
     while time.monotonic() < t_end:
-        out = sh("ip", "netns", "exec", ns, "ss", "-ltn", check=False).stdout
-        if f"{ip}:{port}" in out:
+        if f":{port} " in sh("ip", "netns", "exec", ns, "ss", "-ltn", check=False).stdout:
             return
         time.sleep(0.1)
-    raise RuntimeError(f"nothing listens on {ip}:{port} in {ns} after {timeout} s")
+    raise RuntimeError(f"nothing listens on port {port} in {ns} after {timeout} s")
 
 
-def experiment(ns, endpoint, namespace, out, runs, episodes):
-    """Run the coordinator to the end; its summary.json."""
-    cmd = [script("approxik-coordinator"), "--connect", endpoint, "--namespace", namespace, "--problem", "viapoint",
-           "--space", "cartesian-approx", "--runs", str(runs), "--episodes", str(episodes), "--out", out,
-           "--no-progress", "--no-recording", "--engines", "0"]
-    done = subprocess.run(["ip", "netns", "exec", ns, *cmd], capture_output=True, text=True, timeout=1800)
+def experiment(namespace, out, spaces, runs, episodes):
+    """Run the coordinator in A to the end; its summary.json."""
+    cmd = [script("approxik-coordinator"), "--connect", f"tcp/127.0.0.1:{PORT}", "--namespace", namespace,
+           "--problem", "viapoint", "--runs", str(runs), "--episodes", str(episodes), "--out", out, "--no-progress",
+           "--no-recording", "--engines", "0"]
+    for space in spaces:
+        cmd += ["--space", space]
+    done = subprocess.run(["ip", "netns", "exec", NS_A, *cmd], capture_output=True, text=True, timeout=1800)
     if done.returncode != 0:
         raise RuntimeError(f"coordinator exited with {done.returncode}: {done.stderr[-2000:]}")
     with open(os.path.join(out, "summary.json")) as f:
         return json.load(f)
 
 
-def scenario(name, two_hosts, args, folder):
-    """Routers and workers up, a warm-up experiment, the measured one; (name, summary)."""
+def scenario(name, placement, spaces, runs, episodes, folder):
+    """Routers and workers up, a warm-up experiment, then the measured one; its summary.
+
+    ``placement`` lists (worker host, kind, count): host 0 is A itself, kind "real" or "synthetic".
+    """
     procs = []
-    logs = open(os.path.join(folder, f"{name.replace(' ', '-').replace(',', '')}.log"), "w")
+    slug = name.replace(" ", "-").replace(",", "")
+    logs = open(os.path.join(folder, slug + ".log"), "w")
     try:
-        procs.append(start(NS_A, script("approxik-router"), "--listen", f"tcp/{IP_A}:{PORT}", log=logs))
-        wait_listening(NS_A, IP_A, PORT)
-        worker_ns, worker_endpoint = NS_A, f"tcp/{IP_A}:{PORT}"
-        if two_hosts:
-            procs.append(start(NS_B, script("approxik-router"), "--listen", f"tcp/{IP_B}:{PORT}", "--peer",
-                               f"tcp/{IP_A}:{PORT}", log=logs))
-            wait_listening(NS_B, IP_B, PORT)
-            worker_ns, worker_endpoint = NS_B, f"tcp/{IP_B}:{PORT}"
+        procs.append(start(NS_A, script("approxik-router"), "--listen", f"tcp/0.0.0.0:{PORT}", log=logs))
+        wait_listening(NS_A)
         namespace = "mh"
-        for i in range(args.workers):
-            procs.append(start(worker_ns, script("approxik-worker"), "--connect", worker_endpoint, "--namespace",
-                               namespace, "--id", f"w{i}", log=logs))
-        endpoint = f"tcp/{IP_A}:{PORT}"
-        experiment(NS_A, endpoint, namespace, os.path.join(folder, name + "-warm"), 2, 42)
-        return experiment(NS_A, endpoint, namespace, os.path.join(folder, name), args.runs, args.episodes)
+        for host, kind, count in placement:
+            ns, endpoint = NS_A, f"tcp/127.0.0.1:{PORT}"
+            if host > 0:
+                ns, endpoint = ns_b(host), f"tcp/{ip_b(host)}:{PORT}"
+                procs.append(start(ns, script("approxik-router"), "--listen", endpoint, "--peer",
+                                   f"tcp/{ip_a(host)}:{PORT}", log=logs))
+                wait_listening(ns)
+            if kind == "real":
+                procs += [start(ns, script("approxik-worker"), "--connect", endpoint, "--namespace", namespace,
+                                "--id", f"h{host}-w{i}", log=logs) for i in range(count)]
+            else:
+                procs.append(start(ns, sys.executable, os.path.join(os.path.dirname(__file__), "service.py"),
+                                   "--synthetic-host", endpoint, namespace, str(count), f"h{host}", log=logs))
+        experiment(namespace, os.path.join(folder, slug + "-warm"), spaces, 2, 42)
+        return experiment(namespace, os.path.join(folder, slug), spaces, runs, episodes)
     finally:
         stop(procs)
         logs.close()
@@ -143,35 +170,52 @@ def scenario(name, two_hosts, args, folder):
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--runs", type=int, default=10)
-    parser.add_argument("--episodes", type=int, default=210)
-    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--runs", type=int, default=10, help="real-worker scenarios: runs (default: 10)")
+    parser.add_argument("--episodes", type=int, default=210, help="real-worker scenarios: episodes (default: 210)")
+    parser.add_argument("--workers", type=int, default=2, help="real workers (default: 2)")
     parser.add_argument("--delay-ms", type=float, nargs="*", default=[],
                         help="link delays to measure as well, each direction (needs the kernel's netem qdisc)")
+    parser.add_argument("--synthetic", type=int, default=0, help="synthetic workers of the capacity scenarios")
+    parser.add_argument("--hosts", type=int, default=4, help="worker hosts the synthetic workers are spread over")
     parser.add_argument("--keep", metavar="DIR", default=None, help="keep the output folders and logs in DIR")
     args = parser.parse_args()
     if os.geteuid() != 0 or shutil.which("ip") is None:
         raise SystemExit("needs root and iproute2 (ip netns, tc)")
+    n_hosts = max(1, args.hosts if args.synthetic else 1)
     folder = args.keep or tempfile.mkdtemp(prefix="approxik-multihost-")
     os.makedirs(folder, exist_ok=True)
-    rows = []
+    real, synthetic = [], []
     try:
-        make_hosts()
-        plan = [("one host", False, 0.0), ("two hosts", True, 0.0)]
-        plan += [(f"two hosts, {d:g} ms", True, d) for d in args.delay_ms]
-        for name, two, delay in plan:
+        make_hosts(n_hosts)
+        plan = [("one host", [(0, "real", args.workers)], 0.0), ("two hosts", [(1, "real", args.workers)], 0.0)]
+        plan += [(f"two hosts, {d:g} ms", [(1, "real", args.workers)], d) for d in args.delay_ms]
+        for name, placement, delay in plan:
             set_delay(delay)
-            s = scenario(name, two, args, folder)
-            rows.append([name, s["status"], str(s["episodes"]), f"{s['episodes_per_second']:.0f}"])
+            s = scenario(name, placement, ["cartesian-approx"], args.runs, args.episodes, folder)
+            real.append([name, s["status"], str(s["episodes"]), f"{s['episodes_per_second']:.0f}"])
+        set_delay(0.0)
+        if args.synthetic:
+            n = args.synthetic
+            per = [n // n_hosts + (i < n % n_hosts) for i in range(n_hosts)]
+            for name, placement in ((f"one host, {n} synthetic workers", [(0, "synthetic", n)]),
+                                    (f"{n_hosts + 1} hosts, {n} synthetic workers on {n_hosts}",
+                                     [(i + 1, "synthetic", c) for i, c in enumerate(per) if c])):
+                s = scenario(name, placement, ["joint", "cartesian-approx"], 10, 1050, folder)
+                synthetic.append([name, s["status"], str(s["episodes"]), f"{s['episodes_per_second']:.0f}"])
     finally:
-        remove_hosts()
+        remove_hosts(n_hosts)
         if args.keep is None:
             shutil.rmtree(folder, ignore_errors=True)
-    base = float(rows[0][3])
-    for r in rows:
-        r.append(f"{float(r[3]) / base:.2f} x")
-    print_table(["scenario", "status", "episodes", "episodes / s", "vs one host"], rows,
-                title=f"viapoint cartesian-approx, {args.runs} runs x {args.episodes} episodes, {args.workers} workers")
+    for rows, title in ((real, f"viapoint cartesian-approx, {args.runs} runs x {args.episodes} episodes, "
+                               f"{args.workers} real workers"),
+                        (synthetic, "viapoint joint + cartesian-approx, 10 runs x 1050 episodes each, synthetic "
+                                    "workers")):
+        if not rows:
+            continue
+        base = float(rows[0][3])
+        for r in rows:
+            r.append(f"{float(r[3]) / base:.2f} x")
+        print_table(["scenario", "status", "episodes", "episodes / s", "vs one host"], rows, title=title)
 
 
 if __name__ == "__main__":
