@@ -15,8 +15,10 @@ __all__ = ["LOG_LEVELS", "add_zenoh_arguments", "add_log_argument", "setup_loggi
 LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL")
 
 
-def add_zenoh_arguments(parser, mode, default_endpoint=None):
-    """Add ``--connect`` (clients) or ``--listen`` (router), ``--zenoh-config`` and ``--namespace`` to a parser."""
+def add_zenoh_arguments(parser, mode, default_endpoint=None, namespace_help=None):
+    """Add ``--connect`` (clients) or ``--listen`` (router), ``--zenoh-config`` and ``--namespace`` (described by
+    ``namespace_help`` if given) to a parser.
+    """
     flag = "--listen" if mode == "router" else "--connect"
     env = "APPROXIK_LISTEN" if mode == "router" else "APPROXIK_CONNECT"
     default = os.environ.get(env, default_endpoint)
@@ -24,7 +26,8 @@ def add_zenoh_arguments(parser, mode, default_endpoint=None):
                         help=f"Zenoh endpoint, e.g. tcp/127.0.0.1:7447 (repeatable; default: ${env} or {default})")
     parser.add_argument("--zenoh-config", metavar="FILE", help="a Zenoh JSON5 configuration file")
     parser.add_argument("--namespace", default=os.environ.get("APPROXIK_NAMESPACE", "default"),
-                        help="key-expression namespace shared by one coordinator and its workers (default: default)")
+                        help=namespace_help or "key-expression namespace shared by one coordinator and its workers "
+                                               "(default: default)")
     parser.set_defaults(_default_endpoint=default)
 
 

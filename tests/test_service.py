@@ -116,6 +116,23 @@ def test_killed_worker_frozen_worker_and_late_joiner(tmp_path, router, processes
     assert served.accepted == 3 * 105 and frozen_at < served.accepted
 
 
+def test_one_worker_serves_the_experiments_of_several_namespaces(tmp_path, router, processes):
+    # a study: two experiments, one coordinator each in its own namespace, one worker serving both
+    cfg_a = ExperimentConfig(problem="viapoint", spaces=["joint"], runs=2, episodes=42)
+    cfg_b = ExperimentConfig(problem="obstacle", spaces=["joint"], runs=2, episodes=42)
+    expected_a = rewards_in_process(cfg_a, tmp_path / "local-a")
+    expected_b = rewards_in_process(cfg_b, tmp_path / "local-b")
+    worker = start_worker(router, "study-a,study-b", "w0", processes)
+    served_a = Served(cfg_a, tmp_path / "a", router, "study-a")
+    served_b = Served(cfg_b, tmp_path / "b", router, "study-b")
+    assert served_a.wait()["status"] == "done" and served_b.wait()["status"] == "done"
+    got_a, got_b = table(tmp_path / "a"), table(tmp_path / "b")
+    assert got_a["reward"] == expected_a["reward"] and got_b["reward"] == expected_b["reward"]
+    assert set(got_a["worker"]) == set(got_b["worker"]) == {"w0"}
+    worker.send_signal(signal.SIGTERM)
+    assert worker.wait(60) == 0
+
+
 def test_malformed_messages_do_not_crash_anything(tmp_path, router, processes):
     cfg = ExperimentConfig(problem="viapoint", spaces=["joint"], runs=2, episodes=63)
     expected = rewards_in_process(cfg, tmp_path / "local")

@@ -1,10 +1,14 @@
 """The worker's evaluation and result sending without Zenoh (a fake query function)."""
+import time
+
 import numpy as np
+import pytest
 
 import approxik
 import protocol
 from protocol import Keys
 from worker.main import Worker
+from worker.main import main as worker_main
 
 
 def _task(index, trajectory):
@@ -33,11 +37,36 @@ def test_results_too_large_for_one_message_go_in_several(monkeypatch):
     monkeypatch.setattr(protocol, "MAX_MESSAGE_BYTES", 2 * one + 100)
     sent = []
 
-    def get(key, payload, timeout):
+    def get(ns, key, payload, timeout):
         sent.append(protocol.decode(payload))
         return protocol.encode(protocol.Ack(len(sent[-1].results), 0)), None
 
     monkeypatch.setattr(worker, "_get", get)
-    assert worker._send_results((1, protocol.new_token()), results)
+    assert worker._send_results(worker.namespaces[0], (1, protocol.new_token()), results)
     assert [len(b.results) for b in sent] == [2, 2]
     assert [r.index for b in sent for r in b.results] == [0, 1, 2, 3]
+
+
+def test_several_namespaces_are_asked_in_turn_and_idle_ones_after_the_others():
+    worker = Worker(None, [Keys("a"), Keys("b"), Keys("c")], "w0")
+    a, b, c = worker.namespaces
+    assert worker._next_namespace() is None  # no coordinator anywhere yet
+    a.coordinators["za"] = True
+    c.coordinators["zc"] = True
+    assert [worker._next_namespace() for _ in range(4)] == [a, c, a, c]  # b has no coordinator
+    a.idle_until = time.monotonic() + 60.0  # a had no work: c first, again and again
+    assert [worker._next_namespace() for _ in range(2)] == [c, c]
+    c.idle_until = a.idle_until + 1.0  # all idle: the one idle the longest
+    assert worker._next_namespace() is a
+    assert worker.followed(c) == "zc" and worker.followed(b) is None
+
+
+def test_namespaces_must_be_distinct_and_a_pinned_worker_serves_one():
+    with pytest.raises(ValueError, match="distinct"):
+        Worker(None, [Keys("a"), Keys("a")], "w0")
+    with pytest.raises(ValueError, match="one namespace"):
+        Worker(None, [Keys("a"), Keys("b")], "w0", coordinator="z")
+    for argv in (["--namespace", "a,a"], ["--namespace", "a,b", "--coordinator", "z"], ["--namespace", "a,"]):
+        with pytest.raises(SystemExit) as exc:
+            worker_main(argv)
+        assert exc.value.code == 2

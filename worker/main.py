@@ -4,7 +4,9 @@ The worker announces itself with a Zenoh liveliness token, so the coordinator re
 dies. It follows one coordinator: the one whose liveliness token it saw first (or the one given by
 ``--coordinator``), and takes leases and acknowledgements only from that session's replies. It rebuilds problems
 from the specs in the tasks (caching them by a digest it computes itself), can join or leave at any time and serves
-one experiment after another. A malformed or invalid task is answered with an error result and the worker keeps
+one experiment after another. Given several namespaces (``--namespace a,b,c``: the experiments of a study, one
+coordinator each) it serves them all, asking them for work in turn; a namespace that has no work for it is asked
+again only after the others. A malformed or invalid task is answered with an error result and the worker keeps
 serving. SIGINT/SIGTERM finish the current task, hand back nothing half-done (the coordinator re-queues the rest when
 the token disappears) and close the session.
 """
@@ -56,23 +58,45 @@ def default_worker_id():
     return re.sub(r"[^A-Za-z0-9_.\-]", "-", f"{socket.gethostname()}-{os.getpid()}")
 
 
+class _Namespace:
+    """What a worker knows of one namespace: its keys, the live coordinators (in the order they appeared) and until
+    when it is skipped (monotonic seconds; it had no work the last time).
+    """
+
+    def __init__(self, keys):
+        self.keys = keys
+        self.coordinators = OrderedDict()
+        self.idle_until = 0.0
+
+
 class Worker:
     """The worker loop on an open Zenoh session.
 
     Parameters
     ----------
     session : zenoh.Session
-    keys : protocol.Keys
+    keys : protocol.Keys or list of protocol.Keys
+        The namespace(s) served.
     worker_id : str
     max_tasks : int
         Largest lease to accept.
     cache_size : int
         Built problems kept (by spec digest).
+    coordinator : str, optional
+        Serve only the coordinator with this Zenoh session id (one namespace only).
     """
+
+    #: Seconds a namespace without work for this worker is skipped while another one is served.
+    IDLE_S = 2.0
 
     def __init__(self, session, keys, worker_id, max_tasks=256, cache_size=16, coordinator=None):
         self.session = session
-        self.keys = keys
+        self.namespaces = [_Namespace(k) for k in (keys if isinstance(keys, (list, tuple)) else [keys])]
+        if not self.namespaces or len({n.keys.namespace for n in self.namespaces}) != len(self.namespaces):
+            raise ValueError("Expected one or more distinct namespaces")
+        if coordinator is not None and len(self.namespaces) > 1:
+            raise ValueError("A worker pinned to one coordinator (--coordinator) serves one namespace")
+        self._turn = 0  # the namespace asked first for the next lease
         self.worker_id = protocol.check_namespace(worker_id)
         self.max_tasks = max(1, min(int(max_tasks), protocol.messages.MAX_TASKS))
         self.cache_size = cache_size
@@ -83,25 +107,28 @@ class Worker:
         self.evaluated = 0
         self.rollout_cpu = 0.0  # CPU seconds of the evaluating thread inside evaluate()
         self.pinned = coordinator
-        self._coordinators = OrderedDict()  # live coordinator ids, in the order they appeared
         self.foreign_replies = 0
 
     # -- the coordinator this worker follows ----------------------------------------------------------------------
-    def _on_coordinator(self, sample):
+    def _on_coordinator(self, ns, sample):
         zid = str(sample.key_expr).rsplit("/", 1)[-1]
         if sample.kind == zenoh.SampleKind.PUT:
-            if zid not in self._coordinators:
-                self._coordinators[zid] = True
-                if self.followed() == zid:
-                    log.info("following coordinator %s", zid)
+            if zid not in ns.coordinators:
+                ns.coordinators[zid] = True
+                ns.idle_until = 0.0
+                if self.followed(ns) == zid:
+                    log.info("following coordinator %s in namespace %s", zid, ns.keys.namespace)
         else:
-            self._coordinators.pop(zid, None)
+            ns.coordinators.pop(zid, None)
 
-    def followed(self):
-        """The Zenoh id of the coordinator whose replies this worker accepts (None while there is none)."""
+    def followed(self, ns=None):
+        """The Zenoh id of the coordinator whose replies this worker accepts in namespace ``ns`` (default: the
+        first), None while there is none.
+        """
+        ns = ns or self.namespaces[0]
         if self.pinned is not None:
-            return self.pinned if self.pinned in self._coordinators else None
-        return next(iter(self._coordinators), None)
+            return self.pinned if self.pinned in ns.coordinators else None
+        return next(iter(ns.coordinators), None)
 
     # -- evaluation -----------------------------------------------------------------------------------------------
     def _digest(self, spec):
@@ -156,11 +183,11 @@ class Worker:
                       f"{type(exc).__name__}: {exc}", self.worker_id, 0.0)
 
     # -- messaging ------------------------------------------------------------------------------------------------
-    def _get(self, key, payload, timeout):
-        """The followed coordinator's reply to a query: (payload, None), (None, error text) or (None, "no
-        coordinator"). Replies of every other session are ignored and counted.
+    def _get(self, ns, key, payload, timeout):
+        """The reply of namespace ``ns``'s followed coordinator to a query: (payload, None), (None, error text) or
+        (None, "no coordinator"). Replies of every other session are ignored and counted.
         """
-        zid = self.followed()
+        zid = self.followed(ns)
         if zid is None:
             return None, "no coordinator"
         replies = self.session.get(key, payload=payload, timeout=timeout, target=zenoh.QueryTarget.ALL,
@@ -184,15 +211,15 @@ class Worker:
     def _sleep(self, seconds):
         self.stop.wait(seconds)
 
-    def _send_results(self, lease, results):
+    def _send_results(self, ns, lease, results):
         lease_id, token = lease
         payload = protocol.encode(ResultBatch(self.worker_id, lease_id, results, token))
         if len(payload) > protocol.MAX_MESSAGE_BYTES and len(results) > 1:
             # trajectories make results large: a big lease's results go in several batches the coordinator accepts
             half = len(results) // 2
-            return self._send_results(lease, results[:half]) & self._send_results(lease, results[half:])
+            return self._send_results(ns, lease, results[:half]) & self._send_results(ns, lease, results[half:])
         for attempt in range(5):
-            data, err = self._get(self.keys.results, payload, timeout=10.0)
+            data, err = self._get(ns, ns.keys.results, payload, timeout=10.0)
             if data is not None:
                 try:
                     protocol.decode(data, expect=protocol.Ack)
@@ -206,10 +233,27 @@ class Worker:
                     "re-queues them when the lease expires", len(results), lease_id, err)
         return False
 
+    def _next_namespace(self):
+        """The namespace to ask for work next: in turn among those with a coordinator, skipping the ones that had
+        no work (for :attr:`IDLE_S`) while another one may have; None when no namespace has a coordinator.
+        """
+        now = time.monotonic()
+        n = len(self.namespaces)
+        order = [self.namespaces[(self._turn + i) % n] for i in range(n)]
+        live = [ns for ns in order if self.followed(ns) is not None]
+        if not live:
+            return None
+        ns = next((ns for ns in live if ns.idle_until <= now), None) or min(live, key=lambda ns: ns.idle_until)
+        self._turn = (self.namespaces.index(ns) + 1) % n
+        return ns
+
     def _request_lease(self):
-        """Ask for work once: ("lease", Lease, invalid tasks), ("wait", seconds) or ("none", seconds)."""
+        """Ask for work once: ("lease", Lease, invalid tasks, namespace), ("wait", seconds) or ("none", None)."""
+        ns = self._next_namespace()
+        if ns is None:
+            return ("none", None)
         request = protocol.encode(WorkRequest(self.worker_id, self.max_tasks, self.seconds_per_task))
-        data, err = self._get(self.keys.lease, request, timeout=5.0)
+        data, err = self._get(ns, ns.keys.lease, request, timeout=5.0)
         if data is None:
             if err != "no coordinator":
                 log.warning("lease request refused: %s", err)
@@ -220,11 +264,15 @@ class Worker:
             log.warning("unreadable lease: %s", exc)
             return ("wait", 0.1)
         if isinstance(message, Wait):
+            if len(self.namespaces) > 1:  # ask the other namespaces first, at once
+                ns.idle_until = time.monotonic() + self.IDLE_S
+                return ("wait", 0.0)
             return ("wait", message.retry_s)
         if not isinstance(message, Lease):
             log.warning("unexpected reply %s to a lease request", type(message).__name__)
             return ("wait", 0.1)
-        return ("lease", message, bad)
+        ns.idle_until = 0.0
+        return ("lease", message, bad, ns)
 
     def _send_loop(self, outbox):
         while True:
@@ -242,9 +290,12 @@ class Worker:
         import approxik  # noqa: F401 - loaded now, not inside the first lease: the statistics below count serving
 
         cpu0 = time.process_time()
-        token = self.session.liveliness().declare_token(self.keys.worker_alive(self.worker_id))
-        watch = self.session.liveliness().declare_subscriber(self.keys.coordinators_alive, self._on_coordinator,
-                                                             history=True)
+        liveliness = self.session.liveliness()
+        # a token in every namespace: each coordinator re-queues this worker's leases at once if it dies
+        tokens = [liveliness.declare_token(ns.keys.worker_alive(self.worker_id)) for ns in self.namespaces]
+        watches = [liveliness.declare_subscriber(ns.keys.coordinators_alive,
+                                                 lambda sample, ns=ns: self._on_coordinator(ns, sample), history=True)
+                   for ns in self.namespaces]
         outbox = queue.Queue()
         sender = threading.Thread(target=self._send_loop, args=(outbox,), name="results", daemon=True)
         sender.start()
@@ -263,7 +314,7 @@ class Worker:
                     pending = fetcher.submit(self._request_lease)
                     continue
                 backoff = 0.05
-                _, lease, bad = reply
+                _, lease, bad, ns = reply
                 pending = fetcher.submit(self._request_lease)  # prefetch while this lease runs
                 results = [r for r in map(self._error_result, bad) if r is not None]
                 for exc in bad:
@@ -273,13 +324,13 @@ class Worker:
                         break  # the rest is re-queued when the token goes
                     results.append(self.evaluate(task))
                 if results:
-                    outbox.put(((lease.lease_id, lease.token), results))
+                    outbox.put((ns, (lease.lease_id, lease.token), results))
         finally:
             outbox.put(None)
             sender.join(30.0)  # deliver what was computed
             fetcher.shutdown(wait=True, cancel_futures=True)
-            token.undeclare()
-            watch.undeclare()
+            for entity in tokens + watches:
+                entity.undeclare()
             cpu = time.process_time() - cpu0
             # what the messaging costs this worker: its CPU time outside the rollouts
             log.info("worker %s: %d tasks, %.2f s CPU in rollouts of %.2f s CPU (%.1f %% outside rollouts)",
@@ -290,7 +341,9 @@ class Worker:
 def main(argv=None):
     """``approxik-worker``: serve rollouts for a coordinator."""
     parser = argparse.ArgumentParser(prog="approxik-worker", description="Serve rollouts for a coordinator.")
-    add_zenoh_arguments(parser, "client", "tcp/127.0.0.1:7447")
+    add_zenoh_arguments(parser, "client", "tcp/127.0.0.1:7447",
+                        namespace_help="namespace(s) to serve, comma-separated (a study's experiments, one coordinator "
+                                       "each: asked for work in turn; default: $APPROXIK_NAMESPACE or default)")
     parser.add_argument("--id", default=None, help="worker id (default: hostname-pid)")
     parser.add_argument("--max-tasks", type=int, default=256, help="largest lease to accept (default: 256)")
     parser.add_argument("--coordinator", metavar="ZENOH_ID", default=None,
@@ -300,7 +353,11 @@ def main(argv=None):
     args = parser.parse_args(argv)
     setup_logging(parser, args.log_level)
     try:
-        keys = Keys(args.namespace)
+        keys = [Keys(name) for name in args.namespace.split(",")]
+        if len({k.namespace for k in keys}) != len(keys):
+            raise ValueError(f"Expected distinct namespaces, got {args.namespace!r}")
+        if args.coordinator is not None and len(keys) > 1:
+            raise ValueError("--coordinator serves one coordinator: give a single --namespace with it")
         worker_id = protocol.check_namespace(args.id or default_worker_id())
         if not 1 <= args.max_tasks <= protocol.messages.MAX_TASKS:
             raise ValueError(f"Expected --max-tasks in [1, {protocol.messages.MAX_TASKS}], got {args.max_tasks}")
@@ -323,7 +380,7 @@ def main(argv=None):
     with session:
         worker = Worker(session, keys, worker_id, max_tasks=args.max_tasks, coordinator=args.coordinator)
         worker.stop = stop
-        log.info("worker %s serving namespace %s", worker_id, keys.namespace)
+        log.info("worker %s serving namespace %s", worker_id, ", ".join(k.namespace for k in keys))
         worker.run()
     return 0
 
