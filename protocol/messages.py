@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import dataclasses
 import enum
-import functools
 import math
 import re
 from dataclasses import dataclass
@@ -200,13 +199,26 @@ def _typed(d, name, types, where):
     return value
 
 
+class _NotFast(Exception):
+    """A value the fast path of a field does not take as it is; the field's full check decides (and names what is
+    wrong).
+    """
+
+
 class _Field:
     """How one field travels: ``put`` writes it into the wire map, ``take`` reads and validates it.
 
     ``late`` fields are written after all others (the spec of a task, so the identifying fields come first).
+    ``fast_take(name)`` may give a function of the wire map that returns what ``take`` returns for the common case
+    (exact built-in types within the limits) and raises :class:`_NotFast` for anything else; ``wire_form`` is the
+    conversion ``put`` applies (None: ``put`` itself must be called).
     """
 
     late = False
+    wire_form = staticmethod(lambda value: value)
+
+    def fast_take(self, name):
+        return None
 
     def put(self, out, name, value, shared):
         out[name] = self.to_wire(value)
@@ -229,6 +241,16 @@ class Text(_Field):
     def __init__(self, limit=MAX_TEXT):
         self.limit = limit
 
+    def fast_take(self, name):
+        limit = self.limit
+
+        def take(d):
+            value = d.get(name)
+            if type(value) is str and len(value) <= limit:
+                return value
+            raise _NotFast
+        return take
+
     def check(self, value, name, where):
         if len(value) > self.limit:
             raise MalformedMessage(f"{where}: field {name!r} is longer than {self.limit} characters")
@@ -240,11 +262,23 @@ class Count(_Field):
 
     types = (int,)
 
+    wire_form = int
+
     def __init__(self, hi=MAX_INT32, lo=0):
         self.lo, self.hi = lo, hi
 
     def to_wire(self, value):
         return int(value)
+
+    def fast_take(self, name):
+        lo, hi = self.lo, self.hi
+
+        def take(d):
+            value = d.get(name)
+            if type(value) is int and lo <= value <= hi:  # type(True) is bool: no bool gets through
+                return value
+            raise _NotFast
+        return take
 
     def check(self, value, name, where):
         if not self.lo <= value <= self.hi:
@@ -257,11 +291,25 @@ class Number(_Field):
 
     types = (int, float)
 
+    wire_form = float
+
     def __init__(self, lo=-math.inf, hi=math.inf):
         self.lo, self.hi = lo, hi
 
     def to_wire(self, value):
         return float(value)
+
+    def fast_take(self, name):
+        lo, hi, isfinite = self.lo, self.hi, math.isfinite
+
+        def take(d):
+            value = d.get(name)
+            if type(value) is float or type(value) is int:
+                value = float(value)
+                if isfinite(value) and lo <= value <= hi:
+                    return value
+            raise _NotFast
+        return take
 
     def check(self, value, name, where):
         value = float(value)
@@ -278,10 +326,19 @@ class Flag(_Field):
     """
 
     types = (bool,)
+    wire_form = None
 
     def put(self, out, name, value, shared):
         if value:
             out[name] = True
+
+    def fast_take(self, name):
+        def take(d):
+            value = d.get(name, False)
+            if value is False or value is True:
+                return value
+            raise _NotFast
+        return take
 
     def take(self, d, name, where, shared):
         return _typed(d, name, self.types, where) if name in d else False
@@ -294,6 +351,16 @@ class Token(_Field):
     """A lease token: :data:`TOKEN_HEX` lowercase hex characters."""
 
     types = (str,)
+
+    def fast_take(self, name):
+        match = _HEX.fullmatch
+
+        def take(d):
+            value = d.get(name)
+            if type(value) is str and len(value) == TOKEN_HEX and match(value):
+                return value
+            raise _NotFast
+        return take
 
     def check(self, value, name, where):
         if len(value) != TOKEN_HEX or not _HEX.fullmatch(value):
@@ -309,6 +376,19 @@ class Choice(_Field):
     def __init__(self, enum_type):
         self.enum = enum_type
         self._members = {m.value: m for m in enum_type}
+        self.wire_form = self.to_wire
+
+    def fast_take(self, name):
+        members = self._members
+
+        def take(d):
+            value = d.get(name)
+            if type(value) is str:
+                member = members.get(value)
+                if member is not None:
+                    return member
+            raise _NotFast
+        return take
 
     def to_wire(self, value):
         return value.value if isinstance(value, enum.Enum) else value
@@ -326,8 +406,20 @@ class Weights(_Field):
 
     types = (bytes,)
 
+    wire_form = None
+
     def __init__(self, limit=1 << 20):
         self.length = Count(hi=limit)
+
+    def fast_take(self, name):
+        limit = self.length.hi
+
+        def take(d):
+            n, data = d.get("n_weights"), d.get(name)
+            if type(n) is int and 0 <= n <= limit and type(data) is bytes and len(data) == 8 * n:
+                return np.frombuffer(data, dtype="<f8").astype(np.float64)
+            raise _NotFast
+        return take
 
     def put(self, out, name, value, shared):
         out["n_weights"] = int(len(value))
@@ -351,6 +443,7 @@ class Spec(_Field):
 
     types = (dict,)
     late = True
+    wire_form = None
 
     def __init__(self, key):
         self.key = key
@@ -377,6 +470,16 @@ class Arrays(_Field):
     """
 
     types = (dict,)
+
+    def __init__(self):
+        self.wire_form = self.to_wire
+
+    def fast_take(self, name):
+        def take(d):
+            if name not in d:  # no trajectory: the usual result
+                return {}
+            raise _NotFast
+        return take
 
     def to_wire(self, value):
         out = {}
@@ -421,6 +524,7 @@ class Messages(_Field):
     """
 
     types = (list,)
+    wire_form = None
 
     def __init__(self, item, noun, limit=MAX_TASKS, shared=None):
         self.item, self.noun, self.limit, self.shared = item, noun, limit, shared
@@ -471,6 +575,7 @@ def message(kind):
         fields = [(f.name, f.metadata["wire"]) for f in dataclasses.fields(cls)]
         # written in declaration order, late fields last (sorted() is stable)
         cls._wire_fields = tuple(sorted(fields, key=lambda nf: nf[1].late))
+        cls._wire_plan = tuple((name, kind, kind.fast_take(name), kind.wire_form) for name, kind in cls._wire_fields)
         cls._kind = Kind(kind)
         _CLASSES[cls._kind] = cls
         return cls
@@ -479,8 +584,11 @@ def message(kind):
 
 
 def _put_fields(msg, out, shared):
-    for name, kind in type(msg)._wire_fields:
-        kind.put(out, name, getattr(msg, name), shared)
+    for name, kind, _, wire_form in type(msg)._wire_plan:
+        if wire_form is None:
+            kind.put(out, name, getattr(msg, name), shared)
+        else:
+            out[name] = wire_form(getattr(msg, name))
     return out
 
 
@@ -488,7 +596,13 @@ def _take_fields(cls, d, where, shared, errors=None):
     if not isinstance(d, dict):
         raise MalformedMessage(f"{where}: expected a map, got {type(d).__name__}")
     values = {}
-    for name, kind in cls._wire_fields:
+    for name, kind, fast, _ in cls._wire_plan:
+        if fast is not None:
+            try:
+                values[name] = fast(d)
+                continue
+            except _NotFast:  # not the common case: the full check takes it or names what is wrong
+                pass
         if errors is not None and isinstance(kind, Messages):
             values[name] = kind.take(d, name, where, shared, errors)
         else:
@@ -534,10 +648,15 @@ class Task:
     weights: np.ndarray = wire(Weights())
     trajectory: bool = wire(Flag(), default=False)
 
-    @functools.cached_property  # the scheduler asks for it several times per task; the fields it names never change
+    @property
     def key(self):
         """The :class:`EpisodeKey` of this task (the attempt is not part of it)."""
-        return EpisodeKey(self.space, self.run, self.generation, self.index)
+        # kept once made: the scheduler asks several times per task, and the fields it names never change
+        # (functools.cached_property would cost more than it saves: it takes a lock)
+        key = self.__dict__.get("_key")
+        if key is None:
+            key = self.__dict__["_key"] = EpisodeKey(self.space, self.run, self.generation, self.index)
+        return key
 
     def check(self):
         """Semantic checks of a decoded task against its problem (needs no problem to be built).
