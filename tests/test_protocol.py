@@ -366,6 +366,77 @@ test_fuzz_decoders_raise_only_protocol_errors = pytest.mark.slow(_fuzz(FUZZ_EXAM
     _decoders_raise_only_protocol_errors))
 
 
+class _full_checks_only:
+    """Within this context every field is decoded by its full check (the fast paths are off)."""
+
+    def __enter__(self):
+        from protocol.messages import _CLASSES
+
+        self.saved = {cls: cls._wire_plan for cls in _CLASSES.values()}
+        for cls, plan in self.saved.items():
+            cls._wire_plan = tuple((name, kind, None, form) for name, kind, _, form in plan)
+
+    def __exit__(self, *exc):
+        for cls, plan in self.saved.items():
+            cls._wire_plan = plan
+
+
+def _outcome(fn, data):
+    """What a decoder makes of ``data``, comparable: the re-encoded message (and the invalid tasks' texts), or the
+    error's type and text."""
+    try:
+        out = fn(data)
+    except ProtocolError as exc:
+        return type(exc).__name__, str(exc)
+    if isinstance(out, tuple):  # decode_lease_tolerant
+        return encode(out[0]), [(type(e).__name__, str(e), e.key) for e in out[1]]
+    return encode(out)
+
+
+def _fast_paths_decide_like_the_full_checks(base, field, value, cut, noise, mode):
+    data = _mutate(base, field, value, cut, noise, mode)
+    if data is None:
+        return
+    for fn in (decode, protocol.decode_lease_tolerant):
+        fast = _outcome(fn, data)
+        with _full_checks_only():
+            full = _outcome(fn, data)
+        assert fast == full
+
+
+test_fuzz_fast_paths_quick = _fuzz(QUICK_FUZZ_EXAMPLES)(_fast_paths_decide_like_the_full_checks)
+test_fuzz_fast_paths_decide_like_the_full_checks = pytest.mark.slow(_fuzz(FUZZ_EXAMPLES)(
+    _fast_paths_decide_like_the_full_checks))
+
+
+def test_every_field_with_tricky_values_decodes_alike_with_and_without_the_fast_paths():
+    tricky = [True, False, None, 0, -1, 1, 2**31, 2**63, -2**63, 1.5, -0.0, float("inf"), float("nan"), "", "0" * 32,
+              "ok", "x" * 5000, b"", b"\x00" * 16, [], [1], {}, {"a": 1}]
+    for message in _VALID:
+        for field in msgpack.unpackb(message, raw=False):
+            for value in tricky + [KeyError]:
+                d = msgpack.unpackb(message, raw=False)
+                if value is KeyError:
+                    del d[field]
+                else:
+                    d[field] = value
+                data = msgpack.packb(d, use_bin_type=True)
+                for fn in (decode, protocol.decode_lease_tolerant):
+                    fast = _outcome(fn, data)
+                    with _full_checks_only():
+                        assert _outcome(fn, data) == fast, (field, value)
+
+
+def test_valid_messages_decode_alike_with_and_without_the_fast_paths():
+    batch = ResultBatch("w0", 9, [_result(index=i, reward=float(i) - 0.5) for i in range(3)]
+                        + [_result(status="error", error="boom", trajectory={"joints": np.ones((2, 7))})], TOKEN)
+    for message in _valid_messages() + [encode(batch), encode(_task(trajectory=True))]:
+        fast = _outcome(decode, message)
+        with _full_checks_only():
+            assert _outcome(decode, message) == fast
+        assert fast == message  # and decoding then encoding gives the same bytes
+
+
 class _Query:
     """What the coordinator's handlers use of a Zenoh query."""
 
