@@ -96,7 +96,9 @@ class Scheduler:
         Cartesian worker spends 4.7 % of its CPU outside rollouts with 0.1 s, 2.5 % with 0.3 s).
     min_lease_seconds : float, optional (default: 0.02)
         The queue is shared out among the workers only in leases of at least this much work [s]: splitting a
-        few milliseconds of work over many workers costs more in messages than it gains in parallelism.
+        few milliseconds of work over many workers costs more in messages than it gains in parallelism. (A worker
+        that understates its time per task gets larger leases; like any client that takes leases and sits on them,
+        it delays those tasks by at most a lease timeout, after which they are re-queued, and changes no result.)
     batch_size : int, optional
         A fixed number of tasks per lease instead of the adaptive rule (still capped by the lease timeout).
     max_losses : int, optional (default: 100)
