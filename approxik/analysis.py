@@ -15,8 +15,9 @@ import pyarrow.parquet as pq
 
 from .problems import definition as _definition
 
-__all__ = ["report", "report_table", "plot_learning_curves", "plot_surface", "plot_compare_ik", "load",
-           "episodes_to_reach", "best_so_far_curves", "sem", "TABLE_EPISODES"]
+__all__ = ["report", "report_table", "study_report", "study_table", "plot_study", "plot_learning_curves",
+           "plot_surface", "plot_compare_ik", "load", "episodes_to_reach", "best_so_far_curves", "sem",
+           "TABLE_EPISODES"]
 
 SPACE_COLORS = {"joint": "#1f77b4", "cartesian-approx": "#2ca02c", "cartesian-exact": "#d62728"}
 SPACE_LABELS = {"joint": "joint space", "cartesian-approx": "Cartesian, approximate IK",
@@ -156,6 +157,111 @@ def report(out_dir, fig_path=None, thresholds=None):
     link = os.path.relpath(png, os.path.dirname(os.path.abspath(md)))
     with open(md, "w") as f:
         f.write(f"# Report\n\n![learning curves]({link})\n\n{text}")
+    return png, svg, md, text
+
+
+def _differences(options):
+    """Per folder, the options in which the folders differ, as "key=value" texts (problem overrides flattened)."""
+    flat = []
+    for o in options:
+        f = {k: v for k, v in o.items() if k != "overrides"}
+        f.update({f"set {k}": v for k, v in (o.get("overrides") or {}).items()})
+        flat.append(f)
+    keys = sorted({k for f in flat for k in f})
+    differ = [k for k in keys if len({json.dumps(f.get(k), sort_keys=True) for f in flat}) > 1]
+    return [", ".join(f"{k}={json.dumps(f.get(k), sort_keys=True)}" for k in differ) or "-" for f in flat]
+
+
+def study_table(loaded, thresholds=None):
+    """The Markdown comparison of several experiments of one problem (a study): per folder and space, the mean
+    +- s.e.m. of the best-so-far reward at the episodes all of them reached and the median episodes to reach each
+    threshold, with the options in which the folders differ.
+
+    Parameters
+    ----------
+    loaded : list of (label, summary, cols)
+        The folders' names and what :func:`load` read from them.
+
+    Raises
+    ------
+    ValueError
+        When the folders hold experiments of different problems.
+    """
+    problems = {summary["options"]["problem"] for _, summary, _ in loaded}
+    if len(problems) != 1:
+        raise ValueError("Expected output folders of one problem, got " + ", ".join(
+            f"{label}: {summary['options']['problem']}" for label, summary, _ in loaded))
+    problem = problems.pop()
+    curves = {(label, s): best_so_far_curves(cols, s) for label, summary, cols in loaded
+              for s in summary["options"]["spaces"]}
+    budget = min(c.shape[1] for c in curves.values())
+    if budget == 0:
+        raise ValueError("An output folder has no episodes of one of its spaces")
+    episodes = [e for e in TABLE_EPISODES if e < budget] + [budget]
+    thresholds = list(thresholds or _definition(problem).thresholds)
+    differs = dict(zip([label for label, _, _ in loaded], _differences([summary["options"]
+                                                                         for _, summary, _ in loaded])))
+    head = (["experiment", "options", "space", "runs"] + [f"episode {e}" for e in episodes]
+            + [f"median episodes to {t:g}" for t in thresholds])
+    lines = [f"**{problem}**: mean +- s.e.m. of the best-so-far reward over the runs of each experiment", "",
+             "| " + " | ".join(head) + " |", "|" + "|".join("---" for _ in head) + "|"]
+    for (label, s), c in curves.items():
+        row = [label, differs[label], s, str(c.shape[0])]
+        row += [f"{np.mean(c[:, e - 1]):.4g} +- {sem(c[:, e - 1]):.2g}" for e in episodes]
+        for t in thresholds:
+            m = np.median(episodes_to_reach(c[:, :budget], t))
+            row.append(f"{m:.0f}" if np.isfinite(m) else f"> {budget}")
+        lines.append("| " + " | ".join(row) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def plot_study(loaded, path):
+    """Mean +- s.e.m. of the best-so-far reward vs episodes of several experiments of one problem: a colour per
+    experiment, a line style per space; saves PNG and SVG.
+    """
+    plt = _plt()
+    problem = loaded[0][1]["options"]["problem"]
+    fig, ax = plt.subplots(figsize=(7.2, 4.6), dpi=120)
+    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    styles = {"joint": "-", "cartesian-approx": "--", "cartesian-exact": ":"}
+    magnitudes = []
+    for k, (label, summary, cols) in enumerate(loaded):
+        for s in summary["options"]["spaces"]:
+            curves = best_so_far_curves(cols, s)
+            x = np.arange(1, curves.shape[1] + 1)
+            mean = curves.mean(axis=0)
+            err = (curves.std(axis=0, ddof=1) / np.sqrt(len(curves))) if len(curves) > 1 else np.zeros_like(mean)
+            color = colors[k % len(colors)]
+            ax.plot(x, mean, styles.get(s, "-"), color=color, label=f"{label}, {SPACE_LABELS.get(s, s)}", lw=1.4)
+            ax.fill_between(x, mean - err, mean + err, color=color, alpha=0.15, lw=0)
+            magnitudes += [float(np.min(np.abs(mean))), float(np.max(np.abs(mean)))]
+    # the problem's log scale only where the curves span more than a decade (else it shows no tick)
+    if _definition(problem).axes[0] == "symlog" and max(magnitudes) > 10 * max(1.0, min(magnitudes)):
+        ax.set_yscale("symlog", linthresh=1.0)
+    ax.set_xlabel("episode")
+    ax.set_ylabel("best reward so far")
+    ax.set_title(f"{problem}: {len(loaded)} experiments")
+    ax.grid(True, alpha=0.3)
+    ax.legend(loc="lower right", fontsize=7)
+    return _save(plt, fig, path)
+
+
+def study_report(out_dirs, fig_path=None, thresholds=None):
+    """Compare several output folders of one problem (a study): the figure (PNG + SVG) and ``study.md``, by
+    default in the folders' common parent; returns the paths and the Markdown text.
+    """
+    dirs = [os.path.abspath(d) for d in out_dirs]
+    labels = [os.path.basename(d.rstrip(os.sep)) for d in dirs]
+    if len(set(labels)) != len(labels):
+        labels = [os.path.relpath(d, os.path.commonpath(dirs)) for d in dirs]
+    loaded = [(label, *load(d)) for label, d in zip(labels, dirs)]
+    text = study_table(loaded, thresholds)
+    parent = os.path.commonpath(dirs)
+    png, svg = plot_study(loaded, fig_path or os.path.join(parent, "study_learning_curves.png"))
+    md = os.path.join(os.path.dirname(os.path.abspath(png)) if fig_path else parent, "study.md")
+    link = os.path.relpath(png, os.path.dirname(md))
+    with open(md, "w") as f:
+        f.write(f"# Study\n\n![learning curves]({link})\n\n{text}")
     return png, svg, md, text
 
 

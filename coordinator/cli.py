@@ -11,7 +11,7 @@ import sys
 import numpy as np
 
 import approxik
-from approxik.analysis import plot_compare_ik, plot_surface, report
+from approxik.analysis import plot_compare_ik, plot_surface, report, study_report
 from approxik.ik_comparison import compare_ik
 from approxik.trajectories import trajectory
 from protocol.cli import add_log_argument, install_stop_handlers, setup_logging
@@ -55,9 +55,12 @@ def main(argv=None):
     add_experiment_arguments(run, embedded=True)
     run.add_argument("--workers", type=int, default=os.cpu_count() or 1,
                      help="worker processes (default: one per core; 0 evaluates in this process)")
-    rep = sub.add_parser("report", help="learning-curve figure (PNG + SVG) and Markdown table of an output folder")
-    rep.add_argument("output_dir")
-    rep.add_argument("--out", help="figure path (default: OUTPUT_DIR/learning_curves.png; an SVG is written too)")
+    rep = sub.add_parser("report", help="learning-curve figure (PNG + SVG) and Markdown table of an output folder, "
+                                        "or the comparison of several (a study)")
+    rep.add_argument("output_dir", nargs="+",
+                     help="an output folder; several: one table and figure of all of them (study.md)")
+    rep.add_argument("--out", help="figure path (default: OUTPUT_DIR/learning_curves.png, for several folders "
+                                   "study_learning_curves.png in their common parent; an SVG is written too)")
     rep.add_argument("--threshold", type=float, action="append", dest="thresholds",
                      help="reward threshold for 'median episodes to reach' (repeatable; default per problem)")
     srf = sub.add_parser("surface", help="the paper's reward-surface figure (g): learn, then sweep one weight")
@@ -103,9 +106,12 @@ def main(argv=None):
 
 
 def report_main(args, parser):
-    """``approxik report``: the learning-curve figure and the Markdown table of an output folder."""
+    """``approxik report``: the learning-curve figure and the Markdown table of an output folder (or of several)."""
     try:
-        png, svg, md, text = report(args.output_dir, args.out, args.thresholds)
+        if len(args.output_dir) == 1:
+            png, svg, md, text = report(args.output_dir[0], args.out, args.thresholds)
+        else:
+            png, svg, md, text = study_report(args.output_dir, args.out, args.thresholds)
     except (FileNotFoundError, ValueError, KeyError) as exc:
         return fail(parser, exc)
     print(text)

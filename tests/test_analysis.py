@@ -204,3 +204,35 @@ def _port_open(port):
 
     with socket.socket() as s:
         return s.connect_ex(("127.0.0.1", port)) == 0
+
+
+def _tiny(out, problem, **overrides):
+    cfg = ExperimentConfig(problem=problem, spaces=["joint"], runs=2, episodes=21, overrides=overrides)
+    coord = Coordinator(cfg, str(out), progress=False)
+    coord.finish(coord.run_in_process())
+    return pq.read_table(str(out / "episodes.parquet")).to_pydict()
+
+
+def test_a_study_report_compares_experiments_of_one_problem(tmp_path):
+    from approxik.analysis import study_report
+    from coordinator.cli import main as approxik_main
+
+    study = tmp_path / "study"
+    tables = {name: _tiny(study / name, "obstacle", penalty_vel=value)
+              for name, value in (("slow", 0.0), ("fast", 1.0))}
+    png, svg, md, text = study_report([str(study / "slow"), str(study / "fast")])
+    assert os.path.isfile(png) and os.path.isfile(svg) and md == str(study / "study.md")
+    rows = [line.split(" | ") for line in text.splitlines() if line.startswith("| slow") or line.startswith("| fast")]
+    assert [r[0].lstrip("| ") for r in rows] == ["slow", "fast"]
+    for r in rows:  # the options in which they differ, and the mean best-so-far reward at the last episode
+        t = tables[r[0].lstrip("| ")]
+        assert r[1] == f"set penalty_vel={'0.0' if r[0].endswith('slow') else '1.0'}"
+        assert (r[2], r[3]) == ("joint", "2")
+        best = [b for e, b in zip(t["episode"], t["best_so_far"]) if e == 21]
+        assert r[4].startswith(f"{np.mean(best):.4g} +- ")
+    assert open(md).read().endswith(text)
+    # experiments of different problems are refused, naming them; the command line says so in one line
+    _tiny(tmp_path / "other", "viapoint")
+    with pytest.raises(ValueError, match="one problem.*slow: obstacle.*other: viapoint"):
+        study_report([str(study / "slow"), str(tmp_path / "other")])
+    assert approxik_main(["report", str(study / "slow"), str(tmp_path / "other")]) == 2
