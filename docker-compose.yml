@@ -13,8 +13,10 @@
 # or, with this file on the other machine:  ROUTER=tcp/<this host>:7447 docker compose up --no-deps --scale worker=16 worker
 # or with a router of their own meshed with this one (one router per machine, for many machines):
 #   PEER=tcp/<this host>:7447 docker compose up --scale worker=16 router worker
+# Workers for all experiments of a study (one coordinator per namespace, started elsewhere):
+#   NAMESPACE=rot-0.1,rot-1,rot-10 ROUTER=tcp/<router host>:7447 docker compose up --no-deps --scale worker=16 worker
 # (ROUTER: the router the coordinator and the workers connect to; PEER: another router this one connects to;
-# TAG: the image tag, default latest)
+# NAMESPACE: the coordinator's namespace, one or more comma-separated for workers; TAG: the image tag, default latest)
 # The router may equally be the official image: eclipse/zenoh:<eclipse-zenoh version> with
 # command ["-l", "tcp/0.0.0.0:7447", "--no-multicast-scouting"].
 name: approxik

@@ -78,6 +78,8 @@ def test_compose_services_and_commands():
     assert _substitute(worker["environment"]["APPROXIK_CONNECT"]) == "tcp/router:7447"
     assert _substitute(worker["environment"]["APPROXIK_CONNECT"], {"ROUTER": "tcp/10.0.0.1:7447"}) == \
         "tcp/10.0.0.1:7447"
+    # the workers of a study serve several namespaces
+    assert _substitute(worker["environment"]["APPROXIK_NAMESPACE"], {"NAMESPACE": "a,b"}) == "a,b"
     # no version in the compose file: the package's version lives in approxik/__init__.py only
     assert {svc["image"] for svc in services.values()} == {"approxik:${TAG:-latest}"}
     assert services["router"]["ports"] == ["7447:7447"]
