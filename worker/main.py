@@ -128,7 +128,8 @@ class Worker:
         ns = ns or self.namespaces[0]
         if self.pinned is not None:
             return self.pinned if self.pinned in ns.coordinators else None
-        return next(iter(ns.coordinators), None)
+        live = tuple(ns.coordinators)  # one step: a liveliness callback may change the dict from another thread
+        return live[0] if live else None
 
     # -- evaluation -----------------------------------------------------------------------------------------------
     def _digest(self, spec):
