@@ -1,4 +1,5 @@
 """Hostile clients and operator mistakes against a real router, coordinator and workers (loopback only)."""
+import signal
 import threading
 
 import numpy as np
@@ -41,23 +42,28 @@ def test_forged_results_without_the_lease_token_are_rejected(tmp_path, router, p
 def test_workers_ignore_a_fake_coordinator(tmp_path, router, processes):
     # an impostor announces itself too and answers every lease request and result batch (late, so that Zenoh's
     # default consolidation would pick it); the worker follows the first coordinator it saw
-    cfg = ExperimentConfig(problem="viapoint", spaces=["joint"], runs=1, episodes=63)
+    cfg = ExperimentConfig(problem="viapoint", spaces=["cartesian-exact"], runs=1, episodes=105)
     expected = rewards_in_process(cfg, tmp_path / "local")
     keys = Keys("sec2")
-    served = Served(cfg, tmp_path / "dist", router, "sec2")
+    served = Served(cfg, tmp_path / "dist", router, "sec2", batch_size=4)  # many lease requests per generation
     with client_session(router) as probe:
         assert wait_for(lambda: bool(Server.live_coordinators(probe, keys)), timeout=60)
-    start_worker(router, "sec2", "w0", processes)
+    worker = start_worker(router, "sec2", "w0", processes)
     assert wait_for(lambda: served.accepted > 0, timeout=120)
-    spec = served.coord.experiment.problems["joint"].spec
+    # the only worker is held while the impostor appears: the experiment (5 generations, each asked only when the
+    # previous one is complete) cannot end before the worker has asked for work again
+    worker.send_signal(signal.SIGSTOP)
+    assert served.status is None and served.accepted < 105
+    space = cfg.spaces[0]
+    spec = served.coord.experiment.problems[space].spec
     poison = dict(spec, exact_max_iter=1000)
     answered = threading.Event()
     with client_session(router) as s:
         token = s.liveliness().declare_token(keys.coordinator_alive(s.zid()))
 
         def on_lease(q):
-            task = protocol.Task(served.coord.experiment.id, "joint", 0, 0, 0, 1, poison, spec["problem"],
-                                 np.full(350, 1e3))
+            task = protocol.Task(served.coord.experiment.id, space, 0, 0, 0, 1, poison, spec["problem"],
+                                 np.full(len(served.coord.experiment.runs[(space, 0)].X[0]), 1e3))
             q.reply(q.key_expr, protocol.encode(protocol.Lease(1, 60.0, [task], protocol.new_token())))
             answered.set()
 
@@ -67,11 +73,13 @@ def test_workers_ignore_a_fake_coordinator(tmp_path, router, processes):
         ql = s.declare_queryable(keys.lease, on_lease)
         qr = s.declare_queryable(keys.results, on_results)
         try:
+            worker.send_signal(signal.SIGCONT)
+            assert wait_for(answered.is_set, timeout=120)  # the impostor did answer the worker's lease requests
             data = served.wait()
         finally:
+            worker.send_signal(signal.SIGCONT)
             for e in (ql, qr, token):
                 e.undeclare()
-    assert answered.is_set()  # the impostor did answer the worker's queries
     assert data["status"] == "done" and not data["failed_episodes"]
     assert table(tmp_path / "dist")["reward"] == expected["reward"]
     assert processes[0].poll() is None
