@@ -204,9 +204,10 @@ def test_worker_answers_invalid_tasks_with_errors_and_keeps_serving(router, proc
 
 
 def test_resume_after_killing_the_coordinator(tmp_path, router, processes):
+    # 60 generations: after the 6th (or 3rd) is journaled, a second or more of work is left for the kill to land in
     args = ["--problem", "obstacle", "--space", "joint", "--space", "cartesian-approx", "--runs", "2",
-            "--episodes", "105", "--no-progress"]
-    cfg = ExperimentConfig(problem="obstacle", spaces=["joint", "cartesian-approx"], runs=2, episodes=105)
+            "--episodes", "315", "--no-progress"]
+    cfg = ExperimentConfig(problem="obstacle", spaces=["joint", "cartesian-approx"], runs=2, episodes=315)
     expected = rewards_in_process(cfg, tmp_path / "local")
     start_worker(router, "t5", "w0", processes)
     out = str(tmp_path / "dist")
