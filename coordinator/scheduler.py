@@ -116,6 +116,8 @@ class Scheduler:
             raise ValueError(f"Expected a finite lease_timeout > 0, got {lease_timeout!r}")
         self.target_lease_seconds = float(target_lease_seconds)
         self.min_lease_seconds = float(min_lease_seconds)
+        if not (math.isfinite(self.min_lease_seconds) and self.min_lease_seconds >= 0):
+            raise ValueError(f"Expected a finite min_lease_seconds >= 0, got {min_lease_seconds!r}")
         self.batch_size = None if batch_size is None else int(batch_size)
         self.max_losses = int(max_losses)
         self._queue = deque()  # keys, oldest first

@@ -71,6 +71,9 @@ def test_adaptive_batch_sizes():
     fine = Scheduler(target_lease_seconds=0.2, min_lease_seconds=0.0)
     fine.add(tasks(400))
     assert fine.batch_for(256, 0.0001, 100) == 2  # without the floor: half an even share of 100 workers
+    for bad in (-0.1, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="min_lease_seconds"):
+            Scheduler(min_lease_seconds=bad)
     assert s.batch_for(256, 0.1, 1) == 2
     assert s.batch_for(256, 1.0, 1) == 1
     assert s.batch_for(8, 0.001, 1) == 8  # the worker's own limit
