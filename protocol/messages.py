@@ -190,7 +190,7 @@ def _typed(d, name, types, where):
         value = d[name]
     except KeyError:
         raise MalformedMessage(f"{where}: missing field {name!r}") from None
-    if type(value) in types:  # what msgpack returns: exact built-in types (the fast path of every decode)
+    if type(value) in types:  # what msgpack returns: exact built-in types
         return value
     if isinstance(value, bool) and bool not in types:
         raise MalformedMessage(f"{where}: field {name!r} must be {_type_names(types)}, got bool")
@@ -210,12 +210,10 @@ class _Field:
 
     ``late`` fields are written after all others (the spec of a task, so the identifying fields come first).
     ``fast_take(name)`` may give a function of the wire map that returns what ``take`` returns for the common case
-    (exact built-in types within the limits) and raises :class:`_NotFast` for anything else; ``wire_form`` is the
-    conversion ``put`` applies (None: ``put`` itself must be called).
+    (exact built-in types within the limits) and raises :class:`_NotFast` for anything else.
     """
 
     late = False
-    wire_form = staticmethod(lambda value: value)
 
     def fast_take(self, name):
         return None
@@ -262,8 +260,6 @@ class Count(_Field):
 
     types = (int,)
 
-    wire_form = int
-
     def __init__(self, hi=MAX_INT32, lo=0):
         self.lo, self.hi = lo, hi
 
@@ -290,8 +286,6 @@ class Number(_Field):
     """A finite number in [lo, hi], a float once decoded (msgpack may carry a whole number as an integer)."""
 
     types = (int, float)
-
-    wire_form = float
 
     def __init__(self, lo=-math.inf, hi=math.inf):
         self.lo, self.hi = lo, hi
@@ -326,7 +320,6 @@ class Flag(_Field):
     """
 
     types = (bool,)
-    wire_form = None
 
     def put(self, out, name, value, shared):
         if value:
@@ -376,7 +369,6 @@ class Choice(_Field):
     def __init__(self, enum_type):
         self.enum = enum_type
         self._members = {m.value: m for m in enum_type}
-        self.wire_form = self.to_wire
 
     def fast_take(self, name):
         members = self._members
@@ -406,8 +398,6 @@ class Weights(_Field):
 
     types = (bytes,)
 
-    wire_form = None
-
     def __init__(self, limit=1 << 20):
         self.length = Count(hi=limit)
 
@@ -417,7 +407,7 @@ class Weights(_Field):
         def take(d):
             n, data = d.get("n_weights"), d.get(name)
             if type(n) is int and 0 <= n <= limit and type(data) is bytes and len(data) == 8 * n:
-                return np.frombuffer(data, dtype="<f8").astype(np.float64)
+                return decode_weights(data, n)
             raise _NotFast
         return take
 
@@ -443,7 +433,6 @@ class Spec(_Field):
 
     types = (dict,)
     late = True
-    wire_form = None
 
     def __init__(self, key):
         self.key = key
@@ -470,9 +459,6 @@ class Arrays(_Field):
     """
 
     types = (dict,)
-
-    def __init__(self):
-        self.wire_form = self.to_wire
 
     def fast_take(self, name):
         def take(d):
@@ -524,7 +510,6 @@ class Messages(_Field):
     """
 
     types = (list,)
-    wire_form = None
 
     def __init__(self, item, noun, limit=MAX_TASKS, shared=None):
         self.item, self.noun, self.limit, self.shared = item, noun, limit, shared
@@ -575,7 +560,11 @@ def message(kind):
         fields = [(f.name, f.metadata["wire"]) for f in dataclasses.fields(cls)]
         # written in declaration order, late fields last (sorted() is stable)
         cls._wire_fields = tuple(sorted(fields, key=lambda nf: nf[1].late))
-        cls._wire_plan = tuple((name, kind, kind.fast_take(name), kind.wire_form) for name, kind in cls._wire_fields)
+        # per field: its kind, its fast reader, and its wire conversion when it is written by the plain put
+        # (None: the kind writes itself, e.g. a flag only when set or the weights with their length)
+        cls._wire_plan = tuple((name, kind, kind.fast_take(name),
+                                kind.to_wire if type(kind).put is _Field.put else None)
+                               for name, kind in cls._wire_fields)
         cls._kind = Kind(kind)
         _CLASSES[cls._kind] = cls
         return cls
