@@ -88,6 +88,29 @@ def episodes_to_reach(curves, threshold):
     return np.array(out)
 
 
+def _table_episodes(budget):
+    """The episodes a table shows: those of TABLE_EPISODES within ``budget``, and ``budget`` itself."""
+    return [e for e in TABLE_EPISODES if e < budget] + [budget]
+
+
+def _table_cells(curves, episodes, thresholds):
+    """Table cells of one space's best-so-far curves (n_runs, n_episodes): mean +- s.e.m. at each of ``episodes``,
+    then the median episodes to reach each of ``thresholds`` ("> n_episodes" when the median run never does).
+    """
+    cells = [f"{np.mean(curves[:, e - 1]):.4g} +- {sem(curves[:, e - 1]):.2g}" for e in episodes]
+    for t in thresholds:
+        m = np.median(episodes_to_reach(curves, t))
+        cells.append(f"{m:.0f}" if np.isfinite(m) else f"> {curves.shape[1]}")
+    return cells
+
+
+def _mean_sem(curves):
+    """Mean and s.e.m. over the runs of best-so-far curves (n_runs, n_episodes); s.e.m. 0 for a single run."""
+    mean = curves.mean(axis=0)
+    err = (curves.std(axis=0, ddof=1) / np.sqrt(len(curves))) if len(curves) > 1 else np.zeros_like(mean)
+    return mean, err
+
+
 def report_table(summary, cols, thresholds=None):
     """The Markdown report: mean +- s.e.m. of the best-so-far reward at selected episodes and the median
     episodes to reach each threshold, per space.
@@ -95,21 +118,14 @@ def report_table(summary, cols, thresholds=None):
     options = summary["options"]
     spaces = options["spaces"]
     budget = min(best_so_far_curves(cols, s).shape[1] for s in spaces)
-    episodes = [e for e in TABLE_EPISODES if e < budget] + [budget]
+    episodes = _table_episodes(budget)
     thresholds = list(thresholds or _definition(options["problem"]).thresholds)
     head = ["space"] + [f"episode {e}" for e in episodes] + [f"median episodes to {t:g}" for t in thresholds]
     lines = [f"**{options['problem']}**: mean +- s.e.m. of the best-so-far reward over "
              f"{best_so_far_curves(cols, spaces[0]).shape[0]} runs", "",
              "| " + " | ".join(head) + " |", "|" + "|".join("---" for _ in head) + "|"]
     for s in spaces:
-        curves = best_so_far_curves(cols, s)
-        row = [s]
-        for e in episodes:
-            v = curves[:, e - 1]
-            row.append(f"{np.mean(v):.4g} +- {sem(v):.2g}")
-        for t in thresholds:
-            m = np.median(episodes_to_reach(curves, t))
-            row.append(f"{m:.0f}" if np.isfinite(m) else f"> {curves.shape[1]}")
+        row = [s] + _table_cells(best_so_far_curves(cols, s), episodes, thresholds)
         lines.append("| " + " | ".join(row) + " |")
     return "\n".join(lines) + "\n"
 
@@ -124,8 +140,7 @@ def plot_learning_curves(summary, cols, path):
     for s in summary["options"]["spaces"]:
         curves = best_so_far_curves(cols, s)
         x = np.arange(1, curves.shape[1] + 1)
-        mean = curves.mean(axis=0)
-        err = (curves.std(axis=0, ddof=1) / np.sqrt(len(curves))) if len(curves) > 1 else np.zeros_like(mean)
+        mean, err = _mean_sem(curves)
         color = SPACE_COLORS.get(s)
         ax.plot(x, mean, color=color, label=SPACE_LABELS.get(s, s), lw=1.6)
         ax.fill_between(x, mean - err, mean + err, color=color, alpha=0.25, lw=0)
@@ -197,7 +212,7 @@ def study_table(loaded, thresholds=None):
     budget = min(c.shape[1] for c in curves.values())
     if budget == 0:
         raise ValueError("An output folder has no episodes of one of its spaces")
-    episodes = [e for e in TABLE_EPISODES if e < budget] + [budget]
+    episodes = _table_episodes(budget)
     thresholds = list(thresholds or _definition(problem).thresholds)
     differs = dict(zip([label for label, _, _ in loaded], _differences([summary["options"]
                                                                          for _, summary, _ in loaded])))
@@ -206,11 +221,7 @@ def study_table(loaded, thresholds=None):
     lines = [f"**{problem}**: mean +- s.e.m. of the best-so-far reward over the runs of each experiment", "",
              "| " + " | ".join(head) + " |", "|" + "|".join("---" for _ in head) + "|"]
     for (label, s), c in curves.items():
-        row = [label, differs[label], s, str(c.shape[0])]
-        row += [f"{np.mean(c[:, e - 1]):.4g} +- {sem(c[:, e - 1]):.2g}" for e in episodes]
-        for t in thresholds:
-            m = np.median(episodes_to_reach(c[:, :budget], t))
-            row.append(f"{m:.0f}" if np.isfinite(m) else f"> {budget}")
+        row = [label, differs[label], s, str(c.shape[0])] + _table_cells(c[:, :budget], episodes, thresholds)
         lines.append("| " + " | ".join(row) + " |")
     return "\n".join(lines) + "\n"
 
@@ -229,8 +240,7 @@ def plot_study(loaded, path):
         for s in summary["options"]["spaces"]:
             curves = best_so_far_curves(cols, s)
             x = np.arange(1, curves.shape[1] + 1)
-            mean = curves.mean(axis=0)
-            err = (curves.std(axis=0, ddof=1) / np.sqrt(len(curves))) if len(curves) > 1 else np.zeros_like(mean)
+            mean, err = _mean_sem(curves)
             color = colors[k % len(colors)]
             ax.plot(x, mean, styles.get(s, "-"), color=color, label=f"{label}, {SPACE_LABELS.get(s, s)}", lw=1.4)
             ax.fill_between(x, mean - err, mean + err, color=color, alpha=0.15, lw=0)
