@@ -48,7 +48,7 @@ from protocol.cli import (
 )
 from protocol.session import SessionInterrupted, SessionRefused, open_session_waiting
 
-__all__ = ["Worker", "main"]
+__all__ = ["Worker", "main", "served_namespaces"]
 
 log = logging.getLogger("approxik.worker")
 
@@ -56,6 +56,19 @@ log = logging.getLogger("approxik.worker")
 def default_worker_id():
     """``<hostname>-<pid>`` reduced to the characters allowed in a key chunk."""
     return re.sub(r"[^A-Za-z0-9_.\-]", "-", f"{socket.gethostname()}-{os.getpid()}")
+
+
+def served_namespaces(keys, coordinator=None):
+    """The namespaces a worker serves (a :class:`protocol.Keys` or a list of them) as a list; raises ValueError
+    unless they are distinct and, for a worker pinned to one coordinator, a single one.
+    """
+    keys = list(keys) if isinstance(keys, (list, tuple)) else [keys]
+    names = [k.namespace for k in keys]
+    if not keys or len(set(names)) != len(names):
+        raise ValueError(f"Expected one or more distinct namespaces, got {','.join(names)!r}")
+    if coordinator is not None and len(keys) > 1:
+        raise ValueError("--coordinator serves one coordinator in one namespace: give a single --namespace with it")
+    return keys
 
 
 class _Namespace:
@@ -91,11 +104,7 @@ class Worker:
 
     def __init__(self, session, keys, worker_id, max_tasks=256, cache_size=16, coordinator=None):
         self.session = session
-        self.namespaces = [_Namespace(k) for k in (keys if isinstance(keys, (list, tuple)) else [keys])]
-        if not self.namespaces or len({n.keys.namespace for n in self.namespaces}) != len(self.namespaces):
-            raise ValueError("Expected one or more distinct namespaces")
-        if coordinator is not None and len(self.namespaces) > 1:
-            raise ValueError("A worker pinned to one coordinator (--coordinator) serves one namespace")
+        self.namespaces = [_Namespace(k) for k in served_namespaces(keys, coordinator)]
         self._turn = 0  # the namespace asked first for the next lease
         self.worker_id = protocol.check_namespace(worker_id)
         self.max_tasks = max(1, min(int(max_tasks), protocol.messages.MAX_TASKS))
@@ -354,11 +363,7 @@ def main(argv=None):
     args = parser.parse_args(argv)
     setup_logging(parser, args.log_level)
     try:
-        keys = [Keys(name) for name in args.namespace.split(",")]
-        if len({k.namespace for k in keys}) != len(keys):
-            raise ValueError(f"Expected distinct namespaces, got {args.namespace!r}")
-        if args.coordinator is not None and len(keys) > 1:
-            raise ValueError("--coordinator serves one coordinator: give a single --namespace with it")
+        keys = served_namespaces([Keys(name) for name in args.namespace.split(",")], args.coordinator)
         worker_id = protocol.check_namespace(args.id or default_worker_id())
         if not 1 <= args.max_tasks <= protocol.messages.MAX_TASKS:
             raise ValueError(f"Expected --max-tasks in [1, {protocol.messages.MAX_TASKS}], got {args.max_tasks}")
