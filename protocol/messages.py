@@ -617,14 +617,9 @@ def _identity(cls, d):
 
 
 # --- the messages ----------------------------------------------------------------------------------------------------
-@message(Kind.TASK)
-class Task:
-    """One episode to evaluate: candidate ``index`` of ``generation`` of CMA-ES run ``run`` in ``space``.
-
-    ``spec`` is the complete problem spec (see :func:`approxik.problem_from_spec`); ``spec_key`` a short digest of
-    it that workers use to cache built problems. ``trajectory`` asks the worker to return what the recording of a
-    best episode shows (see :func:`rollout_trajectory`) with the result; it is on the wire only when set.
-    """
+@dataclass
+class _Attempt:
+    """The fields a task and its result begin with: which attempt at which episode of which experiment."""
 
     experiment: str = wire(Text(MAX_NAME))
     space: str = wire(Text(MAX_NAME))
@@ -632,20 +627,31 @@ class Task:
     generation: int = wire(Count())
     index: int = wire(Count())
     attempt: int = wire(Count())
-    spec: dict = wire(Spec(key="spec_key"))
-    spec_key: str = wire(Text(MAX_NAME))
-    weights: np.ndarray = wire(Weights())
-    trajectory: bool = wire(Flag(), default=False)
 
     @property
     def key(self):
-        """The :class:`EpisodeKey` of this task (the attempt is not part of it)."""
+        """The :class:`EpisodeKey` of this task, or of the task this result answers (the attempt is not part of it)."""
         # kept once made: the scheduler asks several times per task, and the fields it names never change
         # (functools.cached_property would cost more than it saves: it takes a lock)
         key = self.__dict__.get("_key")
         if key is None:
             key = self.__dict__["_key"] = EpisodeKey(self.space, self.run, self.generation, self.index)
         return key
+
+
+@message(Kind.TASK)
+class Task(_Attempt):
+    """One episode to evaluate: candidate ``index`` of ``generation`` of CMA-ES run ``run`` in ``space``.
+
+    ``spec`` is the complete problem spec (see :func:`approxik.problem_from_spec`); ``spec_key`` a short digest of
+    it that workers use to cache built problems. ``trajectory`` asks the worker to return what the recording of a
+    best episode shows (see :func:`rollout_trajectory`) with the result; it is on the wire only when set.
+    """
+
+    spec: dict = wire(Spec(key="spec_key"))
+    spec_key: str = wire(Text(MAX_NAME))
+    weights: np.ndarray = wire(Weights())
+    trajectory: bool = wire(Flag(), default=False)
 
     def check(self):
         """Semantic checks of a decoded task against its problem (needs no problem to be built).
@@ -705,30 +711,19 @@ class WorkRequest:
 
 
 @message(Kind.RESULT)
-class Result:
+class Result(_Attempt):
     """The outcome of one task. ``trajectory`` holds the arrays of :func:`rollout_trajectory` (name -> float64
     array) when the task asked for them, else nothing.
 
     ``reward`` is finite for every status (0 for an error result).
     """
 
-    experiment: str = wire(Text(MAX_NAME))
-    space: str = wire(Text(MAX_NAME))
-    run: int = wire(Count())
-    generation: int = wire(Count())
-    index: int = wire(Count())
-    attempt: int = wire(Count())
     status: Status = wire(Choice(Status))
     reward: float = wire(Number())
     error: str = wire(Text())
     worker: str = wire(Text(MAX_WORKER))
     eval_seconds: float = wire(Number(0.0, 1e7))
     trajectory: dict = wire(Arrays(), default_factory=dict)
-
-    @property
-    def key(self):
-        """The :class:`EpisodeKey` of the task this result answers."""
-        return EpisodeKey(self.space, self.run, self.generation, self.index)
 
 
 @message(Kind.RESULTS)
