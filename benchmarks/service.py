@@ -372,8 +372,13 @@ def main():
     parser.add_argument("--real-episodes", type=int, default=210)
     args = parser.parse_args()
     if args.from_json:
-        with open(args.from_json) as f:
-            print_capacity(json.load(f))
+        try:
+            with open(args.from_json) as f:
+                out = json.load(f)
+        except (OSError, ValueError) as exc:
+            parser.error(f"--from-json: cannot read {args.from_json!r} ({exc}); expected the output of "
+                         "--capacity --json")
+        print_capacity(out)
         return None
     if args.capacity:
         args.runs = args.runs or 10
