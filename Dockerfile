@@ -6,6 +6,9 @@ ENV PYTHONUNBUFFERED=1 \
     NUMBA_CACHE_DIR=/tmp/numba-cache
 
 WORKDIR /opt/approxik
+# the exact versions of the lock file first (a layer that stays cached while only the code changes)
+COPY requirements/lock.txt ./requirements/lock.txt
+RUN pip install --no-cache-dir --require-hashes -r requirements/lock.txt
 COPY pyproject.toml README.md ./
 COPY approxik ./approxik
 COPY protocol ./protocol
@@ -13,7 +16,7 @@ COPY coordinator ./coordinator
 COPY worker ./worker
 # install from the wheel, then check (and compile the numba kernels once, so containers start fast) from outside the
 # source tree, which is removed: the image runs what the wheel installed
-RUN pip install --no-cache-dir . \
+RUN pip install --no-cache-dir --no-deps . \
     && cd / && rm -rf /opt/approxik \
     && python -c "import approxik, approxik.problems, coordinator.cli, worker.main; [approxik.make_problem('viapoint', s).evaluate([0.0] * (350 if s == 'joint' else 300)) for s in approxik.SPACES]" \
     && approxik --help > /dev/null && approxik-worker --help > /dev/null \

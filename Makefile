@@ -3,17 +3,35 @@ PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 
-.PHONY: run test test-unit test-nojit lint bench install clean
+.PHONY: run test test-unit test-nojit lint bench install install-latest lock clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
-	$(BIN)/pip install --upgrade pip
 
-$(VENV)/.installed: pyproject.toml | $(BIN)/python
-	$(BIN)/pip install -e '.[test]'
+# The exact versions of requirements/lock-test.txt (hashes checked), then this project as an editable install: every
+# machine gets the environment the tests and the README's numbers were made with.
+$(VENV)/.installed: pyproject.toml requirements/lock-test.txt | $(BIN)/python
+	$(BIN)/pip install --require-hashes -r requirements/lock-test.txt
+	$(BIN)/pip install --no-deps --no-build-isolation -e .
 	touch $@
 
 install: $(VENV)/.installed
+
+# The newest releases pyproject.toml allows instead of the locked ones (results may then differ in the last bits:
+# see "Reproducibility" in the README).
+install-latest: | $(BIN)/python
+	$(BIN)/pip install --upgrade --upgrade-strategy eager -e '.[test]'
+	touch $(VENV)/.installed
+
+# Regenerate the lock files from pyproject.toml (the newest releases it allows, for every platform), with uv.
+LOCK_TOOLS ?= .lock-tools
+lock:
+	test -x $(LOCK_TOOLS)/bin/uv || ($(PYTHON) -m venv $(LOCK_TOOLS) && $(LOCK_TOOLS)/bin/pip install -q uv)
+	$(LOCK_TOOLS)/bin/uv pip compile pyproject.toml --universal --python-version 3.11 --generate-hashes -q \
+		--custom-compile-command "make lock" -o requirements/lock.txt
+	$(LOCK_TOOLS)/bin/uv pip compile pyproject.toml requirements/build.in --extra test --universal \
+		--python-version 3.11 --generate-hashes -q --custom-compile-command "make lock" -c requirements/lock.txt \
+		-o requirements/lock-test.txt
 
 PROBLEM ?= viapoint
 RUNS ?= 10
@@ -46,4 +64,4 @@ bench: install
 	OPENBLAS_NUM_THREADS=1 $(BIN)/python benchmarks/service.py
 
 clean:
-	rm -rf $(VENV) build *.egg-info
+	rm -rf $(VENV) $(LOCK_TOOLS) build *.egg-info

@@ -2,8 +2,7 @@
 IK comparisons, and the statistics they share with ``summary.json``.
 
 Pure: it reads an output folder (``episodes.parquet``, ``summary.json``) or arrays and writes figures and
-``report.md``. matplotlib is an optional dependency (``pip install approxik[report]``), imported only when a
-figure is drawn.
+``report.md``. matplotlib (a dependency of the package) is imported only when a figure is drawn.
 """
 from __future__ import annotations
 
@@ -48,13 +47,11 @@ def best_so_far_curves(cols, space):
 
 
 def _plt():
-    try:  # here, not at the top: matplotlib is optional and slow to import
-        import matplotlib
+    import matplotlib  # here, not at the top: it takes about a second to import
 
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError as exc:  # pragma: no cover
-        raise RuntimeError("matplotlib is needed for figures: pip install 'approxik[report]'") from exc
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
     return plt
 
 

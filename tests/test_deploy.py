@@ -136,7 +136,9 @@ def test_dockerfile_installs_the_package():
     assert re.search(r"^FROM python:3\.11", text, re.M)
     for folder in ("approxik", "protocol", "coordinator", "worker"):
         assert f"COPY {folder} ./{folder}" in text
-    assert "pip install" in text
+    # the locked versions, hashes checked, then the package itself without resolving anything again
+    assert "pip install --no-cache-dir --require-hashes -r requirements/lock.txt" in text
+    assert "pip install --no-cache-dir --no-deps ." in text
 
 
 def test_workers_wait_for_the_router():
