@@ -16,7 +16,6 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike
-from scipy.optimize import minimize
 
 from . import _ik_kernels, _lbfgsb
 from ._ik_kernels import IK_EXACT, IK_LBFGSB, IK_LM, LMSettings, NRSettings
@@ -281,6 +280,8 @@ class ApproximateIK:
         return bool(_ik_kernels._reached(f, self._sw, self.position_tolerance, self.rotation_tolerance))
 
     def _solve_scipy(self, q0, lo, hi, Rd, pd):
+        from scipy.optimize import minimize  # here, not at the top: it takes half a second to import
+
         r = self.robot
         args = (Rd, pd, self._sw, r.chain)
         starts = [q0] + [np.clip(s, lo, hi) for s in self._seeds]

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import numpy as np
 import pinocchio as pin
-from scipy.optimize import minimize
 
 from .dmp import ALPHA, BETA
 from .ik import IKResult
@@ -165,6 +164,8 @@ def solve_approximate(chain, pose, q_seed, weights, max_iter=100, gradient_toler
         # d r / d q = Jlog3(Rd^T R) R^T J_w (a world angular velocity w turns Rd^T R by R^T w in its own axes)
         de = np.vstack([J[:3], pin.Jlog3(Rd.T @ R) @ R.T @ J[3:]])
         return float(weights @ e**2), 2.0 * de.T @ (weights * e)
+
+    from scipy.optimize import minimize  # here, not at the top: it takes half a second to import
 
     res = minimize(distance, robot.clip(q_seed), jac=True, method="L-BFGS-B",
                    bounds=list(zip(robot.lower, robot.upper)),

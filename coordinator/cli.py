@@ -1,118 +1,167 @@
 """``approxik``: experiments on this machine (``run``), reward surfaces (``surface``), reports (``report``), IK
 comparisons (``compare-ik``); ``approxik coordinator`` and ``approxik router`` are ``approxik-coordinator`` and
-``approxik-router``. Exit codes: see :mod:`coordinator.options`.
+``approxik-router``. Exit codes: :class:`protocol.cli.ExitCode`.
+
+Only the options of the command given are built (and only its modules imported), so that ``approxik --help`` and
+every command's ``--help`` answer at once.
 """
 from __future__ import annotations
 
-import argparse
+import math
 import os
 import sys
 
-import numpy as np
+from protocol.cli import CommandParser, ExitCode, add_log_argument, exit_codes_epilog, setup_logging
 
-import approxik
-from approxik.analysis import plot_compare_ik, plot_surface, report, study_report
-from approxik.ik_comparison import compare_ik
-from approxik.trajectories import trajectory
-from protocol.cli import add_log_argument, install_stop_handlers, setup_logging
+__all__ = ["build_parser", "main"]
 
-from . import router
-from .experiment import ExperimentConfig
-from .folder import JOURNAL, OutputFolderError
-from .launcher import run_embedded
-from .main import main as coordinator_main
-from .options import (
-    EXIT_INTERRUPTED,
-    EXIT_OK,
-    EXIT_USAGE,
-    add_cma_argument,
-    add_experiment_arguments,
-    fail,
-    prepare,
-    serve_and_finish,
-)
-from .recording import write_surface
-from .service import Coordinator
-from .sweep import Sweep, SweepConfig, parse_offsets
-
-__all__ = ["main"]
+EXIT_OK, EXIT_USAGE, EXIT_INTERRUPTED = ExitCode.OK, ExitCode.USAGE, ExitCode.INTERRUPTED
 
 
-def run_main(args, parser):
-    """``approxik run``: an experiment on this machine (router and workers started for it)."""
-    _, coord = prepare(parser, args)
-    install_stop_handlers(coord.stop_requested)
-    return serve_and_finish(parser, coord, lambda: run_embedded(coord, args.workers, args.log_level))
+def _threshold(text):
+    """A finite reward threshold (argparse type)."""
+    import argparse
+
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"expected a finite reward threshold, got {text!r}")
+    return value
 
 
-def main(argv=None):
-    """approxik: experiments, recordings and analysis."""
-    parser = argparse.ArgumentParser(prog="approxik", description=main.__doc__)
-    sub = parser.add_subparsers(dest="command", required=True)
-    run = sub.add_parser("run", help="run an experiment on this machine (router and workers started for you)",
-                         description="Run an experiment: a Zenoh router on a free loopback port, N worker "
-                                     "processes and the coordinator; everything is shut down at the end.")
+def _run_options(run):
+    from .options import add_experiment_arguments
+
     add_experiment_arguments(run, embedded=True)
     run.add_argument("--workers", type=int, default=os.cpu_count() or 1,
-                     help="worker processes (default: one per core; 0 evaluates in this process)")
-    rep = sub.add_parser("report", help="learning-curve figure (PNG + SVG) and Markdown table of an output folder, "
-                                        "or the comparison of several (a study)")
+                     help=f"worker processes (default: one per core, here {os.cpu_count() or 1}; 0 evaluates in "
+                          "this process)")
+
+
+def _report_options(rep):
     rep.add_argument("output_dir", nargs="+",
                      help="an output folder; several: one table and figure of all of them (study.md)")
     rep.add_argument("--out", help="figure path (default: OUTPUT_DIR/learning_curves.png, for several folders "
                                    "study_learning_curves.png in their common parent; an SVG is written too)")
-    rep.add_argument("--threshold", type=float, action="append", dest="thresholds",
+    rep.add_argument("--threshold", type=_threshold, action="append", dest="thresholds", metavar="REWARD",
                      help="reward threshold for 'median episodes to reach' (repeatable; default per problem)")
-    srf = sub.add_parser("surface", help="the paper's reward-surface figure (g): learn, then sweep one weight")
-    srf.add_argument("--problem", required=True)
-    srf.add_argument("--space", action="append", dest="spaces", metavar="SPACE",
-                     help="policy space (repeatable; default: all three)")
+
+
+def _surface_options(srf):
+    from approxik import PROBLEMS, SPACES
+
+    from .options import add_cma_argument
+
+    srf.add_argument("--problem", required=True, choices=PROBLEMS, metavar="NAME", help=", ".join(PROBLEMS))
+    srf.add_argument("--space", action="append", dest="spaces", metavar="SPACE", choices=SPACES,
+                     help=f"policy space (repeatable; default: all of {', '.join(SPACES)})")
     srf.add_argument("--weight-index", type=int, default=50, help="the swept weight (default: 50)")
     srf.add_argument("--offsets", default="-3000:3000:101", help="START:STOP:NUM (default: -3000:3000:101)")
     srf.add_argument("--episodes", type=int, default=1000, help="learning episodes before the sweep (default: 1000)")
     srf.add_argument("--run", type=int, default=0, help="the CMA-ES run (seed) that learns (default: 0)")
     add_cma_argument(srf)
     srf.add_argument("--out", default=None, help="output folder (default: out/surface-<problem>)")
-    srf.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="worker processes (0: in-process)")
-    srf.add_argument("--no-progress", action="store_true")
+    srf.add_argument("--workers", type=int, default=os.cpu_count() or 1,
+                     help=f"worker processes (default: one per core, here {os.cpu_count() or 1}; 0: in-process)")
+    srf.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_log_argument(srf)
-    cik = sub.add_parser("compare-ik", help="approximate vs exact IK along a built-in trajectory (a figure)")
-    cik.add_argument("--trajectory", default="spiral", help="line, viapoint or spiral (default: spiral)")
+
+
+def _compare_ik_options(cik):
+    from approxik.trajectories import TRAJECTORIES
+
+    cik.add_argument("--trajectory", default="spiral", choices=TRAJECTORIES,
+                     help=f"{', '.join(TRAJECTORIES)} (default: spiral)")
     cik.add_argument("--steps", type=int, default=None, help="waypoints (default: the trajectory's own)")
     cik.add_argument("--out", default=None, help="figure path (default: out/compare-ik-<trajectory>.png)")
-    sub.add_parser("coordinator", help="the coordinator alone (same as approxik-coordinator)", add_help=False)
-    sub.add_parser("router", help="a Zenoh router (same as approxik-router)", add_help=False)
+
+
+#: name: (help, description, options, exit codes)
+COMMANDS = {
+    "run": ("run an experiment on this machine (router and workers started for you)",
+            "Run an experiment: a Zenoh router on a free loopback port, N worker processes and the coordinator; "
+            "everything is shut down at the end.", _run_options, tuple(ExitCode)),
+    "report": ("learning-curve figure (PNG + SVG) and Markdown table of an output folder, or the comparison of "
+               "several (a study)", None, _report_options, (ExitCode.OK, ExitCode.USAGE)),
+    "surface": ("the paper's reward-surface figure (g): learn, then sweep one weight", None, _surface_options,
+                (ExitCode.OK, ExitCode.USAGE, ExitCode.INTERRUPTED)),
+    "compare-ik": ("approximate vs exact IK along a built-in trajectory (a figure)", None, _compare_ik_options,
+                   (ExitCode.OK, ExitCode.USAGE)),
+    "coordinator": ("the coordinator alone (same as approxik-coordinator)", None, None, ()),
+    "router": ("a Zenoh router (same as approxik-router)", None, None, ()),
+}
+
+
+def build_parser(command=None):
+    """The command line of ``approxik``; only ``command``'s options are added (all of them with "all")."""
+    parser = CommandParser(prog="approxik", description="approxik: experiments, recordings and analysis.",
+                           epilog=exit_codes_epilog(*ExitCode))
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for name, (help_text, description, options, codes) in COMMANDS.items():
+        kwargs = {"usage": "%(prog)s --problem NAME [options]"} if name == "run" else {}
+        p = sub.add_parser(name, help=help_text, description=description or help_text[0].upper() + help_text[1:],
+                           epilog=exit_codes_epilog(*codes) if codes else None, add_help=options is not None,
+                           **kwargs)
+        if options is not None and command in (name, "all"):
+            options(p)
+    return parser
+
+
+def main(argv=None):
+    """approxik: experiments, recordings and analysis."""
     argv = sys.argv[1:] if argv is None else list(argv)
+    if argv and argv[0] == "coordinator":
+        from .main import main as coordinator_main
+
+        return coordinator_main(argv[1:])
+    if argv and argv[0] == "router":
+        from . import router
+
+        return router.main(argv[1:])
     for i in range(len(argv) - 1):  # "--offsets -3000:3000:101": a value starting with "-" is not an option
         if argv[i] == "--offsets" and argv[i + 1].startswith("-"):
             argv[i:i + 2] = [f"--offsets={argv[i + 1]}"]
             break
-    if argv and argv[0] == "coordinator":
-        return coordinator_main(argv[1:])
-    if argv and argv[0] == "router":
-        return router.main(argv[1:])
+    parser = build_parser(argv[0] if argv else None)
     args = parser.parse_args(argv)
+    subparser = parser._subparsers._group_actions[0].choices[args.command]
     if args.command == "run":
         if args.workers < 0:
-            run.error(f"--workers must be >= 0, got {args.workers}")
-        return run_main(args, run)
+            subparser.error(f"--workers must be >= 0, got {args.workers}")
+        return run_main(args, subparser)
     if args.command == "report":
-        return report_main(args, rep)
+        return report_main(args, subparser)
     if args.command == "surface":
-        return surface_main(args, srf)
-    if args.command == "compare-ik":
-        return compare_ik_main(args, cik)
-    return EXIT_USAGE  # pragma: no cover
+        return surface_main(args, subparser)
+    return compare_ik_main(args, subparser)
+
+
+def run_main(args, parser):
+    """``approxik run``: an experiment on this machine (router and workers started for it)."""
+    from protocol.cli import install_stop_handlers
+
+    from .launcher import run_embedded
+    from .options import prepare, serve_and_finish
+
+    _, coord = prepare(parser, args)
+    install_stop_handlers(coord.stop_requested)
+    return serve_and_finish(parser, coord, lambda: run_embedded(coord, args.workers, args.log_level))
 
 
 def report_main(args, parser):
     """``approxik report``: the learning-curve figure and the Markdown table of an output folder (or of several)."""
+    from approxik.analysis import report, study_report
+
+    from .options import fail
+
     try:
         if len(args.output_dir) == 1:
             png, svg, md, text = report(args.output_dir[0], args.out, args.thresholds)
         else:
             png, svg, md, text = study_report(args.output_dir, args.out, args.thresholds)
-    except (FileNotFoundError, ValueError, KeyError) as exc:
+    except (OSError, ValueError, KeyError) as exc:
         return fail(parser, exc)
     print(text)
     print(f"wrote {png}, {svg}, {md}")
@@ -120,12 +169,19 @@ def report_main(args, parser):
 
 
 def _coordinator(cfg, out, job=None, progress=True, record=False):
+    from .folder import JOURNAL
+    from .service import Coordinator
+
     resume = os.path.exists(os.path.join(out, JOURNAL))
     return Coordinator(cfg, out, resume=resume, progress=progress, record=record, job=job)
 
 
 def _run(coord, args):
     """Run a coordinator's job on this machine and write its outputs; True when it finished."""
+    from protocol.cli import install_stop_handlers
+
+    from .launcher import run_embedded
+
     install_stop_handlers(coord.stop_requested)
     status = run_embedded(coord, args.workers, args.log_level)
     coord.finish(status)
@@ -136,8 +192,21 @@ def surface_main(args, parser):
     """``approxik surface``: learn ``--episodes`` episodes (run ``--run``), keep the best policy of every space,
     sweep one weight.
     """
+    import numpy as np
+
+    import approxik
+    from approxik.analysis import plot_surface
+    from approxik.problems import warm_up
+
+    from .experiment import ExperimentConfig
+    from .folder import OutputFolderError
+    from .journal import atomic_write
+    from .options import fail
+    from .recording import write_surface
+    from .sweep import Sweep, SweepConfig, parse_offsets
+
     setup_logging(parser, args.log_level)
-    spaces = args.spaces or ["joint", "cartesian-approx", "cartesian-exact"]
+    spaces = args.spaces or list(approxik.SPACES)
     out = args.out or os.path.join("out", f"surface-{args.problem}")
     try:
         offsets = parse_offsets(args.offsets)
@@ -147,13 +216,13 @@ def surface_main(args, parser):
             raise ValueError(f"--run must be >= 0, got {args.run}")
         learn_cfg = ExperimentConfig(problem=args.problem, spaces=spaces, runs=args.run + 1,
                                      episodes=args.episodes, cma=args.cma).validate()
+        warm_up(spaces=spaces)  # before the workers start: they load the compiled kernels
         for s in spaces:  # checked before the learning phase, not after it
             n = approxik.make_problem(args.problem, s).n_weights
             if not 0 <= args.weight_index < n:
                 raise ValueError(f"Expected --weight-index in [0, {n - 1}] for {s}, got {args.weight_index}")
-        os.makedirs(out, exist_ok=True)
         learn = _coordinator(learn_cfg, os.path.join(out, "learn"), progress=not args.no_progress)
-    except (ValueError, OutputFolderError) as exc:
+    except (ValueError, OutputFolderError, OSError) as exc:
         return fail(parser, exc)
     if not _run(learn, args):
         return EXIT_INTERRUPTED
@@ -163,35 +232,54 @@ def surface_main(args, parser):
                                 offsets=offsets.tolist(), base_weights=base)
         sweep = Sweep(sweep_cfg)
         # one folder per sweep, so that other weights or offsets can be swept after the same learning phase
-        sweep_dir = os.path.join(out, f"sweep-w{args.weight_index}-{sweep.id[:8]}")
+        sweep_dir = os.path.join(out, f"sweep-w{args.weight_index}-{sweep.id.removeprefix('sweep-')[:8]}")
         coord = _coordinator(sweep_cfg, sweep_dir, job=sweep, progress=not args.no_progress)
-    except (ValueError, OutputFolderError) as exc:
+    except (ValueError, OutputFolderError, OSError) as exc:
         return fail(parser, exc)
     if not _run(coord, args):
         return EXIT_INTERRUPTED
     rewards = {s: np.array(sweep.runs[(s, 0)].rewards) for s in spaces}
-    png, svg = plot_surface(args.problem, args.weight_index, offsets, rewards, os.path.join(out, "surface.png"))
+    # the numbers first: a figure that cannot be drawn loses nothing
+    import io
+
+    buf = io.BytesIO()
+    np.savez(buf, offsets=offsets, **{s: r for s, r in rewards.items()})
+    atomic_write(os.path.join(out, "surface.npz"), buf.getvalue())
     write_surface(os.path.join(out, "surface.rrd"), args.problem, args.weight_index, offsets, rewards)
-    np.savez(os.path.join(out, "surface.npz"), offsets=offsets, **{s: r for s, r in rewards.items()})
+    png, svg = plot_surface(args.problem, args.weight_index, offsets, rewards, os.path.join(out, "surface.png"))
     for s in spaces:
         r = rewards[s]
         rough = np.abs(np.diff(r, 2)).mean()
         print(f"{s:17s} reward at offset 0: {r[np.argmin(np.abs(offsets))]:.4g}, range {r.min():.4g} .. "
               f"{r.max():.4g}, mean |second difference| {rough:.3g}")
-    print(f"wrote {png}, {svg}, {os.path.join(out, 'surface.rrd')}")
+    print(f"wrote {os.path.join(out, 'surface.npz')}, {png}, {svg}, {os.path.join(out, 'surface.rrd')}")
     return EXIT_OK
 
 
 def compare_ik_main(args, parser):
     """``approxik compare-ik``: approximate vs exact IK along a built-in trajectory (a figure and a table)."""
+    import numpy as np
+
+    from approxik.analysis import plot_compare_ik
+    from approxik.ik_comparison import compare_ik
+    from approxik.trajectories import trajectory
+
+    from .options import fail
+
+    path = args.out or os.path.join("out", f"compare-ik-{args.trajectory}.png")
     try:
         poses = trajectory(args.trajectory, args.steps)
-    except ValueError as exc:
+        folder = os.path.dirname(os.path.abspath(path))
+        os.makedirs(folder, exist_ok=True)
+        if not os.access(folder, os.W_OK):
+            raise PermissionError(f"--out {path}: cannot write in {folder}")
+    except (ValueError, OSError) as exc:
         return fail(parser, exc)
     results = compare_ik(poses)
-    path = args.out or os.path.join("out", f"compare-ik-{args.trajectory}.png")
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    png, svg = plot_compare_ik(args.trajectory, poses, results, path)
+    try:
+        png, svg = plot_compare_ik(args.trajectory, poses, results, path)
+    except OSError as exc:
+        return fail(parser, f"--out {path}: {exc}")
     print(f"| {args.trajectory} ({len(poses)} waypoints) | mean position error (m) | max (m) | mean rotation error "
           "(rad) | not reached | largest joint step (rad) |")
     print("|---|---|---|---|---|---|")

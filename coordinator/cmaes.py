@@ -23,26 +23,25 @@ mean-shift samples and the active covariance update), with the reference's eigen
 """
 from __future__ import annotations
 
+import functools
 import math
 import warnings
 
 import numpy as np
 
-__all__ = ["PRESETS", "ReferenceConstants", "ReferenceCSA", "preset_options", "make_strategy",
+__all__ = ["PRESETS", "ReferenceConstants", "ReferenceCSA", "preset_options", "make_strategy",  # noqa: F822
            "effective_options"]
 
 #: Names of the CMA-ES presets.
 PRESETS = ("reference", "pycma")
 
 
+@functools.cache
 def _import_cma():
     with warnings.catch_warnings():  # pycma warns when matplotlib is missing; plotting is not used here
         warnings.simplefilter("ignore", UserWarning)
         import cma
     return cma
-
-
-cma = _import_cma()
 
 
 class ReferenceConstants:
@@ -80,58 +79,74 @@ class ReferenceConstants:
         self.eigen_gap = int(math.floor(self.eigen_interval_evaluations / popsize)) + 1
 
 
-class ReferenceCSA(cma.sigma_adaptation.CMAAdaptSigmaBase):
-    """Cumulative step-size adaptation of the reference CMA-ES, as a pycma step-size rule.
+@functools.cache
+def _reference_csa():
+    """The class :class:`ReferenceCSA` (a pycma step-size rule: defined once pycma is imported)."""
+    cma = _import_cma()
 
-    p_sigma <- (1 - c_sigma) p_sigma + sqrt(c_sigma (2 - c_sigma) mu_eff) C^(-1/2) (m' - m) / sigma, with
-    pycma's current B and D; sigma <- sigma exp(min(0.6, (c_sigma / damps) (|p_sigma|^2 / n - 1))); h_sigma as in
-    the module docstring.
-    """
+    class ReferenceCSA(cma.sigma_adaptation.CMAAdaptSigmaBase):
+        """Cumulative step-size adaptation of the reference CMA-ES, as a pycma step-size rule.
 
-    def __init__(self, dimension=None, popsize=None, **kwargs):
-        super().__init__()
-        self.is_initialized = False
+        p_sigma <- (1 - c_sigma) p_sigma + sqrt(c_sigma (2 - c_sigma) mu_eff) C^(-1/2) (m' - m) / sigma, with
+        pycma's current B and D; sigma <- sigma exp(min(0.6, (c_sigma / damps) (|p_sigma|^2 / n - 1))); h_sigma as in
+        the module docstring.
+        """
 
-    def initialize(self, es, reset=False):
-        """The reference's constants for ``es``'s dimension and population (once, or again with ``reset``)."""
-        if self.is_initialized and not reset:
+        def __init__(self, dimension=None, popsize=None, **kwargs):
+            super().__init__()
+            self.is_initialized = False
+
+        def initialize(self, es, reset=False):
+            """The reference's constants for ``es``'s dimension and population (once, or again with ``reset``)."""
+            if self.is_initialized and not reset:
+                return self
+            k = ReferenceConstants(es.N, es.sp.popsize)
+            self.cs, self.damps = k.c_sigma, k.damps
+            self.ps = np.zeros(es.N)
+            self._ps_updated_iteration = -1
+            self.is_initialized = self.is_initialized_base = True
             return self
-        k = ReferenceConstants(es.N, es.sp.popsize)
-        self.cs, self.damps = k.c_sigma, k.damps
-        self.ps = np.zeros(es.N)
-        self._ps_updated_iteration = -1
-        self.is_initialized = self.is_initialized_base = True
-        return self
 
-    def initialize_settings(self, es, reset=False):
-        """The name pycma calls :meth:`initialize` by."""
-        return self.initialize(es, reset=reset)
+        def initialize_settings(self, es, reset=False):
+            """The name pycma calls :meth:`initialize` by."""
+            return self.initialize(es, reset=reset)
 
-    def _update_ps(self, es):
-        if not self.is_initialized:
-            self.initialize(es)
-        if self._ps_updated_iteration == es.countiter:  # pycma asks for it twice per generation
-            return
-        self.ps *= 1 - self.cs
-        self.ps += math.sqrt(self.cs * (2 - self.cs)) * es.isotropic_mean_shift
-        self._ps_updated_iteration = es.countiter
+        def _update_ps(self, es):
+            if not self.is_initialized:
+                self.initialize(es)
+            if self._ps_updated_iteration == es.countiter:  # pycma asks for it twice per generation
+                return
+            self.ps *= 1 - self.cs
+            self.ps += math.sqrt(self.cs * (2 - self.cs)) * es.isotropic_mean_shift
+            self._ps_updated_iteration = es.countiter
 
-    def hsig(self, es):
-        """The reference's h_sigma: stall the rank-one update while the evolution path is long."""
-        self._update_ps(es)
-        n = len(self.ps)
-        norm2 = float(np.dot(self.ps, self.ps))
-        return norm2 / n / math.sqrt(1 - (1 - self.cs) ** (2 * es.countiter)) < 2 + 4.0 / (n + 1)
+        def hsig(self, es):
+            """The reference's h_sigma: stall the rank-one update while the evolution path is long."""
+            self._update_ps(es)
+            n = len(self.ps)
+            norm2 = float(np.dot(self.ps, self.ps))
+            return norm2 / n / math.sqrt(1 - (1 - self.cs) ** (2 * es.countiter)) < 2 + 4.0 / (n + 1)
 
-    def update2(self, es, **kwargs):
-        """The step-size factor of this generation (the reference's rule: squared length, no 1/2, capped at 0.6)."""
-        self._update_ps(es)
-        n = len(self.ps)
-        return math.exp(min(0.6, self.cs / self.damps * (float(np.dot(self.ps, self.ps)) / n - 1)))
+        def update2(self, es, **kwargs):
+            """The step-size factor of this generation (the reference's rule: squared length, no 1/2, capped at 0.6)."""
+            self._update_ps(es)
+            n = len(self.ps)
+            return math.exp(min(0.6, self.cs / self.damps * (float(np.dot(self.ps, self.ps)) / n - 1)))
 
-    def check_consistency(self, es):
-        """Nothing to check (pycma's hook)."""
-        pass
+        def check_consistency(self, es):
+            """Nothing to check (pycma's hook)."""
+            pass
+
+    return ReferenceCSA
+
+
+def __getattr__(name):
+    # pycma takes one to three seconds to import: only the commands that run CMA-ES pay for it
+    if name == "ReferenceCSA":
+        return _reference_csa()
+    if name == "cma":
+        return _import_cma()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def preset_options(preset, n, popsize):
@@ -154,7 +169,7 @@ def preset_options(preset, n, popsize):
     if preset == "pycma":
         # floor(interval / popsize): the schedule this project used before the presets existed (11 at n = 350)
         return {"popsize": popsize, "updatecovwait": max(1, int(k.eigen_interval_evaluations / popsize))}
-    return {"popsize": popsize, "updatecovwait": k.eigen_gap, "AdaptSigma": ReferenceCSA, "CMA_active": False,
+    return {"popsize": popsize, "updatecovwait": k.eigen_gap, "AdaptSigma": _reference_csa(), "CMA_active": False,
             "CMA_mirrors": 0}
 
 
@@ -178,7 +193,7 @@ def make_strategy(preset, x0, sigma0, options):
     x0 = np.asarray(x0, dtype=np.float64)
     opts = preset_options(preset, len(x0), int(options.get("popsize", 4 + int(3 * math.log(len(x0))))))
     opts.update(options)
-    es = cma.CMAEvolutionStrategy(x0, sigma0, opts)
+    es = _import_cma().CMAEvolutionStrategy(x0, sigma0, opts)
     if preset == "reference":
         k = ReferenceConstants(len(x0), es.sp.popsize)
         # pycma takes its learning rates from the sampler; the reference's c_mu has no pycma formula

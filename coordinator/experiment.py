@@ -22,6 +22,7 @@ from dataclasses import asdict, dataclass, field, fields
 import numpy as np
 
 import approxik
+from approxik.problems import check_problem
 from protocol import Task
 
 from . import cmaes
@@ -91,8 +92,8 @@ class ExperimentConfig:
             raise ValueError(f"Expected cma_options as a dict, got {type(self.cma_options).__name__}")
         if not math.isfinite(self.failure_reward):
             raise ValueError(f"Expected a finite failure_reward, got {self.failure_reward}")
-        for s in self.spaces:
-            approxik.make_problem(self.problem, s, **self.overrides)  # raises on bad overrides
+        for s in self.spaces:  # checked without building the problems (which compiles the kernels on a first run)
+            check_problem(self.problem, s, **self.overrides)
         return self
 
     def to_dict(self):

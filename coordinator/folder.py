@@ -2,7 +2,9 @@
 
 One coordinator per folder: an exclusive ``flock`` on ``.coordinator.lock`` is held for the folder's lifetime. A
 folder holds one job (named by its id in the journal's header); starting another one there, starting the same one
-again without ``--resume``, or resuming without a journal is refused before anything is written.
+again without ``--resume``, or resuming without a journal is refused, and the folder is left as it was. A start
+refused later (another coordinator serves the namespace, the router refuses the credentials, a stop before the
+first episode) ends with :meth:`OutputFolder.abandon`, which removes what this process created.
 """
 from __future__ import annotations
 
@@ -60,6 +62,19 @@ def lock_folder(out_dir):
     return f
 
 
+def _missing_dirs(path):
+    """The folders ``os.makedirs(path)`` would create, outermost first."""
+    missing = []
+    path = os.path.abspath(path)
+    while not os.path.exists(path):
+        missing.append(path)
+        parent = os.path.dirname(path)
+        if parent == path:
+            break
+        path = parent
+    return missing[::-1]
+
+
 class OutputFolder:
     """A job's output folder, locked and checked; the journal is open for appending.
 
@@ -90,12 +105,17 @@ class OutputFolder:
         self.config = config
         self.journal_path = os.path.join(out_dir, JOURNAL)
         self.repair_journal = repair_journal
+        self._lock = None
+        self.journal = None
+        # what this process creates, removed again by abandon(): folders (outermost first), then files
+        self._created_dirs = _missing_dirs(out_dir)
         os.makedirs(out_dir, exist_ok=True)
-        self._lock = lock_folder(out_dir)  # one coordinator per folder, for the lifetime of this object
+        self._created = [] if os.path.exists(os.path.join(out_dir, LOCK)) else [os.path.join(out_dir, LOCK)]
         try:
+            self._lock = lock_folder(out_dir)  # one coordinator per folder, for the lifetime of this object
             self.records, valid_length = self._check(resume)
         except BaseException:
-            self.release()
+            self.abandon()
             raise
         self.journal = None
         self._valid_length = valid_length
@@ -140,10 +160,18 @@ class OutputFolder:
 
     def open_journal(self):
         """Open the journal for appending (a torn last record is cut off); a new folder gets the header record."""
+        new = not os.path.exists(self.journal_path)
         self.journal = Journal(self.journal_path, self._valid_length)
+        if new:
+            self._created.append(self.journal_path)
         if not self.records and self._valid_length == 0:
             self.journal.append({"header": True, "experiment": self.job_id, "config": self.config.to_dict()})
         return self.journal
+
+    def created(self, path):
+        """Note a file this process creates in the folder (e.g. a recording), for :meth:`abandon`."""
+        if not os.path.exists(path):
+            self._created.append(path)
 
     def append(self, record):
         """Append a completed generation's record to the journal (:class:`DiskError` when writing fails)."""
@@ -194,3 +222,25 @@ class OutputFolder:
         if self._lock is not None:
             self._lock.close()
             self._lock = None
+
+    def abandon(self):
+        """Undo this process's start: close the journal, remove the files and folders it created (the lock, a new
+        journal holding only its header, a recording) and give up the lock. The folder is then as it was before,
+        and the same command can start again. Only for a start that evaluated nothing.
+        """
+        if self.journal is not None:
+            self.journal.close()
+            self.journal = None
+        for path in reversed(self._created):
+            try:
+                os.remove(path)
+            except FileNotFoundError:
+                pass
+        self._created = []
+        self.release()
+        for path in reversed(self._created_dirs):
+            try:
+                os.rmdir(path)  # only if empty: nothing of anyone else's is removed
+            except OSError:
+                break
+        self._created_dirs = []

@@ -1,42 +1,57 @@
 """``approxik-coordinator``: run an experiment whose rollouts are done by ``approxik-worker`` processes connected
-to a router (exit codes: see :mod:`coordinator.options`).
+to a router (exit codes: :class:`protocol.cli.ExitCode`).
 """
 from __future__ import annotations
 
-import argparse
 import sys
 
 from protocol import Keys
-from protocol.cli import add_zenoh_arguments, install_stop_handlers
+from protocol.cli import (
+    CommandParser,
+    ExitCode,
+    add_zenoh_arguments,
+    check_zenoh_arguments,
+    exit_codes_epilog,
+    install_stop_handlers,
+)
 from protocol.session import SessionInterrupted, SessionRefused, open_session_waiting
 
-from .options import add_experiment_arguments, fail, finish, prepare, serve_and_finish
+from .options import EXPERIMENT_EXIT_CODES, USAGE, add_experiment_arguments, fail, prepare, serve_and_finish
 
-__all__ = ["main"]
+__all__ = ["build_parser", "main"]
+
+
+def build_parser():
+    """The command line of ``approxik-coordinator``."""
+    parser = CommandParser(prog="approxik-coordinator", usage=USAGE,
+                           description="Run an experiment whose rollouts are done by approxik-worker processes "
+                                       "connected to a router.",
+                           epilog=exit_codes_epilog(*EXPERIMENT_EXIT_CODES))
+    add_zenoh_arguments(parser, "client", "tcp/127.0.0.1:7447")
+    add_experiment_arguments(parser)
+    return parser
 
 
 def main(argv=None):
     """Run an experiment whose rollouts are done by ``approxik-worker`` processes connected to a router."""
-    parser = argparse.ArgumentParser(prog="approxik-coordinator",
-                                     description="Run an experiment whose rollouts are done by approxik-worker "
-                                                 "processes connected to a router.")
-    add_zenoh_arguments(parser, "client", "tcp/127.0.0.1:7447")
-    add_experiment_arguments(parser)
+    parser = build_parser()
     args = parser.parse_args(argv)
     try:
         keys = Keys(args.namespace)
     except ValueError as exc:
         parser.error(str(exc))
+    check_zenoh_arguments(parser, args, "client")  # before anything is written
     _, coord = prepare(parser, args)
     install_stop_handlers(coord.stop_requested)
     try:
         session = open_session_waiting("client", args, coord.stop_requested, prog=parser.prog)
-    except FileNotFoundError as exc:
-        return fail(parser, exc)
     except SessionInterrupted:
-        return finish(coord, "interrupted")
-    except SessionRefused as exc:
-        coord.release()
+        coord.abandon()
+        print(f"{parser.prog}: interrupted while waiting for a router; {coord.out_dir} is as it was",
+              file=sys.stderr)
+        return ExitCode.INTERRUPTED
+    except (SessionRefused, ValueError) as exc:
+        coord.abandon()
         return fail(parser, exc)
     return serve_and_finish(parser, coord, lambda: _serve_session(coord, session, keys))
 

@@ -1,20 +1,23 @@
 """What ``approxik run`` and ``approxik-coordinator`` share: the experiment options, building the coordinator
 from them, and how a run ends (the summary lines and the exit code).
 
-Exit codes: 0 done, 2 bad input (nothing written), 3 done but some episodes failed every attempt (they are listed
-in ``summary.json``), 130 interrupted by SIGINT/SIGTERM (checkpoint and partial outputs written, resume with
-``--resume``), 1 other errors.
+Exit codes (:class:`protocol.cli.ExitCode`): 0 done, 2 bad input (nothing written), 3 done but some episodes failed
+every attempt (they are listed in ``summary.json``), 130 stopped by SIGINT/SIGTERM/SIGHUP (checkpoint and partial
+outputs written, resume with ``--resume``; stopped before the first episode: the output folder is left as it was),
+1 other errors.
 """
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 
+from approxik import SPACES
 from approxik.policies import kernels_compiled
-from approxik.problems import PROBLEMS, definition
-from protocol.cli import add_log_argument, setup_logging
+from approxik.problems import PROBLEMS, definition, warm_up
+from protocol.cli import ExitCode, add_log_argument, setup_logging
 
 from .cmaes import PRESETS
 from .experiment import ExperimentConfig
@@ -26,11 +29,16 @@ from .server import NamespaceBusy
 from .strategies import EngineFailed, default_engines
 from .service import Coordinator
 
-__all__ = ["EXIT_OK", "EXIT_ERROR", "EXIT_USAGE", "EXIT_FAILED_EPISODES", "EXIT_INTERRUPTED", "add_cma_argument",
-           "add_experiment_arguments", "experiment_config", "make_coordinator", "prepare", "finish",
-           "serve_and_finish", "say", "fail"]
+__all__ = ["EXIT_OK", "EXIT_ERROR", "EXIT_USAGE", "EXIT_FAILED_EPISODES", "EXIT_INTERRUPTED",
+           "EXPERIMENT_EXIT_CODES", "USAGE", "add_cma_argument", "add_experiment_arguments", "experiment_config",
+           "make_coordinator", "prepare", "finish", "serve_and_finish", "say", "fail"]
 
-EXIT_OK, EXIT_ERROR, EXIT_USAGE, EXIT_FAILED_EPISODES, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
+EXIT_OK, EXIT_ERROR, EXIT_USAGE = ExitCode.OK, ExitCode.ERROR, ExitCode.USAGE
+EXIT_FAILED_EPISODES, EXIT_INTERRUPTED = ExitCode.FAILED_EPISODES, ExitCode.INTERRUPTED
+#: The exit codes of a command that runs an experiment.
+EXPERIMENT_EXIT_CODES = tuple(ExitCode)
+#: The usage line of a command that runs an experiment (the options are listed by --help).
+USAGE = "%(prog)s --problem NAME [--space SPACE ...] [--runs R] [--episodes E] [--out DIR] [options]"
 
 
 def _override(text):
@@ -41,6 +49,17 @@ def _override(text):
         return key.strip(), json.loads(value)
     except json.JSONDecodeError:
         return key.strip(), value  # a bare string
+
+
+def _finite(text):
+    """A finite float (argparse type): "nan" and "inf" are refused."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
+    return value
 
 
 def add_cma_argument(group):
@@ -55,9 +74,9 @@ def add_experiment_arguments(parser, embedded=False):
     ``approxik-coordinator``.
     """
     g = parser.add_argument_group("experiment")
-    g.add_argument("--problem", required=True, choices=PROBLEMS, help=", ".join(PROBLEMS))
-    g.add_argument("--space", action="append", dest="spaces", metavar="SPACE",
-                   help="policy space (repeatable; default: joint, cartesian-approx, cartesian-exact)")
+    g.add_argument("--problem", required=True, choices=PROBLEMS, metavar="NAME", help=", ".join(PROBLEMS))
+    g.add_argument("--space", action="append", dest="spaces", metavar="SPACE", choices=SPACES,
+                   help=f"policy space (repeatable; default: all of {', '.join(SPACES)})")
     g.add_argument("--runs", type=int, default=30, help="runs 0..R-1 per space, run r seeded with r (default: 30)")
     g.add_argument("--episodes", type=int, default=None,
                    help="episodes per run (default: the problem's budget: "
@@ -67,19 +86,19 @@ def add_experiment_arguments(parser, embedded=False):
     g.add_argument("--set", action="append", type=_override, default=[], metavar="KEY=VALUE",
                    help="override a problem setting, VALUE as JSON (e.g. --set penalty_vel=0)")
     g.add_argument("--out", default=None, help="output folder (default: out/<problem>)")
-    g.add_argument("--resume", action="store_true", help="continue the experiment in --out")
+    g.add_argument("--resume", action="store_true", help="continue the experiment in --out (its journal)")
     g.add_argument("--resume-if-present", action="store_true",
                    help="continue the experiment in --out if it has one, else start it (for restarting services)")
     g.add_argument("--repair-journal", action="store_true",
                    help="with --resume: if a record in the middle of the journal is damaged, keep a copy of the "
                         "file and continue from the records before the damage")
-    g.add_argument("--failure-reward", type=float, default=-1e6,
+    g.add_argument("--failure-reward", type=_finite, default=-1e6,
                    help="reward of an episode that failed --max-attempts times (default: -1e6)")
     g.add_argument("--max-attempts", type=int, default=3, help="attempts per episode (default: 3)")
     s = parser.add_argument_group("scheduling")
-    s.add_argument("--lease-timeout", type=float, default=60.0,
+    s.add_argument("--lease-timeout", type=_finite, default=60.0,
                    help="seconds before a silent worker's lease is re-queued (default: 60)")
-    s.add_argument("--verify", type=float, default=0.0, metavar="FRACTION",
+    s.add_argument("--verify", type=_finite, default=0.0, metavar="FRACTION",
                    help="share of episodes evaluated again by another worker before they count; a worker whose "
                         "reward differs is no longer trusted (default: 0)")
     s.add_argument("--batch", type=int, default=None,
@@ -94,9 +113,23 @@ def add_experiment_arguments(parser, embedded=False):
     r = parser.add_argument_group("recording")
     r.add_argument("--no-recording", action="store_true", help="do not write recording.rrd")
     r.add_argument("--viewer", action="store_true", help="also stream live to a newly spawned Rerun viewer")
-    r.add_argument("--viewer-url", metavar="URL",
+    r.add_argument("--viewer-url", metavar="URL", type=_viewer_url,
                    help="also stream live to a running Rerun viewer, e.g. rerun+http://127.0.0.1:9876/proxy")
     add_log_argument(s)
+
+
+def _viewer_url(text):
+    """A Rerun viewer URL (argparse type): ``rerun+http(s)://HOST:PORT/PATH``."""
+    from urllib.parse import urlparse
+
+    try:
+        url = urlparse(text)
+        port = url.port
+    except ValueError:
+        url, port = None, None
+    if url is None or url.scheme not in ("rerun+http", "rerun+https", "rerun") or not url.hostname or port is None:
+        raise argparse.ArgumentTypeError(f"expected a Rerun viewer URL rerun+http://HOST:PORT/proxy, got {text!r}")
+    return text
 
 
 def experiment_config(args):
@@ -107,7 +140,7 @@ def experiment_config(args):
     if args.out is not None and os.path.exists(args.out) and not os.path.isdir(args.out):
         raise ValueError(f"--out {args.out} is a file; expected a folder (it is created when missing)")
     episodes = args.episodes if args.episodes is not None else definition(args.problem).budget
-    cfg = ExperimentConfig(problem=args.problem, spaces=args.spaces or ["joint", "cartesian-approx", "cartesian-exact"],
+    cfg = ExperimentConfig(problem=args.problem, spaces=args.spaces or list(SPACES),
                            runs=args.runs, episodes=episodes, popsize=args.popsize, overrides=dict(args.set),
                            failure_reward=args.failure_reward, max_attempts=args.max_attempts, cma=args.cma)
     cfg.validate()
@@ -172,23 +205,27 @@ def prepare(parser, args):
     code 2 and one line naming it.
     """
     setup_logging(parser, args.log_level)
-    first_run = not kernels_compiled()
     try:
         cfg = experiment_config(args)
-        if first_run:
-            say(f"{parser.prog}: first run: compiling the numerical kernels (about a minute, once per "
+        if not kernels_compiled():
+            say(f"{parser.prog}: first run: compiling the numerical kernels (about a minute on 2 cores, once per "
                 "installation)", sys.stderr)
+        # compiled (or loaded) here, once, before the workers start: they then load them from the cache
+        warm_up(spaces=cfg.spaces)
         return cfg, make_coordinator(args, cfg)
     except (ValueError, OutputFolderError, OSError) as exc:  # OSError: e.g. --out not writable
         raise SystemExit(fail(parser, exc))
 
 
 def serve_and_finish(parser, coord, serve):
-    """Run ``serve()`` and write the outputs; the service's own failures end with one clear line."""
+    """Run ``serve()`` and write the outputs; the service's own failures end with one clear line. A coordinator
+    stopped before the first episode (or refused because another one serves the namespace) leaves the output folder
+    as it was, so that the same command starts afresh later.
+    """
     try:
-        return finish(coord, serve())
+        status = serve()
     except NamespaceBusy as exc:
-        coord.release()
+        coord.abandon()
         print(f"{parser.prog}: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
     except DiskError as exc:
@@ -201,6 +238,11 @@ def serve_and_finish(parser, coord, serve):
         print(f"{parser.prog}: error: {exc}. Every completed generation is in {coord.journal_path}: run the same "
               "command with --resume to continue (with any --engines).", file=sys.stderr)
         return EXIT_ERROR
+    if status != "done" and coord.engine.episodes_this_process == 0:
+        coord.abandon()
+        say(f"{parser.prog}: stopped before the first episode; {coord.out_dir} is as it was", sys.stderr)
+        return EXIT_INTERRUPTED
+    return finish(coord, status)
 
 
 def fail(parser, message):

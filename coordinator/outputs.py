@@ -12,8 +12,9 @@ import pyarrow.parquet as pq
 
 import approxik
 from approxik.analysis import best_so_far_curves, sem
+from approxik.environment import numerical_environment
 
-from .cmaes import cma
+from . import cmaes
 from .journal import atomic_write
 
 __all__ = ["episode_table", "write_episodes", "summary", "write_summary", "SUMMARY_EPISODES", "sem"]
@@ -89,6 +90,7 @@ def summary(config, cols, wall_seconds, status, counters, versions=None, cma_eff
         "options": config.to_dict(),
         "cma": {"preset": getattr(config, "cma", None), "effective": cma_effective or {}},
         "versions": versions or _versions(),
+        "environment": numerical_environment(),
         "spaces": spaces,
         "episodes": n,
         "wall_seconds": wall_seconds,
@@ -102,7 +104,7 @@ def summary(config, cols, wall_seconds, status, counters, versions=None, cma_eff
 
 def _versions():
     v = {"python": platform.python_version(), "approxik": approxik.__version__, "numpy": np.__version__,
-         "cma": cma.__version__, "msgpack": ".".join(map(str, msgpack.version))}
+         "cma": cmaes.cma.__version__, "msgpack": ".".join(map(str, msgpack.version))}
     for dist in ("eclipse-zenoh", "numba", "scipy", "pybullet", "pin", "rerun-sdk"):
         try:
             v[dist] = version(dist)

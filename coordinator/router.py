@@ -1,11 +1,13 @@
 """``approxik-router``: a Zenoh router (a Python session in router mode) that coordinator and workers connect to."""
-import argparse
 import sys
 import threading
 
 from protocol.cli import (
+    CommandParser,
+    ExitCode,
     add_log_argument,
     add_zenoh_arguments,
+    check_zenoh_arguments,
     install_stop_handlers,
     setup_logging,
 )
@@ -16,7 +18,10 @@ __all__ = ["main", "build_parser"]
 
 def build_parser():
     """The command line of ``approxik-router``."""
-    parser = argparse.ArgumentParser(prog="approxik-router", description=main.__doc__)
+    parser = CommandParser(prog="approxik-router", description=main.__doc__,
+                           epilog="exit codes:\n  0   stopped by SIGINT, SIGTERM or SIGHUP\n"
+                                  "  1   cannot listen (e.g. the port is taken)\n"
+                                  "  2   bad input, named in one line on stderr")
     # loopback unless told otherwise: a router that other machines can reach is a decision (see "Securing a
     # cluster" in the README)
     add_zenoh_arguments(parser, "router", "tcp/127.0.0.1:7447")
@@ -33,22 +38,20 @@ def main(argv=None):
     parser = build_parser()
     args = parser.parse_args(argv)
     setup_logging(parser, args.log_level)
+    check_zenoh_arguments(parser, args, "router")
     stop = threading.Event()
     install_stop_handlers(stop)
     try:
         session = open_session("router", args)
-    except FileNotFoundError as exc:
-        print(f"approxik-router: {exc}", file=sys.stderr)
-        return 2
     except Exception as exc:  # zenoh.ZError: e.g. the port is taken
-        print(f"approxik-router: cannot listen: {exc}", file=sys.stderr)
-        return 1
+        print(f"approxik-router: cannot listen: {str(exc).strip().splitlines()[0]}", file=sys.stderr)
+        return ExitCode.ERROR
     with session:
         endpoints = session_endpoints(args) or ["the endpoints of " + args.zenoh_config]
         peers = f"; peers {', '.join(args.peers)}" if args.peers else ""
         print("approxik-router: listening on " + ", ".join(endpoints) + peers, flush=True)
         stop.wait()
-    return 0
+    return ExitCode.OK
 
 
 if __name__ == "__main__":

@@ -72,7 +72,8 @@ class Coordinator:
             if recording:
                 self.engine.observers.append(self._recording(viewer, viewer_url))
         except BaseException:
-            self.release()
+            self._close_job()
+            self.folder.abandon()  # what this start created goes again
             raise
         self.server = Server(self.engine)
         self.stop_requested = threading.Event()
@@ -83,6 +84,7 @@ class Coordinator:
         segment = bool(records) and os.path.exists(path)
         if segment:  # continue the recording in a new file: the viewer merges files of one recording id
             path = next_segment(path)
+        self.folder.created(path)
         recorder = Recorder(path, self.experiment, viewer=viewer, connect=viewer_url,
                             elapsed_offset=self.folder.elapsed_before)
         # without a recording of the earlier processes: start with their history
@@ -152,6 +154,15 @@ class Coordinator:
         """
         self._close_job()
         self.folder.release()
+
+    def abandon(self):
+        """Undo a start that evaluated nothing (refused, or stopped before the first episode): close the progress
+        bar and the recording, end the engine processes and leave the output folder as it was
+        (:meth:`coordinator.folder.OutputFolder.abandon`).
+        """
+        self.engine.close()
+        self._close_job()
+        self.folder.abandon()
 
     def _close_job(self):
         close = getattr(self.experiment, "close", None)

@@ -5,14 +5,86 @@ Coordinator and workers are clients of a router; the router listens. ``--zenoh-c
 Zenoh JSON5 configuration (TLS, authentication, access control, endpoints): its endpoints are used unless
 ``--connect``/``--listen`` are given (see :func:`protocol.session.session_endpoints`).
 """
+import argparse
 import logging
 import os
+import re
 import signal
+from enum import IntEnum
 
-__all__ = ["LOG_LEVELS", "add_zenoh_arguments", "add_log_argument", "setup_logging", "install_stop_handlers"]
+__all__ = ["LOG_LEVELS", "STOP_SIGNALS", "ExitCode", "CommandParser", "exit_codes_epilog", "add_zenoh_arguments",
+           "add_log_argument", "check_endpoint", "check_zenoh_arguments", "setup_logging", "install_stop_handlers"]
 
 #: Accepted values of ``--log-level``.
 LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL")
+
+#: The signals after which every approxik process finishes its work, writes what it holds and exits: Ctrl-C,
+#: ``kill`` and a closed terminal.
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+
+
+class ExitCode(IntEnum):
+    """The exit codes of every approxik command."""
+
+    OK = 0
+    #: an error of the machine or the service (a disk error, a failed engine process, a router that cannot listen)
+    ERROR = 1
+    #: bad input: one line on stderr names it, nothing is written
+    USAGE = 2
+    #: the experiment is done, but some episodes failed every attempt (listed in ``summary.json``)
+    FAILED_EPISODES = 3
+    #: stopped by SIGINT, SIGTERM or SIGHUP after writing what was done (resume with ``--resume``)
+    INTERRUPTED = 130
+
+
+def exit_codes_epilog(*codes):
+    """An ``--help`` epilog listing ``codes`` (ExitCode members) with what each means."""
+    text = {ExitCode.OK: "done",
+            ExitCode.ERROR: "a disk error, a failed engine process or a router that cannot listen (a message says "
+                            "which)",
+            ExitCode.USAGE: "bad input, named in one line on stderr; nothing is written",
+            ExitCode.FAILED_EPISODES: "done, but some episodes failed every attempt (listed in summary.json)",
+            ExitCode.INTERRUPTED: "stopped by SIGINT, SIGTERM or SIGHUP; what was done is written"}
+    return "exit codes:\n" + "\n".join(f"  {int(c):<4d}{text[c]}" for c in codes)
+
+
+class CommandParser(argparse.ArgumentParser):
+    """An ``argparse.ArgumentParser`` whose errors are one line, ``<prog>: error: <message> (see <prog> --help)``,
+    and exit with :attr:`ExitCode.USAGE`; the epilog keeps its line breaks.
+    """
+
+    def __init__(self, *args, **kwargs):
+        kwargs.setdefault("formatter_class", argparse.RawDescriptionHelpFormatter)
+        super().__init__(*args, **kwargs)
+
+    def error(self, message):
+        """Print ``message`` in one line and exit with :attr:`ExitCode.USAGE`."""
+        self.exit(ExitCode.USAGE, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+#: Zenoh link protocols whose address is ``HOST:PORT``, and the others (``PATH`` or a device).
+_IP_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws")
+_OTHER_PROTOCOLS = ("unixsock-stream", "unixpipe", "vsock", "serial")
+_ENDPOINT = re.compile(r"^(?P<proto>[A-Za-z0-9-]+)/(?P<address>[^?#]+)(\?[^#]*)?(#.*)?$")
+
+
+def check_endpoint(text):
+    """Return a Zenoh endpoint (``tcp/HOST:PORT``, ``tls/HOST:PORT``, ...) unchanged or raise ValueError naming
+    what is wrong with it.
+    """
+    m = _ENDPOINT.match(text) if isinstance(text, str) else None
+    if m is None:
+        raise ValueError(f"malformed endpoint {text!r}; expected PROTOCOL/HOST:PORT, e.g. tcp/127.0.0.1:7447")
+    proto, address = m["proto"], m["address"]
+    if proto not in _IP_PROTOCOLS + _OTHER_PROTOCOLS:
+        raise ValueError(f"unknown protocol {proto!r} in endpoint {text!r}; expected one of "
+                         f"{', '.join(_IP_PROTOCOLS + _OTHER_PROTOCOLS)}")
+    if proto in _IP_PROTOCOLS:
+        host, sep, port = address.rpartition(":")
+        if not sep or not host or not port.isdigit() or not 0 <= int(port) <= 65535:
+            raise ValueError(f"malformed endpoint {text!r}; expected {proto}/HOST:PORT with a port in 0..65535, "
+                             f"e.g. {proto}/127.0.0.1:7447")
+    return text
 
 
 def add_zenoh_arguments(parser, mode, default_endpoint=None, namespace_help=None):
@@ -48,10 +120,31 @@ def setup_logging(parser, level):
     logging.basicConfig(level=level, format="%(asctime)s %(name)s %(levelname)s %(message)s")
 
 
+def check_zenoh_arguments(parser, args, mode):
+    """Check the Zenoh options of parsed ``args`` before anything else happens: every endpoint (flags, peers and
+    ``$APPROXIK_CONNECT``/``$APPROXIK_LISTEN``) and the ``--zenoh-config`` file, which must exist and parse. A
+    problem ends the process with one line naming it and :attr:`ExitCode.USAGE`.
+    """
+    from .session import ZenohConfigError, session_endpoints, zenoh_config
+
+    try:
+        for endpoint in list(args.endpoints or []) + list(getattr(args, "peers", None) or []):
+            check_endpoint(endpoint)
+        if not args.endpoints and not args.zenoh_config and args._default_endpoint:
+            env = "APPROXIK_LISTEN" if mode == "router" else "APPROXIK_CONNECT"
+            try:
+                check_endpoint(args._default_endpoint)
+            except ValueError as exc:
+                raise ValueError(f"${env}: {exc}") from None
+        zenoh_config(mode, session_endpoints(args), args.zenoh_config, peers=getattr(args, "peers", None))
+    except (ValueError, ZenohConfigError, OSError) as exc:
+        parser.exit(ExitCode.USAGE, f"{parser.prog}: error: {exc}\n")
+
+
 def install_stop_handlers(stop_event):
-    """SIGINT and SIGTERM set ``stop_event``; the process's loops then finish their work and exit cleanly."""
+    """:data:`STOP_SIGNALS` set ``stop_event``; the process's loops then finish their work and exit cleanly."""
     def handler(signum, frame):
         stop_event.set()
 
-    for sig in (signal.SIGINT, signal.SIGTERM):
+    for sig in STOP_SIGNALS:
         signal.signal(sig, handler)

@@ -7,12 +7,13 @@ authentication, access control, endpoints): its endpoints are used unless ``--co
 import json
 import logging
 import os
+import re
 import socket
 import sys
 import threading
 
-__all__ = ["zenoh_config", "open_session", "open_session_waiting", "session_endpoints",
-           "tcp_reachable", "SessionInterrupted", "SessionRefused"]
+__all__ = ["zenoh_config", "read_zenoh_config", "open_session", "open_session_waiting", "session_endpoints",
+           "tcp_reachable", "SessionInterrupted", "SessionRefused", "ZenohConfigError"]
 
 log = logging.getLogger("approxik.session")
 
@@ -23,6 +24,38 @@ class SessionInterrupted(Exception):
 
 class SessionRefused(ConnectionError):
     """The router accepts connections but does not let this client in (TLS or credentials)."""
+
+
+class ZenohConfigError(ValueError):
+    """A ``--zenoh-config`` file that is missing, unreadable or not a Zenoh configuration (the message is one line
+    naming the file and, for a syntax error, where it is).
+    """
+
+
+def _one_line(message):
+    """Zenoh's multi-line parser message as ``line L, column C: what was expected``."""
+    where = re.search(r"-->\s*(\d+):(\d+)", message)
+    what = re.search(r"^\s*=\s*(.+?)(?:\s+at\s+\S+\.rs:\d+\.?)?\s*$", message, re.M)
+    if where and what:
+        return f"line {where[1]}, column {where[2]}: {what[1]}"
+    lines = [ln.strip() for ln in message.splitlines() if ln.strip()]
+    return re.sub(r"\s+at\s+\S+\.rs:\d+\.?$", "", lines[0] if lines else message)[:300]
+
+
+def read_zenoh_config(path):
+    """The ``zenoh.Config`` of a JSON5 file; :class:`ZenohConfigError` when it is missing, unreadable or malformed."""
+    import zenoh
+
+    if not os.path.isfile(path):
+        raise ZenohConfigError(f"Zenoh configuration file not found: {path}")
+    try:
+        with open(path, "rb"):
+            pass
+        return zenoh.Config.from_file(path)
+    except OSError as exc:
+        raise ZenohConfigError(f"cannot read the Zenoh configuration {path}: {exc.strerror}") from None
+    except Exception as exc:  # zenoh.ZError: the parser's message spans several lines
+        raise ZenohConfigError(f"{path} is not a valid Zenoh configuration ({_one_line(str(exc))})") from None
 
 
 def _endpoints_of(args):
@@ -67,7 +100,7 @@ def zenoh_config(mode, endpoints=None, config_file=None, wait_for_router=False, 
     endpoints : list of str, optional
         Connect endpoints (client) or listen endpoints (router).
     config_file : str, optional
-        A Zenoh JSON5 configuration to start from.
+        A Zenoh JSON5 configuration to start from (:class:`ZenohConfigError` when it is missing or malformed).
     wait_for_router : bool, optional (default: False)
         Clients only: keep trying to connect for ever (``connect/timeout_ms = -1``) instead of failing at once.
     peers : list of str, optional
@@ -78,9 +111,7 @@ def zenoh_config(mode, endpoints=None, config_file=None, wait_for_router=False, 
     if mode not in ("client", "router"):
         raise ValueError(f"Expected mode 'client' or 'router', got {mode!r}")
     if config_file is not None:
-        if not os.path.isfile(config_file):
-            raise FileNotFoundError(f"Zenoh configuration file not found: {config_file}")
-        config = zenoh.Config.from_file(config_file)
+        config = read_zenoh_config(config_file)
     else:
         config = zenoh.Config()
     config.insert_json5("mode", json.dumps(mode))
@@ -135,7 +166,7 @@ def open_session_waiting(mode, args, stop, wait_for_router=True, interval=5.0, p
         ``stop`` was set before the session opened.
     SessionRefused
         The router is reachable but refuses the client.
-    FileNotFoundError, zenoh.ZError
+    ZenohConfigError, zenoh.ZError
         As :func:`open_session`.
     """
     endpoints = _endpoints_of(args)

@@ -145,12 +145,12 @@ def test_workers_wait_for_the_router():
     # a worker started before its router keeps trying (connect/timeout_ms = -1) instead of failing at once
     import json
 
-    from protocol.session import zenoh_config
+    from protocol.session import ZenohConfigError, zenoh_config
 
     cfg = zenoh_config("client", ["tcp/router:7447"], wait_for_router=True)
     assert json.loads(cfg.get_json("connect/timeout_ms")) == -1
     assert json.loads(cfg.get_json("scouting/multicast/enabled")) is False
-    with pytest.raises(FileNotFoundError, match="not found"):
+    with pytest.raises(ZenohConfigError, match="not found"):
         zenoh_config("client", None, "/nonexistent.json5")
 
 

@@ -12,7 +12,6 @@ the token disappears) and close the session.
 """
 from __future__ import annotations
 
-import argparse
 import hashlib
 import json
 import logging
@@ -41,14 +40,17 @@ from protocol import (
     WorkRequest,
 )
 from protocol.cli import (
+    CommandParser,
+    ExitCode,
     add_log_argument,
     add_zenoh_arguments,
+    check_zenoh_arguments,
     install_stop_handlers,
     setup_logging,
 )
 from protocol.session import SessionInterrupted, SessionRefused, open_session_waiting
 
-__all__ = ["Worker", "main", "served_namespaces"]
+__all__ = ["Worker", "build_parser", "main", "served_namespaces", "warm_up"]
 
 log = logging.getLogger("approxik.worker")
 
@@ -348,9 +350,13 @@ class Worker:
                      100.0 * max(0.0, cpu - self.rollout_cpu) / cpu if cpu > 0 else 0.0)
 
 
-def main(argv=None):
-    """``approxik-worker``: serve rollouts for a coordinator."""
-    parser = argparse.ArgumentParser(prog="approxik-worker", description="Serve rollouts for a coordinator.")
+def build_parser():
+    """The command line of ``approxik-worker``."""
+    parser = CommandParser(prog="approxik-worker", description="Serve rollouts for a coordinator until SIGINT, "
+                                                               "SIGTERM or SIGHUP.",
+                           epilog="exit codes:\n  0   stopped by a signal after serving (a clean shutdown)\n"
+                                  "  2   bad input, named in one line on stderr\n"
+                                  "  130 stopped by a signal before a router was reached")
     add_zenoh_arguments(parser, "client", "tcp/127.0.0.1:7447",
                         namespace_help="namespace(s) to serve, comma-separated (a study's experiments, one coordinator "
                                        "each: asked for work in turn; default: $APPROXIK_NAMESPACE or default)")
@@ -360,6 +366,25 @@ def main(argv=None):
                         help="serve only this coordinator (its Zenoh session id; default: the first one that "
                              "announces itself in the namespace)")
     add_log_argument(parser)
+    return parser
+
+
+def warm_up(prog="approxik-worker", out=sys.stderr):
+    """Compile (first run, saying so on ``out``) or load the episode kernels before asking for work, so that no
+    lease waits for a compilation.
+    """
+    import approxik.problems
+    from approxik.policies import kernels_compiled
+
+    if not kernels_compiled():
+        print(f"{prog}: first run: compiling the numerical kernels (about a minute on 2 cores, once per "
+              "installation)", file=out, flush=True)
+    approxik.problems.warm_up()
+
+
+def main(argv=None):
+    """``approxik-worker``: serve rollouts for a coordinator."""
+    parser = build_parser()
     args = parser.parse_args(argv)
     setup_logging(parser, args.log_level)
     try:
@@ -371,24 +396,25 @@ def main(argv=None):
             protocol.check_namespace(args.coordinator)
     except ValueError as exc:
         parser.error(str(exc))
+    check_zenoh_arguments(parser, args, "client")
     stop = threading.Event()
     install_stop_handlers(stop)
+    warm_up(parser.prog)
+    if stop.is_set():
+        return ExitCode.INTERRUPTED
     try:
-        session = open_session_waiting("client", args, stop, prog="approxik-worker")
-    except FileNotFoundError as exc:
-        print(f"approxik-worker: {exc}", file=sys.stderr)
-        return 2
+        session = open_session_waiting("client", args, stop, prog=parser.prog)
     except SessionInterrupted:
-        return 130
+        return ExitCode.INTERRUPTED
     except SessionRefused as exc:
-        print(f"approxik-worker: error: {exc}", file=sys.stderr)
-        return 2
+        print(f"{parser.prog}: error: {exc}", file=sys.stderr)
+        return ExitCode.USAGE
     with session:
         worker = Worker(session, keys, worker_id, max_tasks=args.max_tasks, coordinator=args.coordinator)
         worker.stop = stop
         log.info("worker %s serving namespace %s", worker_id, ", ".join(k.namespace for k in keys))
         worker.run()
-    return 0
+    return ExitCode.OK  # a stop signal is how a worker ends: a clean shutdown
 
 
 if __name__ == "__main__":

@@ -32,8 +32,8 @@ from ..ik import ApproximateIK, ExactIK
 from ..robot import iiwa14
 from ._schema import Field, ProblemDefinition, validate
 
-__all__ = ["PROBLEMS", "SPACES", "Field", "Problem", "ProblemDefinition", "Rollout", "default_spec", "definition",
-           "make_problem", "problem_from_spec", "spec_n_weights"]
+__all__ = ["PROBLEMS", "SPACES", "Field", "Problem", "ProblemDefinition", "Rollout", "check_problem", "default_spec",
+           "definition", "make_problem", "problem_from_spec", "spec_n_weights", "warm_up"]
 
 SPACES = policies.SPACES
 
@@ -195,6 +195,33 @@ def spec_n_weights(spec: dict) -> int:
     return space.n_weights(7, nf)
 
 
+def _spec_with(name, space, overrides):
+    spec = default_spec(name, space)
+    unknown = sorted(set(overrides) - set(spec))
+    if unknown:
+        known = sorted(set(spec) - {"problem", "space"})
+        raise ValueError(f"Unknown {name} setting(s) {unknown}; known settings are {known}")
+    spec.update(overrides)
+    return spec
+
+
+def check_problem(name: str, space: str, **overrides) -> dict:
+    """The validated spec of :func:`make_problem` with the same arguments, without building the problem (nothing
+    is compiled or simulated); raises the same ValueError for a bad name, space or setting.
+    """
+    return _validate(_spec_with(name, space, overrides))
+
+
+def warm_up(name: str | None = None, spaces=SPACES) -> None:
+    """Compile the episode kernels of ``spaces`` (on a first run, about a minute) or load them from numba's cache:
+    one episode of problem ``name`` (default: the first registered, a kinematic one) with its initial weights in
+    every space. Afterwards a first task runs as fast as any other.
+    """
+    for space in spaces:
+        problem = make_problem(name or PROBLEMS[0], space)
+        problem.evaluate(problem.initial_weights)
+
+
 def make_problem(name: str, space: str, **overrides) -> Problem:
     """Build a problem by name in a policy space, with optional overrides of its spec.
 
@@ -210,12 +237,7 @@ def make_problem(name: str, space: str, **overrides) -> Problem:
     ValueError
         Unknown problem, space or spec key, or a value of the wrong type or shape.
     """
-    spec = default_spec(name, space)
-    unknown = sorted(set(overrides) - set(spec))
-    if unknown:
-        raise ValueError(f"Unknown {name} setting(s) {unknown}; known settings are {sorted(spec)}")
-    spec.update(overrides)
-    return Problem(spec)
+    return Problem(_spec_with(name, space, overrides))
 
 
 def problem_from_spec(spec: dict | str | bytes) -> Problem:

@@ -27,16 +27,17 @@ the table ends the episode with -1000.
 from __future__ import annotations
 
 import atexit
+import ctypes
 import hashlib
 import json
 import math
 import os
 import shutil
+import sys
 import tempfile
 import warnings
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from ..dmp import DMP, CartesianDMP
 from ..ik import ApproximateIK
@@ -155,6 +156,8 @@ def _bottle_urdf(spec, robot_urdf):
         org = f'<origin xyz="{cx} {cy} {h / 2}" rpy="0 0 {a}"/>'
         pieces.append(f"<collision>{org}<geometry>{box}</geometry></collision>")
         visuals.append(f'<visual>{org}<geometry>{box}</geometry><material name="glass"/></visual>')
+    from scipy.spatial.transform import Rotation  # here, not at the top: it takes half a second to import
+
     with warnings.catch_warnings():  # R_FLANGE_BOTTLE is a gimbal-lock case; scipy picks a valid triple
         warnings.simplefilter("ignore", UserWarning)
         roll, pitch, yaw = Rotation.from_matrix(R_FLANGE_BOTTLE).as_euler("xyz")  # URDF rpy: fixed axes x, y, z
@@ -186,12 +189,31 @@ def _private_dir():
     return _PRIVATE
 
 
+def _import_pybullet():
+    """The pybullet module, imported without the build-time banner its C extension prints on stderr (a worker's
+    stderr is its user's terminal).
+    """
+    if "pybullet" in sys.modules:
+        return sys.modules["pybullet"]
+    sys.stderr.flush()
+    saved = os.dup(2)
+    try:
+        with open(os.devnull, "wb") as null:
+            os.dup2(null.fileno(), 2)
+            import pybullet
+
+            ctypes.CDLL(None).fflush(None)  # nothing of it may stay in C's buffers
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+    return pybullet
+
+
 class PouringScene:
     """A PyBullet world (DIRECT mode) for one pouring problem spec; ``reset`` rebuilds it identically."""
 
     def __init__(self, spec, robot):
-        import pybullet  # here, not at the top: importing it prints a banner, which workers need not show
-
+        pybullet = _import_pybullet()  # here, not at the top: few processes need it
         self.spec = spec
         self.robot = robot
         self.pb = pybullet
