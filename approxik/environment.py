@@ -1,9 +1,10 @@
 """The numerical environment a result was computed in: the versions of the packages that compute rewards and the
 CPU they ran on.
 
-Rewards are pure functions of (spec, weights) within one environment; another install may round differently (other
-numba/LLVM code generation, other NumPy or OpenBLAS kernels). ``summary.json`` and the test fixtures record
-:func:`numerical_environment`, and :func:`same_numerics` says whether two records promise the same bits.
+Rewards are pure functions of (spec, weights) within one environment. Another CPU may round differently: the C
+library picks its ``sin``, ``cos``, ``exp``, ... by the CPU's features (FMA, AVX2), and NumPy picks its SIMD loops
+(AVX-512 ones among them) the same way. ``summary.json`` and the test fixtures record :func:`numerical_environment`,
+and :func:`same_numerics` says whether two records promise the same bits.
 
 >>> env = numerical_environment()
 >>> same_numerics(env, env)
@@ -14,13 +15,13 @@ from __future__ import annotations
 import platform
 from importlib.metadata import PackageNotFoundError, version
 
-__all__ = ["NUMERICAL_PACKAGES", "numerical_environment", "same_numerics", "numerics_differences"]
+__all__ = ["NUMERICAL_PACKAGES", "numerical_environment", "numerics_differences", "same_numerics"]
 
 #: The distributions whose code computes an episode's reward (and CMA-ES's samples).
 NUMERICAL_PACKAGES = ("numpy", "scipy", "numba", "llvmlite", "pin", "libpinocchio", "eigenpy", "pybullet", "cma")
 
-#: The keys of :func:`numerical_environment` that decide the bits of a reward.
-_DECISIVE = ("python", "machine", "packages", "numpy_avx512")
+#: The CPU features by which the C library's and NumPy's math functions choose their code.
+_MATH_FEATURES = ("sse4.1", "sse4.2", "avx", "avx2", "fma", "fma4", "avx512f")
 
 
 def _version(dist):
@@ -31,15 +32,17 @@ def _version(dist):
 
 
 def _cpu():
-    """The CPU as the kernels see it: LLVM's name for it, numba's target, NumPy's SIMD features, OpenBLAS's
-    kernel set.
+    """The CPU as the kernels see it: LLVM's name for it and its math features, numba's target, NumPy's SIMD
+    features, OpenBLAS's kernel set.
     """
-    cpu = {"llvm_host": None, "numba_target": None, "numpy_simd": [], "blas": None}
+    cpu = {"llvm_host": None, "features": [], "numba_target": None, "numpy_simd": [], "blas": None}
     try:
         import llvmlite.binding as ll
         import numba
 
         cpu["llvm_host"] = ll.get_host_cpu_name()
+        flags = ll.get_host_cpu_features()
+        cpu["features"] = sorted(f for f in _MATH_FEATURES if flags.get(f, False))
         cpu["numba_target"] = numba.config.CPU_NAME or cpu["llvm_host"]
     except Exception:  # pragma: no cover - numba not importable
         pass
@@ -67,25 +70,28 @@ def numerical_environment() -> dict:
     -------
     dict
         ``python`` (major.minor version), ``machine`` (e.g. ``x86_64``), ``packages`` (distribution -> version
-        or None for :data:`NUMERICAL_PACKAGES`), ``cpu`` (``llvm_host``, ``numba_target``, ``numpy_simd``,
-        ``blas``) and ``numpy_avx512`` (whether NumPy runs its AVX-512 loops).
+        or None for :data:`NUMERICAL_PACKAGES`) and ``cpu``: ``llvm_host`` (the CPU's name, e.g. ``znver3``),
+        ``features`` (its math features), ``numba_target``, ``numpy_simd`` and ``blas``.
     """
-    cpu = _cpu()
     return {"python": ".".join(platform.python_version_tuple()[:2]), "machine": platform.machine(),
-            "packages": {d: _version(d) for d in NUMERICAL_PACKAGES}, "cpu": cpu,
-            # NumPy's AVX-512 loops of sin, cos, exp, ... round differently from its others
-            "numpy_avx512": any(f.startswith("AVX512") for f in cpu["numpy_simd"])}
+            "packages": {d: _version(d) for d in NUMERICAL_PACKAGES}, "cpu": _cpu()}
+
+
+def _decisive(env):
+    cpu = env.get("cpu") or {}
+    return {"python": env.get("python"), "machine": env.get("machine"), "packages": env.get("packages") or {},
+            "cpu": {"llvm_host": cpu.get("llvm_host"), "features": cpu.get("features")}}
 
 
 def numerics_differences(a: dict, b: dict) -> list[str]:
     """The decisive entries in which two :func:`numerical_environment` records differ, as ``"key: a != b"``."""
+    da, db = _decisive(a), _decisive(b)
     out = []
-    for key in _DECISIVE:
-        va, vb = a.get(key), b.get(key)
-        if isinstance(va, dict) and isinstance(vb, dict):
-            for k in sorted(set(va) | set(vb)):
-                if va.get(k) != vb.get(k):
-                    out.append(f"{key}.{k}: {va.get(k)} != {vb.get(k)}")
+    for key in da:
+        va, vb = da[key], db[key]
+        if isinstance(va, dict):
+            out += [f"{key}.{k}: {va.get(k)} != {vb.get(k)}" for k in sorted(set(va) | set(vb))
+                    if va.get(k) != vb.get(k)]
         elif va != vb:
             out.append(f"{key}: {va} != {vb}")
     return out
@@ -93,10 +99,10 @@ def numerics_differences(a: dict, b: dict) -> list[str]:
 
 def same_numerics(a: dict, b: dict) -> bool:
     """Whether rewards computed in environment ``a`` are promised to be bit-identical to those of ``b``: the same
-    Python, architecture, versions of :data:`NUMERICAL_PACKAGES` and use of NumPy's AVX-512 loops.
+    Python, architecture, versions of :data:`NUMERICAL_PACKAGES`, CPU model and math features.
 
-    The CPU model is otherwise not decisive: with the same versions the rewards had the same bits with numba
-    targeting the host CPU or a generic x86-64, NumPy with its AVX2/FMA3 loops disabled and OpenBLAS's kernels for
-    another CPU (see "Reproducibility" in the README). NumPy's AVX-512 loops were not available to that check.
+    Measured (see "Reproducibility" in the README): with numba 0.59 to 0.68, NumPy 1.26 to 2.4 and pinocchio 3.3 to
+    4.1 the rewards had the same bits on one CPU, and also with numba targeting a generic x86-64 or OpenBLAS
+    another CPU's kernels; with the C library's FMA/AVX2 variants switched off, or on another CPU, they differed.
     """
     return not numerics_differences(a, b)

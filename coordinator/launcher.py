@@ -3,6 +3,8 @@ processes, started for one job and shut down after it.
 """
 from __future__ import annotations
 
+import ctypes
+import signal
 import socket
 import subprocess
 import sys
@@ -14,6 +16,16 @@ from protocol import Keys, check_namespace
 from protocol.session import zenoh_config
 
 __all__ = ["run_embedded", "free_port", "start_router", "start_workers", "stop"]
+
+
+def _die_with_parent():
+    """In a child before it runs: SIGTERM it when the process that started it ends, however that ends (Linux's
+    PR_SET_PDEATHSIG), so that no router or worker outlives ``approxik run``.
+    """
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # 1: PR_SET_PDEATHSIG
+    except (AttributeError, OSError):  # not Linux: the parent's own shutdown stops them
+        pass
 
 
 def free_port():
@@ -30,7 +42,8 @@ def start_router(port, timeout=20.0, peers=()):
     cmd = [sys.executable, "-m", "coordinator.router", "--listen", f"tcp/127.0.0.1:{port}"]
     for peer in peers:
         cmd += ["--peer", peer]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True, text=True)
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True, text=True,
+                            preexec_fn=_die_with_parent)
     line = []
     reader = threading.Thread(target=lambda: line.append(proc.stdout.readline()), daemon=True)
     reader.start()
@@ -48,7 +61,7 @@ def start_workers(n, endpoint, namespace, log_level):
     for i in range(n):
         cmd = [sys.executable, "-m", "worker", "--connect", endpoint, "--namespace", namespace,
                "--id", f"{namespace}-w{i}", "--log-level", log_level]
-        procs.append(subprocess.Popen(cmd, start_new_session=True))
+        procs.append(subprocess.Popen(cmd, start_new_session=True, preexec_fn=_die_with_parent))
     return procs
 
 

@@ -14,9 +14,17 @@ from protocol.cli import (
     exit_codes_epilog,
     install_stop_handlers,
 )
-from protocol.session import SessionInterrupted, SessionRefused, open_session_waiting
+from protocol.session import SessionInterrupted, SessionRefused, open_session_waiting, session_endpoints
 
-from .options import EXPERIMENT_EXIT_CODES, USAGE, add_experiment_arguments, fail, prepare, serve_and_finish
+from .options import (
+    EXPERIMENT_EXIT_CODES,
+    USAGE,
+    add_experiment_arguments,
+    fail,
+    prepare,
+    say,
+    serve_and_finish,
+)
 
 __all__ = ["build_parser", "main"]
 
@@ -53,12 +61,14 @@ def main(argv=None):
     except (SessionRefused, ValueError) as exc:
         coord.abandon()
         return fail(parser, exc)
-    return serve_and_finish(parser, coord, lambda: _serve_session(coord, session, keys))
+    endpoint = (session_endpoints(args) or ["ROUTER"])[0]
+    hint = f"start them with: approxik-worker --connect {endpoint} --namespace {keys.namespace}"
+    return serve_and_finish(parser, coord, lambda: _serve_session(coord, session, keys, parser.prog, hint))
 
 
-def _serve_session(coord, session, keys):
+def _serve_session(coord, session, keys, prog, hint):
     with session:
-        return coord.serve(session, keys)
+        return coord.serve(session, keys, notice=lambda text: say(f"{prog}: {text} ({hint})", sys.stderr))
 
 
 if __name__ == "__main__":

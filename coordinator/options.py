@@ -177,9 +177,11 @@ def finish(coord, status, out=sys.stdout):
                      f"{this['episodes_per_second']:.0f} episodes/s)")
     for space, s in data["spaces"].items():
         last = s["best_so_far"].get(str(coord.config.episodes)) or (list(s["best_so_far"].values()) or [None])[-1]
-        if last:
+        if last and s["runs"] > 1:
             lines.append(f"  {space:17s} best-so-far {last['mean']:.4g} +- {last['sem']:.2g} (mean +- s.e.m. over "
                          f"{s['runs']} runs)")
+        elif last:
+            lines.append(f"  {space:17s} best-so-far {last['mean']:.4g} (one run)")
     failed = data["failed_episodes"]
     if failed:
         lines.append(f"  {len(failed)} episode(s) failed every attempt and got --failure-reward "

@@ -54,6 +54,19 @@ def _viewer_reachable(url, timeout=3.0):
     return tcp_reachable(parsed.hostname or "127.0.0.1", parsed.port or 9876, timeout)
 
 
+def viewer_executable():
+    """The Rerun viewer of the installed rerun-sdk (the binary inside its ``rerun_cli`` package), None to let rerun
+    look for ``rerun`` on PATH.
+    """
+    try:
+        import rerun_cli
+
+        path = os.path.join(os.path.dirname(rerun_cli.__file__), "rerun")
+        return path if os.access(path, os.X_OK) else None
+    except ImportError:  # pragma: no cover - another rerun-sdk layout
+        return None
+
+
 def visual_urdf():
     """A URDF with meshes for display: pybullet_data's KUKA iiwa (same kinematics as the shipped model), or the
     shipped URDF (cylinders) when pybullet_data is missing. Returns (path, joint names in chain order).
@@ -102,7 +115,7 @@ class Recorder:
         self.rec.set_sinks(*sinks, default_blueprint=blueprint)
         if viewer:
             try:
-                self.rec.spawn(connect=False, default_blueprint=blueprint)
+                self.rec.spawn(connect=False, default_blueprint=blueprint, executable_path=viewer_executable())
                 sinks.append(rr.GrpcSink())
                 self.rec.set_sinks(*sinks, default_blueprint=blueprint)
             except Exception as exc:  # no display, no viewer binary: the file is still written

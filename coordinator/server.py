@@ -40,10 +40,15 @@ class Server:
         self.counters = engine.counters
         self.live_workers = engine.live_workers
 
-    def serve(self, session, keys: Keys, stop, hold_s=1.0, poll_s=0.05):
+    #: Seconds without any worker before (and between) the "waiting for workers" notices.
+    NOTICE_S = 5.0
+
+    def serve(self, session, keys: Keys, stop, hold_s=1.0, poll_s=0.05, notice=None):
         """Serve leases and collect results over ``session`` until the job is done or ``stop`` (an Event) is set.
 
-        Returns "done" or "interrupted"; raises :class:`NamespaceBusy` when another coordinator serves ``keys``.
+        ``notice(text)`` (if given) is told every :attr:`NOTICE_S` seconds while no worker is alive in the
+        namespace. Returns "done" or "interrupted"; raises :class:`NamespaceBusy` when another coordinator serves
+        ``keys``.
         """
         engine = self.engine
         others = self.live_coordinators(session, keys)
@@ -58,6 +63,7 @@ class Server:
         token = session.liveliness().declare_token(keys.coordinator_alive(session.zid()))
         engine.job.set_notify(lambda: inbox.put(("engine", None)))  # wake the loop when new tasks are ready
         held = []  # (arrival time, query, request)
+        alone_since = time.monotonic()  # since when no worker is alive (None: one is)
         try:
             while not engine.done and not stop.is_set():
                 try:
@@ -83,6 +89,13 @@ class Server:
                 engine.handle_lost(self.scheduler.expire(now))
                 engine.pump()  # outside the handlers: a failed engine process ends the serve loop
                 held = self._serve_held(held, now, hold_s)
+                if self.live_workers:
+                    alone_since = None
+                elif alone_since is None:
+                    alone_since = now
+                elif notice is not None and now - alone_since >= self.NOTICE_S:
+                    alone_since = now
+                    notice(f"waiting for workers in namespace {keys.namespace}")
             status = "done" if engine.done else "interrupted"
             for _, q, _ in held:  # release workers waiting for work
                 self._reply(q, keys.lease, Wait(1.0))

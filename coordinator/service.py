@@ -132,9 +132,11 @@ class Coordinator:
         """Evaluate every task in this process (no Zenoh); returns "done" or "interrupted"."""
         return self.engine.run_in_process(self.stop_requested, self.handle_result)
 
-    def serve(self, session, keys, hold_s=1.0, poll_s=0.05):
-        """Serve the job to the workers of ``keys``' namespace over ``session`` (see :class:`Server`)."""
-        return self.server.serve(session, keys, self.stop_requested, hold_s, poll_s)
+    def serve(self, session, keys, hold_s=1.0, poll_s=0.05, notice=None):
+        """Serve the job to the workers of ``keys``' namespace over ``session`` (see :class:`Server`; ``notice``
+        is told while no worker is there).
+        """
+        return self.server.serve(session, keys, self.stop_requested, hold_s, poll_s, notice)
 
     def finish(self, status):
         """Write ``best.npz``, ``episodes.parquet`` and ``summary.json`` (also after an interruption), close the

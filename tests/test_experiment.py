@@ -161,7 +161,7 @@ def test_bad_options():
 @pytest.mark.parametrize("args,message", [
     (["--problem", "juggling"], "invalid choice: 'juggling'"),
     (["--problem", "viapoint", "--episodes", "0"], "episodes"),
-    (["--problem", "viapoint", "--space", "task-space"], "Unknown policy space"),
+    (["--problem", "viapoint", "--space", "task-space"], "invalid choice: 'task-space'"),
     (["--problem", "viapoint", "--runs", "-1"], "runs"),
     (["--problem", "viapoint", "--set", "space=joint"], "use --space"),
     (["--problem", "viapoint", "--set", "problem=obstacle"], "use --problem"),
@@ -174,8 +174,9 @@ def test_cli_bad_input_exits_with_2(tmp_path, args, message):
                            str(tmp_path / "o")], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2, proc.stderr
     assert message in proc.stderr
-    last = proc.stderr.strip().splitlines()[-1]
-    assert "Traceback" not in proc.stderr and "error:" in last and message in last  # one line says what is wrong
+    lines = proc.stderr.strip().splitlines()
+    assert "Traceback" not in proc.stderr and "error:" in lines[-1] and message in lines[-1]  # says what is wrong
+    assert len(lines) == 1, lines  # in one line
     assert not (tmp_path / "o").exists()
 
 

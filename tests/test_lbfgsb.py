@@ -164,19 +164,67 @@ def test_default_ik_is_closer_to_the_reference_than_the_lm(problem):
 
 
 LEARNED = os.path.join(os.path.dirname(__file__), "fixtures", "learned_policies.npz")
+LEARNED_REWARDS = os.path.join(os.path.dirname(__file__), "fixtures", "learned_policies_rewards.json")
+
+#: How far the rewards of the same policies may lie apart in another numerical environment (other CPU, other C
+#: library math variants). Measured on the 2 x 30 learned policies (README, "Reproducibility"): across CPUs the
+#: median relative difference was 1e-11 and 58 of 60 policies agreed within 1.4e-9; with the C library's FMA/AVX2
+#: variants switched off the median was 2e-11 and all but 2 within 1.3e-8. The 2 others took another branch of the
+#: IK (0.6 % to 9.5 % apart). A change of rotation_weight by one part in 10^4 moves the median by 1e-5
+#: (test_the_tolerance_catches_a_real_change).
+MEDIAN_RTOL = 1e-8
+POLICY_RTOL, POLICY_SHARE = 1e-6, 0.8
+
+
+def agree_across_environments(rewards, reference):
+    """Whether two reward vectors of the same policies agree as well as two numerical environments do."""
+    rel = np.abs(np.asarray(rewards) - reference) / np.abs(reference)
+    return bool(np.median(rel) <= MEDIAN_RTOL and np.mean(rel <= POLICY_RTOL) >= POLICY_SHARE)
+
+
+def _learned_rewards(problem, **overrides):
+    data = np.load(LEARNED)
+    p = approxik.make_problem(problem, "cartesian-approx", **overrides)
+    return np.array([p.evaluate(w) for w in data[f"{problem}/weights"]])
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("problem", ["viapoint", "obstacle"])
-def test_learned_policies_against_scipy_and_as_learned(problem):
-    # provenance: tests/fixtures/learned_policies.json
+def test_learned_policies_reproduce_their_rewards(problem):
+    # provenance: tests/fixtures/learned_policies.json and learned_policies_rewards.json
+    from approxik.environment import numerical_environment, numerics_differences
+
+    with open(LEARNED_REWARDS) as f:
+        fixture = json.load(f)
+    recorded = np.array(fixture["rewards"][problem])
+    ours = _learned_rewards(problem)
+    differences = numerics_differences(numerical_environment(), fixture["environment"])
+    if not differences:  # the environment the fixture was made in: the same bits
+        np.testing.assert_array_equal(ours, recorded)
+    else:
+        assert agree_across_environments(ours, recorded), differences
+    # the rewards the study recorded while learning, in an environment it did not record
+    assert agree_across_environments(ours, np.load(LEARNED)[f"{problem}/rewards"])
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("problem", ["viapoint", "obstacle"])
+def test_the_tolerance_catches_a_real_change(problem):
+    with open(LEARNED_REWARDS) as f:
+        recorded = np.array(json.load(f)["rewards"][problem])
+    for change in ({"rotation_weight": 1.0001e-3}, {"ik_gradient": "central"}):
+        assert not agree_across_environments(_learned_rewards(problem, **change), recorded), change
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("problem", ["viapoint", "obstacle"])
+def test_learned_policies_against_scipy(problem):
     data = np.load(LEARNED)
-    W, learned = data[f"{problem}/weights"][:12], data[f"{problem}/rewards"][:12]
+    W = data[f"{problem}/weights"][:12]
     ours = approxik.make_problem(problem, "cartesian-approx")
     oracle = approxik.make_problem(problem, "cartesian-approx", approx_method="scipy")
     lm = approxik.make_problem(problem, "cartesian-approx", approx_method="lm")
     r_ours = np.array([ours.evaluate(w) for w in W])
-    np.testing.assert_array_equal(r_ours, learned)  # bit-identical to the rewards the study recorded
     r_oracle = np.array([oracle.evaluate(w) for w in W])
     r_lm = np.array([lm.evaluate(w) for w in W])
     # another implementation of the same optimiser: close, though not equal (see benchmarks/ik_fidelity.py);

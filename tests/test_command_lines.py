@@ -1,0 +1,151 @@
+"""What every command line shares, without starting processes: one-line errors, exit codes in --help, endpoint and
+configuration checks, and output folders that refused starts leave as they were."""
+import argparse
+import os
+
+import pytest
+
+from coordinator import cli, options
+from coordinator import main as coordinator_main
+from coordinator import router
+from coordinator.experiment import ExperimentConfig
+from coordinator.folder import OutputFolderError
+from coordinator.service import Coordinator
+from protocol.cli import CommandParser, ExitCode, check_endpoint
+from protocol.session import ZenohConfigError, read_zenoh_config
+from worker import main as worker_main
+
+
+@pytest.mark.parametrize("endpoint", ["tcp/127.0.0.1:7447", "tls/router.lab:7447", "tcp/[::1]:7447",
+                                      "udp/10.0.0.1:0", "tcp/127.0.0.1:7447#iface=lo", "unixsock-stream//tmp/z.sock"])
+def test_endpoints_that_zenoh_reads(endpoint):
+    assert check_endpoint(endpoint) == endpoint
+
+
+@pytest.mark.parametrize("endpoint,why", [("notaproto/xyz", "unknown protocol 'notaproto'"),
+                                          ("tcp/127.0.0.1", "expected tcp/HOST:PORT"),
+                                          ("tcp/:7447", "expected tcp/HOST:PORT"),
+                                          ("tcp/host:99999", "port in 0..65535"),
+                                          ("127.0.0.1:7447", "expected PROTOCOL/HOST:PORT")])
+def test_malformed_endpoints_are_named(endpoint, why):
+    with pytest.raises(ValueError, match=why):
+        check_endpoint(endpoint)
+
+
+def test_a_malformed_zenoh_configuration_is_one_line_naming_the_file_and_place(tmp_path):
+    bad = tmp_path / "bad.json5"
+    bad.write_text('{ mode: "client", connect: { endpoints: [ "tcp/127.0.0.1:7447" ')
+    with pytest.raises(ZenohConfigError) as err:
+        read_zenoh_config(str(bad))
+    text = str(err.value)
+    assert "\n" not in text and str(bad) in text and "line 1, column" in text
+    with pytest.raises(ZenohConfigError, match="not found"):
+        read_zenoh_config(str(tmp_path / "missing.json5"))
+
+
+def test_usage_errors_are_one_line_and_exit_2(capsys):
+    parser = CommandParser(prog="approxik-x")
+    parser.add_argument("--n", type=int)
+    with pytest.raises(SystemExit) as exit_:
+        parser.parse_args(["--n", "many"])
+    assert exit_.value.code == ExitCode.USAGE
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("approxik-x: error: argument --n") and "--help" in err
+
+
+@pytest.mark.parametrize("make", [lambda: cli.build_parser("all"), coordinator_main.build_parser,
+                                  worker_main.build_parser, router.build_parser])
+def test_every_command_lists_its_exit_codes(make):
+    text = make().format_help()
+    assert "exit codes:" in text and "  0 " in text and "  2 " in text
+
+
+def test_run_help_lists_problems_spaces_and_exit_codes():
+    parser = cli.build_parser("run")
+    sub = parser._subparsers._group_actions[0].choices["run"]
+    text = sub.format_help()
+    for word in ("viapoint", "pouring", "cartesian-approx", "130", "--resume"):
+        assert word in text, word
+    assert cli.build_parser(None)._subparsers._group_actions[0].choices["run"]._actions[1:] == []
+
+
+def _run_args(*extra):
+    parser = cli.build_parser("run")
+    return parser.parse_args(["run", "--problem", "viapoint", *extra])
+
+
+@pytest.mark.parametrize("flag,value", [("--verify", "nan"), ("--failure-reward", "inf"),
+                                        ("--lease-timeout", "nan"), ("--viewer-url", "http://127.0.0.1:9876"),
+                                        ("--viewer-url", "rerun+http://:9876/proxy"), ("--space", "polar")])
+def test_values_that_are_refused_at_once(flag, value):
+    with pytest.raises(SystemExit) as exit_:
+        _run_args(flag, value)
+    assert exit_.value.code == ExitCode.USAGE
+
+
+def test_report_thresholds_must_be_finite():
+    with pytest.raises(SystemExit):
+        cli.build_parser("report").parse_args(["report", "out/x", "--threshold", "nan"])
+
+
+def test_unknown_settings_name_only_real_settings():
+    args = _run_args("--set", "foo=1")
+    with pytest.raises(ValueError) as err:
+        options.experiment_config(args)
+    known = str(err.value).split("known settings are", 1)[1]
+    assert "'foo'" in str(err.value) and "'penalty_vel'" in known
+    assert "'problem'" not in known and "'space'" not in known
+
+
+def _listing(path):
+    return sorted((os.path.relpath(os.path.join(d, f), path), os.path.getsize(os.path.join(d, f)))
+                  for d, _, files in os.walk(path) for f in files)
+
+
+def test_resume_of_nothing_leaves_no_folder(tmp_path):
+    cfg = ExperimentConfig(problem="viapoint", spaces=["joint"], runs=1, episodes=21)
+    out = tmp_path / "new" / "deeper"
+    with pytest.raises(OutputFolderError, match="no experiment journal"):
+        Coordinator(cfg, str(out), resume=True, progress=False)
+    assert not (tmp_path / "new").exists()
+
+
+def test_an_abandoned_start_leaves_the_folder_as_it_was(tmp_path):
+    cfg = ExperimentConfig(problem="viapoint", spaces=["joint"], runs=1, episodes=21)
+    fresh = tmp_path / "fresh"
+    coord = Coordinator(cfg, str(fresh), progress=False, record=True)
+    assert (fresh / "checkpoint.journal").exists() and (fresh / "recording.rrd").exists()
+    coord.abandon()
+    assert not fresh.exists()
+    # a folder that held something before keeps exactly that; the same experiment can then start there
+    kept = tmp_path / "kept"
+    kept.mkdir()
+    (kept / "notes.txt").write_text("mine")
+    before = _listing(kept)
+    coord = Coordinator(cfg, str(kept), progress=False, record=True)
+    coord.abandon()
+    assert _listing(kept) == before
+    again = Coordinator(cfg, str(kept), progress=False)
+    assert again.finish(again.run_in_process())["status"] == "done"
+
+
+def test_an_abandoned_resume_keeps_the_experiment(tmp_path):
+    cfg = ExperimentConfig(problem="viapoint", spaces=["joint"], runs=1, episodes=42)
+    first = Coordinator(cfg, str(tmp_path), progress=False)
+    first.finish(first.run_in_process())
+    before = _listing(tmp_path)
+    resumed = Coordinator(cfg, str(tmp_path), resume=True, progress=False, record=True)
+    resumed.abandon()  # e.g. the router refused the credentials
+    assert _listing(tmp_path) == before
+
+
+def test_the_viewer_of_the_installed_rerun_sdk_is_found():
+    from coordinator.recording import viewer_executable
+
+    path = viewer_executable()
+    assert path is not None and os.access(path, os.X_OK)
+
+
+def test_finite_type_names_the_value():
+    with pytest.raises(argparse.ArgumentTypeError, match="finite"):
+        options._finite("nan")
