@@ -93,7 +93,6 @@ def _children(pid):
 
 
 def _alive(pid):
-    import os
 
     try:
         with open(f"/proc/{pid}/stat") as f:
