@@ -46,6 +46,18 @@ def best_so_far_curves(cols, space):
     return np.array([c[:n] for c in curves])
 
 
+def _symlog(ax):
+    """A symmetric log scale on the y axis (linear within +-1) with labelled ticks at 1, 2 and 5 times each power
+    of ten (matplotlib's default labels only the powers, which leaves one or two labels on a reward axis).
+    """
+    from matplotlib.ticker import FuncFormatter, SymmetricalLogLocator
+
+    ax.set_yscale("symlog", linthresh=1.0)
+    ax.yaxis.set_major_locator(SymmetricalLogLocator(base=10, linthresh=1.0, subs=(1.0, 2.0, 5.0)))
+    ax.yaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
+    ax.yaxis.set_minor_locator(SymmetricalLogLocator(base=10, linthresh=1.0, subs=tuple(range(1, 10))))
+
+
 def _plt():
     import matplotlib  # here, not at the top: it takes about a second to import
 
@@ -66,13 +78,37 @@ def _save(plt, fig, path):
 
 
 def load(out_dir):
-    """(summary dict, episode columns) of an experiment's output folder."""
+    """(summary dict, episode columns) of an experiment's output folder.
+
+    Raises
+    ------
+    FileNotFoundError
+        The folder has no ``episodes.parquet`` or no ``summary.json``.
+    ValueError
+        One of them is damaged or not an approxik result (the message names the file), or it holds no episodes.
+    """
     path = os.path.join(out_dir, "episodes.parquet")
     if not os.path.isfile(path):
         raise FileNotFoundError(f"No episodes.parquet in {out_dir}: is it an approxik output folder?")
-    cols = pq.read_table(path).to_pydict()
-    with open(os.path.join(out_dir, "summary.json")) as f:
-        summary = json.load(f)
+    try:
+        cols = pq.read_table(path).to_pydict()
+    except (OSError, ValueError) as exc:  # pyarrow.ArrowInvalid is a ValueError
+        raise ValueError(f"{path} is not a readable Parquet file ({str(exc).splitlines()[0][:200]})") from None
+    missing = sorted({"space", "run", "episode", "reward", "best_so_far"} - set(cols))
+    if missing:
+        raise ValueError(f"{path} has no column(s) {missing}: not an approxik episodes table")
+    if not cols["reward"]:
+        raise ValueError(f"{path} holds no episodes (the experiment stopped before its first episode?)")
+    summary_path = os.path.join(out_dir, "summary.json")
+    try:
+        with open(summary_path) as f:
+            summary = json.load(f)
+    except FileNotFoundError:
+        raise FileNotFoundError(f"No summary.json in {out_dir}: is it an approxik output folder?") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise ValueError(f"{summary_path} is not valid JSON ({exc})") from None
+    if not isinstance(summary, dict) or "options" not in summary:
+        raise ValueError(f"{summary_path} is not an approxik summary (no 'options')")
     return summary, cols
 
 
@@ -143,7 +179,7 @@ def plot_learning_curves(summary, cols, path):
         ax.fill_between(x, mean - err, mean + err, color=color, alpha=0.25, lw=0)
         top = max(top, float(np.max(mean + err)))
     if scale == "symlog":
-        ax.set_yscale("symlog", linthresh=1.0)
+        _symlog(ax)
     if ylim is not None:  # the paper's limits, widened where the curves go beyond them
         low = ylim[0] if problem == "viapoint" else min(ylim[0], ax.get_ylim()[0])
         high = max(ylim[1], top * 0.7 if top < 0 else top * 1.3 + 1e-9)
@@ -244,7 +280,7 @@ def plot_study(loaded, path):
             magnitudes += [float(np.min(np.abs(mean))), float(np.max(np.abs(mean)))]
     # the problem's log scale only where the curves span more than a decade (else it shows no tick)
     if _definition(problem).axes[0] == "symlog" and max(magnitudes) > 10 * max(1.0, min(magnitudes)):
-        ax.set_yscale("symlog", linthresh=1.0)
+        _symlog(ax)
     ax.set_xlabel("episode")
     ax.set_ylabel("best reward so far")
     ax.set_title(f"{problem}: {len(loaded)} experiments")
@@ -282,7 +318,7 @@ def plot_surface(problem, weight_index, offsets, rewards, path):
     ax.set_ylabel("reward")
     ax.set_title(f"{problem}: reward surface around the best policy")
     if _definition(problem).axes[0] == "symlog":
-        ax.set_yscale("symlog", linthresh=1.0)
+        _symlog(ax)
     ax.grid(True, alpha=0.3)
     ax.legend()
     return _save(plt, fig, path)

@@ -236,3 +236,49 @@ def test_a_study_report_compares_experiments_of_one_problem(tmp_path):
     with pytest.raises(ValueError, match="one problem.*slow: obstacle.*other: viapoint"):
         study_report([str(study / "slow"), str(tmp_path / "other")])
     assert approxik_main(["report", str(study / "slow"), str(tmp_path / "other")]) == 2
+
+
+@pytest.mark.parametrize("damage,message", [
+    ("no episodes", "No episodes.parquet in"),
+    ("parquet garbage", "episodes.parquet is not a readable Parquet file"),
+    ("empty table", "holds no episodes"),
+    ("summary garbage", "summary.json is not valid JSON"),
+    ("no summary", "No summary.json in"),
+])
+def test_report_of_a_damaged_folder_names_the_file(experiment, tmp_path, damage, message):
+    import shutil
+
+    from approxik.analysis import report
+
+    out, _ = experiment
+    bad = tmp_path / "bad"
+    shutil.copytree(out, bad)
+    if damage == "no episodes":
+        (bad / "episodes.parquet").unlink()
+    elif damage == "parquet garbage":
+        (bad / "episodes.parquet").write_bytes(b"not parquet")
+    elif damage == "empty table":
+        table = pq.read_table(str(bad / "episodes.parquet"))
+        pq.write_table(table.slice(0, 0), str(bad / "episodes.parquet"))
+    elif damage == "summary garbage":
+        (bad / "summary.json").write_text("{bad")
+    else:
+        (bad / "summary.json").unlink()
+    with pytest.raises((ValueError, FileNotFoundError), match=message):
+        report(str(bad))
+
+
+def test_symlog_reward_axes_have_enough_labelled_ticks():
+    # viapoint's axis spans -100 .. -5: matplotlib's symlog labels only -100 and -10 there
+    from approxik import analysis
+
+    plt = analysis._plt()
+    fig, ax = plt.subplots()
+    ax.plot([1, 2], [-90.0, -6.0])
+    analysis._symlog(ax)
+    ax.set_ylim(-100, -5)
+    fig.canvas.draw()
+    low, high = ax.get_ylim()
+    shown = [t.get_text() for t in ax.get_yticklabels() if low <= t.get_position()[1] <= high and t.get_text()]
+    plt.close(fig)
+    assert sorted(shown, key=float) == ["-100", "-50", "-20", "-10", "-5"], shown
