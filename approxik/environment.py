@@ -1,10 +1,11 @@
 """The numerical environment a result was computed in: the versions of the packages that compute rewards and the
 CPU they ran on.
 
-Rewards are pure functions of (spec, weights) within one environment. Another CPU may round differently: the C
-library picks its ``sin``, ``cos``, ``exp``, ... by the CPU's features (FMA, AVX2), and NumPy picks its SIMD loops
-(AVX-512 ones among them) the same way. ``summary.json`` and the test fixtures record :func:`numerical_environment`,
-and :func:`same_numerics` says whether two records promise the same bits.
+Rewards are pure functions of (spec, weights) within one environment, and an experiment's CMA-ES runs are pure
+functions of the rewards. Another machine may round differently: the C library picks its ``sin``, ``cos``, ``exp``,
+... by the CPU's features (FMA, AVX2), which changes rewards in their last bits, and OpenBLAS picks its kernels by
+the CPU, which changes CMA-ES's samples from its second generation on. ``summary.json`` and the test fixtures
+record :func:`numerical_environment`, and :func:`same_numerics` says whether two records promise the same bits.
 
 >>> env = numerical_environment()
 >>> same_numerics(env, env)
@@ -69,18 +70,21 @@ def numerical_environment() -> dict:
     Returns
     -------
     dict
-        ``python`` (major.minor version), ``machine`` (e.g. ``x86_64``), ``packages`` (distribution -> version
-        or None for :data:`NUMERICAL_PACKAGES`) and ``cpu``: ``llvm_host`` (the CPU's name, e.g. ``znver3``),
-        ``features`` (its math features), ``numba_target``, ``numpy_simd`` and ``blas``.
+        ``python`` (major.minor version), ``machine`` (e.g. ``x86_64``), ``libc`` (e.g. ``glibc 2.36``),
+        ``packages`` (distribution -> version or None for :data:`NUMERICAL_PACKAGES`) and ``cpu``: ``llvm_host``
+        (the CPU's name, e.g. ``znver3``), ``features`` (its math features), ``numba_target``, ``numpy_simd`` and
+        ``blas`` (OpenBLAS's version and kernel set).
     """
     return {"python": ".".join(platform.python_version_tuple()[:2]), "machine": platform.machine(),
+            "libc": " ".join(platform.libc_ver()).strip() or None,
             "packages": {d: _version(d) for d in NUMERICAL_PACKAGES}, "cpu": _cpu()}
 
 
 def _decisive(env):
     cpu = env.get("cpu") or {}
-    return {"python": env.get("python"), "machine": env.get("machine"), "packages": env.get("packages") or {},
-            "cpu": {"llvm_host": cpu.get("llvm_host"), "features": cpu.get("features")}}
+    return {"python": env.get("python"), "machine": env.get("machine"), "libc": env.get("libc"),
+            "packages": env.get("packages") or {},
+            "cpu": {"llvm_host": cpu.get("llvm_host"), "features": cpu.get("features"), "blas": cpu.get("blas")}}
 
 
 def numerics_differences(a: dict, b: dict) -> list[str]:
@@ -98,11 +102,15 @@ def numerics_differences(a: dict, b: dict) -> list[str]:
 
 
 def same_numerics(a: dict, b: dict) -> bool:
-    """Whether rewards computed in environment ``a`` are promised to be bit-identical to those of ``b``: the same
-    Python, architecture, versions of :data:`NUMERICAL_PACKAGES`, CPU model and math features.
+    """Whether results computed in environment ``a`` are promised to be bit-identical to those of ``b``: the same
+    Python, architecture, C library, versions of :data:`NUMERICAL_PACKAGES`, CPU model, math features and OpenBLAS
+    kernels.
 
-    Measured (see "Reproducibility" in the README): with numba 0.59 to 0.68, NumPy 1.26 to 2.4 and pinocchio 3.3 to
-    4.1 the rewards had the same bits on one CPU, and also with numba targeting a generic x86-64 or OpenBLAS
-    another CPU's kernels; with the C library's FMA/AVX2 variants switched off, or on another CPU, they differed.
+    Measured (see "Reproducibility" in the README): on one CPU the rewards of fixed policies had the same bits with
+    numba 0.59 to 0.68, NumPy 1.26 to 2.4, SciPy 1.11 to 1.17 and pinocchio 3.3 to 4.1, with numba targeting a
+    generic x86-64 and with NumPy's AVX2/FMA3 loops off; with the C library's FMA/AVX2 variants off, or on another
+    CPU, they differed in their last bits, and with OpenBLAS's kernels of another CPU the experiments' CMA-ES
+    samples differed from the second generation on. The promise is kept conservative: every entry that was not
+    shown to be irrelevant counts.
     """
     return not numerics_differences(a, b)

@@ -26,7 +26,10 @@ def test_versions_cpu_model_and_math_features_decide_other_entries_do_not():
         assert any(d.startswith(".".join(path)) for d in numerics_differences(env, other)), path
     other = copy.deepcopy(env)
     other["cpu"]["blas"] = {"internal_api": "openblas", "version": "0", "architecture": "Prescott"}
-    other["cpu"]["numba_target"] = "generic"  # both measured not to change a reward
+    assert not same_numerics(env, other)  # CMA-ES's linear algebra
+    other = copy.deepcopy(env)
+    other["cpu"]["numba_target"] = "generic"  # measured not to change a result
+    other["cpu"]["numpy_simd"] = ["SSE2"]
     assert same_numerics(env, other)
 
 
