@@ -122,6 +122,9 @@ def test_surface_through_the_service(tmp_path):
         w[50] += 3000
         assert data[space][6] == approxik.make_problem("viapoint", space).evaluate(w)
     (sweep_dir,) = glob.glob(os.path.join(out, "sweep-w50-*"))
+    import re
+
+    assert re.fullmatch(r"sweep-w50-[0-9a-f]{8}", os.path.basename(sweep_dir)), sweep_dir  # 8 hex digits of its id
     sweep = pq.read_table(os.path.join(sweep_dir, "episodes.parquet")).to_pydict()
     assert set(sweep["worker"]) == {next(iter(set(sweep["worker"])))} and sweep["worker"][0] != "in-process"
     _, ents = _chunks(os.path.join(out, "surface.rrd"))

@@ -149,3 +149,33 @@ def test_the_viewer_of_the_installed_rerun_sdk_is_found():
 def test_finite_type_names_the_value():
     with pytest.raises(argparse.ArgumentTypeError, match="finite"):
         options._finite("nan")
+
+
+def test_compare_ik_to_an_unwritable_place_is_one_line(tmp_path, capsys):
+    blocker = tmp_path / "a-file"
+    blocker.write_text("")
+    assert cli.main(["compare-ik", "--trajectory", "line", "--out", str(blocker / "figure.png")]) == ExitCode.USAGE
+    err = capsys.readouterr().err
+    assert err.startswith("approxik compare-ik: error:") and err.count("\n") == 1, err
+
+
+def test_one_run_prints_no_standard_error(tmp_path):
+    import io
+
+    cfg = ExperimentConfig(problem="viapoint", spaces=["joint"], runs=1, episodes=21)
+    coord = Coordinator(cfg, str(tmp_path), progress=False)
+    out = io.StringIO()
+    assert options.finish(coord, coord.run_in_process(), out) == ExitCode.OK
+    assert "(one run)" in out.getvalue() and "+-" not in out.getvalue()
+
+
+def test_pybullet_s_banner_is_not_printed():
+    import subprocess
+    import sys
+
+    from conftest import ROOT, _env
+
+    res = subprocess.run([sys.executable, "-c", "from approxik.problems.pouring import _import_pybullet; "
+                          "print(_import_pybullet().DIRECT)"], cwd=ROOT, env=_env(), capture_output=True, text=True,
+                         timeout=300)
+    assert res.returncode == 0 and res.stdout.strip() == "2" and "pybullet build time" not in res.stderr, res.stderr

@@ -95,6 +95,14 @@ def test_second_coordinator_in_a_namespace_refuses_to_start(tmp_path, router):
     with client_session(router) as s, pytest.raises(NamespaceBusy, match="another coordinator"):
         second.serve(s, keys)
     second.release()
+    # as the commands end it: exit 2, and the refused coordinator's folder is left as it was (here: not there)
+    from coordinator import options
+    from coordinator.main import build_parser
+
+    third = Coordinator(cfg, str(tmp_path / "c"), progress=False, record=True)
+    with client_session(router) as s:
+        assert options.serve_and_finish(build_parser(), third, lambda: third.serve(s, keys)) == 2
+    assert not (tmp_path / "c").exists()
     first.coord.stop_requested.set()
     first.wait()
 

@@ -65,6 +65,17 @@ def test_console_scripts_start(installed, script):
     assert "usage" in res.stdout
 
 
+def test_the_wheel_requires_what_its_commands_import(installed):
+    # matplotlib draws report's, surface's and compare-ik's figures: a plain `pip install` of the wheel brings it
+    with zipfile.ZipFile(installed["wheel"]) as z:
+        (meta,) = [n for n in z.namelist() if n.endswith(".dist-info/METADATA")]
+        requires = [line.split(":", 1)[1].strip() for line in z.read(meta).decode().splitlines()
+                    if line.startswith("Requires-Dist:")]
+    names = {r.split(";")[0].split(">")[0].split("=")[0].split("<")[0].strip().lower() for r in requires
+             if "extra ==" not in r}
+    assert {"matplotlib", "numpy", "numba", "pin", "pybullet", "eclipse-zenoh", "rerun-sdk", "cma"} <= names, names
+
+
 def test_run_from_the_wheel(installed):
     out = installed["cwd"] / "out"
     res = subprocess.run([str(installed["bin"] / "approxik"), "run", "--problem", "viapoint", "--runs", "1",
@@ -73,3 +84,7 @@ def test_run_from_the_wheel(installed):
                          capture_output=True, text=True, env=installed["env"], cwd=installed["cwd"], timeout=900)
     assert res.returncode == 0, res.stdout + res.stderr
     assert (out / "episodes.parquet").exists() and (out / "summary.json").exists()
+    report = subprocess.run([str(installed["bin"] / "approxik"), "report", str(out)], capture_output=True, text=True,
+                            env=installed["env"], cwd=installed["cwd"], timeout=300)
+    assert report.returncode == 0, report.stderr
+    assert (out / "learning_curves.png").stat().st_size > 1000 and (out / "report.md").exists()
