@@ -14,6 +14,7 @@ COPY approxik ./approxik
 COPY protocol ./protocol
 COPY coordinator ./coordinator
 COPY worker ./worker
+COPY docker/run-as-owner /usr/local/bin/run-as-owner
 # install from the wheel, then check (and compile the numba kernels once, so containers start fast) from outside the
 # source tree, which is removed: the image runs what the wheel installed
 RUN pip install --no-cache-dir --no-deps . \

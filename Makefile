@@ -3,7 +3,7 @@ PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 
-.PHONY: run test test-unit test-nojit lint bench install install-latest lock clean
+.PHONY: run test test-unit test-nojit test-compose lint bench install install-latest lock clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -43,7 +43,12 @@ run: install
 		--out out/$(PROBLEM)-$(RUNS)x$(EPISODES) --resume-if-present
 
 test: install
-	OPENBLAS_NUM_THREADS=1 $(BIN)/python -m pytest -q
+	OPENBLAS_NUM_THREADS=1 $(BIN)/python -m pytest -q -m "not compose"
+
+# docker compose as the README runs it: needs root or a Docker engine (started, or installed from Debian's docker.io,
+# when missing); builds the image (5-10 minutes the first time)
+test-compose: install
+	OPENBLAS_NUM_THREADS=1 $(BIN)/python -m pytest -q -m compose -rs
 
 # The unit tier: no processes started, no packages built (well under a minute once the kernels are compiled).
 # ruff: pyflakes, pycodestyle and numpydoc docstring rules (configured in pyproject.toml)

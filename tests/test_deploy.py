@@ -33,29 +33,24 @@ def _services():
 
 
 def _parsers():
-    import argparse
-
-    from coordinator import options, router
-    from protocol.cli import add_zenoh_arguments
+    # the commands' own parsers
+    from coordinator import main as coordinator_main
+    from coordinator import router
     from worker import main as worker_main
 
-    def coordinator_parser():
-        p = argparse.ArgumentParser(prog="approxik-coordinator")
-        add_zenoh_arguments(p, "client")
-        options.add_experiment_arguments(p)
-        return p
-
-    def worker_parser():
-        p = argparse.ArgumentParser(prog="approxik-worker")
-        add_zenoh_arguments(p, "client")
-        p.add_argument("--id")
-        p.add_argument("--max-tasks", type=int)
-        p.add_argument("--log-level")
-        return p
-
-    assert callable(worker_main.main) and callable(router.main)
-    return {"approxik-coordinator": coordinator_parser, "approxik-worker": worker_parser,
+    return {"approxik-coordinator": coordinator_main.build_parser, "approxik-worker": worker_main.build_parser,
             "approxik-router": router.build_parser}
+
+
+def _command(svc, env=None):
+    """A service's command as the container runs it, without the run-as-owner wrapper (its folder checked)."""
+    command = svc["command"]
+    command = shlex.split(_substitute(command, env)) if isinstance(command, str) else [_substitute(str(c), env)
+                                                                                       for c in command]
+    if command[0] == "run-as-owner":
+        assert command[1] == "/out"
+        command = command[2:]
+    return command
 
 
 def test_compose_services_and_commands():
@@ -65,10 +60,7 @@ def test_compose_services_and_commands():
     with open(os.path.join(ROOT, "pyproject.toml")) as f:
         scripts = f.read()
     for name, svc in services.items():
-        command = svc["command"]
-        command = shlex.split(_substitute(command)) if isinstance(command, str) else [_substitute(str(c))
-                                                                                         for c in command]
-        exe, args = command[0], command[1:]
+        exe, *args = _command(svc)
         assert f"{exe} = " in scripts, f"{name}: {exe} is not a console script of the package"
         parsers[exe]().parse_args(args)  # raises SystemExit on an unknown option
         assert svc.get("init") is True, f"{name}: needs init: true for signals"
@@ -82,21 +74,25 @@ def test_compose_services_and_commands():
     assert _substitute(worker["environment"]["APPROXIK_NAMESPACE"], {"NAMESPACE": "a,b"}) == "a,b"
     # no version in the compose file: the package's version lives in approxik/__init__.py only
     assert {svc["image"] for svc in services.values()} == {"approxik:${TAG:-latest}"}
-    assert services["router"]["ports"] == ["7447:7447"]
+    # published on the host's loopback unless told otherwise (PUBLISH), on port 7447 unless told otherwise (PORT)
+    assert _substitute(services["router"]["ports"][0]) == "127.0.0.1:7447:7447"
+    assert _substitute(services["router"]["ports"][0], {"PUBLISH": "0.0.0.0", "PORT": "17447"}) == "0.0.0.0:17447:7447"
     # the coordinator's exit is the experiment's end: it is never restarted (exit 2 would loop)
     assert services["coordinator"]["restart"] == "no"
     assert "unless-stopped" not in {svc.get("restart") for svc in services.values()}
-    assert services["coordinator"]["user"] == "${UID:-1000}:${GID:-1000}"
+    # no UID/GID variables (read-only in bash and zsh): the results' owner comes from run-as-owner
+    assert "user" not in services["coordinator"] and not re.search(r"\$\{?[UG]ID\b", open(COMPOSE).read())
+    assert services["worker"]["user"] == services["router"]["user"] == "65534:65534"
 
 
 def test_compose_experiment_variables():
-    command = _services()["coordinator"]["command"]
+    svc = _services()["coordinator"]
     parser = _parsers()["approxik-coordinator"]()
-    args = parser.parse_args(shlex.split(_substitute(command))[1:])
+    args = parser.parse_args(_command(svc)[1:])
     assert (args.problem, args.runs, args.episodes, args.cma) == ("viapoint", 30, None, "reference")
     env = {"PROBLEM": "obstacle", "RUNS": "5", "EPISODES": "400", "CMA": "pycma",
            "EXTRA": "--space joint --set penalty_vel=0"}
-    args = parser.parse_args(shlex.split(_substitute(command, env))[1:])
+    args = parser.parse_args(_command(svc, env)[1:])
     assert (args.problem, args.runs, args.episodes, args.cma, args.spaces) == ("obstacle", 5, 400, "pycma", ["joint"])
     assert args.out == "/out/obstacle" and args.set == [("penalty_vel", 0)]
 
