@@ -8,7 +8,9 @@ ENV PYTHONUNBUFFERED=1 \
 WORKDIR /opt/approxik
 # the exact versions of the lock file first (a layer that stays cached while only the code changes)
 COPY requirements/lock.txt ./requirements/lock.txt
-RUN pip install --no-cache-dir --require-hashes -r requirements/lock.txt
+# the Rerun viewer (300 MB) is left out: containers write recordings, they never show them
+RUN pip install --no-cache-dir --require-hashes -r requirements/lock.txt \
+    && rm -f "$(python -c 'import os, rerun_cli; print(os.path.dirname(rerun_cli.__file__))')/rerun"
 COPY pyproject.toml README.md ./
 COPY approxik ./approxik
 COPY protocol ./protocol

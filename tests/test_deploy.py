@@ -153,7 +153,7 @@ def test_workers_wait_for_the_router():
 def test_dockerfile_checks_the_installed_package_outside_the_source_tree():
     with open(os.path.join(ROOT, "Dockerfile")) as f:
         text = f.read()
-    run = text[text.index("RUN pip install"):]
+    run = text[text.index("RUN pip install --no-cache-dir --no-deps ."):]  # the package's own step
     # the import check must not see the copied sources: it runs after leaving and deleting them
     assert run.index("rm -rf /opt/approxik") < run.index("python -c")
     assert run.index("cd /") < run.index("python -c")
