@@ -18,7 +18,7 @@ import time
 
 import numpy as np
 
-from .journal import Journal, JournalDamaged, atomic_write, read_journal, repair_journal
+from .journal import Journal, JournalDamaged, JournalUnrepairable, atomic_write, read_journal, repair_journal
 from .outputs import summary, write_episodes, write_summary
 
 __all__ = ["OutputFolder", "OutputFolderError", "lock_folder", "JOURNAL", "EPISODES", "SUMMARY", "RECORDING", "BEST",
@@ -127,14 +127,19 @@ class OutputFolder:
             if resume:
                 raise OutputFolderError(f"--resume: no experiment journal in {self.path}")
             if os.path.exists(os.path.join(self.path, EPISODES)):
-                raise OutputFolderError(f"{self.path} holds results of another experiment; choose another --out")
+                raise OutputFolderError(f"{self.path} holds results ({EPISODES}) but no journal ({JOURNAL}): it was "
+                                        "removed or never written, so no experiment can continue or start there; "
+                                        f"restore {JOURNAL} or choose another --out")
             return [], 0
         try:
             records, valid_length = read_journal(self.journal_path)
         except JournalDamaged as exc:
             if not (resume and self.repair_journal):
                 raise OutputFolderError(str(exc)) from None
-            records, valid_length, copy = repair_journal(self.journal_path)
+            try:
+                records, valid_length, copy = repair_journal(self.journal_path)
+            except JournalUnrepairable as unrepairable:
+                raise OutputFolderError(str(unrepairable)) from None
             log.warning("journal repaired: the damaged file is kept as %s; continuing from %d records before the "
                         "damage at byte %d", copy, len(records), exc.offset)
         header = records[0] if records and records[0].get("header") else None

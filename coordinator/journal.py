@@ -15,8 +15,8 @@ import zlib
 
 import msgpack
 
-__all__ = ["Journal", "atomic_write", "read_journal", "scan_journal", "JournalDamaged", "DiskError",
-           "repair_journal"]
+__all__ = ["Journal", "atomic_write", "read_journal", "scan_journal", "JournalDamaged", "JournalUnrepairable",
+           "DiskError", "repair_journal"]
 
 
 class DiskError(OSError):
@@ -28,11 +28,20 @@ class JournalDamaged(ValueError):
     records after it.
     """
 
-    def __init__(self, path, offset, intact_after):
+    def __init__(self, path, offset, intact_after, complete_last=False):
         self.path, self.offset, self.intact_after = path, offset, intact_after
-        super().__init__(f"{path} is damaged at byte {offset}: {intact_after} intact record(s) follow the damaged "
-                         "one, so this is not a torn last record. Resuming would lose them; pass --repair-journal "
-                         "to keep a copy of the file and continue from the last record before the damage")
+        if complete_last:  # a write cut short leaves a short record; this one has its full length
+            what = ("its last record is complete but its checksum does not match, so it was damaged after it was "
+                    "written (not a torn write)")
+        else:
+            what = (f"{intact_after} intact record(s) follow the damaged one, so this is not a torn last record. "
+                    "Resuming would lose them")
+        super().__init__(f"{path} is damaged at byte {offset}: {what}; pass --repair-journal to keep a copy of the "
+                         "file and continue from the last record before the damage")
+
+
+class JournalUnrepairable(ValueError):
+    """A journal whose header record is damaged: nothing can be kept, and nothing was changed."""
 
 _MAGIC = b"AXJ1"
 _HEADER = struct.Struct("<4sII")
@@ -94,6 +103,21 @@ def scan_journal(path):
     ``valid_length`` is where the valid prefix ends; ``intact_after`` counts the valid records found after it (0
     for a clean file or a torn last record, > 0 when a record in the middle is damaged).
     """
+    records, data, pos = _valid_prefix(path)
+    intact = 0
+    k = data.find(_MAGIC, pos + 1)
+    while k != -1:
+        payload, end = _frame_at(data, k)
+        if payload is not None:
+            intact += 1
+            k = data.find(_MAGIC, end)
+        else:
+            k = data.find(_MAGIC, k + 1)
+    return records, pos, intact
+
+
+def _valid_prefix(path):
+    """(records, file bytes, end of the valid prefix) of a journal file."""
     records = []
     with open(path, "rb") as f:
         data = f.read()
@@ -107,36 +131,47 @@ def scan_journal(path):
         except Exception:  # a frame with a valid checksum but no record in it: treat as damage
             break
         pos = end
-    intact = 0
-    k = data.find(_MAGIC, pos + 1)
-    while k != -1:
-        payload, end = _frame_at(data, k)
-        if payload is not None:
-            intact += 1
-            k = data.find(_MAGIC, end)
-        else:
-            k = data.find(_MAGIC, k + 1)
-    return records, pos, intact
+    return records, data, pos
+
+
+def _complete_but_damaged(data, pos):
+    """Whether the bytes at ``pos`` are a whole record (its declared length is all there) that does not check out:
+    damage, not a write that a crash cut short.
+    """
+    if pos + _HEADER.size > len(data):
+        return False
+    magic, length, _ = _HEADER.unpack_from(data, pos)
+    return magic == _MAGIC and pos + _HEADER.size + length == len(data)
 
 
 def read_journal(path):
     """Records of a journal file and the byte offset where the valid part ends.
 
-    A torn last record (a crash while appending) is ignored; a damaged record with intact records after it raises
+    A torn last record (a crash while appending: shorter than its declared length) is ignored; a damaged record
+    with intact records after it, or a complete last record whose checksum does not match, raises
     :class:`JournalDamaged`.
     """
     records, pos, intact = scan_journal(path)
     if intact:
         raise JournalDamaged(path, pos, intact)
+    with open(path, "rb") as f:
+        data = f.read()
+    if _complete_but_damaged(data, pos):
+        raise JournalDamaged(path, pos, 0, complete_last=True)
     return records, pos
 
 
 def repair_journal(path):
     """Keep a copy of a damaged journal (``<path>.damaged-<n>``) and cut it back to its valid prefix.
 
-    Returns (records, valid_length, copy path).
+    Returns (records, valid_length, copy path). Raises :class:`JournalUnrepairable`, changing nothing, when the
+    header record itself is damaged (cutting back would leave an empty file).
     """
     records, pos, _ = scan_journal(path)
+    if not records or not records[0].get("header"):
+        raise JournalUnrepairable(f"{path} cannot be repaired: its header record (the experiment's options) is "
+                                  "damaged, so no record can be kept. The file is left as it is; start the "
+                                  "experiment again with another --out")
     n = 1
     while os.path.exists(f"{path}.damaged-{n}"):
         n += 1

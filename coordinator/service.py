@@ -63,7 +63,12 @@ class Coordinator:
             raise
         recording = bool(record or viewer or viewer_url)
         try:
-            self.experiment.replay(self.folder.records)
+            try:
+                self.experiment.replay(self.folder.records)
+            except ValueError as exc:  # records out of order, of other runs, or replaying other candidates
+                raise OutputFolderError(f"{self.folder.journal_path} is not a consistent journal of this experiment "
+                                        f"({exc}): it was edited or mixed with another experiment's. It is left as "
+                                        "it is; start the experiment again with another --out") from None
             self.folder.open_journal()
             self.engine = Engine(self.experiment, scheduler or Scheduler(max_attempts=config.max_attempts),
                                  journal=self.folder, verify=verify, trajectories=recording)

@@ -231,6 +231,60 @@ def test_damaged_journal_refuses_resume_unless_repaired(tmp_path):
     assert table(tmp_path / "full")["reward"] == table(tmp_path / "part")["reward"]
 
 
+def test_a_complete_last_record_with_a_bad_checksum_is_damage_not_a_torn_write(tmp_path):
+    cfg = small(runs=1, episodes=84, spaces=["joint"])
+    full, _ = run_in_process(cfg, tmp_path / "full")
+    run_in_process(cfg, tmp_path / "part", stop_after=70)
+    path = tmp_path / "part" / "checkpoint.journal"
+    data = bytearray(path.read_bytes())
+    data[-3] ^= 0xFF  # inside the last record's payload: its length is all there
+    path.write_bytes(bytes(data))
+    before = path.read_bytes()
+    with pytest.raises(OutputFolderError, match="complete but its checksum does not match"):
+        Coordinator(cfg, str(tmp_path / "part"), resume=True, progress=False)
+    assert path.read_bytes() == before
+    coord = Coordinator(cfg, str(tmp_path / "part"), resume=True, progress=False, repair_journal=True)
+    coord.finish(coord.run_in_process())
+    assert table(tmp_path / "full")["reward"] == table(tmp_path / "part")["reward"]
+
+
+def test_repair_never_makes_a_folder_worse(tmp_path):
+    cfg = small(runs=1, episodes=84, spaces=["joint"])
+    run_in_process(cfg, tmp_path, stop_after=70)
+    path = tmp_path / "checkpoint.journal"
+    data = bytearray(path.read_bytes())
+    data[20] ^= 0xFF  # inside the header record
+    path.write_bytes(bytes(data))
+    before = path.read_bytes()
+    with pytest.raises(OutputFolderError, match="cannot be repaired: its header record"):
+        Coordinator(cfg, str(tmp_path), resume=True, progress=False, repair_journal=True)
+    assert path.read_bytes() == before  # not cut to 0 bytes
+
+
+def test_an_inconsistent_journal_says_what_to_do(tmp_path):
+    from coordinator.journal import Journal, scan_journal
+
+    cfg = small(runs=1, episodes=84, spaces=["joint"])
+    run_in_process(cfg, tmp_path, stop_after=70)
+    path = tmp_path / "checkpoint.journal"
+    records, end, _ = scan_journal(str(path))
+    journal = Journal(str(path), end)
+    journal.append(records[-1])  # a record twice
+    journal.close()
+    before = path.read_bytes()
+    with pytest.raises(OutputFolderError, match="not a consistent journal of this experiment .*another --out"):
+        Coordinator(cfg, str(tmp_path), resume=True, progress=False)
+    assert path.read_bytes() == before
+
+
+def test_results_without_their_journal_are_named(tmp_path):
+    cfg = small(runs=1, episodes=21, spaces=["joint"])
+    run_in_process(cfg, tmp_path)
+    (tmp_path / "checkpoint.journal").unlink()
+    with pytest.raises(OutputFolderError, match="holds results .* but no journal"):
+        Coordinator(cfg, str(tmp_path), progress=False)
+
+
 def test_disk_errors_name_the_file_and_say_how_to_continue(tmp_path, capsys):
     import errno
 
