@@ -222,6 +222,11 @@ class Engine:
             self.warn_once("rejected", "rejected a result for %s from %r: not from the holder of its lease "
                            "(counted in summary.json as 'rejected')", "/".join(map(str, outcome.key)),
                            outcome.result.worker)
+        elif outcome.status == OutcomeStatus.STALE:  # a late answer to another coordinator (before a resume)
+            self.counters["stale"] += 1
+            self.warn_once("stale", "ignored a result for %s from %r: for a lease of another coordinator (e.g. the "
+                           "one before this resume; counted in summary.json as 'stale')",
+                           "/".join(map(str, outcome.key)), outcome.result.worker)
         elif outcome.status == OutcomeStatus.REQUEUED:
             self.counters["requeued_lost"] += 1
         elif outcome.status == OutcomeStatus.RETRY:

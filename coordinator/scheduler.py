@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import enum
 import math
+import secrets
 from collections import OrderedDict, deque
 from dataclasses import dataclass, field
 
@@ -37,7 +38,7 @@ class OutcomeStatus(enum.StrEnum):
     RETRY = "retry"  # an attempt failed; queued again
     REQUEUED = "requeued"  # lost without counting an attempt; queued again
     FAILED = "failed"  # no attempts left
-    STALE = "stale"  # a result for another experiment (the engine's verdict, before the scheduler)
+    STALE = "stale"  # for another experiment (the engine's verdict) or a lease this coordinator never issued
 
 
 @dataclass
@@ -124,7 +125,10 @@ class Scheduler:
         self._tasks = OrderedDict()  # key -> _TaskState for every outstanding task
         self._leases = {}  # lease_id -> LeaseRecord
         self._retired = OrderedDict()  # lease_id -> LeaseRecord of lost leases (bounded)
-        self._next_lease = 1
+        # lease ids start at a random point of their 63-bit range, so that results for the leases of another
+        # coordinator (the one before a resume) are told apart from forged ones: they name ids never issued here
+        self._first_lease = self._next_lease = 1 + secrets.randbelow(2**40) * 2**20
+        self.stale = 0
         self.duplicates = 0
         self.requeued = 0
         self.rejected = 0
@@ -246,6 +250,10 @@ class Scheduler:
         st.lease_id = None
         return st
 
+    def issued(self, lease_id):
+        """Whether this scheduler handed out lease ``lease_id`` (else it is another coordinator's, or made up)."""
+        return self._first_lease <= lease_id < self._next_lease
+
     def holds(self, key, lease_id, token):
         """Whether ``(lease_id, token)`` is a lease that contains task ``key``: the task's current lease, or a lost
         earlier lease of it (whose holder may still deliver).
@@ -269,15 +277,19 @@ class Scheduler:
         Returns
         -------
         Outcome
-            "accepted" (ok, first result), "duplicate" (not outstanding: already done or never queued),
-            "rejected" (not from a holder of the task), "retry" (error, queued again) or "failed" (error on the
-            last attempt).
+            "accepted" (ok, first result), "duplicate" (not outstanding: already done or never queued), "stale"
+            (for a lease this scheduler never issued: another coordinator's, e.g. the one before a resume),
+            "rejected" (a lease of this scheduler, not holding the task or with another token), "retry" (error,
+            queued again) or "failed" (error on the last attempt).
         """
         key = result.key
         st = self._tasks.get(key)
         if st is None:
             self.duplicates += 1
             return Outcome(key, OutcomeStatus.DUPLICATE, result)
+        if lease_id is not None and not self.issued(lease_id):
+            self.stale += 1
+            return Outcome(key, OutcomeStatus.STALE, result, attempts=st.handouts)
         if not self.holds(key, lease_id, token):
             self.rejected += 1
             return Outcome(key, OutcomeStatus.REJECTED, result, attempts=st.handouts)

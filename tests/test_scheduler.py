@@ -49,8 +49,9 @@ def test_results_need_the_token_of_a_lease_holding_the_task():
     lid_a, _, a, tok_a = s.lease("w0", 10, 0.0, 2, 0.0)
     lid_b, _, b, tok_b = s.lease("w1", 10, 0.0, 2, 0.0)
     assert tok_a != tok_b
-    for lid, tok in ((None, None), (lid_a, None), (lid_a, "0" * 32), (lid_a, tok_b), (lid_b, tok_b), (99, tok_a)):
+    for lid, tok in ((None, None), (lid_a, None), (lid_a, "0" * 32), (lid_a, tok_b), (lid_b, tok_b), (lid_b, tok_a)):
         assert s.complete(R(a[0].key), True, lid, tok).status == "rejected"
+    assert s.complete(R(a[0].key), True, 99, tok_a).status == "stale"  # an id it never issued
     # an error result from a non-holder pushes nothing towards "failed"
     for _ in range(5):
         assert s.complete(R(a[1].key, error="forged"), False, lid_b, tok_b).status == "rejected"
@@ -156,3 +157,20 @@ def test_failing_task_is_failed_after_max_attempts():
     assert [o.status for o in statuses] == ["retry", "retry", "failed"]
     assert statuses[-1].errors == ["boom 0", "boom 1", "boom 2"]
     assert s.outstanding == 0 and s.queued == 0
+
+
+def test_results_for_leases_of_another_coordinator_are_stale_not_rejected():
+    # after a resume, late results of the previous coordinator's leases are not forgeries
+    from coordinator.scheduler import OutcomeStatus
+
+    before, now = Scheduler(batch_size=2), Scheduler(batch_size=2)
+    before.add(tasks(4))
+    now.add(tasks(4))
+    old_id, _, got, old_token = before.lease("w0", 4, 0.0, 2, 0.0)
+    new_id, _, _, _ = now.lease("w1", 4, 0.0, 2, 0.0)
+    assert not now.issued(old_id) and now.issued(new_id)
+    assert now.complete(R(got[0].key), True, old_id, old_token).status == OutcomeStatus.STALE
+    assert (now.stale, now.rejected) == (1, 0)
+    # a lease of this coordinator with a wrong token is still rejected
+    assert now.complete(R(got[0].key), True, new_id, "0" * 32).status == OutcomeStatus.REJECTED
+    assert now.rejected == 1

@@ -33,9 +33,10 @@ def test_forged_results_without_the_lease_token_are_rejected(tmp_path, router, p
                     acks.append(protocol.decode(rep.ok.payload.to_bytes(), expect=protocol.Ack))
         start_worker(router, "sec1", "w0", processes)
         data = served.wait()
-    assert acks and all(a.accepted == 0 for a in acks) and sum(a.rejected for a in acks) > 0
+    # lease ids this coordinator never issued count as stale (another coordinator's), not as accepted
+    assert acks and all(a.accepted == 0 for a in acks) and sum(a.rejected + a.duplicates for a in acks) > 0
     assert data["status"] == "done" and not data["failed_episodes"]
-    assert data["counters"]["rejected"] > 0
+    assert data["counters"]["stale"] > 0
     assert table(tmp_path / "dist")["reward"] == expected["reward"]
 
 
