@@ -20,6 +20,7 @@ import multiprocessing
 import os
 import signal
 import threading
+import time
 from collections import deque
 from multiprocessing.connection import wait
 
@@ -227,7 +228,15 @@ class ProcessPool:
     config, starts
         As for :class:`Strategies`; run k of ``starts`` (in its order) goes to engine k mod ``engines``.
     engines : int
+
+    Attributes
+    ----------
+    answer_timeout : float
+        Seconds an engine may take to answer a tell (one CMA-ES update: milliseconds) before it counts as hung and
+        :meth:`collect` raises :class:`EngineFailed` (a stopped or deadlocked process never ends by itself).
     """
+
+    answer_timeout = 300.0
 
     def __init__(self, config, starts, engines):
         if int(engines) < 1:
@@ -243,6 +252,7 @@ class ProcessPool:
         self._cond = threading.Condition()
         self._receiver = None
         self._closing = False
+        self._pending = {}  # key -> (engine, monotonic time of its tell) until the engine answers
         try:
             for e in range(self.engines):
                 parent, child = ctx.Pipe()
@@ -301,6 +311,7 @@ class ProcessPool:
                 with self._cond:
                     if msg[0] == "asked":
                         self._ready.append(msg[1:])
+                        self._pending.pop(msg[1], None)
                     elif not self._closing:
                         self._errors.append(f"engine process {e}: {msg[1]}")
                     self._cond.notify_all()
@@ -315,6 +326,8 @@ class ProcessPool:
             self._receiver = threading.Thread(target=self._receive, name="engines", daemon=True)
             self._receiver.start()
         try:
+            with self._cond:
+                self._pending[key] = (self.owner[key], time.monotonic())
             self._conns[self.owner[key]].send(("tell", key, generation, [float(r) for r in rewards]))
         except (BrokenPipeError, OSError):
             raise EngineFailed(f"engine process {self.owner[key]} ended unexpectedly") from None
@@ -328,6 +341,12 @@ class ProcessPool:
                 self._cond.wait(timeout)
             if self._errors:
                 raise EngineFailed(self._errors[0])
+            if self._pending:
+                engine, since = min(self._pending.values(), key=lambda p: p[1])
+                waited = time.monotonic() - since
+                if waited > self.answer_timeout:
+                    raise EngineFailed(f"engine process {engine} (pid {self._procs[engine].pid}) has not answered "
+                                       f"for {waited:.0f} s: it is stopped or hung")
             out = list(self._ready)
             self._ready.clear()
         return out

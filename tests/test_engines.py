@@ -120,3 +120,35 @@ def test_a_killed_engine_ends_the_run_with_its_journal_intact(tmp_path):
     done, _ = run_in_process(cfg, tmp_path / "killed", resume=True)
     assert done["status"] == "done"
     assert table(tmp_path / "killed") == table(tmp_path / "e0")
+
+
+def test_a_hung_engine_ends_the_run_with_a_clear_message(tmp_path):
+    # a stopped (or deadlocked) engine process never ends by itself: the pool notices that it does not answer
+    import signal
+
+    from coordinator.service import Coordinator
+    from coordinator.strategies import EngineFailed
+
+    cfg = small(runs=2, episodes=63)
+    run_in_process(cfg, tmp_path / "e0")
+    coord = Coordinator(cfg, str(tmp_path / "hung"), progress=False, engines=1)
+    pool = coord.experiment.pool
+    pool.answer_timeout = 1.0
+    original, count = coord.handle_result, [0]
+
+    def counting(result, *lease):
+        count[0] += 1
+        if count[0] == 21:  # the first generation is done: its tell will not be answered
+            os.kill(pool._procs[0].pid, signal.SIGSTOP)
+        return original(result, *lease)
+
+    coord.handle_result = counting
+    try:
+        with pytest.raises(EngineFailed, match=r"engine process 0 \(pid \d+\) has not answered for \d+ s"):
+            coord.run_in_process()
+    finally:
+        os.kill(pool._procs[0].pid, signal.SIGCONT)
+    coord.release()
+    done, _ = run_in_process(cfg, tmp_path / "hung", resume=True)  # resumable, same results
+    assert done["status"] == "done"
+    assert table(tmp_path / "hung") == table(tmp_path / "e0")
