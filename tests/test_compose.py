@@ -91,6 +91,9 @@ def test_readme_command_resumes_and_matches_approxik_run(docker, tmp_path):
     assert (out.stat().st_uid, folder.stat().st_uid) == (4321, 4321)
     rewards, table = _rewards(str(folder))
     assert len(set(table["worker"])) == 2  # both workers' results counted
+    # the kernels compiled when the image was built are the ones the containers use (also as nobody)
+    logs = compose(project, "logs", "--no-color", env=env).stdout
+    assert "compiling the numerical kernels" not in logs, logs[-2000:]
     expected = _approxik_run(tmp_path / "outside", "viapoint", 2, 105, ["joint", "cartesian-approx"])
     np.testing.assert_array_equal(rewards, expected)  # bit for bit, in the image as outside it
     # the same command again: the experiment is done, nothing is recomputed
