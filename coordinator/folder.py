@@ -15,6 +15,7 @@ import logging
 import os
 import socket
 import time
+import uuid
 
 import numpy as np
 
@@ -96,8 +97,19 @@ class OutputFolder:
     records : list of dict
         The journal's generation records (without the header) to replay; empty for a new job.
     previous : dict
-        The ``summary.json`` of the processes that ran this job before (empty when there is none).
+        What the processes that ran this job before did: ``processes``, ``wall_seconds`` and ``counters``, summed
+        over their process records in the journal (killed processes included), or from ``summary.json`` for a
+        journal without them.
+    progress : callable or None
+        Returns this process's (wall seconds, counters dict, episodes) for its process records.
+
+    Besides the generation records, every process appends a process record (``{"process": id, "wall_seconds",
+    "episodes", "counters"}``) at most every :attr:`PROCESS_RECORD_S` seconds and when it writes its outputs, so that
+    the summary counts the work of processes that were killed before they could write one.
     """
+
+    #: Seconds between a process's records in the journal.
+    PROCESS_RECORD_S = 1.0
 
     def __init__(self, out_dir, job_id, config, resume=False, repair_journal=False):
         self.path = out_dir
@@ -107,6 +119,9 @@ class OutputFolder:
         self.repair_journal = repair_journal
         self._lock = None
         self.journal = None
+        self.process_id = uuid.uuid4().hex[:12]
+        self.progress = None
+        self._last_process_record = time.monotonic()
         # what this process creates, removed again by abandon(): folders (outermost first), then files
         self._created_dirs = _missing_dirs(out_dir)
         os.makedirs(out_dir, exist_ok=True)
@@ -119,7 +134,9 @@ class OutputFolder:
             raise
         self.journal = None
         self._valid_length = valid_length
-        self.previous = self._previous_summary() if self.records else {}
+        records = self.records
+        self.records = [r for r in records if "process" not in r]
+        self.previous = self._previous(records) if self.records else {}
 
     def _check(self, resume):
         """(records to replay, length of the journal's valid part), or OutputFolderError."""
@@ -155,8 +172,19 @@ class OutputFolder:
                                     "or choose another --out")
         return records[1:], valid_length
 
-    def _previous_summary(self):
-        try:
+    def _previous(self, records):
+        last = {}  # the last record of each earlier process
+        for r in records:
+            if "process" in r:
+                last[r["process"]] = r
+        if last:
+            counters = {}
+            for r in last.values():
+                for k, v in r.get("counters", {}).items():
+                    counters[k] = counters.get(k, 0) + int(v)
+            return {"processes": len(last), "wall_seconds": sum(float(r.get("wall_seconds", 0.0))
+                                                                for r in last.values()), "counters": counters}
+        try:  # a journal written before process records existed
             with open(os.path.join(self.path, SUMMARY)) as f:
                 data = json.load(f)
         except (OSError, ValueError):
@@ -179,8 +207,18 @@ class OutputFolder:
             self._created.append(path)
 
     def append(self, record):
-        """Append a completed generation's record to the journal (:class:`DiskError` when writing fails)."""
+        """Append a completed generation's record to the journal (:class:`DiskError` when writing fails), and a
+        process record when the last one is :attr:`PROCESS_RECORD_S` old.
+        """
         self.journal.append(record)
+        if self.progress is not None and time.monotonic() - self._last_process_record >= self.PROCESS_RECORD_S:
+            self._append_process_record()
+
+    def _append_process_record(self):
+        wall, counters, episodes = self.progress()
+        self.journal.append({"process": self.process_id, "wall_seconds": float(wall), "episodes": int(episodes),
+                             "counters": {k: int(v) for k, v in counters.items()}})
+        self._last_process_record = time.monotonic()
 
     @property
     def elapsed_before(self):
@@ -196,6 +234,9 @@ class OutputFolder:
         time accumulated over the processes that ran the job); returns the summary dict.
         """
         if self.journal is not None:
+            if episodes_this_process:  # this process's last word, for the summaries of later ones
+                self.progress = lambda: (wall, counters, episodes_this_process)
+                self._append_process_record()
             self.journal.close()
         self._write_best(job)
         cols = write_episodes(self.file(EPISODES), self.config, job.generation_records)

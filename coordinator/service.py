@@ -82,6 +82,9 @@ class Coordinator:
             raise
         self.server = Server(self.engine)
         self.stop_requested = threading.Event()
+        # this process's work, in the journal now and then: a later summary counts it even if this process is killed
+        self.folder.progress = lambda: (time.perf_counter() - self.engine.t0, self._counters(),
+                                        self.engine.episodes_this_process)
 
     def _recording(self, viewer, viewer_url):
         records = self.folder.records
@@ -148,12 +151,15 @@ class Coordinator:
         progress bar and the recording and release the folder; returns the summary dict.
         """
         wall = time.perf_counter() - self.engine.t0
-        counters = dict(self.engine.counters, requeued=self.scheduler.requeued)
+        counters = self._counters()
         data = self.folder.write_outputs(self.experiment, status, wall, counters,
                                          self.engine.episodes_this_process)
         self.engine.close()
         self.release()
         return data
+
+    def _counters(self):
+        return dict(self.engine.counters, requeued=self.scheduler.requeued)
 
     def release(self):
         """End the job's engine processes and give up the output folder's lock (another coordinator may resume it

@@ -269,7 +269,7 @@ def test_an_inconsistent_journal_says_what_to_do(tmp_path):
     path = tmp_path / "checkpoint.journal"
     records, end, _ = scan_journal(str(path))
     journal = Journal(str(path), end)
-    journal.append(records[-1])  # a record twice
+    journal.append([r for r in records if "space" in r][-1])  # a generation's record twice
     journal.close()
     before = path.read_bytes()
     with pytest.raises(OutputFolderError, match="not a consistent journal of this experiment .*another --out"):
@@ -283,6 +283,39 @@ def test_results_without_their_journal_are_named(tmp_path):
     (tmp_path / "checkpoint.journal").unlink()
     with pytest.raises(OutputFolderError, match="holds results .* but no journal"):
         Coordinator(cfg, str(tmp_path), progress=False)
+
+
+def test_the_summary_counts_processes_that_were_killed(tmp_path, monkeypatch):
+    # a process killed before it wrote its summary left its counters and wall time in the journal
+    from coordinator.folder import OutputFolder
+
+    monkeypatch.setattr(OutputFolder, "PROCESS_RECORD_S", 0.0)  # a process record with every generation
+    cfg = small(runs=1, episodes=84, spaces=["joint"])
+    killed = Coordinator(cfg, str(tmp_path), progress=False)
+    original, count = killed.handle_result, [0]
+
+    class Killed(BaseException):
+        pass
+
+    def dying(result, *lease):
+        count[0] += 1
+        if count[0] > 42:  # two generations journaled, then the process "dies" (no finish, no summary)
+            raise Killed
+        return original(result, *lease)
+
+    killed.handle_result = dying
+    with pytest.raises(Killed):
+        killed.run_in_process()
+    killed.release()
+    assert not (tmp_path / "summary.json").exists()
+    data, _ = run_in_process(cfg, tmp_path, resume=True)
+    assert data["status"] == "done" and data["processes"] == 2
+    assert data["counters"]["accepted"] == 84  # 42 by the killed process, 42 by this one
+    assert data["this_process"]["counters"]["accepted"] == 42
+    assert data["wall_seconds"] > data["this_process"]["wall_seconds"]
+    # a third process after a clean finish adds nothing twice
+    again, _ = run_in_process(cfg, tmp_path, resume=True)
+    assert again["processes"] == 3 and again["counters"]["accepted"] == 84
 
 
 def test_disk_errors_name_the_file_and_say_how_to_continue(tmp_path, capsys):
