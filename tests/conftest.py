@@ -84,3 +84,20 @@ def wait_for(predicate, timeout=60.0, interval=0.05):
             return True
         time.sleep(interval)
     return False
+
+
+def wait_for_workers(endpoint, namespace, worker_ids, timeout=180.0):
+    """Block until the liveliness tokens of ``worker_ids`` are visible in ``namespace`` (workers announce
+    themselves once their kernels are loaded, just before they ask for work).
+    """
+    from protocol import Keys
+
+    keys = Keys(namespace)
+    with client_session(endpoint) as probe:
+        def alive():
+            seen = {str(r.ok.key_expr).rsplit("/", 1)[-1] for r in probe.liveliness().get(keys.workers_alive,
+                                                                                          timeout=2.0)
+                    if r.ok is not None}
+            return set(worker_ids) <= seen
+
+        assert wait_for(alive, timeout=timeout), f"workers {worker_ids} did not appear in {namespace}"

@@ -9,7 +9,7 @@ import threading
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
-from conftest import ROOT, client_session, spawn, start_worker, stop, wait_for
+from conftest import ROOT, client_session, spawn, start_worker, stop, wait_for, wait_for_workers
 
 import protocol
 from coordinator.experiment import ExperimentConfig
@@ -77,7 +77,8 @@ def test_two_workers_equal_in_process_and_the_reference(tmp_path, router, proces
     expected = rewards_in_process(cfg, tmp_path / "local")
     for i in range(2):
         start_worker(router, "t1", f"w{i}", processes)
-    served = Served(cfg, tmp_path / "dist", router, "t1")
+    wait_for_workers(router, "t1", ["w0", "w1"])  # both are there before the first lease
+    served = Served(cfg, tmp_path / "dist", router, "t1", batch_size=2)  # 84 leases: both get work
     data = served.wait()
     assert data["status"] == "done"
     got = table(tmp_path / "dist")
@@ -114,6 +115,21 @@ def test_killed_worker_frozen_worker_and_late_joiner(tmp_path, router, processes
     assert {"w0", "w1", "late"} <= set(got["worker"])
     assert served.coord.counters["lost_leases"] >= 2
     assert served.accepted == 3 * 105 and frozen_at < served.accepted
+
+
+def test_a_stopped_worker_leaves_without_failing_an_episode(tmp_path, router, processes):
+    # SIGTERM: the worker finishes what it holds and delivers it; with one attempt per episode nothing fails
+    cfg = ExperimentConfig(problem="viapoint", spaces=["cartesian-exact"], runs=3, episodes=105, max_attempts=1)
+    expected = rewards_in_process(cfg, tmp_path / "local")
+    leaving = start_worker(router, "t-leave", "w0", processes)
+    start_worker(router, "t-leave", "w1", processes)
+    served = Served(cfg, tmp_path / "dist", router, "t-leave", batch_size=4)
+    assert wait_for(lambda: {"w0", "w1"} <= served.workers_with_results(), timeout=180)
+    leaving.send_signal(signal.SIGTERM)
+    assert leaving.wait(120) == 0
+    data = served.wait()
+    assert data["status"] == "done" and not data["failed_episodes"]
+    assert table(tmp_path / "dist")["reward"] == expected["reward"]
 
 
 def test_one_worker_serves_the_experiments_of_several_namespaces(tmp_path, router, processes):

@@ -7,8 +7,9 @@ from the specs in the tasks (caching them by a digest it computes itself), can j
 one experiment after another. Given several namespaces (``--namespace a,b,c``: the experiments of a study, one
 coordinator each) it serves them all, asking them for work in turn; a namespace that has no work for it is asked
 again only after the others. A malformed or invalid task is answered with an error result and the worker keeps
-serving. SIGINT/SIGTERM finish the current task, hand back nothing half-done (the coordinator re-queues the rest when
-the token disappears) and close the session.
+serving. SIGINT/SIGTERM/SIGHUP finish the work the worker holds (the lease it evaluates and the one it prefetched,
+up to :attr:`Worker.DRAIN_S` seconds of it), deliver the results and close the session, so that leaving costs no
+episode an attempt.
 """
 from __future__ import annotations
 
@@ -103,6 +104,9 @@ class Worker:
 
     #: Seconds a namespace without work for this worker is skipped while another one is served.
     IDLE_S = 2.0
+    #: Seconds of work a stopped worker still does: the rest of its leases (the one it evaluates, the one it
+    #: prefetched), so that it leaves holding nothing and no episode is charged with its leaving.
+    DRAIN_S = 10.0
 
     def __init__(self, session, keys, worker_id, max_tasks=256, cache_size=16, coordinator=None):
         self.session = session
@@ -114,6 +118,7 @@ class Worker:
         self._problems = OrderedDict()
         self._last_spec = (None, None)  # (spec object, its digest): the tasks of a lease share one spec object
         self.stop = threading.Event()
+        self._wake = threading.Event()
         self.seconds_per_task = 0.0
         self.evaluated = 0
         self.rollout_cpu = 0.0  # CPU seconds of the evaluating thread inside evaluate()
@@ -127,6 +132,7 @@ class Worker:
             if zid not in ns.coordinators:
                 ns.coordinators[zid] = True
                 ns.idle_until = 0.0
+                self._wake.set()
                 if self.followed(ns) == zid:
                     log.info("following coordinator %s in namespace %s", zid, ns.keys.namespace)
         else:
@@ -221,7 +227,16 @@ class Worker:
         return None, "no coordinator"
 
     def _sleep(self, seconds):
-        self.stop.wait(seconds)
+        """Wait ``seconds``, or less: until a stop, or until a coordinator appears (its first work goes to whoever
+        asks first, so a worker backing off must not sleep through it).
+        """
+        deadline = time.monotonic() + seconds
+        while not self.stop.is_set() and not self._wake.is_set():
+            left = deadline - time.monotonic()
+            if left <= 0:
+                break
+            self._wake.wait(min(left, 0.05))
+        self._wake.clear()
 
     def _send_results(self, ns, lease, results):
         lease_id, token = lease
@@ -313,11 +328,17 @@ class Worker:
         sender.start()
         fetcher = ThreadPoolExecutor(max_workers=1, thread_name_prefix="lease")
         backoff = 0.05
+        drain_until = None  # once stopped: the time until which held work is still done
         try:
             pending = fetcher.submit(self._request_lease)
-            while not self.stop.is_set():
-                reply = pending.result()
+            while pending is not None:
+                reply = pending.result()  # a lease prefetched before the stop is still evaluated
+                pending = None
+                if self.stop.is_set() and drain_until is None:
+                    drain_until = time.monotonic() + self.DRAIN_S
                 if reply[0] != "lease":
+                    if self.stop.is_set():
+                        break
                     if reply[0] == "none":
                         self._sleep(backoff)
                         backoff = min(1.0, backoff * 2)
@@ -327,13 +348,17 @@ class Worker:
                     continue
                 backoff = 0.05
                 _, lease, bad, ns = reply
-                pending = fetcher.submit(self._request_lease)  # prefetch while this lease runs
+                if not self.stop.is_set():
+                    pending = fetcher.submit(self._request_lease)  # prefetch while this lease runs
                 results = [r for r in map(self._error_result, bad) if r is not None]
                 for exc in bad:
                     log.warning("invalid task %s: %s", exc.key, exc)
                 for task in lease.tasks:
                     if self.stop.is_set():
-                        break  # the rest is re-queued when the token goes
+                        if drain_until is None:
+                            drain_until = time.monotonic() + self.DRAIN_S
+                        if time.monotonic() > drain_until:
+                            break  # too much held work: the rest is re-queued when the token goes
                     results.append(self.evaluate(task))
                 if results:
                     outbox.put((ns, (lease.lease_id, lease.token), results))
