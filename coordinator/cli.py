@@ -104,6 +104,7 @@ def build_parser(command=None):
         p = sub.add_parser(name, help=help_text, description=description or help_text[0].upper() + help_text[1:],
                            epilog=exit_codes_epilog(*codes) if codes else None, add_help=options is not None,
                            **kwargs)
+        p.set_defaults(_parser=p)  # the subcommand's errors name it: "approxik run: error: ..."
         if options is not None and command in (name, "all"):
             options(p)
     return parser
@@ -126,7 +127,7 @@ def main(argv=None):
             break
     parser = build_parser(argv[0] if argv else None)
     args = parser.parse_args(argv)
-    subparser = parser._subparsers._group_actions[0].choices[args.command]
+    subparser = args._parser
     if args.command == "run":
         if args.workers < 0:
             subparser.error(f"--workers must be >= 0, got {args.workers}")

@@ -61,12 +61,12 @@ def test_every_command_lists_its_exit_codes(make):
 
 
 def test_run_help_lists_problems_spaces_and_exit_codes():
-    parser = cli.build_parser("run")
-    sub = parser._subparsers._group_actions[0].choices["run"]
+    sub = cli.build_parser("run").parse_args(["run", "--problem", "viapoint"])._parser
     text = sub.format_help()
     for word in ("viapoint", "pouring", "cartesian-approx", "130", "--resume"):
         assert word in text, word
-    assert cli.build_parser(None)._subparsers._group_actions[0].choices["run"]._actions[1:] == []
+    with pytest.raises(SystemExit):  # without the command named, its options are not built
+        cli.build_parser(None).parse_args(["run", "--problem", "viapoint"])
 
 
 def _run_args(*extra):
