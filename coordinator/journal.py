@@ -97,27 +97,8 @@ def _frame_at(data, pos):
     return payload, start + length
 
 
-def scan_journal(path):
-    """Read a journal: (records, valid_length, intact_after).
-
-    ``valid_length`` is where the valid prefix ends; ``intact_after`` counts the valid records found after it (0
-    for a clean file or a torn last record, > 0 when a record in the middle is damaged).
-    """
-    records, data, pos = _valid_prefix(path)
-    intact = 0
-    k = data.find(_MAGIC, pos + 1)
-    while k != -1:
-        payload, end = _frame_at(data, k)
-        if payload is not None:
-            intact += 1
-            k = data.find(_MAGIC, end)
-        else:
-            k = data.find(_MAGIC, k + 1)
-    return records, pos, intact
-
-
-def _valid_prefix(path):
-    """(records, file bytes, end of the valid prefix) of a journal file."""
+def _scan(path):
+    """(records of the valid prefix, the file's bytes, end of the valid prefix, valid records after it)."""
     records = []
     with open(path, "rb") as f:
         data = f.read()
@@ -131,7 +112,26 @@ def _valid_prefix(path):
         except Exception:  # a frame with a valid checksum but no record in it: treat as damage
             break
         pos = end
-    return records, data, pos
+    intact = 0
+    k = data.find(_MAGIC, pos + 1)
+    while k != -1:
+        payload, end = _frame_at(data, k)
+        if payload is not None:
+            intact += 1
+            k = data.find(_MAGIC, end)
+        else:
+            k = data.find(_MAGIC, k + 1)
+    return records, data, pos, intact
+
+
+def scan_journal(path):
+    """Read a journal: (records, valid_length, intact_after).
+
+    ``valid_length`` is where the valid prefix ends; ``intact_after`` counts the valid records found after it (0
+    for a clean file or a torn last record, > 0 when a record in the middle is damaged).
+    """
+    records, _, pos, intact = _scan(path)
+    return records, pos, intact
 
 
 def _complete_but_damaged(data, pos):
@@ -151,11 +151,9 @@ def read_journal(path):
     with intact records after it, or a complete last record whose checksum does not match, raises
     :class:`JournalDamaged`.
     """
-    records, pos, intact = scan_journal(path)
+    records, data, pos, intact = _scan(path)
     if intact:
         raise JournalDamaged(path, pos, intact)
-    with open(path, "rb") as f:
-        data = f.read()
     if _complete_but_damaged(data, pos):
         raise JournalDamaged(path, pos, 0, complete_last=True)
     return records, pos
