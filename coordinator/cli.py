@@ -7,28 +7,14 @@ every command's ``--help`` answer at once.
 """
 from __future__ import annotations
 
-import math
 import os
 import sys
 
-from protocol.cli import CommandParser, ExitCode, add_log_argument, exit_codes_epilog, setup_logging
+from protocol.cli import CommandParser, ExitCode, add_log_argument, exit_codes_epilog, finite_float, setup_logging
 
 __all__ = ["build_parser", "main"]
 
-EXIT_OK, EXIT_USAGE, EXIT_INTERRUPTED = ExitCode.OK, ExitCode.USAGE, ExitCode.INTERRUPTED
-
-
-def _threshold(text):
-    """A finite reward threshold (argparse type)."""
-    import argparse
-
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not math.isfinite(value):
-        raise argparse.ArgumentTypeError(f"expected a finite reward threshold, got {text!r}")
-    return value
+EXIT_OK, EXIT_INTERRUPTED = ExitCode.OK, ExitCode.INTERRUPTED
 
 
 def _run_options(run):
@@ -45,7 +31,7 @@ def _report_options(rep):
                      help="an output folder; several: one table and figure of all of them (study.md)")
     rep.add_argument("--out", help="figure path (default: OUTPUT_DIR/learning_curves.png, for several folders "
                                    "study_learning_curves.png in their common parent; an SVG is written too)")
-    rep.add_argument("--threshold", type=_threshold, action="append", dest="thresholds", metavar="REWARD",
+    rep.add_argument("--threshold", type=finite_float, action="append", dest="thresholds", metavar="REWARD",
                      help="reward threshold for 'median episodes to reach' (repeatable; default per problem)")
 
 

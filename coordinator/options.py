@@ -10,14 +10,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import sys
 
 from approxik import SPACES
 from approxik.policies import kernels_compiled
 from approxik.problems import PROBLEMS, definition, warm_up
-from protocol.cli import ExitCode, add_log_argument, setup_logging
+from protocol.cli import ExitCode, add_log_argument, finite_float, setup_logging
 
 from .cmaes import PRESETS
 from .experiment import ExperimentConfig
@@ -51,17 +50,6 @@ def _override(text):
         return key.strip(), value  # a bare string
 
 
-def _finite(text):
-    """A finite float (argparse type): "nan" and "inf" are refused."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not math.isfinite(value):
-        raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
-    return value
-
-
 def add_cma_argument(group):
     """``--cma {reference,pycma}``: the CMA-ES update rules."""
     group.add_argument("--cma", choices=PRESETS, default="reference",
@@ -92,13 +80,13 @@ def add_experiment_arguments(parser, embedded=False):
     g.add_argument("--repair-journal", action="store_true",
                    help="with --resume: if a record in the middle of the journal is damaged, keep a copy of the "
                         "file and continue from the records before the damage")
-    g.add_argument("--failure-reward", type=_finite, default=-1e6,
+    g.add_argument("--failure-reward", type=finite_float, default=-1e6,
                    help="reward of an episode that failed --max-attempts times (default: -1e6)")
     g.add_argument("--max-attempts", type=int, default=3, help="attempts per episode (default: 3)")
     s = parser.add_argument_group("scheduling")
-    s.add_argument("--lease-timeout", type=_finite, default=60.0,
+    s.add_argument("--lease-timeout", type=finite_float, default=60.0,
                    help="seconds before a silent worker's lease is re-queued (default: 60)")
-    s.add_argument("--verify", type=_finite, default=0.0, metavar="FRACTION",
+    s.add_argument("--verify", type=finite_float, default=0.0, metavar="FRACTION",
                    help="share of episodes evaluated again by another worker before they count; a worker whose "
                         "reward differs is no longer trusted (default: 0)")
     s.add_argument("--batch", type=int, default=None,

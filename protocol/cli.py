@@ -7,13 +7,15 @@ Zenoh JSON5 configuration (TLS, authentication, access control, endpoints): its 
 """
 import argparse
 import logging
+import math
 import os
 import re
 import signal
 from enum import IntEnum
 
 __all__ = ["LOG_LEVELS", "STOP_SIGNALS", "ExitCode", "CommandParser", "exit_codes_epilog", "add_zenoh_arguments",
-           "add_log_argument", "check_endpoint", "check_zenoh_arguments", "setup_logging", "install_stop_handlers"]
+           "add_log_argument", "check_endpoint", "check_zenoh_arguments", "finite_float", "setup_logging",
+           "install_stop_handlers"]
 
 #: Accepted values of ``--log-level``.
 LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL")
@@ -60,6 +62,17 @@ class CommandParser(argparse.ArgumentParser):
     def error(self, message):
         """Print ``message`` in one line and exit with :attr:`ExitCode.USAGE`."""
         self.exit(ExitCode.USAGE, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def finite_float(text):
+    """A finite float (an argparse ``type``): "nan", "inf" and what is no number are refused."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
+    return value
 
 
 #: Zenoh link protocols whose address is ``HOST:PORT``, and the others (``PATH`` or a device).

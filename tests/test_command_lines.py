@@ -147,8 +147,10 @@ def test_the_viewer_of_the_installed_rerun_sdk_is_found():
 
 
 def test_finite_type_names_the_value():
+    from protocol.cli import finite_float
+
     with pytest.raises(argparse.ArgumentTypeError, match="finite"):
-        options._finite("nan")
+        finite_float("nan")
 
 
 def test_compare_ik_to_an_unwritable_place_is_one_line(tmp_path, capsys):
