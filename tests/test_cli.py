@@ -146,21 +146,40 @@ def test_a_coordinator_without_workers_says_so_and_a_stop_leaves_the_folder_as_i
     assert not out.exists()  # nothing was evaluated: the same command starts afresh
 
 
-def test_sighup_writes_the_outputs_and_stops_every_child(tmp_path):
-    # closing the terminal of `approxik run`: the outputs are written and no router or worker is left behind
-    out = tmp_path / "hup"
+def _run_with_children(out, records):
+    """``approxik run`` of a long joint-space experiment with 2 workers into ``out``, once its journal holds
+    ``records`` records: (the process, the pids of its children: the router and the workers).
+    """
+    from conftest import wait_for
+    from coordinator.journal import read_journal
+
     cmd = [sys.executable, "-m", "coordinator", "run", "--problem", "viapoint", "--space", "joint", "--runs", "2",
            "--episodes", "2000", "--workers", "2", "--no-progress", "--out", str(out)]
     proc = subprocess.Popen(cmd, cwd=ROOT, env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                             start_new_session=True)
     try:
-        from conftest import wait_for
-        from coordinator.journal import read_journal
-
         journal = out / "checkpoint.journal"
-        assert wait_for(lambda: journal.exists() and len(read_journal(str(journal))[0]) >= 3, timeout=300)
+        assert wait_for(lambda: journal.exists() and len(read_journal(str(journal))[0]) >= records, timeout=300)
         children = _children(proc.pid)
         assert len(children) >= 3, children  # the router and two workers
+    except BaseException:
+        proc.kill()
+        proc.wait()
+        raise
+    return proc, children
+
+
+def _all_gone(pids):
+    from conftest import wait_for
+
+    return wait_for(lambda: not any(_alive(c) for c in pids), timeout=60)
+
+
+def test_sighup_writes_the_outputs_and_stops_every_child(tmp_path):
+    # closing the terminal of `approxik run`: the outputs are written and no router or worker is left behind
+    out = tmp_path / "hup"
+    proc, children = _run_with_children(out, 3)
+    try:
         proc.send_signal(signal.SIGHUP)
         assert proc.wait(120) == 130
     finally:
@@ -170,32 +189,14 @@ def test_sighup_writes_the_outputs_and_stops_every_child(tmp_path):
     import json
 
     assert json.loads((out / "summary.json").read_text())["status"] == "interrupted"
-    from conftest import wait_for
-
-    assert wait_for(lambda: not any(_alive(c) for c in children), timeout=60), [c for c in children if _alive(c)]
+    assert _all_gone(children), [c for c in children if _alive(c)]
 
 
 def test_no_child_outlives_a_killed_run(tmp_path):
-    out = tmp_path / "killed"
-    cmd = [sys.executable, "-m", "coordinator", "run", "--problem", "viapoint", "--space", "joint", "--runs", "2",
-           "--episodes", "2000", "--workers", "2", "--no-progress", "--out", str(out)]
-    proc = subprocess.Popen(cmd, cwd=ROOT, env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                            start_new_session=True)
-    try:
-        from conftest import wait_for
-        from coordinator.journal import read_journal
-
-        journal = out / "checkpoint.journal"
-        assert wait_for(lambda: journal.exists() and len(read_journal(str(journal))[0]) >= 2, timeout=300)
-        children = _children(proc.pid)
-        assert len(children) >= 3, children
-        proc.kill()
-        proc.wait(60)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-    assert wait_for(lambda: not any(_alive(c) for c in children), timeout=60), [c for c in children if _alive(c)]
+    proc, children = _run_with_children(tmp_path / "killed", 2)
+    proc.kill()
+    proc.wait(60)
+    assert _all_gone(children), [c for c in children if _alive(c)]
 
 
 def test_help_of_every_command_answers_without_loading_the_science():

@@ -209,19 +209,31 @@ def test_cli_refuses_a_folder_with_another_experiment(tmp_path):
     assert open(os.path.join(out, "episodes.parquet"), "rb").read() == before
 
 
+def _flip_byte(path, where):
+    """Flip the journal byte at ``where(size)``; returns the damaged file's bytes."""
+    data = bytearray(path.read_bytes())
+    data[where(len(data))] ^= 0xFF
+    path.write_bytes(bytes(data))
+    return bytes(data)
+
+
+def _interrupted_and_full(cfg, tmp_path):
+    """The experiment run to its end in tmp_path/full and stopped after 70 results in tmp_path/part; returns the
+    interrupted run's journal.
+    """
+    run_in_process(cfg, tmp_path / "full")
+    run_in_process(cfg, tmp_path / "part", stop_after=70)
+    return tmp_path / "part" / "checkpoint.journal"
+
+
 def test_damaged_journal_refuses_resume_unless_repaired(tmp_path):
     cfg = small(runs=1, episodes=84, spaces=["joint"])
-    full, _ = run_in_process(cfg, tmp_path / "full")
-    run_in_process(cfg, tmp_path / "part", stop_after=70)
-    path = tmp_path / "part" / "checkpoint.journal"
-    data = bytearray(path.read_bytes())
+    path = _interrupted_and_full(cfg, tmp_path)
     from coordinator.journal import scan_journal
 
     records, end, _ = scan_journal(str(path))
     assert len(records) >= 3
-    data[len(data) // 3] ^= 0xFF  # one flipped byte in a record in the middle
-    path.write_bytes(bytes(data))
-    before = path.read_bytes()
+    before = _flip_byte(path, lambda n: n // 3)  # one flipped byte in a record in the middle
     with pytest.raises(OutputFolderError, match=r"damaged at byte \d+: \d+ intact record"):
         Coordinator(cfg, str(tmp_path / "part"), resume=True, progress=False)
     assert path.read_bytes() == before  # nothing was truncated
@@ -233,13 +245,8 @@ def test_damaged_journal_refuses_resume_unless_repaired(tmp_path):
 
 def test_a_complete_last_record_with_a_bad_checksum_is_damage_not_a_torn_write(tmp_path):
     cfg = small(runs=1, episodes=84, spaces=["joint"])
-    full, _ = run_in_process(cfg, tmp_path / "full")
-    run_in_process(cfg, tmp_path / "part", stop_after=70)
-    path = tmp_path / "part" / "checkpoint.journal"
-    data = bytearray(path.read_bytes())
-    data[-3] ^= 0xFF  # inside the last record's payload: its length is all there
-    path.write_bytes(bytes(data))
-    before = path.read_bytes()
+    path = _interrupted_and_full(cfg, tmp_path)
+    before = _flip_byte(path, lambda n: n - 3)  # inside the last record's payload: its length is all there
     with pytest.raises(OutputFolderError, match="complete but its checksum does not match"):
         Coordinator(cfg, str(tmp_path / "part"), resume=True, progress=False)
     assert path.read_bytes() == before
@@ -252,10 +259,7 @@ def test_repair_never_makes_a_folder_worse(tmp_path):
     cfg = small(runs=1, episodes=84, spaces=["joint"])
     run_in_process(cfg, tmp_path, stop_after=70)
     path = tmp_path / "checkpoint.journal"
-    data = bytearray(path.read_bytes())
-    data[20] ^= 0xFF  # inside the header record
-    path.write_bytes(bytes(data))
-    before = path.read_bytes()
+    before = _flip_byte(path, lambda n: 20)  # inside the header record
     with pytest.raises(OutputFolderError, match="cannot be repaired: its header record"):
         Coordinator(cfg, str(tmp_path), resume=True, progress=False, repair_journal=True)
     assert path.read_bytes() == before  # not cut to 0 bytes
