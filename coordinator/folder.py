@@ -212,10 +212,9 @@ class OutputFolder:
         """
         self.journal.append(record)
         if self.progress is not None and time.monotonic() - self._last_process_record >= self.PROCESS_RECORD_S:
-            self._append_process_record()
+            self._append_process_record(*self.progress())
 
-    def _append_process_record(self):
-        wall, counters, episodes = self.progress()
+    def _append_process_record(self, wall, counters, episodes):
         self.journal.append({"process": self.process_id, "wall_seconds": float(wall), "episodes": int(episodes),
                              "counters": {k: int(v) for k, v in counters.items()}})
         self._last_process_record = time.monotonic()
@@ -235,8 +234,7 @@ class OutputFolder:
         """
         if self.journal is not None:
             if episodes_this_process:  # this process's last word, for the summaries of later ones
-                self.progress = lambda: (wall, counters, episodes_this_process)
-                self._append_process_record()
+                self._append_process_record(wall, counters, episodes_this_process)
             self.journal.close()
         self._write_best(job)
         cols = write_episodes(self.file(EPISODES), self.config, job.generation_records)
