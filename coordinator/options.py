@@ -14,7 +14,6 @@ import os
 import sys
 
 from approxik import SPACES
-from approxik.policies import kernels_compiled
 from approxik.problems import PROBLEMS, definition, warm_up
 from protocol.cli import ExitCode, add_log_argument, finite_float, setup_logging
 
@@ -197,11 +196,8 @@ def prepare(parser, args):
     setup_logging(parser, args.log_level)
     try:
         cfg = experiment_config(args)
-        if not kernels_compiled():
-            say(f"{parser.prog}: first run: compiling the numerical kernels (about a minute on 2 cores, once per "
-                "installation)", sys.stderr)
         # compiled (or loaded) here, once, before the workers start: they then load them from the cache
-        warm_up(spaces=cfg.spaces)
+        warm_up(spaces=cfg.spaces, notice=lambda text: say(f"{parser.prog}: {text}", sys.stderr))
         return cfg, make_coordinator(args, cfg)
     except (ValueError, OutputFolderError, OSError) as exc:  # OSError: e.g. --out not writable
         raise SystemExit(fail(parser, exc))

@@ -181,3 +181,14 @@ def test_pybullet_s_banner_is_not_printed():
                           "print(_import_pybullet().DIRECT)"], cwd=ROOT, env=_env(), capture_output=True, text=True,
                          timeout=300)
     assert res.returncode == 0 and res.stdout.strip() == "2" and "pybullet build time" not in res.stderr, res.stderr
+
+
+def test_warm_up_says_so_before_it_compiles(monkeypatch):
+    from approxik import policies, problems
+
+    told = []
+    problems.warm_up(spaces=["joint"], notice=told.append)
+    assert told == []  # compiled already: nothing to say
+    monkeypatch.setattr(policies, "kernels_compiled", lambda: False)
+    problems.warm_up(spaces=["joint"], notice=told.append)
+    assert len(told) == 1 and told[0].startswith("first run: compiling the numerical kernels")

@@ -399,12 +399,8 @@ def warm_up(prog="approxik-worker", out=sys.stderr):
     lease waits for a compilation.
     """
     import approxik.problems
-    from approxik.policies import kernels_compiled
 
-    if not kernels_compiled():
-        print(f"{prog}: first run: compiling the numerical kernels (about a minute on 2 cores, once per "
-              "installation)", file=out, flush=True)
-    approxik.problems.warm_up()
+    approxik.problems.warm_up(notice=lambda text: print(f"{prog}: {text}", file=out, flush=True))
 
 
 def main(argv=None):

@@ -212,11 +212,14 @@ def check_problem(name: str, space: str, **overrides) -> dict:
     return _validate(_spec_with(name, space, overrides))
 
 
-def warm_up(name: str | None = None, spaces=SPACES) -> None:
+def warm_up(name: str | None = None, spaces=SPACES, notice=None) -> None:
     """Compile the episode kernels of ``spaces`` (on a first run, about a minute) or load them from numba's cache:
     one episode of problem ``name`` (default: the first registered, a kinematic one) with its initial weights in
-    every space. Afterwards a first task runs as fast as any other.
+    every space. Afterwards a first task runs as fast as any other. ``notice(text)``, if given, is told before a
+    compilation starts.
     """
+    if notice is not None and not policies.kernels_compiled():
+        notice("first run: compiling the numerical kernels (about a minute on 2 cores, once per installation)")
     for space in spaces:
         problem = make_problem(name or PROBLEMS[0], space)
         problem.evaluate(problem.initial_weights)
