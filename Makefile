@@ -3,7 +3,7 @@ PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 
-.PHONY: run test test-unit test-nojit test-compose lint bench install install-latest lock clean
+.PHONY: run test test-unit test-nojit test-compose test-faults lint bench install install-latest lock clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -43,7 +43,12 @@ run: install
 		--out out/$(PROBLEM)-$(RUNS)x$(EPISODES) --resume-if-present
 
 test: install
-	OPENBLAS_NUM_THREADS=1 $(BIN)/python -m pytest -q -m "not compose"
+	OPENBLAS_NUM_THREADS=1 $(BIN)/python -m pytest -q -m "not compose and not faults"
+
+# The fault suite: router restarts, frozen processes, a partition, kills, a poison episode, a straggler (about
+# 5 minutes; tests/test_faults.py)
+test-faults: install
+	OPENBLAS_NUM_THREADS=1 $(BIN)/python -m pytest -q -m faults
 
 # docker compose as the README runs it: needs root or a Docker engine (started, or installed from Debian's docker.io,
 # when missing); builds the image (5-10 minutes the first time)

@@ -162,7 +162,8 @@ class Engine:
         self.observers = list(observers)
         self.counters = {"accepted": 0, "duplicates": 0, "retries": 0, "failed": 0, "malformed": 0,
                          "lost_leases": 0, "stale": 0, "rejected": 0, "requeued_lost": 0, "handler_errors": 0,
-                         "verified": 0, "mismatches": 0, "untrusted_results": 0}
+                         "verified": 0, "mismatches": 0, "untrusted_results": 0, "isolated": 0,
+                         "speculated": 0, "refunded": 0, "freezes": 0}
         self.live_workers = set()
         self.untrusted = set()
         self._warned = {}
@@ -229,9 +230,12 @@ class Engine:
                            "/".join(map(str, outcome.key)), outcome.result.worker)
         elif outcome.status == OutcomeStatus.REQUEUED:
             self.counters["requeued_lost"] += 1
+        elif outcome.status == OutcomeStatus.ISOLATED:
+            self.counters["isolated"] += 1
         elif outcome.status == OutcomeStatus.RETRY:
             self.counters["retries"] += 1
-            log.warning("task %s will be retried: %s", "/".join(map(str, outcome.key)), outcome.errors[-1])
+            log.warning("task %s: attempt %d failed (%s)", "/".join(map(str, outcome.key)), outcome.attempts,
+                        outcome.errors[-1])
         elif outcome.status == OutcomeStatus.FAILED:
             self.counters["failed"] += 1
             failure_reward = self.job.config.failure_reward
@@ -270,7 +274,8 @@ class Engine:
         if outcomes:
             self.counters["lost_leases"] += 1
             self.warn_once("lost", "a lease was lost (worker gone, expired or no longer trusted): %d task(s) "
-                           "re-queued; lost leases do not count as attempts", len(outcomes))
+                           "re-queued; a lost lease counts as an attempt only for a task evaluated alone",
+                           len(outcomes))
         for outcome in outcomes:
             self._apply(outcome)
 

@@ -1,20 +1,39 @@
-"""Work distribution by pull with leases: a queue of tasks, leases with deadlines, retries and deduplication.
+"""Work distribution by pull with leases: a queue of tasks, leases with deadlines, exact blame, stragglers.
 
 Pure bookkeeping without I/O or clocks of its own (every call gets ``now``), so it is tested directly.
 
-* ``lease(worker, ...)`` hands the oldest queued tasks to a free worker until a deadline (never later than
+* ``lease(worker, ...)`` hands the oldest queued tasks to a worker until a deadline (never later than
   ``lease_timeout``), with an unguessable token.
 * ``complete(result, ok, lease_id, token)`` accepts the first result for a task key (space, run, generation, index)
-  from the holder of a lease that contains it (the current lease, or an earlier one that was lost while the task is
+  from the holder of a lease that contains it (a current lease, or an earlier one that was lost while the task is
   still outstanding); results without that lease's token are rejected; duplicates and results for tasks that are
   not outstanding are dropped and counted.
-* ``worker_gone(worker)`` (liveliness DELETE) and ``expire(now)`` (a frozen or partitioned worker) put the tasks of
-  those leases back at the front of the queue.
-* Attempts are evaluation failures: an error result for the task, or the death of a worker while the task was the
-  one it was executing (the first unfinished task of its oldest lease). A task that fails ``max_attempts`` times is
-  finalised as failed; the caller gives it a finite penalty reward. Infrastructure losses (expired leases, the other
-  tasks of a vanished worker, router restarts, partitions) re-queue a task without counting an attempt, up to the
-  separate cap ``max_losses``.
+* ``worker_gone(worker, now)`` (liveliness DELETE) and ``expire(now)`` (a lease past its deadline) put the tasks
+  of those leases back in the queue.
+
+What counts as an attempt (an evaluation failure):
+
+1. An error result from the lease holder.
+2. The death of a worker while it evaluated the task *alone*. A worker that dies holding ordinary leases (several
+   tasks, perhaps a prefetched lease, perhaps results still in flight) says nothing about which task killed it, so
+   its tasks are charged nothing: they become *suspects*, each handed out later in a lease of its own (an
+   *isolated* lease) to a worker that holds no other lease, preferably one that has already delivered results (a
+   brand-new worker that is killed while loading its kernels would otherwise take the blame). Only a death, or a
+   deadline passed, while a worker holds nothing but one isolated task charges that task.
+3. Nothing else. Deaths of different workers within :attr:`Scheduler.DEATH_WINDOW_S` of each other are one event
+   of the infrastructure (a router restart, a partition, a pre-empted host, a frozen coordinator), unless the later
+   one died evaluating alone a suspect it took after the earlier death: they isolate nothing, and strikes charged
+   by the earlier ones are refunded. Suspects are handed out only :attr:`Scheduler.SETTLE_S` after the death that
+   made them, so that the losses of one event arrive before any of them is evaluated alone. Callers that know a
+   loss is the infrastructure's (the coordinator noticed that it was frozen) say so with ``infrastructure=True``.
+
+A task that reaches ``max_attempts`` through a death is failed only when the lease of that death would have expired,
+so that a worker that was frozen or cut off, not dead, can still deliver it. Other losses re-queue without counting,
+up to the separate cap ``max_losses``.
+
+When the queue is empty, a worker that asks for work gets copies of the last tasks of another worker's lease that
+is overdue (taking more than twice its predicted time) or that it would finish well before that holder's predicted
+end (a *speculative* lease): the first result wins, the other is a duplicate, and the results do not change.
 """
 from __future__ import annotations
 
@@ -26,7 +45,7 @@ from dataclasses import dataclass, field
 
 from protocol import new_token
 
-__all__ = ["Scheduler", "LeaseRecord", "Outcome", "OutcomeStatus"]
+__all__ = ["Scheduler", "LeaseRecord", "LeaseKind", "Outcome", "OutcomeStatus"]
 
 
 class OutcomeStatus(enum.StrEnum):
@@ -37,14 +56,25 @@ class OutcomeStatus(enum.StrEnum):
     REJECTED = "rejected"  # not from a holder of the task's lease
     RETRY = "retry"  # an attempt failed; queued again
     REQUEUED = "requeued"  # lost without counting an attempt; queued again
+    ISOLATED = "isolated"  # lost with a worker that died; queued to be evaluated alone, without counting
     FAILED = "failed"  # no attempts left
     STALE = "stale"  # for another experiment (the engine's verdict) or a lease this coordinator never issued
 
 
+class LeaseKind(enum.StrEnum):
+    """What a lease is for."""
+
+    NORMAL = "normal"
+    ISOLATED = "isolated"  # one suspect task for a worker that holds no other lease
+    SPECULATIVE = "speculative"  # copies of the last tasks of a straggler's lease
+
+
 @dataclass
 class LeaseRecord:
-    """A lease: its id, holder, the keys it still holds (a dict used as an ordered set: in lease order, removal
-    in constant time), its deadline (monotonic seconds) and token.
+    """A lease: its id, holder, the keys it still holds (a dict used as an ordered set: in lease order, removal in
+    constant time), its deadline (monotonic seconds), token and kind; when it was granted and when its holder
+    should be done with it by its own reported speed (``expected_end``, monotonic seconds); the keys it held when
+    it was lost (for late results).
     """
 
     lease_id: int
@@ -52,6 +82,10 @@ class LeaseRecord:
     keys: dict
     deadline: float
     token: str = ""
+    kind: LeaseKind = LeaseKind.NORMAL
+    issued: float = 0.0
+    expected_end: float = 0.0
+    lost_keys: frozenset = frozenset()
 
 
 @dataclass
@@ -59,19 +93,21 @@ class _TaskState:
     task: object
     exclude: frozenset = frozenset()  # workers that may not get this task (a verification must go elsewhere)
     handouts: int = 0
-    failures: int = 0  # error results and worker deaths while evaluating it
-    losses: int = 0  # leases lost for other reasons
-    lease_id: int | None = None
+    failures: int = 0  # error results
+    losses: int = 0  # leases lost without blame
+    leases: set = field(default_factory=set)  # ids of the active leases holding it (two while speculated)
     errors: list = field(default_factory=list)
+    killers: list = field(default_factory=list)  # workers that died (or hung) while evaluating it alone
+    suspect: bool = False  # waits for an isolated lease
+    queued_at: float = 0.0  # when it was last queued (monotonic seconds)
+    cause: tuple | None = None  # (worker, time) of the death that made it a suspect
 
 
 @dataclass
 class Outcome:
     """What ``complete``/``worker_gone``/``expire`` decided for one task.
 
-    ``status``: "accepted", "duplicate", "rejected" (not from the lease's holder), "retry" (an attempt failed,
-    queued again), "requeued" (lost without counting an attempt) or "failed" (no attempts left). ``attempts`` is
-    the number of hand-outs of the task.
+    ``status``: one of :class:`OutcomeStatus`. ``attempts`` is the number of hand-outs of the task.
     """
 
     key: tuple
@@ -88,7 +124,7 @@ class Scheduler:
     Parameters
     ----------
     max_attempts : int, optional (default: 3)
-        Evaluation failures (error results, deaths of the evaluating worker) before a task is failed.
+        Evaluation failures (error results, deaths of a worker evaluating the task alone) before a task is failed.
     lease_timeout : float, optional (default: 60.0)
         Lease duration [s]: a worker that has not answered by then is taken as lost. A lease never carries more
         predicted work than a fifth of it.
@@ -103,14 +139,26 @@ class Scheduler:
     batch_size : int, optional
         A fixed number of tasks per lease instead of the adaptive rule (still capped by the lease timeout).
     max_losses : int, optional (default: 100)
-        Infrastructure losses of one task (expired leases, vanished workers) before it is failed.
+        Losses of one task without blame (expired leases, vanished workers) before it is failed.
+    speculate : bool, optional (default: True)
+        Hand copies of a straggler's tasks to idle workers.
     """
 
     #: Lost leases remembered so that their holder's late results are still accepted.
     RETIRED_LEASES = 4096
+    #: Deaths of different workers closer than this [s] (holding leases granted before the first) are one event.
+    DEATH_WINDOW_S = 3.0
+    #: A suspect waits this long [s] for a worker that has delivered results before a new worker may take it.
+    YOUNG_WAIT_S = 5.0
+    #: Suspects of a death are handed out only this long [s] after it: the losses of one infrastructure event (a
+    #: router's sessions all closing) arrive within milliseconds, and a worker whose lease request was waiting
+    #: must not take a suspect in between and then be charged with the event.
+    SETTLE_S = 1.0
+    #: Messaging allowance [s] when predicting whether a copy of a lease would finish first.
+    SPECULATE_SLACK_S = 0.1
 
     def __init__(self, max_attempts=3, lease_timeout=60.0, target_lease_seconds=0.3, batch_size=None,
-                 max_losses=100, min_lease_seconds=0.02):
+                 max_losses=100, min_lease_seconds=0.02, speculate=True):
         self.max_attempts = int(max_attempts)
         self.lease_timeout = float(lease_timeout)
         if not (math.isfinite(self.lease_timeout) and self.lease_timeout > 0):
@@ -121,10 +169,17 @@ class Scheduler:
             raise ValueError(f"Expected a finite min_lease_seconds >= 0, got {min_lease_seconds!r}")
         self.batch_size = None if batch_size is None else int(batch_size)
         self.max_losses = int(max_losses)
-        self._queue = deque()  # keys, oldest first
+        self.speculate = bool(speculate)
+        self._queue = deque()  # keys of ordinary queued tasks, oldest first
+        self._suspects = deque()  # keys of tasks waiting for an isolated lease
         self._tasks = OrderedDict()  # key -> _TaskState for every outstanding task
-        self._leases = {}  # lease_id -> LeaseRecord
+        self._leases = {}  # lease_id -> LeaseRecord, in grant order
+        self._by_worker = {}  # worker -> {lease_id: None} of its active leases, in grant order
         self._retired = OrderedDict()  # lease_id -> LeaseRecord of lost leases (bounded)
+        self._condemned = {}  # key -> time at which the task is failed unless a result comes first
+        self._deaths = deque()  # (time, worker) of recent deaths
+        self._strikes = deque()  # (time, worker, key) of recent charges for deaths
+        self._delivered = {}  # worker -> results accepted from its leases (bounded like the retired leases)
         # lease ids start at a random point of their 63-bit range, so that results for the leases of another
         # coordinator (the one before a resume) are told apart from forged ones: they name ids never issued here
         self._first_lease = self._next_lease = 1 + secrets.randbelow(2**40) * 2**20
@@ -132,6 +187,9 @@ class Scheduler:
         self.duplicates = 0
         self.requeued = 0
         self.rejected = 0
+        self.isolated = 0  # tasks made suspects
+        self.speculated = 0  # task copies handed out
+        self.refunded = 0  # strikes taken back (the death was part of an infrastructure event)
         self._excluding = 0  # outstanding tasks with an exclusion
 
     # -- queue --------------------------------------------------------------------------------------------------
@@ -151,37 +209,53 @@ class Scheduler:
             else:
                 self._queue.append(t.key)
 
+    def _forget(self, key, queued=True):
+        """Remove an outstanding task from every table (and from the queues, unless ``queued`` is False: it is
+        known to be leased); returns its state.
+        """
+        st = self._tasks.pop(key)
+        if st.exclude:
+            self._excluding -= 1
+        if queued:
+            queue = self._suspects if st.suspect else self._queue
+            if key in queue:
+                queue.remove(key)
+        self._condemned.pop(key, None)
+        return st
+
     def take_excluded(self, worker):
         """Remove and return a queued task that ``worker`` may not get (for the caller to evaluate itself when no
         other worker is there), or None.
         """
-        for key in list(self._queue):
+        for key in list(self._queue) + list(self._suspects):
             st = self._tasks[key]
             if worker in st.exclude:
-                self._queue.remove(key)
-                del self._tasks[key]
-                self._excluding -= 1
-                return st.task
+                return self._forget(key).task
         return None
 
     def eligible(self, worker):
-        """Whether any queued task may be leased to ``worker``."""
+        """Whether any queued task may be leased to ``worker`` (exclusions only; see :meth:`lease`)."""
         if not self._excluding:
-            return bool(self._queue)
-        return any(worker not in self._tasks[k].exclude for k in self._queue)
+            return bool(self._queue or self._suspects)
+        return any(worker not in self._tasks[k].exclude for q in (self._queue, self._suspects) for k in q)
 
     def has(self, key):
-        """Whether the task ``key`` is outstanding (queued or leased)."""
+        """Whether the task ``key`` is outstanding (queued, leased or about to be failed)."""
         return key in self._tasks
 
     @property
     def queued(self):
-        """Number of tasks waiting for a worker."""
-        return len(self._queue)
+        """Number of tasks waiting for a worker (suspects included)."""
+        return len(self._queue) + len(self._suspects)
+
+    @property
+    def suspects(self):
+        """Number of tasks waiting for an isolated lease."""
+        return len(self._suspects)
 
     @property
     def outstanding(self):
-        """Number of tasks not yet completed (queued or leased)."""
+        """Number of tasks not yet completed (queued, leased or about to be failed)."""
         return len(self._tasks)
 
     @property
@@ -191,9 +265,7 @@ class Scheduler:
 
     def batch_for(self, max_tasks, seconds_per_task, n_workers):
         """How many tasks to put in a lease for a worker (reported speeds are clamped to [0, lease_timeout])."""
-        if math.isnan(seconds_per_task) or seconds_per_task < 0:
-            seconds_per_task = 0.0  # unknown
-        seconds_per_task = min(seconds_per_task, self.lease_timeout)  # inf: as slow as a lease allows
+        seconds_per_task = self._speed(seconds_per_task)
         max_tasks = max(1, int(max_tasks))
         # a lease must be done well within its deadline
         fit = int(min(0.2 * self.lease_timeout / seconds_per_task, max_tasks)) if seconds_per_task > 0 else max_tasks
@@ -210,56 +282,152 @@ class Scheduler:
             share = max(share, int(min(self.min_lease_seconds / seconds_per_task, 1 << 20)))
         return max(1, min(n, max_tasks, share, fit))
 
-    def lease(self, worker, max_tasks, seconds_per_task, n_workers, now):
-        """Lease queued tasks to ``worker``; returns (lease_id, deadline_s, tasks, token) or None when nothing is
-        queued.
+    def _speed(self, seconds_per_task):
+        """A reported time per task clamped to [0, lease_timeout] (0: unknown)."""
+        if math.isnan(seconds_per_task) or seconds_per_task < 0:
+            return 0.0
+        return min(seconds_per_task, self.lease_timeout)  # inf: as slow as a lease allows
 
-        Every task's ``attempt`` is set to its hand-out count (1 for the first).
+    # -- leases -------------------------------------------------------------------------------------------------
+    def lease(self, worker, max_tasks, seconds_per_task, n_workers, now):
+        """Lease tasks to ``worker``; returns (lease_id, deadline_s, tasks, token) or None when there is nothing
+        for it now.
+
+        In this order: one suspect (only to a worker holding no lease; a worker holding an isolated lease gets
+        nothing else until it answers), ordinary queued tasks, copies of a straggler's tasks. Every task's
+        ``attempt`` is set to its hand-out count (1 for the first).
         """
-        if not self._queue or not self.eligible(worker):
-            return None
-        n = self.batch_for(max_tasks, seconds_per_task, n_workers)
-        lease_id = self._next_lease
-        self._next_lease += 1
-        keys, tasks = [], []
-        skipped = []
-        while self._queue and len(keys) < n:
-            key = self._queue.popleft()
+        held = self._by_worker.get(worker, {})
+        if any(self._leases[lid].kind == LeaseKind.ISOLATED for lid in held):
+            return None  # its death must name one task
+        if not held and self._suspects:
+            key = self._pick_suspect(worker, now)
+            if key is not None:
+                return self._grant(worker, [key], LeaseKind.ISOLATED, seconds_per_task, now)
+        if self._queue and self.eligible(worker):
+            keys = self._take_queued(worker, self.batch_for(max_tasks, seconds_per_task, n_workers))
+            if keys:
+                return self._grant(worker, keys, LeaseKind.NORMAL, seconds_per_task, now)
+        if self.speculate and not self._queue:
+            return self._speculate(worker, max_tasks, seconds_per_task, now)
+        return None
+
+    def _pick_suspect(self, worker, now):
+        warm = self._delivered.get(worker, 0) > 0
+        for key in self._suspects:
             st = self._tasks[key]
             if worker in st.exclude:
+                continue
+            if st.cause is not None and now - st.cause[1] < self.SETTLE_S:
+                continue
+            waited = now - st.queued_at >= self.YOUNG_WAIT_S
+            if (warm or waited) and (worker not in st.killers or waited):
+                self._suspects.remove(key)
+                return key
+        return None
+
+    def _take_queued(self, worker, n):
+        keys, skipped = [], []
+        while self._queue and len(keys) < n:
+            key = self._queue.popleft()
+            if worker in self._tasks[key].exclude:
                 skipped.append(key)
                 continue
-            st.handouts += 1
-            st.lease_id = lease_id
-            st.task.attempt = st.handouts
             keys.append(key)
-            tasks.append(st.task)
         self._queue.extendleft(reversed(skipped))  # they keep their place for the other workers
+        return keys
+
+    def _busy_until(self, worker, now):
+        """When ``worker`` should be done with the leases it holds, by its reported speed (monotonic seconds)."""
+        return max([now] + [self._leases[lid].expected_end for lid in self._by_worker.get(worker, ())])
+
+    def _grant(self, worker, keys, kind, seconds_per_task, now, count=True):
+        lease_id = self._next_lease
+        self._next_lease += 1
+        tasks = []
+        for key in keys:
+            st = self._tasks[key]
+            if count:
+                st.handouts += 1
+            st.leases.add(lease_id)
+            st.suspect = False
+            st.task.attempt = st.handouts
+            tasks.append(st.task)
+        start = self._busy_until(worker, now)
         token = new_token()
-        self._leases[lease_id] = LeaseRecord(lease_id, worker, dict.fromkeys(keys), now + self.lease_timeout, token)
+        self._leases[lease_id] = LeaseRecord(lease_id, worker, dict.fromkeys(keys), now + self.lease_timeout, token,
+                                             kind, now, start + len(keys) * self._speed(seconds_per_task))
+        self._by_worker.setdefault(worker, {})[lease_id] = None
         return lease_id, self.lease_timeout, tasks, token
 
+    def _speculate(self, worker, max_tasks, seconds_per_task, now):
+        """A lease of copies of the last tasks of another worker's lease that this worker would finish first."""
+        speed = self._speed(seconds_per_task)
+        if speed <= 0:
+            return None  # a worker of unknown speed may be slower than the holder
+        start = self._busy_until(worker, now)
+        n_max = max(1, min(int(max_tasks), int(min(self.target_lease_seconds / speed, 1 << 20))))
+        for rec in self._leases.values():
+            if rec.worker == worker or rec.kind != LeaseKind.NORMAL:
+                continue
+            n = min(len(rec.keys), n_max)
+            overdue = now > rec.expected_end + max(self.SPECULATE_SLACK_S, rec.expected_end - rec.issued)
+            sooner = start + 2.0 * n * speed + self.SPECULATE_SLACK_S < rec.expected_end
+            if not (overdue or sooner):
+                continue
+            keys = []
+            for k in reversed(rec.keys):  # the holder reaches its last tasks last
+                st = self._tasks[k]
+                if len(st.leases) == 1 and worker not in st.exclude:
+                    keys.append(k)
+                    if len(keys) == n:
+                        break
+            if keys:
+                keys.reverse()
+                self.speculated += len(keys)
+                return self._grant(worker, keys, LeaseKind.SPECULATIVE, seconds_per_task, now, count=False)
+        return None
+
     # -- results ------------------------------------------------------------------------------------------------
+    def _drop_claim(self, key, lease_id):
+        """Take ``key`` out of active lease ``lease_id`` (deleting the lease when it holds nothing more)."""
+        rec = self._leases.get(lease_id)
+        if rec is None:
+            return
+        rec.keys.pop(key, None)
+        self._tasks[key].leases.discard(lease_id)
+        if not rec.keys:
+            self._end_lease(rec)
+
+    def _end_lease(self, rec):
+        self._leases.pop(rec.lease_id, None)
+        mine = self._by_worker.get(rec.worker)
+        if mine is not None:
+            mine.pop(rec.lease_id, None)
+            if not mine:
+                del self._by_worker[rec.worker]
+
     def _release(self, key):
-        st = self._tasks[key]
-        rec = self._leases.get(st.lease_id)
-        if rec is not None:
-            rec.keys.pop(key, None)
-            if not rec.keys:
-                del self._leases[rec.lease_id]
-        st.lease_id = None
-        return st
+        """Take ``key`` out of every active lease."""
+        for lid in list(self._tasks[key].leases):
+            self._drop_claim(key, lid)
 
     def issued(self, lease_id):
         """Whether this scheduler handed out lease ``lease_id`` (else it is another coordinator's, or made up)."""
         return self._first_lease <= lease_id < self._next_lease
 
-    def holds(self, key, lease_id, token):
-        """Whether ``(lease_id, token)`` is a lease that contains task ``key``: the task's current lease, or a lost
-        earlier lease of it (whose holder may still deliver).
-        """
+    def _lease_record(self, lease_id, token):
         rec = self._leases.get(lease_id) or self._retired.get(lease_id)
         if rec is None or not token or rec.token != token:
+            return None
+        return rec
+
+    def holds(self, key, lease_id, token):
+        """Whether ``(lease_id, token)`` is a lease that contains task ``key``: one of its active leases, or a lost
+        earlier lease of it (whose holder may still deliver).
+        """
+        rec = self._lease_record(lease_id, token)
+        if rec is None:
             return False
         return key in rec.keys or (rec.lease_id in self._retired and key in rec.lost_keys)
 
@@ -293,93 +461,177 @@ class Scheduler:
         if not self.holds(key, lease_id, token):
             self.rejected += 1
             return Outcome(key, OutcomeStatus.REJECTED, result, attempts=st.handouts)
-        if st.lease_id is None and key in self._queue:
-            # a late answer from an earlier, lost lease: still the first result, so take it
-            self._queue.remove(key)
+        holder = self._lease_record(lease_id, token).worker
         if ok:
+            leased = bool(st.leases)
             self._release(key)
-            del self._tasks[key]
-            if st.exclude:
-                self._excluding -= 1
+            # a late answer from a lost lease is still the first result: the task leaves the queue
+            self._forget(key, queued=not leased)
+            self._delivered[holder] = self._delivered.get(holder, 0) + 1
+            if len(self._delivered) > self.RETIRED_LEASES:
+                self._delivered.pop(next(iter(self._delivered)))
             return Outcome(key, OutcomeStatus.ACCEPTED, result, attempts=st.handouts, task=st.task)
         st.errors.append(result.error)
         st.failures += 1
-        return self._retry_or_fail(key)
+        self._drop_claim(key, lease_id)
+        if st.leases:  # a copy is still being evaluated elsewhere: its result may yet count
+            if st.failures + len(st.killers) < self.max_attempts:
+                return Outcome(key, OutcomeStatus.RETRY, None, list(st.errors), st.handouts)
+            self._release(key)
+        return self._retry_or_fail(key, OutcomeStatus.RETRY, now=None)
 
-    def _retry_or_fail(self, key, counted=True):
-        st = self._release(key)
-        if st.failures >= self.max_attempts or st.losses >= self.max_losses:
-            del self._tasks[key]
-            if st.exclude:
-                self._excluding -= 1
-            if key in self._queue:
-                self._queue.remove(key)
+    def _retry_or_fail(self, key, status, now, suspect=False, cause=None):
+        """Queue ``key`` again (at the front of the ordinary or the suspect queue) or fail it; ``key`` is held by
+        no active lease.
+        """
+        st = self._tasks[key]
+        if st.failures + len(st.killers) >= self.max_attempts or st.losses >= self.max_losses:
+            self._forget(key)
             return Outcome(key, OutcomeStatus.FAILED, None, list(st.errors), st.handouts)
-        if key not in self._queue:
-            self._queue.appendleft(key)
-            self.requeued += 1
-        status = OutcomeStatus.RETRY if counted else OutcomeStatus.REQUEUED
+        self._enqueue_front([key], suspect, now, cause)
         return Outcome(key, status, None, list(st.errors), st.handouts)
 
-    def _retire(self, rec, lost_keys):
-        rec.lost_keys = set(lost_keys)
+    def _enqueue_front(self, keys, suspect, now, cause=None):
+        for key in keys:
+            st = self._tasks[key]
+            queue = self._suspects if st.suspect else self._queue
+            if key in queue:
+                queue.remove(key)
+            st.suspect, st.cause = suspect, cause
+            if now is not None:
+                st.queued_at = now
+        (self._suspects if suspect else self._queue).extendleft(reversed(keys))
+        self.requeued += len(keys)
+        if suspect:
+            self.isolated += len(keys)
+
+    # -- losses -------------------------------------------------------------------------------------------------
+    def _retire(self, rec, keys):
+        rec.lost_keys = frozenset(keys)
         self._retired[rec.lease_id] = rec
         while len(self._retired) > self.RETIRED_LEASES:
             self._retired.popitem(last=False)
 
-    def _lose(self, lease_ids, reason, executing=None):
-        """Re-queue the outstanding tasks of these leases; the task in ``executing`` counts as a failure."""
-        per_lease = {}
-        for lid in sorted(lease_ids, reverse=True):  # the oldest lease's tasks end up at the very front
+    def _lose(self, lease_ids, mode, now, reason):
+        """Take back these leases' tasks. ``mode``: "death" (the holder died alone), "hang" (deadline passed),
+        or "plain" (no blame, no isolation: infrastructure, revocation).
+        """
+        outcomes, ordinary, suspects = [], [], []
+        for lid in sorted(lease_ids):
             rec = self._leases.get(lid)
             if rec is None:
                 continue
-            lease_outcomes = []
-            lost = []
-            for key in list(reversed(rec.keys)):  # re-queued at the front, in their original order
+            held = list(rec.keys)
+            self._end_lease(rec)
+            self._retire(rec, held)
+            for key in held:
                 st = self._tasks.get(key)
-                if st is None or st.lease_id != lid:
+                if st is None:
                     continue
-                lost.append(key)
-                if key == executing:
-                    st.failures += 1
-                    st.errors.append(f"{reason} while evaluating it")
-                    lease_outcomes.append(self._retry_or_fail(key))
+                st.leases.discard(lid)
+                if st.leases:
+                    continue  # a copy is still being evaluated elsewhere
+                if rec.kind == LeaseKind.ISOLATED and mode != "plain":
+                    outcomes.append(self._strike(key, rec, now, reason))
+                    continue
+                st.losses += 1
+                if st.losses >= self.max_losses:
+                    st.errors.append(f"lost {st.losses} times ({reason})")
+                    self._forget(key)
+                    outcomes.append(Outcome(key, OutcomeStatus.FAILED, None, list(st.errors), st.handouts))
+                elif mode == "plain":
+                    ordinary.append(key)
+                    outcomes.append(Outcome(key, OutcomeStatus.REQUEUED, None, list(st.errors), st.handouts))
                 else:
-                    st.losses += 1
-                    if st.losses >= self.max_losses:
-                        st.errors.append(f"lost {st.losses} times ({reason})")
-                    lease_outcomes.append(self._retry_or_fail(key, counted=False))
-            per_lease[lid] = list(reversed(lease_outcomes))
-            self._leases.pop(lid, None)
-            self._retire(rec, lost)
-        return [o for lid in sorted(per_lease) for o in per_lease[lid]]
+                    suspects.append(key)
+                    outcomes.append(Outcome(key, OutcomeStatus.ISOLATED, None, list(st.errors), st.handouts))
+        self._enqueue_front(ordinary, False, now)
+        self._enqueue_front(suspects, True, now, (rec.worker, now) if suspects and mode == "death" else None)
+        return outcomes
 
-    def worker_gone(self, worker):
-        """The worker's liveliness token disappeared: re-queue its leased tasks at once.
+    def _strike(self, key, rec, now, reason):
+        """Charge ``key`` with the loss of the isolated lease ``rec``."""
+        st = self._tasks[key]
+        st.killers.append(rec.worker)
+        st.errors.append(f"{reason} while evaluating it alone")
+        self._strikes.append((now, rec.worker, key))
+        if st.failures + len(st.killers) >= self.max_attempts:
+            # failed when the lease would have expired (a hang: one lease timeout later), unless its holder was only
+            # frozen or cut off and still delivers
+            self._condemned[key] = max(rec.deadline, now) if rec.deadline > now else now + self.lease_timeout
+            return Outcome(key, OutcomeStatus.RETRY, None, list(st.errors), st.handouts)
+        self._enqueue_front([key], True, now, (rec.worker, now))
+        return Outcome(key, OutcomeStatus.RETRY, None, list(st.errors), st.handouts)
 
-        The first unfinished task of its oldest lease is the one it was evaluating: that counts as an attempt.
+    def _prune(self, now):
+        while self._deaths and now - self._deaths[0][0] > self.DEATH_WINDOW_S:
+            self._deaths.popleft()
+        while self._strikes and now - self._strikes[0][0] > self.DEATH_WINDOW_S:
+            self._strikes.popleft()
+
+    def _refund(self, workers, now):
+        """The recent deaths of ``workers`` were the infrastructure's: take back their strikes and isolations."""
+        outcomes = []
+        for t, w, key in list(self._strikes):
+            st = self._tasks.get(key)
+            if w not in workers or st is None or w not in st.killers:
+                continue
+            self._strikes.remove((t, w, key))
+            i = st.killers.index(w)
+            del st.killers[i]
+            self.refunded += 1
+            if key in self._condemned:
+                del self._condemned[key]
+                self._enqueue_front([key], False, now)
+                outcomes.append(Outcome(key, OutcomeStatus.REQUEUED, None, list(st.errors), st.handouts))
+        cleared = [k for k in self._suspects if (c := self._tasks[k].cause) is not None and c[0] in workers
+                   and now - c[1] <= self.DEATH_WINDOW_S]
+        if cleared:
+            self._enqueue_front(cleared, False, now)
+        return outcomes
+
+    def worker_gone(self, worker, now, infrastructure=False):
+        """The worker's liveliness token disappeared at ``now``: take its leases back at once.
+
+        A death while it held an isolated lease charges that task, its other tasks become suspects, unless other
+        workers died within :attr:`DEATH_WINDOW_S` before (then those deaths and this one charge and isolate
+        nothing: an infrastructure event), which does not hold for a worker that took its suspect after them.
         """
-        lids = sorted(lid for lid, rec in self._leases.items() if rec.worker == worker)
-        executing = None
-        if lids:
-            keys = [k for k in self._leases[lids[0]].keys if k in self._tasks]
-            executing = keys[0] if keys else None
-        return self._lose(lids, f"worker {worker} disappeared", executing)
+        self._prune(now)
+        lids = list(self._by_worker.get(worker, ()))
+        alone = [self._leases[lid].issued for lid in lids if self._leases[lid].kind == LeaseKind.ISOLATED]
+        # another death shortly before is the same event, unless this worker took a suspect alone after it (a poison
+        # that goes on killing)
+        earlier = {w for t, w in self._deaths if w != worker and lids and not (alone and alone[0] > t)}
+        self._deaths.append((now, worker))
+        outcomes = []
+        if earlier:
+            outcomes += self._refund(earlier, now)
+        plain = infrastructure or bool(earlier)
+        outcomes += self._lose(lids, "plain" if plain else "death", now, f"worker {worker} disappeared")
+        return outcomes
 
-    def revoke(self, worker):
+    def revoke(self, worker, now=0.0):
         """Take back every lease of ``worker`` (no longer trusted) without counting attempts."""
-        lids = [lid for lid, rec in self._leases.items() if rec.worker == worker]
-        outcomes = self._lose(lids, f"worker {worker} is not trusted")
+        lids = list(self._by_worker.get(worker, ()))
+        outcomes = self._lose(lids, "plain", now, f"worker {worker} is not trusted")
         for lid in lids:  # its late results must not count either
             self._retired.pop(lid, None)
         return outcomes
 
-    def expire(self, now):
-        """Re-queue the tasks of leases whose deadline has passed."""
+    def expire(self, now, infrastructure=False):
+        """Re-queue the tasks of leases whose deadline has passed, and fail the tasks condemned by a death whose
+        lease would have expired by now.
+        """
+        self._prune(now)
         lids = [lid for lid, rec in self._leases.items() if rec.deadline <= now]
-        return self._lose(lids, "lease expired")
+        outcomes = self._lose(lids, "plain" if infrastructure else "hang", now,
+                              "no answer within the lease timeout") if lids else []
+        for key in [k for k, t in self._condemned.items() if t <= now]:
+            st = self._forget(key)
+            outcomes.append(Outcome(key, OutcomeStatus.FAILED, None, list(st.errors), st.handouts))
+        return outcomes
 
     def workers_with_leases(self):
         """Workers currently holding leases."""
-        return {rec.worker for rec in self._leases.values()}
+        return set(self._by_worker)

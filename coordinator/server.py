@@ -39,9 +39,16 @@ class Server:
         self.scheduler = engine.scheduler
         self.counters = engine.counters
         self.live_workers = engine.live_workers
+        self._blameless_until = -1.0  # losses before this monotonic time are the infrastructure's
 
     #: Seconds without any worker before (and between) the "waiting for workers" notices.
     NOTICE_S = 5.0
+    #: A wait for the inbox that overran by this much [s] means this process was stopped or starved (SIGSTOP, a
+    #: suspended VM): its session was probably dropped by the router, and the losses that follow are not the
+    #: workers' fault.
+    FREEZE_S = 2.0
+    #: Seconds after a freeze during which lost workers and expired leases charge nothing.
+    AFTER_FREEZE_S = 15.0
 
     def serve(self, session, keys: Keys, stop, hold_s=1.0, poll_s=0.05, notice=None):
         """Serve leases and collect results over ``session`` until the job is done or ``stop`` (an Event) is set.
@@ -66,18 +73,25 @@ class Server:
         alone_since = time.monotonic()  # since when no worker is alive (None: one is)
         try:
             while not engine.done and not stop.is_set():
+                waited = time.monotonic()
                 try:
                     kind, item = inbox.get(timeout=poll_s)
                 except queue.Empty:
                     kind, item = None, None
                 now = time.monotonic()
+                if now - waited > poll_s + self.FREEZE_S:
+                    self._blameless_until = now + self.AFTER_FREEZE_S
+                    self.counters["freezes"] += 1
+                    log.warning("the coordinator did not run for %.1f s (stopped or starved); workers lost and "
+                                "leases expired in the next %.0f s charge no attempt", now - waited,
+                                self.AFTER_FREEZE_S)
                 try:
                     if kind == "lease":
                         self._on_lease(item, held, now)
                     elif kind == "results":
                         self._on_results(item)
                     elif kind == "alive":
-                        self._on_alive(item)
+                        self._on_alive(item, now)
                 except DiskError:
                     raise  # not the message's fault: stop with a message that names the file
                 except Exception as exc:  # no message ends the coordinator
@@ -86,7 +100,7 @@ class Server:
                                      str(exc)[:200])
                     if kind in ("lease", "results"):
                         self._reply_err(item, "internal error")
-                engine.handle_lost(self.scheduler.expire(now))
+                engine.handle_lost(self.scheduler.expire(now, infrastructure=now < self._blameless_until))
                 engine.pump()  # outside the handlers: a failed engine process ends the serve loop
                 held = self._serve_held(held, now, hold_s)
                 if self.live_workers:
@@ -182,11 +196,11 @@ class Server:
             if self.scheduler.queued and not self.scheduler.eligible(req.worker):
                 if len(self.live_workers - untrusted - {req.worker}) == 0:
                     engine.verify_locally(req.worker)  # nobody else can give the second opinion
-            if self.scheduler.queued and self.scheduler.eligible(req.worker):
-                n_workers = max(1, len(self.live_workers))
-                lease_id, deadline_s, tasks, token = self.scheduler.lease(req.worker, req.max_tasks,
-                                                                          req.seconds_per_task, n_workers, now)
-                self._reply(q, str(q.key_expr), Lease(lease_id, deadline_s, tasks, token))
+            granted = None if engine.done else self.scheduler.lease(req.worker, req.max_tasks, req.seconds_per_task,
+                                                                    max(1, len(self.live_workers)), now)
+            if granted is not None:
+                self._reply(q, str(q.key_expr), Lease(*granted))
+                self.counters["speculated"] = self.scheduler.speculated
             elif now - arrived >= hold_s or engine.done:
                 self._reply(q, str(q.key_expr), Wait(0.0))
             else:
@@ -210,7 +224,7 @@ class Server:
             rejected += status == "rejected"
         self._reply(query, str(query.key_expr), Ack(accepted, duplicates, rejected))
 
-    def _on_alive(self, sample):
+    def _on_alive(self, sample, now):
         import zenoh  # here, not at the top: commands that never serve (report, compare-ik) start faster
 
         worker = Keys.worker_of(sample.key_expr)
@@ -218,7 +232,8 @@ class Server:
             self.live_workers.add(worker)
         else:
             self.live_workers.discard(worker)
-            lost = self.scheduler.worker_gone(worker)
+            lost = self.scheduler.worker_gone(worker, now, infrastructure=now < self._blameless_until)
             if lost:
                 log.warning("worker %s disappeared; %d leased tasks re-queued", worker, len(lost))
+            self.counters["refunded"] = self.scheduler.refunded
             self.engine.handle_lost(lost)

@@ -94,42 +94,187 @@ def test_lease_deadline_is_the_lease_timeout_and_leases_fit_in_it():
 
 
 def test_lost_leases_do_not_count_as_attempts():
-    s = Scheduler(batch_size=1, lease_timeout=5.0, max_attempts=2, max_losses=5)
-    s.add(tasks(1))
-    for i in range(4):  # expiries (frozen or partitioned workers, router restarts): re-queued, not counted
+    s = Scheduler(batch_size=2, lease_timeout=5.0, max_attempts=1, max_losses=5)
+    s.add(tasks(2))
+    for i in range(4):  # expiries and losses in infrastructure events: re-queued, not counted
         s.lease(f"w{i}", 10, 0.0, 1, now=10.0 * i)
-        (o,) = s.expire(10.0 * i + 5.0)
-        assert o.status == "requeued"
+        assert [o.status for o in s.expire(10.0 * i + 5.0, infrastructure=True)] == ["requeued"] * 2
     s.lease("w9", 10, 0.0, 1, now=100.0)
-    (o,) = s.expire(105.0)
+    (o, _) = s.expire(105.0, infrastructure=True)
     assert o.status == "failed" and "lost 5 times" in o.errors[-1]  # the separate, high cap
 
 
-def test_dead_worker_counts_only_the_task_it_was_evaluating():
-    s = Scheduler(batch_size=2, max_attempts=2)
+def _warm(s, worker, now=0.0):
+    """Let ``worker`` deliver one result of a fresh task (it then counts as a worker that has delivered)."""
+    s.add([T("warm", 0, 0, len(s._delivered))], front=True)
+    lid, _, (t,), tok = s.lease(worker, 1, 0.0, 1, now)
+    assert t.space == "warm" and s.complete(R(t.key), True, lid, tok).status == "accepted"
+
+
+def test_a_death_among_several_tasks_charges_none_and_isolates_them():
+    s = Scheduler(batch_size=2, max_attempts=1)
     s.add(tasks(6))
     s.lease("w0", 10, 0.0, 1, 0.0)  # the lease it evaluates
     s.lease("w0", 10, 0.0, 1, 0.0)  # the lease it prefetched
-    lost = s.worker_gone("w0")
-    assert [(o.key[3], o.status) for o in lost] == [(0, "retry"), (1, "requeued"), (2, "requeued"),
-                                                   (3, "requeued")]
-    lid, _, c, _ = s.lease("w1", 10, 0.0, 2, 0.0)
-    assert [t.index for t in c] == [0, 1] and all(t.attempt == 2 for t in c)
-    assert s.worker_gone("w0") == []
-    # a task that kills every worker that evaluates it fails after max_attempts
-    (o0, o1) = s.worker_gone("w1")
-    assert (o0.key[3], o0.status) == (0, "failed") and o1.status == "requeued"
+    lost = s.worker_gone("w0", 1.0)
+    assert [(o.key[3], o.status) for o in lost] == [(i, "isolated") for i in range(4)]
+    assert s.suspects == 4 and s.queued == 6 and s.isolated == 4
+    _warm(s, "w1", 1.0)
+    lid, _, got, tok = s.lease("w1", 10, 0.0, 1, 1.5)  # within a second of the death (more losses may follow) ...
+    assert [t.index for t in got] == [4, 5]  # ... ordinary work, not a suspect
+    assert [s.complete(R(t.key), True, lid, tok).status for t in got] == ["accepted"] * 2
+    # one suspect at a time, in a lease of its own, to a worker that holds nothing else
+    lid, _, (t,), tok = s.lease("w1", 10, 0.0, 1, 1.0 + s.SETTLE_S)
+    assert t.index == 0 and t.attempt == 2
+    assert s.lease("w1", 10, 0.0, 1, 2.5) is None  # not even ordinary work while it evaluates the suspect alone
+    assert s.complete(R(t.key), True, lid, tok).status == "accepted"
+    # suspects go before ordinary work
+    s.add([T("joint", 1, 0, 0)])
+    _, _, (t,), _ = s.lease("w1", 10, 0.0, 1, 2.5)
+    assert t.index == 1 and s.lease("w1", 10, 0.0, 1, 2.5) is None and s.suspects == 2
+    assert s.worker_gone("w0", 2.0) == []
+
+
+def test_a_poison_fails_after_max_attempts_deaths_while_evaluated_alone():
+    s = Scheduler(batch_size=8, max_attempts=3, lease_timeout=10.0)
+    s.YOUNG_WAIT_S = 1e9  # every worker here is warmed up first
+    s.add(tasks(16))
+    poison = ("joint", 0, 0, 5)
+    s.lease("w0", 10, 0.0, 1, 0.0)
+    s.lease("w0", 10, 0.0, 1, 0.0)
+    s.worker_gone("w0", 0.5)  # died on the poison inside a lease of 8: nobody is charged
+    now, deaths, outcomes = 0.5 + s.SETTLE_S, 0, []
+    for i in range(1, 40):
+        worker = f"w{i}"
+        _warm(s, worker, now)
+        granted = s.lease(worker, 10, 0.0, 1, now)
+        if granted is None:
+            break
+        lid, _, (t,), tok = granted
+        if t.key == poison:  # it kills every worker that evaluates it
+            deaths += 1
+            outcomes += s.worker_gone(worker, now + 0.01)
+        else:
+            assert s.complete(R(t.key), True, lid, tok).status == "accepted"
+        outcomes += s.expire(now + 0.02)
+        now += s.SETTLE_S  # deaths in quick succession: each worker took the poison after the death before
+    assert deaths == 3 and s.outstanding == 1 and s.queued == 0  # condemned, not yet failed
+    assert [o.status for o in outcomes if o.key == poison] == ["retry"] * 3
+    (o,) = s.expire(now + 10.0)  # when the last death's lease would have expired
+    assert o.key == poison and o.status == "failed" and len(o.errors) == 3
+    assert "died" not in str(o.errors[:0]) and all("while evaluating it alone" in e for e in o.errors)
+    assert s.outstanding == 0
+
+
+def test_a_condemned_task_is_still_accepted_from_its_frozen_holder():
+    s = Scheduler(batch_size=1, max_attempts=1, lease_timeout=10.0)
+    s.add(tasks(1))
+    s.lease("w0", 10, 0.0, 1, 0.0)
+    s.worker_gone("w0", 0.0)
+    _warm(s, "w1")
+    lid, _, (t,), tok = s.lease("w1", 10, 0.0, 1, 1.5)
+    (o,) = s.worker_gone("w1", 2.0)  # the router dropped it: frozen, not dead
+    assert o.status == "retry" and s.expire(5.0) == []
+    assert s.complete(R(t.key), True, lid, tok).status == "accepted"
+    assert s.expire(20.0) == [] and s.outstanding == 0
+
+
+def test_deaths_in_one_infrastructure_event_charge_nothing():
+    # a router restart: every worker's token goes at once; their leases were granted before the first loss
+    s = Scheduler(batch_size=2, max_attempts=1)
+    s.add(tasks(8))
+    for w in ("w0", "w1"):
+        _warm(s, w)
+    s.lease("w0", 10, 0.0, 1, 0.0)
+    s.lease("w1", 10, 0.0, 1, 0.0)
+    first = s.worker_gone("w0", 5.0)
+    assert [o.status for o in first] == ["isolated"] * 2
+    second = s.worker_gone("w1", 5.2)
+    assert [o.status for o in second] == ["requeued"] * 2
+    assert s.suspects == 0 and s.queued == 8  # the first worker's tasks are ordinary again
+    # an isolated lease lost in such an event is refunded
+    s = Scheduler(batch_size=2, max_attempts=1, lease_timeout=10.0)
+    s.add(tasks(3))
+    for w in ("w0", "w1", "w2"):
+        _warm(s, w)
+    s.lease("w0", 10, 0.0, 1, 0.0)
+    s.worker_gone("w0", 0.0)
+    s.lease("w1", 10, 0.0, 1, 1.0)  # the suspect, alone
+    s.lease("w2", 10, 0.0, 1, 1.0)  # the other suspect, alone
+    assert s.worker_gone("w1", 20.0)[0].status == "retry"  # alone: charged (condemned: max_attempts=1)
+    assert [o.status for o in s.worker_gone("w2", 20.5)] == ["requeued", "requeued"]  # the same event: refunded
+    assert s.refunded == 1 and s.queued == 3 and s.suspects == 0 and s.expire(100.0) == []
+    # the caller knows better (the coordinator was frozen): nothing is charged or isolated
+    s = Scheduler(batch_size=2, max_attempts=1)
+    s.add(tasks(2))
+    s.lease("w0", 10, 0.0, 1, 0.0)
+    assert [o.status for o in s.worker_gone("w0", 1.0, infrastructure=True)] == ["requeued"] * 2
+
+
+def test_new_workers_get_suspects_only_when_nobody_else_took_them():
+    s = Scheduler(batch_size=1, max_attempts=1)
+    s.add(tasks(2))
+    s.lease("w0", 10, 0.0, 1, 0.0)
+    s.worker_gone("w0", 0.0)  # task 0 is a suspect, task 1 ordinary
+    _, _, (t,), _ = s.lease("fresh", 10, 0.0, 1, 1.0)
+    assert t.index == 1  # a brand-new worker gets ordinary work first
+    assert s.lease("fresh2", 10, 0.0, 1, 1.0) is None  # and not the suspect while it is young
+    _, _, (t,), _ = s.lease("fresh2", 10, 0.0, 1, 1.0 + s.YOUNG_WAIT_S)
+    assert t.index == 0  # unless the suspect waited for long
+
+
+def test_hung_task_evaluated_alone_is_charged():
+    s = Scheduler(batch_size=1, max_attempts=2, lease_timeout=5.0)
+    s.add(tasks(1))
+    s.lease("w0", 10, 0.0, 1, 0.0)
+    (o,) = s.expire(5.0)
+    assert o.status == "isolated"
+    _warm(s, "w1", 5.0)
+    s.lease("w1", 10, 0.0, 1, 5.0)
+    (o,) = s.expire(10.0)
+    assert o.status == "retry" and "no answer within the lease timeout" in o.errors[-1]
+
+
+def test_stragglers_get_a_copy_and_the_first_result_wins():
+    s = Scheduler()
+    s.add(tasks(4))
+    slow_lid, _, slow, slow_tok = s.lease("slow", 10, 0.001, 1, 0.0)  # predicted at 1 ms per task ...
+    assert len(slow) == 4 and s.queued == 0
+    assert s.lease("fast", 10, 0.001, 2, 0.001) is None  # not overdue, and not sooner
+    lid, _, copies, tok = s.lease("fast", 10, 0.001, 2, 0.5)  # ... but still busy after 0.5 s
+    assert [t.index for t in copies] == [0, 1, 2, 3] and s.speculated == 4
+    assert all(t.attempt == 1 for t in copies)  # a copy is not another attempt
+    assert s.lease("other", 10, 0.001, 3, 0.5) is None  # one copy only
+    assert s.complete(R(copies[3].key), True, lid, tok).status == "accepted"
+    assert s.complete(R(slow[3].key), True, slow_lid, slow_tok).status == "duplicate"
+    assert s.worker_gone("fast", 0.6) == []  # the straggler still holds tasks 0-2: nothing is re-queued
+    assert s.queued == 0 and s.outstanding == 3
+    assert s.complete(R(slow[0].key), True, slow_lid, slow_tok).status == "accepted"
+    # a worker that reports itself much faster than a slow holder takes over the holder's last tasks at once
+    s = Scheduler(batch_size=1)
+    s.add(tasks(1))
+    s.lease("slow", 10, 0.5, 1, 0.0)
+    _, _, (c,), _ = s.lease("fast", 10, 0.001, 2, 0.01)
+    assert c.index == 0
+    s = Scheduler(speculate=False)
+    s.add(tasks(1))
+    s.lease("slow", 10, 0.5, 1, 0.0)
+    assert s.lease("fast", 10, 0.001, 2, 100.0) is None
 
 
 def test_killed_twice_while_idle_costs_nothing():
-    # a worker killed right after it took a lease, twice: only the first task of each lease is at risk, and with
-    # results from the next holder nothing fails
-    s = Scheduler(batch_size=3, max_attempts=2)
-    s.add(tasks(3))
+    # two new workers killed right after they took their leases: nothing is charged, and with results from the next
+    # holder nothing fails
+    s = Scheduler(batch_size=3, max_attempts=1)
+    s.add(tasks(6))
     s.lease("w0", 10, 0.0, 1, 0.0)
-    s.worker_gone("w0")
-    lid, _, got, tok = s.lease("w1", 10, 0.0, 1, 0.0)
-    assert [s.complete(R(t.key), True, lid, tok).status for t in got] == ["accepted"] * 3
+    s.lease("w1", 10, 0.0, 1, 0.0)
+    for i in range(2):
+        assert {o.status for o in s.worker_gone(f"w{i}", 10.0 * i + 1)} == {"isolated"}
+    for _ in range(6):  # they waited long enough for any worker, one at a time
+        lid, _, (t,), tok = s.lease("w9", 10, 0.0, 1, 30.0)
+        assert s.complete(R(t.key), True, lid, tok).status == "accepted"
+    assert s.outstanding == 0
 
 
 def test_expired_leases_and_late_results():
@@ -138,8 +283,8 @@ def test_expired_leases_and_late_results():
     lid, _, (t,), tok = s.lease("w0", 10, 0.0, 1, now=0.0)
     assert s.expire(4.9) == []
     (o,) = s.expire(5.0)
-    assert o.status == "requeued" and s.queued == 1
-    lid2, _, (t2,), tok2 = s.lease("w1", 10, 0.0, 1, now=6.0)
+    assert o.status == "isolated" and s.queued == 1
+    lid2, _, (t2,), tok2 = s.lease("w1", 10, 0.0, 1, now=11.0)
     assert t2.attempt == 2
     # the frozen worker wakes up and answers first with its (lost) lease's token: its result wins
     assert s.complete(R(t.key), True, lid, tok).status == "accepted"
