@@ -1,6 +1,6 @@
 """The fault suite's scenarios, each run several times, with wall times against clean runs of the same experiment.
 
-Router, coordinator and workers are separate processes on loopback (``tests/faults.py`` starts them; the scenarios
+Router, coordinator and workers are separate processes on loopback (``tests/fault_cluster.py`` starts them; the scenarios
 are those of ``tests/test_faults.py``): viapoint, ``joint`` and ``cartesian-approx``, 1 run x 630 episodes each,
 two workers (one for the freezes and the partition, so that the fault cannot be dodged). Every run is compared bit
 for bit with the same experiment evaluated in one process. ``--max-attempts 1`` everywhere but in the poison
@@ -21,7 +21,7 @@ import tempfile
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "tests"))
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-import faults  # noqa: E402
+import fault_cluster as faults  # noqa: E402
 from _table import print_table  # noqa: E402
 
 SCENARIOS = ["clean", "router restart", "worker frozen", "coordinator frozen", "partition", "graceful stop",

@@ -8,7 +8,7 @@ the same scenarios several times and prints their table with wall times.
 import signal
 
 import pytest
-from faults import POISON, check, config, expected_rewards, run_scenario
+from fault_cluster import POISON, check, config, expected_rewards, run_scenario
 
 pytestmark = [pytest.mark.slow, pytest.mark.faults]
 
