@@ -1,8 +1,8 @@
 """The fault suite's scenarios, each run several times, with wall times against clean runs of the same experiment.
 
-Router, coordinator and workers are separate processes on loopback (``tests/fault_cluster.py`` starts them; the scenarios
-are those of ``tests/test_faults.py``): viapoint, ``joint`` and ``cartesian-approx``, 1 run x 630 episodes each,
-two workers (one for the freezes and the partition, so that the fault cannot be dodged). Every run is compared bit
+Router, coordinator and workers are separate processes on loopback (``tests/fault_cluster.py`` starts them; the
+scenarios are those of ``tests/test_faults.py``): viapoint, ``joint`` and ``cartesian-approx``, 1 run x 630 episodes
+each, two workers (one for the freezes and the partition, so that the fault cannot be dodged). Every run is compared bit
 for bit with the same experiment evaluated in one process. ``--max-attempts 1`` everywhere but in the poison
 scenarios (3), so that any charge to a healthy episode fails it.
 
