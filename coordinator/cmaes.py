@@ -1,10 +1,8 @@
-"""CMA-ES presets: the update rules of the reference experiments on pycma, or pycma's own defaults.
+"""CMA-ES presets: the reference experiments' CMA-ES in NumPy, or pycma with its own defaults.
 
-pycma is the engine in both presets (its sampling, its bookkeeping, its checkpoint-free determinism); a preset
-only chooses the update rules.
-
-``"reference"`` (the default) follows the CMA-ES that produced the paper's results (bolero's ``CMAESOptimizer``
-of 2015-2017, ``paper-experiments.md`` section 9), with n weights and population size lambda:
+``"reference"`` (the default, :class:`ReferenceCMAES`) follows the CMA-ES that produced the paper's results
+(bolero's ``CMAESOptimizer`` of 2015-2017, ``paper-experiments.md`` section 9), with n weights and population size
+lambda:
 
 * recombination weights w_i proportional to ln(lambda / 2 + 0.5) - ln(i), i = 1 .. mu = lambda // 2;
 * c_c = (4 + mu_eff / n) / (n + 4 + 2 mu_eff / n), c_sigma = (mu_eff + 2) / (n + mu_eff + 5),
@@ -15,8 +13,11 @@ of 2015-2017, ``paper-experiments.md`` section 9), with n weights and population
   sigma <- sigma exp(min(0.6, (c_sigma / damps) (|p_sigma|^2 / n - 1)));
 * h_sigma = [|p_sigma|^2 / n / sqrt(1 - (1 - c_sigma)^(2 g)) < 2 + 4 / (n + 1)] after generation g;
 * rank-one and rank-mu update, no active (negative) update;
-* C^(-1/2) (pycma's B and D) refreshed once more than lambda / ((c_1 + c_mu) n 10) evaluations have passed since
-  the last refresh.
+* C^(-1/2) (B and D) refreshed once more than lambda / ((c_1 + c_mu) n 10) evaluations have passed since the last
+  refresh.
+
+It samples as pycma does (mean + sigma B (D z), z from ``RandomState(run).randn``), so its first generation is the
+reference's own; it costs a few matrix products per generation and one eigendecomposition per refresh.
 
 ``"pycma"`` is pycma 4's default configuration (for 300 and 350 weights: two-point step-size adaptation with
 mean-shift samples and the active covariance update), with the reference's eigendecomposition schedule.
@@ -29,8 +30,7 @@ import warnings
 
 import numpy as np
 
-__all__ = ["PRESETS", "ReferenceConstants", "ReferenceCSA", "preset_options", "make_strategy",  # noqa: F822
-           "effective_options"]
+__all__ = ["PRESETS", "ReferenceConstants", "ReferenceCMAES", "preset_options", "make_strategy", "effective_options"]
 
 #: Names of the CMA-ES presets.
 PRESETS = ("reference", "pycma")
@@ -79,78 +79,129 @@ class ReferenceConstants:
         self.eigen_gap = int(math.floor(self.eigen_interval_evaluations / popsize)) + 1
 
 
-@functools.cache
-def _reference_csa():
-    """The class :class:`ReferenceCSA` (a pycma step-size rule: defined once pycma is imported)."""
-    cma = _import_cma()
+class ReferenceCMAES:
+    """The reference CMA-ES (``paper-experiments.md`` section 9) in NumPy, a whole generation per call.
 
-    class ReferenceCSA(cma.sigma_adaptation.CMAAdaptSigmaBase):
-        """Cumulative step-size adaptation of the reference CMA-ES, as a pycma step-size rule.
+    Minimises: :meth:`tell` takes fitness values (lower is better).
 
-        p_sigma <- (1 - c_sigma) p_sigma + sqrt(c_sigma (2 - c_sigma) mu_eff) C^(-1/2) (m' - m) / sigma, with
-        pycma's current B and D; sigma <- sigma exp(min(0.6, (c_sigma / damps) (|p_sigma|^2 / n - 1))); h_sigma as in
-        the module docstring.
-        """
+    Parameters
+    ----------
+    x0 : array-like, shape (n,)
+        Initial mean.
+    sigma0 : float
+        Initial step size.
+    popsize : int
+        Population size lambda.
+    seed : int
+        Samples are drawn from ``numpy.random.RandomState(seed)``: generation 0 is the reference's own first
+        generation, ``RandomState(seed).multivariate_normal(x0, sigma0**2 I, popsize)``.
 
-        def __init__(self, dimension=None, popsize=None, **kwargs):
-            super().__init__()
-            self.is_initialized = False
+    Attributes
+    ----------
+    mean : array, shape (n,)
+    sigma : float
+    ps, pc : array, shape (n,)
+        Evolution paths of the step size and of the covariance.
+    B : array, shape (n, n)
+        Eigenvectors of C at the last refresh (columns).
+    D : array, shape (n,)
+        Square roots of C's eigenvalues at the last refresh (floored at machine epsilon before the root).
+    constants : ReferenceConstants
+    countiter, countevals, count_eigen : int
+        Generations told, candidates told and eigendecompositions done.
 
-        def initialize(self, es, reset=False):
-            """The reference's constants for ``es``'s dimension and population (once, or again with ``reset``)."""
-            if self.is_initialized and not reset:
-                return self
-            k = ReferenceConstants(es.N, es.sp.popsize)
-            self.cs, self.damps = k.c_sigma, k.damps
-            self.ps = np.zeros(es.N)
-            self._ps_updated_iteration = -1
-            self.is_initialized = self.is_initialized_base = True
-            return self
+    Notes
+    -----
+    A candidate is ``mean + sigma B (D z)`` with z ~ N(0, I); C^(-1/2) = B D^(-1) B^T is applied to the mean shift
+    as two matrix-vector products. C is updated in place in its lower triangle by one symmetric rank-(mu + 1) update
+    (BLAS ``dsyrk``) and decomposed on the reference's schedule (LAPACK through :func:`numpy.linalg.eigh`), which
+    is most of the cost: about n^3 flops every ``eigen_gap`` generations.
+    """
 
-        def initialize_settings(self, es, reset=False):
-            """The name pycma calls :meth:`initialize` by."""
-            return self.initialize(es, reset=reset)
+    def __init__(self, x0, sigma0, popsize, seed):
+        from scipy.linalg import blas
 
-        def _update_ps(self, es):
-            if not self.is_initialized:
-                self.initialize(es)
-            if self._ps_updated_iteration == es.countiter:  # pycma asks for it twice per generation
-                return
-            self.ps *= 1 - self.cs
-            self.ps += math.sqrt(self.cs * (2 - self.cs)) * es.isotropic_mean_shift
-            self._ps_updated_iteration = es.countiter
+        self.mean = np.array(x0, dtype=np.float64)
+        n = self.mean.size
+        if self.mean.ndim != 1 or n < 1 or not np.all(np.isfinite(self.mean)):
+            raise ValueError(f"Expected a finite initial mean of shape (n,), got shape {self.mean.shape}")
+        self.sigma = float(sigma0)
+        if not (math.isfinite(self.sigma) and self.sigma > 0):
+            raise ValueError(f"Expected a finite sigma0 > 0, got {sigma0!r}")
+        self.constants = k = ReferenceConstants(n, popsize)
+        self.n, self.popsize = n, k.popsize
+        self._syrk = blas.dsyrk
+        self._C = np.asfortranarray(np.eye(n))  # lower triangle (in Fortran order) is the covariance
+        self.B = np.eye(n)
+        self.D = np.ones(n)
+        self.ps = np.zeros(n)
+        self.pc = np.zeros(n)
+        self.countiter = self.countevals = self.count_eigen = 0
+        self._eigen_evals = 0  # countevals at the last refresh
+        self._rng = np.random.RandomState(seed)
 
-        def hsig(self, es):
-            """The reference's h_sigma: stall the rank-one update while the evolution path is long."""
-            self._update_ps(es)
-            n = len(self.ps)
-            norm2 = float(np.dot(self.ps, self.ps))
-            return norm2 / n / math.sqrt(1 - (1 - self.cs) ** (2 * es.countiter)) < 2 + 4.0 / (n + 1)
+    @property
+    def C(self):
+        """The covariance matrix (n, n), both triangles (a copy)."""
+        low = np.tril(self._C)
+        return low + np.tril(low, -1).T
 
-        def update2(self, es, **kwargs):
-            """The step-size factor of this generation (the reference's rule: squared length, no 1/2, capped at 0.6)."""
-            self._update_ps(es)
-            n = len(self.ps)
-            return math.exp(min(0.6, self.cs / self.damps * (float(np.dot(self.ps, self.ps)) / n - 1)))
+    def ask(self):
+        """The next generation's candidates, shape (popsize, n)."""
+        Z = self._rng.randn(self.popsize, self.n)
+        if self.count_eigen:
+            Z = (Z * self.D) @ self.B.T
+        return self.mean + self.sigma * Z
 
-        def check_consistency(self, es):
-            """Nothing to check (pycma's hook)."""
-            pass
+    def tell(self, X, fitness):
+        """Update from a generation's candidates ``X`` (popsize, n) and their ``fitness`` (popsize,), minimised."""
+        k, n = self.constants, self.n
+        X = np.asarray(X, dtype=np.float64)
+        f = np.asarray(fitness, dtype=np.float64)
+        if X.shape != (self.popsize, n) or f.shape != (self.popsize,):
+            raise ValueError(f"Expected candidates of shape ({self.popsize}, {n}) and {self.popsize} fitness "
+                             f"values, got {X.shape} and {f.shape}")
+        self.countiter += 1
+        self.countevals += self.popsize
+        best = np.argsort(f, kind="stable")[:k.mu]
+        old, sigma = self.mean, self.sigma
+        self.mean = k.weights @ X[best]
+        shift = (self.mean - old) / sigma
+        whitened = self.B @ ((self.B.T @ shift) / self.D) if self.count_eigen else shift
+        self.ps *= 1 - k.c_sigma
+        self.ps += math.sqrt(k.c_sigma * (2 - k.c_sigma) * k.mu_eff) * whitened
+        norm2 = float(self.ps @ self.ps)
+        generation = self.countevals / self.popsize
+        hsig = norm2 / n / math.sqrt(1 - (1 - k.c_sigma) ** (2 * generation)) < 2 + 4 / (n + 1)
+        self.pc *= 1 - k.c_c
+        if hsig:
+            self.pc += math.sqrt(k.c_c * (2 - k.c_c) * k.mu_eff) * shift
+        c1a = k.c_1 * (1 - (1 - hsig) * k.c_c * (2 - k.c_c))
+        # C <- (1 - c1a - c_mu) C + c_1 pc pc^T + c_mu sum_i w_i y_i y_i^T as one rank-(mu + 1) update
+        A = np.empty((k.mu + 1, n), order="F")
+        A[0] = math.sqrt(k.c_1) * self.pc
+        A[1:] = np.sqrt(k.c_mu * k.weights)[:, None] * ((X[best] - old) / sigma)
+        self._C = self._syrk(1.0, A, beta=1 - c1a - k.c_mu, c=self._C, trans=1, lower=1, overwrite_c=1)
+        self.sigma *= math.exp(min(0.6, k.c_sigma / k.damps * (norm2 / n - 1)))
+        if self.countevals - self._eigen_evals > k.eigen_interval_evaluations:
+            self._decompose()
 
-    return ReferenceCSA
+    def _decompose(self):
+        self._eigen_evals = self.countevals
+        self.count_eigen += 1
+        d, self.B = np.linalg.eigh(self._C, UPLO="L")
+        self.D = np.sqrt(np.maximum(d, np.finfo(np.float64).eps))
 
 
 def __getattr__(name):
-    # pycma takes one to three seconds to import: only the commands that run CMA-ES pay for it
-    if name == "ReferenceCSA":
-        return _reference_csa()
+    # pycma takes one to three seconds to import: only the commands that run it pay for it
     if name == "cma":
         return _import_cma()
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def preset_options(preset, n, popsize):
-    """Pycma options of a preset for ``n`` weights and population size ``popsize``.
+    """Pycma options of the ``"pycma"`` preset for ``n`` weights and population size ``popsize``.
 
     Parameters
     ----------
@@ -160,21 +211,20 @@ def preset_options(preset, n, popsize):
     Returns
     -------
     dict
-        Options for ``cma.CMAEvolutionStrategy`` (besides seed, randn and verbosity). Build the strategy with
-        :func:`make_strategy`, which also sets what pycma has no option for.
+        Options for ``cma.CMAEvolutionStrategy`` (besides seed, randn and verbosity); empty for ``"reference"``,
+        which is not pycma.
     """
     if preset not in PRESETS:
         raise ValueError(f"Unknown CMA-ES preset {preset!r}; expected one of {', '.join(PRESETS)}")
+    if preset == "reference":
+        return {}
     k = ReferenceConstants(n, popsize)
-    if preset == "pycma":
-        # floor(interval / popsize): the schedule this project used before the presets existed (11 at n = 350)
-        return {"popsize": popsize, "updatecovwait": max(1, int(k.eigen_interval_evaluations / popsize))}
-    return {"popsize": popsize, "updatecovwait": k.eigen_gap, "AdaptSigma": _reference_csa(), "CMA_active": False,
-            "CMA_mirrors": 0}
+    # floor(interval / popsize): the schedule this project used before the presets existed (11 at n = 350)
+    return {"popsize": popsize, "updatecovwait": max(1, int(k.eigen_interval_evaluations / popsize))}
 
 
-def make_strategy(preset, x0, sigma0, options):
-    """A pycma ``CMAEvolutionStrategy`` running the update rules of ``preset``.
+def make_strategy(preset, x0, sigma0, popsize, seed, options=None):
+    """The CMA-ES of one run.
 
     Parameters
     ----------
@@ -183,37 +233,41 @@ def make_strategy(preset, x0, sigma0, options):
         Initial mean.
     sigma0 : float
         Initial step size.
-    options : dict
-        Further pycma options (seed, randn, verbosity, ...); they override the preset's.
+    popsize : int
+    seed : int
+        Samples come from ``numpy.random.RandomState(seed)`` in both presets.
+    options : dict, optional
+        Further pycma options (``"pycma"`` only); they override the preset's.
 
     Returns
     -------
-    cma.CMAEvolutionStrategy
+    ReferenceCMAES or cma.CMAEvolutionStrategy
+        Both have ``ask()`` (popsize candidates) and ``tell(candidates, fitness)`` (minimised), ``mean`` and
+        ``sigma``.
     """
     x0 = np.asarray(x0, dtype=np.float64)
-    opts = preset_options(preset, len(x0), int(options.get("popsize", 4 + int(3 * math.log(len(x0))))))
-    opts.update(options)
-    es = _import_cma().CMAEvolutionStrategy(x0, sigma0, opts)
+    options = dict(options or {})
     if preset == "reference":
-        k = ReferenceConstants(len(x0), es.sp.popsize)
-        # pycma takes its learning rates from the sampler; the reference's c_mu has no pycma formula
-        es.sm.parameters(mueff=es.sp.weights.mueff, lam=es.sp.weights.lambda_)
-        es.sm._parameters = {"c1": k.c_1, "cmu": k.c_mu}
-        if es.opts["CMA_rankone"] != 1 or es.opts["CMA_rankmu"] != 1:
-            raise ValueError("The reference CMA-ES preset sets its own learning rates; do not pass CMA_rankone "
-                             "or CMA_rankmu")
-        # C = I exactly (pycma spreads the initial eigenvalues by up to 1e-4 to break ties)
-        es.sm.C = np.eye(es.N)
-        es.sm.D = np.ones(es.N)
-        es.sm.B = np.eye(es.N)
-        es._updateBDfromSM(es.sm)
-        if not np.allclose(es.sp.weights.positive_weights, k.weights, rtol=1e-12, atol=0):
-            raise RuntimeError("pycma's recombination weights differ from the reference's")  # pragma: no cover
-    return es
+        if options:
+            raise ValueError(f"The reference CMA-ES preset takes no pycma options (got {', '.join(sorted(options))}); "
+                             "use the pycma preset for them")
+        return ReferenceCMAES(x0, sigma0, popsize, seed)
+    opts = preset_options(preset, len(x0), int(popsize))
+    opts.update({"seed": seed + 1,  # pycma treats 0 as "seed from the clock"; sampling uses randn below anyway
+                 "randn": np.random.RandomState(seed).randn, "verbose": -9, "verb_log": 0, "verb_disp": 0,
+                 "tolfun": 0, "tolfunhist": 0, "tolx": 0, "tolstagnation": 10**9})
+    opts.update(options)
+    return _import_cma().CMAEvolutionStrategy(x0, sigma0, opts)
 
 
 def effective_options(es):
     """The update-rule settings an ES actually runs with (for ``summary.json``): plain numbers and names."""
+    if isinstance(es, ReferenceCMAES):
+        k = es.constants
+        return {"AdaptSigma": "ReferenceCSA", "CMA_active": False, "CMA_rankone": 1.0, "CMA_rankmu": 1.0,
+                "c_1": float(k.c_1), "c_mu": float(k.c_mu), "c_c": float(k.c_c), "c_sigma": float(k.c_sigma),
+                "damps": float(k.damps), "mu_eff": float(k.mu_eff), "popsize": int(k.popsize),
+                "updatecovwait": int(k.eigen_gap)}
     sp = es.sp
     rates = es.sm.parameters(mueff=sp.weights.mueff, lam=sp.weights.lambda_)
     c1 = es.opts["CMA_rankone"] * rates.get("c1", sp.c1)

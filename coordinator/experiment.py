@@ -51,11 +51,11 @@ class ExperimentConfig:
         Reward given to a task that failed ``max_attempts`` times (finite, never NaN).
     max_attempts : int
     cma : {"reference", "pycma"}
-        CMA-ES update rules (:mod:`coordinator.cmaes`): the reference experiments' (default) or pycma's own.
-        Both refresh the eigendecomposition of C on the reference's schedule (about every 11-12 generations for
-        300 and 350 weights instead of pycma's 3 to 4), a third of the coordinator's CPU time.
+        CMA-ES (:mod:`coordinator.cmaes`): the reference experiments' in NumPy (default) or pycma with its own
+        update rules. Both refresh the eigendecomposition of C on the reference's schedule (about every 11-12
+        generations for 300 and 350 weights instead of pycma's 3 to 4).
     cma_options : dict
-        Extra pycma options, applied on top of the preset.
+        Extra pycma options (``cma="pycma"`` only), applied on top of the preset.
     """
 
     problem: str
@@ -90,6 +90,8 @@ class ExperimentConfig:
             raise ValueError(f"Unknown CMA-ES preset {self.cma!r}; expected one of {', '.join(cmaes.PRESETS)}")
         if not isinstance(self.cma_options, dict):
             raise ValueError(f"Expected cma_options as a dict, got {type(self.cma_options).__name__}")
+        if self.cma_options and self.cma == "reference":
+            raise ValueError("cma_options are pycma options: they need cma='pycma' (the reference preset has none)")
         if not math.isfinite(self.failure_reward):
             raise ValueError(f"Expected a finite failure_reward, got {self.failure_reward}")
         for s in self.spaces:  # checked without building the problems (which compiles the kernels on a first run)

@@ -89,27 +89,14 @@ class Strategies:
         self.n_generations = -(-int(config["episodes"]) // self.popsize)
         self.es, self.X = {}, {}
         for key, (x0, sigma0) in starts.items():
-            opts = {
-                "popsize": self.popsize,
-                "seed": key[1] + 1,  # pycma treats 0 as "seed from the clock"; sampling uses randn below anyway
-                "randn": np.random.RandomState(key[1]).randn,
-                "verbose": -9,
-                "verb_log": 0,
-                "verb_disp": 0,
-                "tolfun": 0,
-                "tolfunhist": 0,
-                "tolx": 0,
-                "tolstagnation": 10**9,
-            }
-            opts.update(config["cma_options"])
             with single_threaded_blas():
                 self.es[key] = cmaes.make_strategy(config["cma"], np.asarray(x0, dtype=np.float64), float(sigma0),
-                                                   opts)
+                                                   self.popsize, key[1], config["cma_options"])
 
     def ask(self, key):
         """The next generation's candidates (popsize, n_weights)."""
         with single_threaded_blas():
-            self.X[key] = np.array(self.es[key].ask())
+            self.X[key] = np.asarray(self.es[key].ask(), dtype=np.float64)
         return self.X[key]
 
     def tell(self, key, generation, rewards):
@@ -120,7 +107,7 @@ class Strategies:
             self.X.pop(key, None)
             return None
         with single_threaded_blas():
-            self.es[key].tell(list(self.X[key]), [-float(r) for r in rewards])
+            self.es[key].tell(self.X[key], [-float(r) for r in rewards])
         return self.ask(key)
 
     def replay(self, key, records):

@@ -1,7 +1,8 @@
 """The reference CMA-ES preset against a NumPy transcription of the reference's update rules.
 
 The transcription below restates ``paper-experiments.md`` section 9.2 (bolero's CMAESOptimizer, 2015-2017) in a
-few lines; both are fed the same candidates and fitness values and must agree in mean, step size and covariance.
+few lines; both are fed the same candidates and fitness values and must agree in mean, step size and covariance
+(the preset is :class:`coordinator.cmaes.ReferenceCMAES`, not pycma).
 """
 import math
 
@@ -14,7 +15,7 @@ from coordinator.strategies import Strategies
 
 
 class TranscribedReferenceCMAES:
-    """The reference CMA-ES's tell(), written from its description (not from pycma)."""
+    """The reference CMA-ES's tell(), written from its description."""
 
     def __init__(self, mean, sigma, popsize):
         n = len(mean)
@@ -66,39 +67,53 @@ class TranscribedReferenceCMAES:
             self.invsqrtC = B @ np.diag(d**-0.5) @ B.T
 
 
-def _pycma(preset, n, popsize, sigma, seed=0):
-    opts = {"popsize": popsize, "seed": 1, "randn": np.random.RandomState(seed).randn, "verbose": -9,
-            "verb_log": 0, "tolfun": 0, "tolx": 0, "tolfunhist": 0, "tolstagnation": 10**9}
-    return cmaes.make_strategy(preset, np.zeros(n), sigma, opts)
+def _strategy(preset, n, popsize, sigma, seed=0):
+    return cmaes.make_strategy(preset, np.zeros(n), sigma, popsize, seed)
 
 
-@pytest.mark.parametrize("n, popsize, generations, fitness", [
-    (350, 21, 40, "sphere"),
-    (300, 21, 36, "random"),
-    (12, 10, 60, "sphere"),
-])
-def test_reference_preset_equals_the_transcription(n, popsize, generations, fitness):
-    es = _pycma("reference", n, popsize, 3.0)
+@pytest.mark.parametrize("n, popsize, fitness", [(350, 21, "sphere"), (300, 21, "random"), (12, 10, "sphere")])
+def test_reference_preset_equals_the_transcription(n, popsize, fitness):
+    es = _strategy("reference", n, popsize, 3.0)
     ref = TranscribedReferenceCMAES(np.zeros(n), 3.0, popsize)
     rng = np.random.RandomState(7)
     target = 5 * rng.randn(n)
-    refreshed = []  # generations after whose tell pycma decomposed C (lazily, in the next ask)
-    for g in range(generations):
-        before = es.sm.count_eigen
+    refreshed = []  # generations after whose tell C was decomposed
+    for g in range(60):
         X = np.array(es.ask())
-        if es.sm.count_eigen != before:
-            refreshed.append(g)
         f = [float(np.sum((x - target) ** 2)) if fitness == "sphere" else float(rng.randn()) for x in X]
-        es.tell(list(X), f)
+        before = es.count_eigen
+        es.tell(X, f)
         ref.tell(X, f)
+        if es.count_eigen != before:
+            refreshed.append(g)
         assert np.max(np.abs(es.mean - ref.mean)) <= 1e-12 * max(1.0, np.max(np.abs(ref.mean)))
         assert abs(es.sigma - ref.sigma) <= 1e-12 * ref.sigma
-        # compare C - I relative to its size: C changes by little per generation with these learning rates
+        # C - I relative to its size (C changes by little per generation with these learning rates), up to the
+        # rounding of C's diagonal
         change = np.max(np.abs(ref.C - np.eye(n)))
-        assert np.max(np.abs(es.sm.C - ref.C)) <= 1e-9 * change
-    # the same schedule: the reference refreshes C^(-1/2) at the end of tell g, pycma in the ask that follows
-    assert refreshed == [r for r in ref.refreshes if r < generations]
-    assert len(refreshed) >= 2
+        assert np.max(np.abs(es.C - ref.C)) <= 1e-12 * change + 4 * np.finfo(float).eps
+        assert np.allclose(es.ps, ref.ps, rtol=0, atol=1e-12 * max(1.0, np.max(np.abs(ref.ps))))
+    assert refreshed == [r - 1 for r in ref.refreshes] and len(refreshed) >= 4  # the reference's schedule
+
+
+def test_reference_preset_is_bit_deterministic_and_refuses_bad_input():
+    runs = []
+    for _ in range(2):
+        es = _strategy("reference", 50, 13, 2.0, seed=4)
+        for g in range(30):
+            X = es.ask()
+            es.tell(X, np.sum(X**2, axis=1))
+        runs.append((es.ask(), es.mean, es.sigma, es.C))
+    for a, b in zip(*runs):
+        assert np.array_equal(a, b)
+    with pytest.raises(ValueError, match="candidates of shape"):
+        es.tell(es.ask()[:3], [0.0] * 3)
+    with pytest.raises(ValueError, match="sigma0"):
+        cmaes.ReferenceCMAES(np.zeros(3), float("nan"), 10, 0)
+    with pytest.raises(ValueError, match="no pycma options"):
+        cmaes.make_strategy("reference", np.zeros(3), 1.0, 10, 0, {"CMA_active": True})
+    with pytest.raises(ValueError, match="pycma options"):
+        ExperimentConfig(problem="viapoint", cma_options={"CMA_active": True}).validate()
 
 
 def test_reference_constants_as_documented():
@@ -116,14 +131,14 @@ def test_reference_constants_as_documented():
 def test_reference_first_generation_is_the_reference_sample():
     # the reference's first generation: RandomState(run).multivariate_normal(0, sigma^2 I, 21)
     for run in (0, 3):
-        es = _pycma("reference", 300, 21, 100.0, seed=run)
+        es = _strategy("reference", 300, 21, 100.0, seed=run)
         X = np.array(es.ask())
         expected = np.random.RandomState(run).multivariate_normal(np.zeros(300), 100.0**2 * np.eye(300), size=21)
         np.testing.assert_allclose(X, expected, rtol=0, atol=1e-9)
 
 
 def test_presets_differ_and_pycma_keeps_its_defaults():
-    ref, py = _pycma("reference", 350, 21, 1.0), _pycma("pycma", 350, 21, 1.0)
+    ref, py = _strategy("reference", 350, 21, 1.0), _strategy("pycma", 350, 21, 1.0)
     eff_ref, eff_py = cmaes.effective_options(ref), cmaes.effective_options(py)
     assert eff_ref["AdaptSigma"] == "ReferenceCSA" and not eff_ref["CMA_active"]
     assert eff_py["AdaptSigma"] == "CMAAdaptSigmaTPA" and eff_py["CMA_active"]
