@@ -228,8 +228,39 @@ def engine_tier(max_engines, runs, generations=60, repeats=3):
     return out
 
 
+def real_workers(args, session, endpoint, env, space, engines):
+    """1 vs 2 real workers on viapoint in ``space``: {"1": {"episodes_per_s", "messaging_share"}, "2": {...}}."""
+    real = ExperimentConfig(problem="viapoint", spaces=[space], runs=args.real_runs, episodes=args.real_episodes)
+    warm_real = ExperimentConfig(problem="viapoint", spaces=[space], runs=2, episodes=42)
+    out = {}
+    for n in (1, 2):
+        ns = f"cap-real-{space}-{n}"
+        workers = [subprocess.Popen([sys.executable, "-m", "worker", "--connect", endpoint, "--namespace", ns,
+                                     "--id", f"r{i}", "--log-level", "INFO"], env=env,
+                                    stderr=subprocess.PIPE, text=True) for i in range(n)]
+        try:
+            timed_serve(warm_real, session, ns, engines=engines)
+            with tempfile.TemporaryDirectory() as folder:
+                coord = Coordinator(real, folder, progress=False, engines=engines)
+                t0 = time.perf_counter()
+                status = coord.serve(session, Keys(ns))
+                dt = time.perf_counter() - t0
+                coord.finish(status)
+            out[str(n)] = {"episodes_per_s": real.runs * real.episodes / dt}
+        finally:
+            stop_all(workers)
+        # each worker logs its CPU time inside and outside the rollouts when it stops
+        shares = []
+        for w in workers:
+            for line in w.stderr.read().splitlines():
+                if "outside rollouts" in line:
+                    shares.append(float(line.rsplit("(", 1)[1].split("%")[0]) / 100.0)
+        out[str(n)]["messaging_share"] = max(shares) if shares else float("nan")
+    return out
+
+
 def capacity(args):
-    """The coordinator's capacity with synthetic workers, and 1 vs 2 real workers on cartesian-approx."""
+    """The coordinator's capacity with synthetic workers, and 1 vs 2 real workers on cartesian-approx and joint."""
     port = free_port()
     router = start_router(port)
     endpoint = f"tcp/127.0.0.1:{port}"
@@ -237,7 +268,7 @@ def capacity(args):
     spaces = ["joint", "cartesian-approx"]
     cfg = ExperimentConfig(problem="viapoint", spaces=spaces, runs=args.runs, episodes=args.episodes)
     warm = ExperimentConfig(problem="viapoint", spaces=spaces, runs=2, episodes=42)
-    out = {"capacity": {}, "scaling": {}, "real": {}, "costs": unit_costs(),
+    out = {"capacity": {}, "scaling": {}, "real": {}, "real_joint": {}, "costs": unit_costs(),
            "engine_tier": engine_tier(args.max_engines, args.runs)}
     n_total = len(spaces) * args.runs * args.episodes  # episodes per measurement
     try:
@@ -275,33 +306,9 @@ def capacity(args):
                     out["scaling"][str(n)] = rates[len(rates) // 2]
                 finally:
                     stop_all(procs)
-            # 1 vs 2 real workers, cartesian-approx, in the same run
-            real = ExperimentConfig(problem="viapoint", spaces=["cartesian-approx"], runs=args.real_runs,
-                                    episodes=args.real_episodes)
-            warm_real = ExperimentConfig(problem="viapoint", spaces=["cartesian-approx"], runs=2, episodes=42)
-            for n in (1, 2):
-                ns = f"cap-real{n}"
-                workers = [subprocess.Popen([sys.executable, "-m", "worker", "--connect", endpoint, "--namespace", ns,
-                                             "--id", f"r{i}", "--log-level", "INFO"], env=env,
-                                            stderr=subprocess.PIPE, text=True) for i in range(n)]
-                try:
-                    timed_serve(warm_real, session, ns, engines=engines)
-                    with tempfile.TemporaryDirectory() as folder:
-                        coord = Coordinator(real, folder, progress=False, engines=engines)
-                        t0 = time.perf_counter()
-                        status = coord.serve(session, Keys(ns))
-                        dt = time.perf_counter() - t0
-                        coord.finish(status)
-                    out["real"][str(n)] = {"episodes_per_s": real.runs * real.episodes / dt}
-                finally:
-                    stop_all(workers)
-                # each worker logs its CPU time inside and outside the rollouts when it stops
-                shares = []
-                for w in workers:
-                    for line in w.stderr.read().splitlines():
-                        if "outside rollouts" in line:
-                            shares.append(float(line.rsplit("(", 1)[1].split("%")[0]) / 100.0)
-                out["real"][str(n)]["messaging_share"] = max(shares) if shares else float("nan")
+            # 1 vs 2 real workers, cartesian-approx and joint, in the same run
+            for space, key in (("cartesian-approx", "real"), ("joint", "real_joint")):
+                out[key] = real_workers(args, session, endpoint, env, space, engines)
     finally:
         router.terminate()
         router.wait(10)
@@ -312,7 +319,7 @@ def capacity(args):
 
 
 def print_capacity(out):
-    cap, scal, real = out["capacity"], out["scaling"], out["real"]
+    cap, scal = out["capacity"], out["scaling"]
     print_table(["cost", "time"], [[k, f"{v:.2f} ms"] for k, v in out["costs"]["cma_ms_per_generation"].items()]
                 + [[k, f"{v:.0f} us"] for k, v in out["costs"]["protocol_us"].items()],
                 title="CMA-ES tell + ask of one generation of 21 (mean), and messages (median; one process)")
@@ -342,12 +349,14 @@ def print_capacity(out):
     print_table(["synthetic workers", "episodes / s", "vs 1 worker"],
                 [[n, f"{v:.0f}", f"{v / first:.2f} x"] for n, v in scal.items()],
                 title=f"Scaling with synthetic workers ({out['setup']['default_engines']} engine(s))")
-    if real:
-        print_table(["real workers (cartesian-approx)", "episodes / s", "vs 1 worker", "worker messaging share"],
-                    [[n, f"{r['episodes_per_s']:.0f}", f"{r['episodes_per_s'] / real['1']['episodes_per_s']:.2f} x",
-                      f"{100 * r['messaging_share']:.1f} %"] for n, r in real.items()],
-                    title="Real workers in the same run (worker messaging share: the largest worker's CPU time outside "
-                      "rollouts, over its life)")
+    for key, space in (("real", "cartesian-approx"), ("real_joint", "joint")):
+        rows = out.get(key)
+        if rows:
+            print_table([f"real workers ({space})", "episodes / s", "vs 1 worker", "worker messaging share"],
+                        [[n, f"{r['episodes_per_s']:.0f}", f"{r['episodes_per_s'] / rows['1']['episodes_per_s']:.2f} x",
+                          f"{100 * r['messaging_share']:.1f} %"] for n, r in rows.items()],
+                        title="Real workers in the same run (worker messaging share: the largest worker's CPU time "
+                              "outside rollouts, over its life)")
 
 
 def main():

@@ -1,9 +1,12 @@
 """Messages between the coordinator and the workers: declared dataclasses, msgpack on the wire, strict decoding.
 
 Every message is a msgpack map with the protocol version ``v`` and a ``kind``, followed by the message's fields in
-the order they are declared (a task's spec last). Weight vectors travel as raw little-endian float64 bytes after their
-length ``n_weights``; the tasks of a lease share one table ``specs`` of their distinct problem specs, written before
-the tasks. ``tests/fixtures/protocol_golden.json`` pins the exact bytes.
+the order they are declared (a task's spec last). The data plane is columnar: a :class:`Lease` carries its tasks as
+blocks, one per problem spec, each a float64 weight matrix (tasks x weights) and int32 columns for run, generation,
+candidate index and attempt (:class:`TaskBlocks`), with each distinct spec once in a table ``specs``; a
+:class:`ResultBatch` carries its results as columns of rewards, evaluation times and status codes, with error
+texts and trajectories only for the rows that have them (:class:`ResultColumns`). Decoding checks whole columns at
+once. ``tests/fixtures/protocol_golden.json`` pins the exact bytes of one message of every kind.
 
 Each message class declares its fields once, with :func:`wire` and a field kind (:class:`Text`, :class:`Count`,
 :class:`Number`, ...) that holds the field's bounds. :func:`encode`, :func:`decode` and the validation of decoded
@@ -16,7 +19,8 @@ Flow (pull with leases)::
     worker  --ResultBatch-->  coordinator        (a get on keys.results)
     worker  <--Ack----------  coordinator
 
-Decoding raises a :class:`ProtocolError` subclass naming what is wrong; nothing is half-decoded.
+Decoding raises a :class:`ProtocolError` subclass naming what is wrong; nothing is half-decoded. A message of
+another protocol version is refused with a :class:`VersionMismatch` naming both versions.
 """
 from __future__ import annotations
 
@@ -32,6 +36,8 @@ import numpy as np
 
 __all__ = [
     "PROTOCOL_VERSION",
+    "TaskBlocks",
+    "ResultColumns",
     "ProtocolError",
     "VersionMismatch",
     "MalformedMessage",
@@ -58,7 +64,7 @@ __all__ = [
     "MAX_MESSAGE_BYTES",
 ]
 
-PROTOCOL_VERSION = 2
+PROTOCOL_VERSION = 3
 
 #: Largest message accepted for decoding [bytes]; larger payloads are refused before they are parsed.
 MAX_MESSAGE_BYTES = 16 * 1024 * 1024
@@ -425,10 +431,8 @@ class Weights(_Field):
 
 
 class Spec(_Field):
-    """A problem spec (a map), named by the text field ``key``.
-
-    Alone, a message carries its spec last. In a list of such messages (:class:`Messages` with ``shared``) each
-    distinct spec travels once, in a table of the enclosing message keyed by ``key``.
+    """A problem spec (a map), carried last in its message (a :class:`Task` alone; in a lease, the distinct specs
+    travel once each in a table, see :class:`TaskBlocks`).
     """
 
     types = (dict,)
@@ -436,20 +440,6 @@ class Spec(_Field):
 
     def __init__(self, key):
         self.key = key
-
-    def put(self, out, name, value, shared):
-        if shared is None:
-            out[name] = value
-        else:
-            shared.setdefault(out[self.key], value)
-
-    def take(self, d, name, where, shared):
-        if shared is None:
-            return _typed(d, name, self.types, where)
-        key = d.get(self.key)
-        if not isinstance(key, str) or key not in shared or not isinstance(shared[key], dict):
-            raise MalformedMessage(f"{where}: refers to an unknown spec")
-        return shared[key]
 
 
 class Arrays(_Field):
@@ -503,43 +493,249 @@ class Arrays(_Field):
         return out
 
 
-class Messages(_Field):
-    """A list of at most ``limit`` messages of class ``item``, each a map of its fields without ``v`` and
-    ``kind``. With ``shared``, the items' :class:`Spec` fields travel once each in the table ``shared``, written just
-    before the list.
+def _column(d, name, dtype, k, where, lo=None, hi=None):
+    """Column ``name`` of map ``d``: ``k`` little-endian values of ``dtype`` as raw bytes, within [lo, hi]."""
+    data = _typed(d, name, (bytes,), where)
+    size = np.dtype(dtype).itemsize
+    if len(data) != size * k:
+        raise MalformedMessage(f"{where}: column {name!r} must hold {k} values ({size * k} bytes), got "
+                               f"{len(data)} bytes")
+    values = np.frombuffer(data, dtype=dtype)
+    if lo is not None and k and (values.min() < lo or values.max() > hi):
+        raise MalformedMessage(f"{where}: column {name!r} must be in [{lo}, {hi}]")
+    return values
+
+
+def _names(d, name, limit, rows, where):
+    """A table of distinct strings (at most ``rows`` of at most ``limit`` characters)."""
+    table = _typed(d, name, (list,), where)
+    if len(table) > max(1, rows):
+        raise MalformedMessage(f"{where}: table {name!r} has more than {max(1, rows)} entries")
+    for text in table:
+        if type(text) is not str or len(text) > limit:
+            raise MalformedMessage(f"{where}: table {name!r} must hold strings of at most {limit} characters")
+    return table
+
+
+_ID_COLUMNS = ("run", "generation", "index", "attempt")
+
+
+class TaskBlocks(_Field):
+    """The tasks of a lease as columns: one block per (experiment, space, spec) with ``n_tasks`` rows, each
+    identity field a column of little-endian int32 (``run``, ``generation``, ``index``, ``attempt``), the weights
+    one float64 matrix (``n_tasks`` x ``n_weights``, row-major) and, when any task asks for it, ``trajectory`` a
+    column of uint8 flags; each distinct spec once, in the table ``specs``. Decoded into :class:`Task` objects.
+
+    Validation is per block and per column (not per task): shapes, bounds, the spec's space and weight count;
+    rows with non-finite weights are invalid tasks.
     """
 
     types = (list,)
+    tolerant = True  # decode_lease_tolerant turns unrunnable tasks into InvalidTask errors
 
-    def __init__(self, item, noun, limit=MAX_TASKS, shared=None):
-        self.item, self.noun, self.limit, self.shared = item, noun, limit, shared
+    def __init__(self, shared, limit=MAX_TASKS):
+        self.shared, self.limit = shared, limit
 
     def put(self, out, name, value, shared):
-        table = {} if self.shared else None
-        items = [_put_fields(m, {}, table) for m in value]
-        if self.shared:
-            out[self.shared] = table
-        out[name] = items
+        """Write the tasks ``value`` (a list of :class:`Task`) as blocks, grouped by experiment, space and spec."""
+        specs, groups = {}, {}
+        for t in value:
+            specs.setdefault(t.spec_key, t.spec)
+            groups.setdefault((t.experiment, t.space, t.spec_key), []).append(t)
+        blocks = []
+        for (experiment, space, spec_key), tasks in groups.items():
+            n = len(tasks[0].weights)
+            if any(len(t.weights) != n for t in tasks):  # cannot be one matrix: one block per task
+                for t in tasks:
+                    blocks.append(self._block(experiment, space, spec_key, [t]))
+                continue
+            blocks.append(self._block(experiment, space, spec_key, tasks))
+        out[self.shared] = specs
+        out[name] = blocks
+
+    @staticmethod
+    def _block(experiment, space, spec_key, tasks):
+        block = {"experiment": experiment, "space": space, "spec_key": spec_key, "n_tasks": len(tasks),
+                 "n_weights": len(tasks[0].weights)}
+        for col in _ID_COLUMNS:
+            block[col] = np.array([getattr(t, col) for t in tasks], dtype="<i4").tobytes()
+        block["weights"] = np.ascontiguousarray(np.stack([np.asarray(t.weights) for t in tasks]), "<f8").tobytes()
+        if any(t.trajectory for t in tasks):
+            block["trajectory"] = np.array([bool(t.trajectory) for t in tasks], dtype="u1").tobytes()
+        return block
 
     def take(self, d, name, where, shared, errors=None):
+        """The valid tasks of the blocks; invalid ones raise, or with ``errors`` (a list) are appended to it."""
         raw = _typed(d, name, self.types, where)
-        if len(raw) > self.limit:
-            raise MalformedMessage(f"{where}: more than {self.limit} {self.noun}s")
-        table = _typed(d, self.shared, (dict,), where) if self.shared else None
-        out = []
-        for i, item in enumerate(raw):
-            at = f"{where}, {self.noun} {i}"
-            if errors is None:
-                out.append(_take_fields(self.item, item, at, table))
+        specs = _typed(d, self.shared, (dict,), where)
+        out, total = [], 0
+        for b, block in enumerate(raw):
+            at = f"{where}, block {b}"
+            try:
+                tasks, bad = self._take_block(block, specs, at)
+            except ProtocolError as exc:
+                if errors is None:
+                    raise
+                errors.append(exc if isinstance(exc, InvalidTask) else InvalidTask(str(exc),
+                                                                                    **_block_identity(block)))
                 continue
-            try:  # tolerant: one unrunnable item becomes an error, the others are kept
-                out.append(_take_fields(self.item, item, at, table))
-            except InvalidTask as exc:
-                errors.append(exc)
-            except Exception as exc:  # never let one item end the whole message
-                text = str(exc) if isinstance(exc, ProtocolError) else f"{at}: {type(exc).__name__}"
-                errors.append(InvalidTask(text, **_identity(self.item, item)))
+            total += len(tasks) + len(bad)
+            if total > self.limit:
+                raise MalformedMessage(f"{where}: more than {self.limit} tasks")
+            if bad and errors is None:
+                raise bad[0]
+            out += tasks
+            if errors is not None:
+                errors += bad
         return out
+
+    def _take_block(self, block, specs, at):
+        """(valid tasks, invalid ones as InvalidTask) of one block; raises for a block that is not readable."""
+        if not isinstance(block, dict):
+            raise MalformedMessage(f"{at}: expected a map, got {type(block).__name__}")
+        experiment = Text(MAX_NAME).take(block, "experiment", at, None)
+        space = Text(MAX_NAME).take(block, "space", at, None)
+        spec_key = Text(MAX_NAME).take(block, "spec_key", at, None)
+        k = Count(self.limit, lo=1).take(block, "n_tasks", at, None)
+        n = Count(1 << 20).take(block, "n_weights", at, None)
+        ids = [_column(block, c, "<i4", k, at, 0, MAX_INT32).tolist() for c in _ID_COLUMNS]
+        flags = (_column(block, "trajectory", "u1", k, at, 0, 1) if "trajectory" in block
+                 else np.zeros(k, dtype=np.uint8))
+        if spec_key not in specs or not isinstance(specs[spec_key], dict):
+            raise MalformedMessage(f"{at}: refers to an unknown spec")
+        spec = specs[spec_key]
+        data = _typed(block, "weights", (bytes,), at)
+        identities = [(EpisodeKey(space, r, g, i), a) for r, g, i, a in zip(*ids)]
+
+        def all_invalid(text):
+            return [], [InvalidTask(text, key, experiment, a) for key, a in identities]
+
+        if len(data) != 8 * k * n:
+            return all_invalid(f"{at}: field 'weights' must hold {k} x {n} float64 weights ({8 * k * n} bytes), got "
+                               f"{len(data)} bytes")
+        mismatch = _spec_mismatch(spec, space, n)
+        if mismatch:
+            return all_invalid(mismatch)
+        W = np.frombuffer(data, dtype="<f8").reshape(k, n).astype(np.float64)
+        finite = np.isfinite(W).all(axis=1)
+        tasks, bad = [], []
+        for row, ((key, attempt), ok, flag) in enumerate(zip(identities, finite.tolist(), flags.tolist())):
+            if not ok:
+                bad.append(InvalidTask(f"Non-finite weights ({int(np.sum(~np.isfinite(W[row])))} of {n})", key,
+                                       experiment, attempt))
+                continue
+            tasks.append(Task(experiment, space, key.run, key.generation, key.index, attempt, spec, spec_key, W[row],
+                              flag == 1))
+        return tasks, bad
+
+
+def _spec_mismatch(spec, space, n):
+    """Why tasks in ``space`` with ``n`` weights cannot run under ``spec`` (None: they can)."""
+    from approxik.problems import spec_n_weights
+
+    if spec.get("space") != space:
+        return f"Task space {_short(space)!r} does not match its spec's space {_short(spec.get('space'))!r}"
+    try:
+        expected = spec_n_weights(spec)
+    except ValueError as exc:
+        return f"Invalid problem spec: {exc}"
+    if n != expected:
+        return (f"Weight vector of length {n} does not match the problem ({spec.get('problem')}/{space} needs "
+                f"{expected})")
+    return None
+
+
+def _block_identity(block):
+    """What identifies the tasks of an unreadable block: its experiment, if readable (no single episode)."""
+    experiment = block.get("experiment") if isinstance(block, dict) else None
+    return {"experiment": experiment if isinstance(experiment, str) and len(experiment) <= MAX_NAME else None}
+
+
+class ResultColumns(_Field):
+    """The results of a batch as columns: ``n`` rows; experiment, space and worker as indices (little-endian
+    int32) into the string tables ``experiments``, ``spaces`` and ``workers``; ``run``, ``generation``,
+    ``index``, ``attempt`` int32; ``status`` uint8 (0 ok, 1 error); ``reward`` and ``eval_seconds`` float64;
+    only for the rows that have them, the error texts (``error_rows``, int32, and the list ``errors``) and the
+    trajectories (``trajectory_rows`` and the list ``trajectories`` of :class:`Arrays` maps). Decoded into
+    :class:`Result` objects.
+    """
+
+    types = (dict,)
+    _STATUSES = (Status.OK, Status.ERROR)
+
+    def __init__(self, limit=MAX_TASKS):
+        self.limit = limit
+
+    def put(self, out, name, value, shared):
+        """Write the results ``value`` (a list of :class:`Result`) as columns."""
+        rows = {"n": len(value)}
+        cols = list(zip(*[(r.experiment, r.space, r.worker, r.run, r.generation, r.index, r.attempt, r.status,
+                           r.reward, r.eval_seconds) for r in value])) or [()] * 10
+        for col, table, names in zip(("experiment", "space", "worker"), ("experiments", "spaces", "workers"), cols):
+            index = {text: i for i, text in enumerate(dict.fromkeys(names))}
+            rows[table] = list(index)
+            rows[col] = np.array([index[text] for text in names], dtype="<i4").tobytes()
+        for col, values in zip(_ID_COLUMNS, cols[3:7]):
+            rows[col] = np.array(values, dtype="<i4").tobytes()
+        rows["status"] = np.array([status == Status.ERROR for status in cols[7]], dtype="u1").tobytes()
+        rows["reward"] = np.array(cols[8], dtype="<f8").tobytes()
+        rows["eval_seconds"] = np.array(cols[9], dtype="<f8").tobytes()
+        for rows_name, values_name, wire_form, attr in (("error_rows", "errors", str, "error"),
+                                                        ("trajectory_rows", "trajectories", Arrays().to_wire,
+                                                         "trajectory")):
+            which = [i for i, r in enumerate(value) if getattr(r, attr)]
+            if which:
+                rows[rows_name] = np.array(which, dtype="<i4").tobytes()
+                rows[values_name] = [wire_form(getattr(value[i], attr)) for i in which]
+        out[name] = rows
+
+    def take(self, d, name, where, shared):
+        """The results of the columns, every column checked at once."""
+        rows = _typed(d, name, self.types, where)
+        at = f"{where}, {name}"
+        k = Count(self.limit).take(rows, "n", at, None)
+        tables = {t: _names(rows, t, MAX_WORKER if t == "workers" else MAX_NAME, k, at)
+                  for t in ("experiments", "spaces", "workers")}
+        refs = {col: _column(rows, col, "<i4", k, at, 0, max(0, len(tables[table]) - 1)).tolist()
+                for col, table in (("experiment", "experiments"), ("space", "spaces"), ("worker", "workers"))}
+        if k and any(not tables[t] for t in tables):
+            raise MalformedMessage(f"{at}: empty name table for {k} rows")
+        ids = [_column(rows, c, "<i4", k, at, 0, MAX_INT32).tolist() for c in _ID_COLUMNS]
+        status = _column(rows, "status", "u1", k, at, 0, 1).tolist()
+        reward = _column(rows, "reward", "<f8", k, at)
+        seconds = _column(rows, "eval_seconds", "<f8", k, at)
+        if not np.isfinite(reward).all():
+            raise MalformedMessage(f"{at}: column 'reward' must be finite")
+        if not (np.isfinite(seconds).all() and (k == 0 or (seconds.min() >= 0.0 and seconds.max() <= 1e7))):
+            raise MalformedMessage(f"{at}: column 'eval_seconds' must be finite, in [0.0, 10000000.0]")
+        errors = self._by_row(rows, "error_rows", "errors", k, at)
+        for text in errors.values():
+            if type(text) is not str or len(text) > MAX_TEXT:
+                raise MalformedMessage(f"{at}: errors must be strings of at most {MAX_TEXT} characters")
+        trajectories = {i: Arrays().take({"t": v}, "t", f"{at}, row {i}", None)
+                        for i, v in self._by_row(rows, "trajectory_rows", "trajectories", k, at).items()}
+        experiments, spaces, workers = tables["experiments"], tables["spaces"], tables["workers"]
+        statuses = self._STATUSES
+        return [Result(experiments[e], spaces[sp], run, gen, idx, att, statuses[st], rew, errors.get(i, ""),
+                       workers[w], sec, trajectories.get(i, {}))
+                for i, (e, sp, w, run, gen, idx, att, st, rew, sec) in enumerate(zip(
+                    refs["experiment"], refs["space"], refs["worker"], *ids, status, reward.tolist(),
+                    seconds.tolist()))]
+
+    @staticmethod
+    def _by_row(rows, rows_name, values_name, k, at):
+        """Optional values of some rows: distinct increasing row numbers in column ``rows_name``, their values in
+        the list ``values_name`` (both absent: none). Returns {row: value}.
+        """
+        if rows_name not in rows and values_name not in rows:
+            return {}
+        values = _typed(rows, values_name, (list,), at)
+        if len(values) > k:
+            raise MalformedMessage(f"{at}: {values_name!r} has more than {k} entries")
+        which = _column(rows, rows_name, "<i4", len(values), at, 0, max(0, k - 1)).tolist()
+        if any(b <= a for a, b in zip(which, which[1:])):
+            raise MalformedMessage(f"{at}: {rows_name!r} must be increasing row numbers")
+        return dict(zip(which, values))
 
 
 def wire(kind, **kw):
@@ -592,7 +788,7 @@ def _take_fields(cls, d, where, shared, errors=None):
                 continue
             except _NotFast:  # not the common case: the full check takes it or names what is wrong
                 pass
-        if errors is not None and isinstance(kind, Messages):
+        if errors is not None and getattr(kind, "tolerant", False):
             values[name] = kind.take(d, name, where, shared, errors)
         else:
             values[name] = kind.take(d, name, where, shared)
@@ -601,19 +797,6 @@ def _take_fields(cls, d, where, shared, errors=None):
     if check is not None:
         check()
     return msg
-
-
-def _identity(cls, d):
-    """The identifying fields of a raw task map, each decoded by its declaration or None where unreadable."""
-    kinds = dict(cls._wire_fields)
-    values = {}
-    for name in ("experiment", "attempt", *EpisodeKey._fields):
-        try:
-            values[name] = kinds[name].take(d, name, "", None)
-        except Exception:  # unreadable: unknown
-            values[name] = None
-    key = EpisodeKey(*(values.pop(n) for n in EpisodeKey._fields))
-    return dict(values, key=None if None in key else key)
 
 
 # --- the messages ----------------------------------------------------------------------------------------------------
@@ -660,22 +843,13 @@ class Task(_Attempt):
         ------
         InvalidTask
         """
-        from approxik.problems import spec_n_weights
-
         def invalid(text):
             return InvalidTask(text, self.key, self.experiment, self.attempt)
 
-        space, spec, weights = self.space, self.spec, self.weights
-        if spec.get("space") != space:
-            raise invalid(f"Task space {_short(space)!r} does not match its spec's space "
-                          f"{_short(spec.get('space'))!r}")
-        try:
-            n = spec_n_weights(spec)
-        except ValueError as exc:
-            raise invalid(f"Invalid problem spec: {exc}") from exc
-        if len(weights) != n:
-            raise invalid(f"Weight vector of length {len(weights)} does not match the problem "
-                          f"({spec.get('problem')}/{space} needs {n})")
+        mismatch = _spec_mismatch(self.spec, self.space, len(self.weights))
+        if mismatch:
+            raise invalid(mismatch)
+        weights, n = self.weights, len(self.weights)
         if not np.isfinite(weights).all():
             raise invalid(f"Non-finite weights ({int(np.sum(~np.isfinite(weights)))} of {n})")
 
@@ -690,7 +864,7 @@ class Lease:
 
     lease_id: int = wire(Count(MAX_INT63))
     deadline_s: float = wire(Number(0.0, MAX_LEASE_SECONDS))
-    tasks: list = wire(Messages(Task, "task", shared="specs"))
+    tasks: list = wire(TaskBlocks(shared="specs"))
     token: str = wire(Token(), default="")
 
 
@@ -732,7 +906,7 @@ class ResultBatch:
 
     worker: str = wire(Text(MAX_WORKER))
     lease_id: int = wire(Count(MAX_INT63))
-    results: list = wire(Messages(Result, "result"))
+    results: list = wire(ResultColumns())
     token: str = wire(Token(), default="")
 
 

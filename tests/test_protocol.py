@@ -122,6 +122,8 @@ def test_strict_validation():
         decode(msgpack.packb([1, 2, 3]))
     with pytest.raises(VersionMismatch, match="version 99"):
         decode(_tamper(t, v=99))
+    with pytest.raises(VersionMismatch, match="Protocol version 2, expected 3"):  # the per-task maps of version 2
+        decode(_tamper(Lease(1, 5.0, [t], TOKEN), v=2))
     with pytest.raises(MalformedMessage, match="missing field 'run'"):
         decode(_tamper(t, run=KeyError))
     with pytest.raises(MalformedMessage, match="'run' must be int, got str"):
@@ -166,13 +168,49 @@ def test_lease_with_an_invalid_task_keeps_the_valid_ones():
 
 
 def test_a_malformed_task_in_a_lease_keeps_what_identifies_it():
-    lease = msgpack.unpackb(encode(Lease(4, 10.0, [_task(index=0), _task(index=1)], TOKEN)), raw=False)
-    lease["tasks"][0]["weights"] = b"\x00" * 8  # readable identity, unreadable weights
-    lease["tasks"][1]["run"] = "three"  # the episode is not identifiable
+    tasks = [_task(index=0), _task(index=1), _task(index=2, spec_key="k2")]  # two blocks: two spec keys
+    lease = msgpack.unpackb(encode(Lease(4, 10.0, tasks, TOKEN)), raw=False)
+    assert [b["n_tasks"] for b in lease["tasks"]] == [2, 1]
+    lease["tasks"][0]["weights"] = b"\x00" * 8  # readable identities, unreadable weights
+    lease["tasks"][1]["run"] = "three"  # the episodes are not identifiable
     message, errors = protocol.decode_lease_tolerant(msgpack.packb(lease, use_bin_type=True))
     assert message.tasks == [] and all(isinstance(e, InvalidTask) for e in errors)
-    assert "task 0: field 'weights'" in str(errors[0]) and errors[0].key == EpisodeKey("joint", 3, 7, 0)
-    assert errors[1].key is None and (errors[1].experiment, errors[1].attempt) == ("e1", 1)
+    assert "block 0: field 'weights'" in str(errors[0]) and errors[0].key == EpisodeKey("joint", 3, 7, 0)
+    assert errors[1].key == EpisodeKey("joint", 3, 7, 1) and errors[1].attempt == 1
+    assert errors[2].key is None and errors[2].experiment == "e1"
+
+
+def test_a_lease_is_columns():
+    lease = Lease(4, 10.0, [_task(index=i, trajectory=i == 1) for i in range(3)], TOKEN)
+    (block,) = msgpack.unpackb(encode(lease), raw=False)["tasks"]
+    assert (block["n_tasks"], block["n_weights"], block["space"]) == (3, 350, "joint")
+    assert np.frombuffer(block["index"], "<i4").tolist() == [0, 1, 2]
+    assert np.frombuffer(block["trajectory"], "u1").tolist() == [0, 1, 0]
+    np.testing.assert_array_equal(np.frombuffer(block["weights"], "<f8").reshape(3, 350),
+                                  np.stack([t.weights for t in lease.tasks]))
+    rows = msgpack.unpackb(encode(ResultBatch("w0", 4, [_result(index=i, reward=-i) for i in range(3)]
+                                              + [_result(status="error", error="boom", reward=0.0)], TOKEN)),
+                           raw=False)["results"]
+    assert np.frombuffer(rows["reward"], "<f8").tolist() == [0.0, -1.0, -2.0, 0.0]
+    assert np.frombuffer(rows["status"], "u1").tolist() == [0, 0, 0, 1] and rows["errors"] == ["boom"]
+    assert np.frombuffer(rows["error_rows"], "<i4").tolist() == [3]
+    assert rows["workers"] == ["w0"] and rows["spaces"] == ["joint"]
+
+
+def test_columns_are_checked_whole():
+    good = msgpack.unpackb(encode(ResultBatch("w0", 4, [_result(index=i) for i in range(3)], TOKEN)), raw=False)
+    for field, value, match in [("reward", np.array([0.0, np.inf, 1.0]).tobytes(), "'reward' must be finite"),
+                                ("reward", b"\x00" * 8, "must hold 3 values"),
+                                ("eval_seconds", np.array([0.0, -1.0, 1.0]).tobytes(), "eval_seconds"),
+                                ("status", bytes([0, 2, 0]), r"'status' must be in \[0, 1\]"),
+                                ("run", np.array([0, -1, 0], "<i4").tobytes(), "'run' must be in"),
+                                ("space", np.array([0, 1, 0], "<i4").tobytes(), "'space' must be in"),
+                                ("n", 5000, "'n' must be in"),
+                                ("errors", ["x"], "'error_rows'"),
+                                ("workers", ["w"] * 4, "more than 3 entries")]:
+        rows = dict(good["results"], **{field: value})
+        with pytest.raises(MalformedMessage, match=match):
+            decode(msgpack.packb(dict(good, results=rows), use_bin_type=True))
 
 
 def test_one_episode_key_type():
@@ -280,7 +318,7 @@ def test_hostile_messages_raise_protocol_errors_only():
     with pytest.raises(MalformedMessage, match="'spec_key' must be str, got list"):
         decode(msgpack.packb(lease, use_bin_type=True))
     lease["tasks"][0]["spec_key"] = "k9"
-    with pytest.raises(MalformedMessage, match="task 0: refers to an unknown spec"):
+    with pytest.raises(MalformedMessage, match="block 0: refers to an unknown spec"):
         decode(msgpack.packb(lease, use_bin_type=True))
     for value in (float("inf"), float("nan"), -1.0, 1e9):
         with pytest.raises(MalformedMessage, match="seconds_per_task"):
