@@ -1,4 +1,5 @@
 """``approxik-router``: a Zenoh router (a Python session in router mode) that coordinator and workers connect to."""
+import os
 import sys
 import threading
 
@@ -14,6 +15,9 @@ from protocol.cli import (
 from protocol.session import open_session, session_endpoints
 
 __all__ = ["main", "build_parser"]
+
+#: Seconds a stopped router waits for its session to close before it exits anyway.
+CLOSE_S = 10.0
 
 
 def build_parser():
@@ -51,6 +55,10 @@ def main(argv=None):
         peers = f"; peers {', '.join(args.peers)}" if args.peers else ""
         print("approxik-router: listening on " + ", ".join(endpoints) + peers, flush=True)
         stop.wait()
+        # closing the session may wait for its clients; a stopped router ends within CLOSE_S regardless
+        watchdog = threading.Timer(CLOSE_S, os._exit, args=(int(ExitCode.OK),))
+        watchdog.daemon = True
+        watchdog.start()
     return ExitCode.OK
 
 

@@ -17,9 +17,10 @@ What counts as an attempt (an evaluation failure):
 2. The death of a worker while it evaluated the task *alone*. A worker that dies holding ordinary leases (several
    tasks, perhaps a prefetched lease, perhaps results still in flight) says nothing about which task killed it, so
    its tasks are charged nothing: they become *suspects*, each handed out later in a lease of its own (an
-   *isolated* lease) to a worker that holds no other lease, preferably one that has already delivered results (a
-   brand-new worker that is killed while loading its kernels would otherwise take the blame). Only a death, or a
-   deadline passed, while a worker holds nothing but one isolated task charges that task.
+   *isolated* lease) to a worker that holds no other lease and has delivered ``min_delivered`` results (a worker
+   killed young, as in a crash-looping deployment, would otherwise take the blame; such an experienced worker is
+   held back from new work until it holds nothing); after :attr:`Scheduler.YOUNG_WAIT_S` any worker may take it.
+   Only a death, or a deadline passed, while a worker holds nothing but one isolated task charges that task.
 3. Nothing else. Deaths of different workers within :attr:`Scheduler.DEATH_WINDOW_S` of each other are one event
    of the infrastructure (a router restart, a partition, a pre-empted host, a frozen coordinator), unless the later
    one died evaluating alone a suspect it took after the earlier death: they isolate nothing, and strikes charged
@@ -31,8 +32,9 @@ A task that reaches ``max_attempts`` through a death is failed only when the lea
 so that a worker that was frozen or cut off, not dead, can still deliver it. Other losses re-queue without counting,
 up to the separate cap ``max_losses``.
 
-When the queue is empty, a worker that asks for work gets copies of the last tasks of another worker's lease that
-is overdue (taking more than twice its predicted time) or that it would finish well before that holder's predicted
+When the queue is empty, an idle worker (holding no lease) that asks for work gets copies of the last tasks of
+another worker's lease that is overdue (more than twice its predicted time and more than
+:attr:`Scheduler.OVERDUE_S` past its predicted end) or that it would finish well before that holder's predicted
 end (a *speculative* lease): the first result wins, the other is a duplicate, and the results do not change.
 """
 from __future__ import annotations
@@ -142,13 +144,16 @@ class Scheduler:
         Losses of one task without blame (expired leases, vanished workers) before it is failed.
     speculate : bool, optional (default: True)
         Hand copies of a straggler's tasks to idle workers.
+    min_delivered : int, optional (default: 20)
+        Results a worker must have delivered before it evaluates suspects alone (a worker killed young, e.g. by a
+        crash-looping deployment, would otherwise be charged with its death).
     """
 
     #: Lost leases remembered so that their holder's late results are still accepted.
     RETIRED_LEASES = 4096
     #: Deaths of different workers closer than this [s] (holding leases granted before the first) are one event.
     DEATH_WINDOW_S = 3.0
-    #: A suspect waits this long [s] for a worker that has delivered results before a new worker may take it.
+    #: A suspect waits this long [s] for an experienced worker (``min_delivered``) before any worker may take it.
     YOUNG_WAIT_S = 5.0
     #: Suspects of a death are handed out only this long [s] after it: the losses of one infrastructure event (a
     #: router's sessions all closing) arrive within milliseconds, and a worker whose lease request was waiting
@@ -156,9 +161,14 @@ class Scheduler:
     SETTLE_S = 1.0
     #: Messaging allowance [s] when predicting whether a copy of a lease would finish first.
     SPECULATE_SLACK_S = 0.1
+    #: A lease is overdue once it took this long [s] (and twice its predicted time) past its predicted end: a holder
+    #: that is only starved of CPU for a moment (many workers on few cores) is not a straggler.
+    OVERDUE_S = 1.0
+    #: A worker asks for copies at most this often [s] (each attempt scans the lease table).
+    SPECULATE_EVERY_S = 0.1
 
     def __init__(self, max_attempts=3, lease_timeout=60.0, target_lease_seconds=0.3, batch_size=None,
-                 max_losses=100, min_lease_seconds=0.02, speculate=True):
+                 max_losses=100, min_lease_seconds=0.02, speculate=True, min_delivered=20):
         self.max_attempts = int(max_attempts)
         self.lease_timeout = float(lease_timeout)
         if not (math.isfinite(self.lease_timeout) and self.lease_timeout > 0):
@@ -170,6 +180,7 @@ class Scheduler:
         self.batch_size = None if batch_size is None else int(batch_size)
         self.max_losses = int(max_losses)
         self.speculate = bool(speculate)
+        self.min_delivered = int(min_delivered)
         self._queue = deque()  # keys of ordinary queued tasks, oldest first
         self._suspects = deque()  # keys of tasks waiting for an isolated lease
         self._tasks = OrderedDict()  # key -> _TaskState for every outstanding task
@@ -180,6 +191,7 @@ class Scheduler:
         self._deaths = deque()  # (time, worker) of recent deaths
         self._strikes = deque()  # (time, worker, key) of recent charges for deaths
         self._delivered = {}  # worker -> results accepted from its leases (bounded like the retired leases)
+        self._speculated_at = {}  # worker -> when it last looked for a straggler's tasks
         # lease ids start at a random point of their 63-bit range, so that results for the leases of another
         # coordinator (the one before a resume) are told apart from forged ones: they name ids never issued here
         self._first_lease = self._next_lease = 1 + secrets.randbelow(2**40) * 2**20
@@ -300,20 +312,31 @@ class Scheduler:
         held = self._by_worker.get(worker, {})
         if any(self._leases[lid].kind == LeaseKind.ISOLATED for lid in held):
             return None  # its death must name one task
-        if not held and self._suspects:
-            key = self._pick_suspect(worker, now)
-            if key is not None:
-                return self._grant(worker, [key], LeaseKind.ISOLATED, seconds_per_task, now)
+        if self._suspects:
+            if not held:
+                key = self._pick_suspect(worker, now)
+                if key is not None:
+                    return self._grant(worker, [key], LeaseKind.ISOLATED, seconds_per_task, now)
+            elif self._experienced(worker) and self._pick_suspect(worker, now, take=False) is not None:
+                return None  # an experienced worker finishes what it holds, then takes the suspect alone
         if self._queue and self.eligible(worker):
             keys = self._take_queued(worker, self.batch_for(max_tasks, seconds_per_task, n_workers))
             if keys:
                 return self._grant(worker, keys, LeaseKind.NORMAL, seconds_per_task, now)
-        if self.speculate and not self._queue:
-            return self._speculate(worker, max_tasks, seconds_per_task, now)
+        if self.speculate and not self._queue and not held:  # only an idle worker: not while it prefetches
+            if now - self._speculated_at.get(worker, -math.inf) >= self.SPECULATE_EVERY_S:
+                self._speculated_at[worker] = now
+                if len(self._speculated_at) > self.RETIRED_LEASES:
+                    self._speculated_at.pop(next(iter(self._speculated_at)))
+                return self._speculate(worker, max_tasks, seconds_per_task, now)
         return None
 
-    def _pick_suspect(self, worker, now):
-        warm = self._delivered.get(worker, 0) > 0
+    def _experienced(self, worker):
+        return self._delivered.get(worker, 0) >= self.min_delivered
+
+    def _pick_suspect(self, worker, now, take=True):
+        """The first suspect ``worker`` may evaluate alone (removed from the queue when ``take``), or None."""
+        warm = self._experienced(worker)
         for key in self._suspects:
             st = self._tasks[key]
             if worker in st.exclude:
@@ -322,7 +345,8 @@ class Scheduler:
                 continue
             waited = now - st.queued_at >= self.YOUNG_WAIT_S
             if (warm or waited) and (worker not in st.killers or waited):
-                self._suspects.remove(key)
+                if take:
+                    self._suspects.remove(key)
                 return key
         return None
 
@@ -371,7 +395,7 @@ class Scheduler:
             if rec.worker == worker or rec.kind != LeaseKind.NORMAL:
                 continue
             n = min(len(rec.keys), n_max)
-            overdue = now > rec.expected_end + max(self.SPECULATE_SLACK_S, rec.expected_end - rec.issued)
+            overdue = now > rec.expected_end + max(self.OVERDUE_S, rec.expected_end - rec.issued)
             sooner = start + 2.0 * n * speed + self.SPECULATE_SLACK_S < rec.expected_end
             if not (overdue or sooner):
                 continue
@@ -427,9 +451,7 @@ class Scheduler:
         earlier lease of it (whose holder may still deliver).
         """
         rec = self._lease_record(lease_id, token)
-        if rec is None:
-            return False
-        return key in rec.keys or (rec.lease_id in self._retired and key in rec.lost_keys)
+        return rec is not None and (key in rec.keys or (rec.lease_id in self._retired and key in rec.lost_keys))
 
     def complete(self, result, ok, lease_id=None, token=None):
         """Record a worker's result for ``result.key``.
@@ -458,10 +480,11 @@ class Scheduler:
         if lease_id is not None and not self.issued(lease_id):
             self.stale += 1
             return Outcome(key, OutcomeStatus.STALE, result, attempts=st.handouts)
-        if not self.holds(key, lease_id, token):
+        rec = self._lease_record(lease_id, token)
+        if rec is None or not (key in rec.keys or (rec.lease_id in self._retired and key in rec.lost_keys)):
             self.rejected += 1
             return Outcome(key, OutcomeStatus.REJECTED, result, attempts=st.handouts)
-        holder = self._lease_record(lease_id, token).worker
+        holder = rec.worker
         if ok:
             leased = bool(st.leases)
             self._release(key)

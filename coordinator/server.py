@@ -43,9 +43,9 @@ class Server:
 
     #: Seconds without any worker before (and between) the "waiting for workers" notices.
     NOTICE_S = 5.0
-    #: A wait for the inbox that overran by this much [s] means this process was stopped or starved (SIGSTOP, a
-    #: suspended VM): its session was probably dropped by the router, and the losses that follow are not the
-    #: workers' fault.
+    #: An iteration of the serve loop that took this much longer than its poll [s] means this process was stopped or
+    #: starved (SIGSTOP, a suspended VM) or busy (a long referee evaluation): its session may have been dropped by
+    #: the router, and the losses that follow are not the workers' fault.
     FREEZE_S = 2.0
     #: Seconds after a freeze during which lost workers and expired leases charge nothing.
     AFTER_FREEZE_S = 15.0
@@ -72,18 +72,19 @@ class Server:
         held = []  # (arrival time, query, request)
         alone_since = time.monotonic()  # since when no worker is alive (None: one is)
         try:
+            now = time.monotonic()
             while not engine.done and not stop.is_set():
-                waited = time.monotonic()
+                before = now  # the previous iteration: a stop can hit the loop anywhere
                 try:
                     kind, item = inbox.get(timeout=poll_s)
                 except queue.Empty:
                     kind, item = None, None
                 now = time.monotonic()
-                if now - waited > poll_s + self.FREEZE_S:
+                if now - before > poll_s + self.FREEZE_S:
                     self._blameless_until = now + self.AFTER_FREEZE_S
                     self.counters["freezes"] += 1
                     log.warning("the coordinator did not run for %.1f s (stopped or starved); workers lost and "
-                                "leases expired in the next %.0f s charge no attempt", now - waited,
+                                "leases expired in the next %.0f s charge no attempt", now - before,
                                 self.AFTER_FREEZE_S)
                 try:
                     if kind == "lease":
@@ -91,7 +92,7 @@ class Server:
                     elif kind == "results":
                         self._on_results(item)
                     elif kind == "alive":
-                        self._on_alive(item, now)
+                        self._on_alive(item, now, held)
                 except DiskError:
                     raise  # not the message's fault: stop with a message that names the file
                 except Exception as exc:  # no message ends the coordinator
@@ -224,7 +225,7 @@ class Server:
             rejected += status == "rejected"
         self._reply(query, str(query.key_expr), Ack(accepted, duplicates, rejected))
 
-    def _on_alive(self, sample, now):
+    def _on_alive(self, sample, now, held=None):
         import zenoh  # here, not at the top: commands that never serve (report, compare-ik) start faster
 
         worker = Keys.worker_of(sample.key_expr)
@@ -232,6 +233,13 @@ class Server:
             self.live_workers.add(worker)
         else:
             self.live_workers.discard(worker)
+            if held:
+                # its waiting requests died with it: a lease granted to one would be lost (and, for a task it
+                # would have evaluated alone, charged to that task when the lease expires)
+                stale = [h for h in held if h[2].worker == worker]
+                held[:] = [h for h in held if h[2].worker != worker]
+                for _, q, _ in stale:
+                    self._reply(q, str(q.key_expr), Wait(0.0))
             lost = self.scheduler.worker_gone(worker, now, infrastructure=now < self._blameless_until)
             if lost:
                 log.warning("worker %s disappeared; %d leased tasks re-queued", worker, len(lost))

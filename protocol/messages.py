@@ -624,8 +624,10 @@ class TaskBlocks(_Field):
                 bad.append(InvalidTask(f"Non-finite weights ({int(np.sum(~np.isfinite(W[row])))} of {n})", key,
                                        experiment, attempt))
                 continue
-            tasks.append(Task(experiment, space, key.run, key.generation, key.index, attempt, spec, spec_key, W[row],
-                              flag == 1))
+            task = Task(experiment, space, key.run, key.generation, key.index, attempt, spec, spec_key, W[row],
+                        flag == 1)
+            task.__dict__["_key"] = key
+            tasks.append(task)
         return tasks, bad
 
 
@@ -716,11 +718,14 @@ class ResultColumns(_Field):
                         for i, v in self._by_row(rows, "trajectory_rows", "trajectories", k, at).items()}
         experiments, spaces, workers = tables["experiments"], tables["spaces"], tables["workers"]
         statuses = self._STATUSES
-        return [Result(experiments[e], spaces[sp], run, gen, idx, att, statuses[st], rew, errors.get(i, ""),
+        out = []
+        for i, (e, sp, w, run, gen, idx, att, st, rew, sec) in enumerate(zip(
+                refs["experiment"], refs["space"], refs["worker"], *ids, status, reward.tolist(), seconds.tolist())):
+            r = Result(experiments[e], spaces[sp], run, gen, idx, att, statuses[st], rew, errors.get(i, ""),
                        workers[w], sec, trajectories.get(i, {}))
-                for i, (e, sp, w, run, gen, idx, att, st, rew, sec) in enumerate(zip(
-                    refs["experiment"], refs["space"], refs["worker"], *ids, status, reward.tolist(),
-                    seconds.tolist()))]
+            r.__dict__["_key"] = EpisodeKey(r.space, run, gen, idx)  # every receiver asks for it
+            out.append(r)
+        return out
 
     @staticmethod
     def _by_row(rows, rows_name, values_name, k, at):

@@ -25,7 +25,8 @@ def test_capacity_benchmark_prints_its_json_figures(tmp_path):
     assert out["cpu_us_per_episode"]["0"]["engines"] == 0  # no engine processes (CPU is read in clock ticks)
     for key in ("real", "real_joint"):
         for n in ("1", "2"):
-            assert out[key][n]["episodes_per_s"] > 0 and 0.0 <= out[key][n]["messaging_share"] < 1.0
+            # (42 episodes: the share outside rollouts is near 1, it is the worker's start that is measured)
+            assert out[key][n]["episodes_per_s"] > 0 and 0.0 <= out[key][n]["messaging_share"] <= 1.0
     assert out["setup"]["episodes_per_measurement"] == 2 * 1 * 42
     # the tables print from the saved figures
     saved = tmp_path / "capacity.json"

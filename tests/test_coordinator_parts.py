@@ -235,3 +235,26 @@ def test_server_leases_tasks_that_ask_for_trajectories_and_applies_results():
     idle = Query(protocol.WorkRequest("w0", 64, 0.0))
     server._on_lease(idle, held, 0.0)
     assert server._serve_held(held, 0.0, 1.0) == [] and isinstance(idle.replies[0], protocol.Wait)
+
+
+def test_a_lost_workers_waiting_request_gets_no_lease():
+    # its request waited (long poll) when its token went: a lease granted to it would be lost, and a suspect in it
+    # charged when it expires
+    import zenoh
+
+    exp = Experiment(small(episodes=21))
+    engine = Engine(exp, Scheduler(batch_size=1))
+    server = Server(engine)
+    held = []
+    server._on_lease(Query(protocol.WorkRequest("w0", 64, 0.0)), held, 0.0)
+    held = server._serve_held(held, 0.0, 1.0)
+    assert held == []  # w0 takes a task
+    waiting = Query(protocol.WorkRequest("w1", 64, 0.0))
+    server.scheduler._queue.clear()  # nothing else queued: w1's request is held
+    server._on_lease(waiting, held, 0.0)
+    held = server._serve_held(held, 0.0, 1.0)
+    assert len(held) == 1 and waiting.replies == []
+    gone = type("S", (), {"key_expr": "approxik/t/alive/worker/w1", "kind": zenoh.SampleKind.DELETE})()
+    server._on_alive(gone, 0.5, held)
+    assert held == [] and isinstance(waiting.replies[0], protocol.Wait)
+    assert "w1" not in server.scheduler.workers_with_leases()

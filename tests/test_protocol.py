@@ -265,6 +265,8 @@ def _plain(message):
     """A message as JSON-like fields, for comparing with a fixture example."""
     out = {}
     for name, value in vars(message).items():
+        if name.startswith("_"):  # a cache (the episode key), not a field
+            continue
         if isinstance(value, np.ndarray):
             value = value.tolist()
         elif isinstance(value, list):

@@ -29,7 +29,7 @@ def tasks(n, run=0, gen=0):
 
 
 def test_lease_complete_and_duplicates():
-    s = Scheduler(batch_size=3)
+    s = Scheduler(min_delivered=1, batch_size=3)
     s.add(tasks(5))
     lid, deadline, got, token = s.lease("w0", 10, 0.0, 1, now=0.0)
     assert [t.index for t in got] == [0, 1, 2] and all(t.attempt == 1 for t in got)
@@ -44,7 +44,7 @@ def test_lease_complete_and_duplicates():
 
 
 def test_results_need_the_token_of_a_lease_holding_the_task():
-    s = Scheduler(batch_size=2)
+    s = Scheduler(min_delivered=1, batch_size=2)
     s.add(tasks(4))
     lid_a, _, a, tok_a = s.lease("w0", 10, 0.0, 2, 0.0)
     lid_b, _, b, tok_b = s.lease("w1", 10, 0.0, 2, 0.0)
@@ -60,7 +60,7 @@ def test_results_need_the_token_of_a_lease_holding_the_task():
 
 
 def test_adaptive_batch_sizes():
-    s = Scheduler(target_lease_seconds=0.2)
+    s = Scheduler(min_delivered=1, target_lease_seconds=0.2)
     s.add(tasks(400))
     assert s.batch_for(256, 0.0, 1) == 1  # unknown speed
     assert s.batch_for(256, 0.001, 1) == 200  # 0.2 s of work
@@ -69,12 +69,12 @@ def test_adaptive_batch_sizes():
     assert s.batch_for(256, 0.001, 8) == 25
     assert s.batch_for(256, 0.001, 100) == 20  # but never less than min_lease_seconds (0.02 s) of work
     assert s.batch_for(256, 0.0001, 2) == 200
-    fine = Scheduler(target_lease_seconds=0.2, min_lease_seconds=0.0)
+    fine = Scheduler(min_delivered=1, target_lease_seconds=0.2, min_lease_seconds=0.0)
     fine.add(tasks(400))
     assert fine.batch_for(256, 0.0001, 100) == 2  # without the floor: half an even share of 100 workers
     for bad in (-0.1, float("nan"), float("inf")):
         with pytest.raises(ValueError, match="min_lease_seconds"):
-            Scheduler(min_lease_seconds=bad)
+            Scheduler(min_delivered=1, min_lease_seconds=bad)
     assert s.batch_for(256, 0.1, 1) == 2
     assert s.batch_for(256, 1.0, 1) == 1
     assert s.batch_for(8, 0.001, 1) == 8  # the worker's own limit
@@ -84,7 +84,7 @@ def test_adaptive_batch_sizes():
 
 
 def test_lease_deadline_is_the_lease_timeout_and_leases_fit_in_it():
-    s = Scheduler(batch_size=10, lease_timeout=5.0)
+    s = Scheduler(min_delivered=1, batch_size=10, lease_timeout=5.0)
     s.add(tasks(10))
     _, deadline, got, _ = s.lease("w0", 10, 0.5, 1, now=100.0)
     assert deadline == pytest.approx(5.0)
@@ -94,7 +94,7 @@ def test_lease_deadline_is_the_lease_timeout_and_leases_fit_in_it():
 
 
 def test_lost_leases_do_not_count_as_attempts():
-    s = Scheduler(batch_size=2, lease_timeout=5.0, max_attempts=1, max_losses=5)
+    s = Scheduler(min_delivered=1, batch_size=2, lease_timeout=5.0, max_attempts=1, max_losses=5)
     s.add(tasks(2))
     for i in range(4):  # expiries and losses in infrastructure events: re-queued, not counted
         s.lease(f"w{i}", 10, 0.0, 1, now=10.0 * i)
@@ -105,14 +105,14 @@ def test_lost_leases_do_not_count_as_attempts():
 
 
 def _warm(s, worker, now=0.0):
-    """Let ``worker`` deliver one result of a fresh task (it then counts as a worker that has delivered)."""
+    """Let ``worker`` deliver one result of a fresh task (it then counts as experienced: ``min_delivered=1``)."""
     s.add([T("warm", 0, 0, len(s._delivered))], front=True)
     lid, _, (t,), tok = s.lease(worker, 1, 0.0, 1, now)
     assert t.space == "warm" and s.complete(R(t.key), True, lid, tok).status == "accepted"
 
 
 def test_a_death_among_several_tasks_charges_none_and_isolates_them():
-    s = Scheduler(batch_size=2, max_attempts=1)
+    s = Scheduler(min_delivered=1, batch_size=2, max_attempts=1)
     s.add(tasks(6))
     s.lease("w0", 10, 0.0, 1, 0.0)  # the lease it evaluates
     s.lease("w0", 10, 0.0, 1, 0.0)  # the lease it prefetched
@@ -136,7 +136,7 @@ def test_a_death_among_several_tasks_charges_none_and_isolates_them():
 
 
 def test_a_poison_fails_after_max_attempts_deaths_while_evaluated_alone():
-    s = Scheduler(batch_size=8, max_attempts=3, lease_timeout=10.0)
+    s = Scheduler(min_delivered=1, batch_size=8, max_attempts=3, lease_timeout=10.0)
     s.YOUNG_WAIT_S = 1e9  # every worker here is warmed up first
     s.add(tasks(16))
     poison = ("joint", 0, 0, 5)
@@ -167,7 +167,7 @@ def test_a_poison_fails_after_max_attempts_deaths_while_evaluated_alone():
 
 
 def test_a_condemned_task_is_still_accepted_from_its_frozen_holder():
-    s = Scheduler(batch_size=1, max_attempts=1, lease_timeout=10.0)
+    s = Scheduler(min_delivered=1, batch_size=1, max_attempts=1, lease_timeout=10.0)
     s.add(tasks(1))
     s.lease("w0", 10, 0.0, 1, 0.0)
     s.worker_gone("w0", 0.0)
@@ -181,7 +181,7 @@ def test_a_condemned_task_is_still_accepted_from_its_frozen_holder():
 
 def test_deaths_in_one_infrastructure_event_charge_nothing():
     # a router restart: every worker's token goes at once; their leases were granted before the first loss
-    s = Scheduler(batch_size=2, max_attempts=1)
+    s = Scheduler(min_delivered=1, batch_size=2, max_attempts=1)
     s.add(tasks(8))
     for w in ("w0", "w1"):
         _warm(s, w)
@@ -193,7 +193,7 @@ def test_deaths_in_one_infrastructure_event_charge_nothing():
     assert [o.status for o in second] == ["requeued"] * 2
     assert s.suspects == 0 and s.queued == 8  # the first worker's tasks are ordinary again
     # an isolated lease lost in such an event is refunded
-    s = Scheduler(batch_size=2, max_attempts=1, lease_timeout=10.0)
+    s = Scheduler(min_delivered=1, batch_size=2, max_attempts=1, lease_timeout=10.0)
     s.add(tasks(3))
     for w in ("w0", "w1", "w2"):
         _warm(s, w)
@@ -205,14 +205,14 @@ def test_deaths_in_one_infrastructure_event_charge_nothing():
     assert [o.status for o in s.worker_gone("w2", 20.5)] == ["requeued", "requeued"]  # the same event: refunded
     assert s.refunded == 1 and s.queued == 3 and s.suspects == 0 and s.expire(100.0) == []
     # the caller knows better (the coordinator was frozen): nothing is charged or isolated
-    s = Scheduler(batch_size=2, max_attempts=1)
+    s = Scheduler(min_delivered=1, batch_size=2, max_attempts=1)
     s.add(tasks(2))
     s.lease("w0", 10, 0.0, 1, 0.0)
     assert [o.status for o in s.worker_gone("w0", 1.0, infrastructure=True)] == ["requeued"] * 2
 
 
 def test_new_workers_get_suspects_only_when_nobody_else_took_them():
-    s = Scheduler(batch_size=1, max_attempts=1)
+    s = Scheduler(min_delivered=1, batch_size=1, max_attempts=1)
     s.add(tasks(2))
     s.lease("w0", 10, 0.0, 1, 0.0)
     s.worker_gone("w0", 0.0)  # task 0 is a suspect, task 1 ordinary
@@ -224,7 +224,7 @@ def test_new_workers_get_suspects_only_when_nobody_else_took_them():
 
 
 def test_hung_task_evaluated_alone_is_charged():
-    s = Scheduler(batch_size=1, max_attempts=2, lease_timeout=5.0)
+    s = Scheduler(min_delivered=1, batch_size=1, max_attempts=2, lease_timeout=5.0)
     s.add(tasks(1))
     s.lease("w0", 10, 0.0, 1, 0.0)
     (o,) = s.expire(5.0)
@@ -236,27 +236,31 @@ def test_hung_task_evaluated_alone_is_charged():
 
 
 def test_stragglers_get_a_copy_and_the_first_result_wins():
-    s = Scheduler()
+    s = Scheduler(min_delivered=1)
     s.add(tasks(4))
     slow_lid, _, slow, slow_tok = s.lease("slow", 10, 0.001, 1, 0.0)  # predicted at 1 ms per task ...
     assert len(slow) == 4 and s.queued == 0
     assert s.lease("fast", 10, 0.001, 2, 0.001) is None  # not overdue, and not sooner
-    lid, _, copies, tok = s.lease("fast", 10, 0.001, 2, 0.5)  # ... but still busy after 0.5 s
+    assert s.lease("fast", 10, 0.001, 2, 0.5) is None  # a moment late is not overdue
+    lid, _, copies, tok = s.lease("fast", 10, 0.001, 2, 1.5)  # ... but still busy after 1.5 s
     assert [t.index for t in copies] == [0, 1, 2, 3] and s.speculated == 4
     assert all(t.attempt == 1 for t in copies)  # a copy is not another attempt
-    assert s.lease("other", 10, 0.001, 3, 0.5) is None  # one copy only
+    assert s.lease("other", 10, 0.001, 3, 1.5) is None  # one copy only
     assert s.complete(R(copies[3].key), True, lid, tok).status == "accepted"
     assert s.complete(R(slow[3].key), True, slow_lid, slow_tok).status == "duplicate"
-    assert s.worker_gone("fast", 0.6) == []  # the straggler still holds tasks 0-2: nothing is re-queued
+    assert s.worker_gone("fast", 1.6) == []  # the straggler still holds tasks 0-2: nothing is re-queued
     assert s.queued == 0 and s.outstanding == 3
     assert s.complete(R(slow[0].key), True, slow_lid, slow_tok).status == "accepted"
     # a worker that reports itself much faster than a slow holder takes over the holder's last tasks at once
-    s = Scheduler(batch_size=1)
-    s.add(tasks(1))
+    s = Scheduler(min_delivered=1, batch_size=1)
+    s.add(tasks(2))
     s.lease("slow", 10, 0.5, 1, 0.0)
-    _, _, (c,), _ = s.lease("fast", 10, 0.001, 2, 0.01)
+    lid, _, (mine,), tok = s.lease("fast", 10, 0.001, 2, 0.0)
+    assert s.lease("fast", 10, 0.001, 2, 0.01) is None  # not while it holds a lease (a prefetch)
+    s.complete(R(mine.key), True, lid, tok)
+    _, _, (c,), _ = s.lease("fast", 10, 0.001, 2, 0.05)
     assert c.index == 0
-    s = Scheduler(speculate=False)
+    s = Scheduler(min_delivered=1, speculate=False)
     s.add(tasks(1))
     s.lease("slow", 10, 0.5, 1, 0.0)
     assert s.lease("fast", 10, 0.001, 2, 100.0) is None
@@ -265,7 +269,7 @@ def test_stragglers_get_a_copy_and_the_first_result_wins():
 def test_killed_twice_while_idle_costs_nothing():
     # two new workers killed right after they took their leases: nothing is charged, and with results from the next
     # holder nothing fails
-    s = Scheduler(batch_size=3, max_attempts=1)
+    s = Scheduler(min_delivered=1, batch_size=3, max_attempts=1)
     s.add(tasks(6))
     s.lease("w0", 10, 0.0, 1, 0.0)
     s.lease("w1", 10, 0.0, 1, 0.0)
@@ -278,7 +282,7 @@ def test_killed_twice_while_idle_costs_nothing():
 
 
 def test_expired_leases_and_late_results():
-    s = Scheduler(batch_size=1, lease_timeout=5.0)
+    s = Scheduler(min_delivered=1, batch_size=1, lease_timeout=5.0)
     s.add(tasks(1))
     lid, _, (t,), tok = s.lease("w0", 10, 0.0, 1, now=0.0)
     assert s.expire(4.9) == []
@@ -293,7 +297,7 @@ def test_expired_leases_and_late_results():
 
 
 def test_failing_task_is_failed_after_max_attempts():
-    s = Scheduler(batch_size=1, max_attempts=3)
+    s = Scheduler(min_delivered=1, batch_size=1, max_attempts=3)
     s.add(tasks(1))
     statuses = []
     for i in range(3):
@@ -308,7 +312,7 @@ def test_results_for_leases_of_another_coordinator_are_stale_not_rejected():
     # after a resume, late results of the previous coordinator's leases are not forgeries
     from coordinator.scheduler import OutcomeStatus
 
-    before, now = Scheduler(batch_size=2), Scheduler(batch_size=2)
+    before, now = Scheduler(min_delivered=1, batch_size=2), Scheduler(min_delivered=1, batch_size=2)
     before.add(tasks(4))
     now.add(tasks(4))
     old_id, _, got, old_token = before.lease("w0", 4, 0.0, 2, 0.0)
@@ -319,3 +323,27 @@ def test_results_for_leases_of_another_coordinator_are_stale_not_rejected():
     # a lease of this coordinator with a wrong token is still rejected
     assert now.complete(R(got[0].key), True, new_id, "0" * 32).status == OutcomeStatus.REJECTED
     assert now.rejected == 1
+
+
+def test_suspects_wait_for_an_experienced_worker():
+    # a worker killed young after a few results must not be the one that evaluates a suspect alone
+    s = Scheduler(batch_size=1, max_attempts=1)
+    s.add(tasks(40))
+
+    def deliver(worker, n, now):
+        for _ in range(n):
+            lid, _, (t,), tok = s.lease(worker, 1, 0.0, 1, now)
+            assert s.complete(R(t.key), True, lid, tok).status == "accepted"
+
+    deliver("old", s.min_delivered, 0.0)  # experienced
+    deliver("young", 1, 0.0)  # not yet
+    old_lid, _, (held,), old_tok = s.lease("old", 1, 0.0, 1, 0.0)  # an ordinary lease it holds
+    s.lease("dead", 1, 0.0, 1, 0.0)
+    s.worker_gone("dead", 0.0)  # its task is a suspect
+    now = s.SETTLE_S
+    lid, _, _, _ = s.lease("young", 1, 0.0, 1, now)
+    assert s.leases[lid].kind == "normal" and s.suspects == 1  # ordinary work for the young worker
+    assert s.lease("old", 1, 0.0, 1, now) is None  # the experienced one gets nothing more while it holds a lease
+    s.complete(R(held.key), True, old_lid, old_tok)
+    lid, _, _, _ = s.lease("old", 1, 0.0, 1, now)  # and then the suspect, alone
+    assert s.leases[lid].kind == "isolated" and s.suspects == 0
