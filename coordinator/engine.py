@@ -163,7 +163,7 @@ class Engine:
         self.counters = {"accepted": 0, "duplicates": 0, "retries": 0, "failed": 0, "malformed": 0,
                          "lost_leases": 0, "stale": 0, "rejected": 0, "requeued_lost": 0, "handler_errors": 0,
                          "verified": 0, "mismatches": 0, "untrusted_results": 0, "isolated": 0,
-                         "speculated": 0, "refunded": 0, "freezes": 0}
+                         "freezes": 0}
         self.live_workers = set()
         self.untrusted = set()
         self._warned = {}

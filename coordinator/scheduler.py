@@ -325,9 +325,7 @@ class Scheduler:
                 return self._grant(worker, keys, LeaseKind.NORMAL, seconds_per_task, now)
         if self.speculate and not self._queue and not held:  # only an idle worker: not while it prefetches
             if now - self._speculated_at.get(worker, -math.inf) >= self.SPECULATE_EVERY_S:
-                self._speculated_at[worker] = now
-                if len(self._speculated_at) > self.RETIRED_LEASES:
-                    self._speculated_at.pop(next(iter(self._speculated_at)))
+                self._remember(self._speculated_at, worker, now)
                 return self._speculate(worker, max_tasks, seconds_per_task, now)
         return None
 
@@ -440,18 +438,22 @@ class Scheduler:
         """Whether this scheduler handed out lease ``lease_id`` (else it is another coordinator's, or made up)."""
         return self._first_lease <= lease_id < self._next_lease
 
-    def _lease_record(self, lease_id, token):
+    def _holding(self, key, lease_id, token):
+        """The lease ``(lease_id, token)`` if it contains task ``key`` (active, or lost while the task is still
+        outstanding), else None.
+        """
         rec = self._leases.get(lease_id) or self._retired.get(lease_id)
         if rec is None or not token or rec.token != token:
             return None
-        return rec
+        if key in rec.keys or (rec.lease_id in self._retired and key in rec.lost_keys):
+            return rec
+        return None
 
     def holds(self, key, lease_id, token):
         """Whether ``(lease_id, token)`` is a lease that contains task ``key``: one of its active leases, or a lost
         earlier lease of it (whose holder may still deliver).
         """
-        rec = self._lease_record(lease_id, token)
-        return rec is not None and (key in rec.keys or (rec.lease_id in self._retired and key in rec.lost_keys))
+        return self._holding(key, lease_id, token) is not None
 
     def complete(self, result, ok, lease_id=None, token=None):
         """Record a worker's result for ``result.key``.
@@ -480,19 +482,16 @@ class Scheduler:
         if lease_id is not None and not self.issued(lease_id):
             self.stale += 1
             return Outcome(key, OutcomeStatus.STALE, result, attempts=st.handouts)
-        rec = self._lease_record(lease_id, token)
-        if rec is None or not (key in rec.keys or (rec.lease_id in self._retired and key in rec.lost_keys)):
+        rec = self._holding(key, lease_id, token)
+        if rec is None:
             self.rejected += 1
             return Outcome(key, OutcomeStatus.REJECTED, result, attempts=st.handouts)
-        holder = rec.worker
         if ok:
             leased = bool(st.leases)
             self._release(key)
             # a late answer from a lost lease is still the first result: the task leaves the queue
             self._forget(key, queued=not leased)
-            self._delivered[holder] = self._delivered.get(holder, 0) + 1
-            if len(self._delivered) > self.RETIRED_LEASES:
-                self._delivered.pop(next(iter(self._delivered)))
+            self._remember(self._delivered, rec.worker, self._delivered.get(rec.worker, 0) + 1)
             return Outcome(key, OutcomeStatus.ACCEPTED, result, attempts=st.handouts, task=st.task)
         st.errors.append(result.error)
         st.failures += 1
@@ -501,18 +500,22 @@ class Scheduler:
             if st.failures + len(st.killers) < self.max_attempts:
                 return Outcome(key, OutcomeStatus.RETRY, None, list(st.errors), st.handouts)
             self._release(key)
-        return self._retry_or_fail(key, OutcomeStatus.RETRY, now=None)
+        return self._retry_or_fail(key)
 
-    def _retry_or_fail(self, key, status, now, suspect=False, cause=None):
-        """Queue ``key`` again (at the front of the ordinary or the suspect queue) or fail it; ``key`` is held by
-        no active lease.
-        """
+    def _retry_or_fail(self, key):
+        """Queue ``key`` (held by no active lease) again at the front of the ordinary queue, or fail it."""
         st = self._tasks[key]
         if st.failures + len(st.killers) >= self.max_attempts or st.losses >= self.max_losses:
             self._forget(key)
             return Outcome(key, OutcomeStatus.FAILED, None, list(st.errors), st.handouts)
-        self._enqueue_front([key], suspect, now, cause)
-        return Outcome(key, status, None, list(st.errors), st.handouts)
+        self._enqueue_front([key], False, None)
+        return Outcome(key, OutcomeStatus.RETRY, None, list(st.errors), st.handouts)
+
+    def _remember(self, table, worker, value):
+        """Set ``table[worker]``, keeping the table to :attr:`RETIRED_LEASES` workers (the oldest go)."""
+        table[worker] = value
+        if len(table) > self.RETIRED_LEASES:
+            table.pop(next(iter(table)))
 
     def _enqueue_front(self, keys, suspect, now, cause=None):
         for key in keys:
@@ -581,9 +584,9 @@ class Scheduler:
         if st.failures + len(st.killers) >= self.max_attempts:
             # failed when the lease would have expired (a hang: one lease timeout later), unless its holder was only
             # frozen or cut off and still delivers
-            self._condemned[key] = max(rec.deadline, now) if rec.deadline > now else now + self.lease_timeout
-            return Outcome(key, OutcomeStatus.RETRY, None, list(st.errors), st.handouts)
-        self._enqueue_front([key], True, now, (rec.worker, now))
+            self._condemned[key] = rec.deadline if rec.deadline > now else now + self.lease_timeout
+        else:
+            self._enqueue_front([key], True, now, (rec.worker, now))
         return Outcome(key, OutcomeStatus.RETRY, None, list(st.errors), st.handouts)
 
     def _prune(self, now):
@@ -600,8 +603,7 @@ class Scheduler:
             if w not in workers or st is None or w not in st.killers:
                 continue
             self._strikes.remove((t, w, key))
-            i = st.killers.index(w)
-            del st.killers[i]
+            st.killers.remove(w)
             self.refunded += 1
             if key in self._condemned:
                 del self._condemned[key]

@@ -201,7 +201,6 @@ class Server:
                                                                     max(1, len(self.live_workers)), now)
             if granted is not None:
                 self._reply(q, str(q.key_expr), Lease(*granted))
-                self.counters["speculated"] = self.scheduler.speculated
             elif now - arrived >= hold_s or engine.done:
                 self._reply(q, str(q.key_expr), Wait(0.0))
             else:
@@ -243,5 +242,4 @@ class Server:
             lost = self.scheduler.worker_gone(worker, now, infrastructure=now < self._blameless_until)
             if lost:
                 log.warning("worker %s disappeared; %d leased tasks re-queued", worker, len(lost))
-            self.counters["refunded"] = self.scheduler.refunded
             self.engine.handle_lost(lost)

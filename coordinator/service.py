@@ -159,7 +159,9 @@ class Coordinator:
         return data
 
     def _counters(self):
-        return dict(self.engine.counters, requeued=self.scheduler.requeued)
+        sched = self.scheduler
+        return dict(self.engine.counters, requeued=sched.requeued, speculated=sched.speculated,
+                    refunded=sched.refunded)
 
     def release(self):
         """End the job's engine processes and give up the output folder's lock (another coordinator may resume it
