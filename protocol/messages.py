@@ -224,13 +224,13 @@ class _Field:
     def fast_take(self, name):
         return None
 
-    def put(self, out, name, value, shared):
+    def put(self, out, name, value):
         out[name] = self.to_wire(value)
 
     def to_wire(self, value):
         return value
 
-    def take(self, d, name, where, shared):
+    def take(self, d, name, where):
         return self.check(_typed(d, name, self.types, where), name, where)
 
     def check(self, value, name, where):
@@ -327,7 +327,7 @@ class Flag(_Field):
 
     types = (bool,)
 
-    def put(self, out, name, value, shared):
+    def put(self, out, name, value):
         if value:
             out[name] = True
 
@@ -339,7 +339,7 @@ class Flag(_Field):
             raise _NotFast
         return take
 
-    def take(self, d, name, where, shared):
+    def take(self, d, name, where):
         return _typed(d, name, self.types, where) if name in d else False
 
 
@@ -417,12 +417,12 @@ class Weights(_Field):
             raise _NotFast
         return take
 
-    def put(self, out, name, value, shared):
+    def put(self, out, name, value):
         out["n_weights"] = int(len(value))
         out[name] = encode_weights(value)
 
-    def take(self, d, name, where, shared):
-        n = self.length.take(d, "n_weights", where, shared)
+    def take(self, d, name, where):
+        n = self.length.take(d, "n_weights", where)
         data = _typed(d, name, self.types, where)
         if len(data) != 8 * n:
             raise MalformedMessage(f"{where}: field {name!r} must hold {n} float64 weights ({8 * n} bytes), "
@@ -437,9 +437,6 @@ class Spec(_Field):
 
     types = (dict,)
     late = True
-
-    def __init__(self, key):
-        self.key = key
 
 
 class Arrays(_Field):
@@ -464,7 +461,7 @@ class Arrays(_Field):
             out[str(key)] = {"shape": list(a.shape), "data": a.tobytes()}
         return out
 
-    def take(self, d, name, where, shared):
+    def take(self, d, name, where):
         value = d.get(name, {})
         if not isinstance(value, dict) or len(value) > MAX_TRAJECTORY_ARRAYS:
             raise MalformedMessage(f"{where}: field {name!r} must be a map of at most {MAX_TRAJECTORY_ARRAYS} "
@@ -533,10 +530,10 @@ class TaskBlocks(_Field):
     types = (list,)
     tolerant = True  # decode_lease_tolerant turns unrunnable tasks into InvalidTask errors
 
-    def __init__(self, shared, limit=MAX_TASKS):
-        self.shared, self.limit = shared, limit
+    def __init__(self, specs, limit=MAX_TASKS):
+        self.specs, self.limit = specs, limit
 
-    def put(self, out, name, value, shared):
+    def put(self, out, name, value):
         """Write the tasks ``value`` (a list of :class:`Task`) as blocks, grouped by experiment, space and spec."""
         specs, groups = {}, {}
         for t in value:
@@ -550,7 +547,7 @@ class TaskBlocks(_Field):
                     blocks.append(self._block(experiment, space, spec_key, [t]))
                 continue
             blocks.append(self._block(experiment, space, spec_key, tasks))
-        out[self.shared] = specs
+        out[self.specs] = specs
         out[name] = blocks
 
     @staticmethod
@@ -564,10 +561,10 @@ class TaskBlocks(_Field):
             block["trajectory"] = np.array([bool(t.trajectory) for t in tasks], dtype="u1").tobytes()
         return block
 
-    def take(self, d, name, where, shared, errors=None):
+    def take(self, d, name, where, errors=None):
         """The valid tasks of the blocks; invalid ones raise, or with ``errors`` (a list) are appended to it."""
         raw = _typed(d, name, self.types, where)
-        specs = _typed(d, self.shared, (dict,), where)
+        specs = _typed(d, self.specs, (dict,), where)
         out, total = [], 0
         for b, block in enumerate(raw):
             at = f"{where}, block {b}"
@@ -593,11 +590,11 @@ class TaskBlocks(_Field):
         """(valid tasks, invalid ones as InvalidTask) of one block; raises for a block that is not readable."""
         if not isinstance(block, dict):
             raise MalformedMessage(f"{at}: expected a map, got {type(block).__name__}")
-        experiment = Text(MAX_NAME).take(block, "experiment", at, None)
-        space = Text(MAX_NAME).take(block, "space", at, None)
-        spec_key = Text(MAX_NAME).take(block, "spec_key", at, None)
-        k = Count(self.limit, lo=1).take(block, "n_tasks", at, None)
-        n = Count(1 << 20).take(block, "n_weights", at, None)
+        experiment = Text(MAX_NAME).take(block, "experiment", at)
+        space = Text(MAX_NAME).take(block, "space", at)
+        spec_key = Text(MAX_NAME).take(block, "spec_key", at)
+        k = Count(self.limit, lo=1).take(block, "n_tasks", at)
+        n = Count(1 << 20).take(block, "n_weights", at)
         ids = [_column(block, c, "<i4", k, at, 0, MAX_INT32).tolist() for c in _ID_COLUMNS]
         flags = (_column(block, "trajectory", "u1", k, at, 0, 1) if "trajectory" in block
                  else np.zeros(k, dtype=np.uint8))
@@ -668,7 +665,7 @@ class ResultColumns(_Field):
     def __init__(self, limit=MAX_TASKS):
         self.limit = limit
 
-    def put(self, out, name, value, shared):
+    def put(self, out, name, value):
         """Write the results ``value`` (a list of :class:`Result`) as columns."""
         rows = {"n": len(value)}
         cols = list(zip(*[(r.experiment, r.space, r.worker, r.run, r.generation, r.index, r.attempt, r.status,
@@ -691,11 +688,11 @@ class ResultColumns(_Field):
                 rows[values_name] = [wire_form(getattr(value[i], attr)) for i in which]
         out[name] = rows
 
-    def take(self, d, name, where, shared):
+    def take(self, d, name, where):
         """The results of the columns, every column checked at once."""
         rows = _typed(d, name, self.types, where)
         at = f"{where}, {name}"
-        k = Count(self.limit).take(rows, "n", at, None)
+        k = Count(self.limit).take(rows, "n", at)
         tables = {t: _names(rows, t, MAX_WORKER if t == "workers" else MAX_NAME, k, at)
                   for t in ("experiments", "spaces", "workers")}
         refs = {col: _column(rows, col, "<i4", k, at, 0, max(0, len(tables[table]) - 1)).tolist()
@@ -714,7 +711,7 @@ class ResultColumns(_Field):
         for text in errors.values():
             if type(text) is not str or len(text) > MAX_TEXT:
                 raise MalformedMessage(f"{at}: errors must be strings of at most {MAX_TEXT} characters")
-        trajectories = {i: Arrays().take({"t": v}, "t", f"{at}, row {i}", None)
+        trajectories = {i: Arrays().take({"t": v}, "t", f"{at}, row {i}")
                         for i, v in self._by_row(rows, "trajectory_rows", "trajectories", k, at).items()}
         experiments, spaces, workers = tables["experiments"], tables["spaces"], tables["workers"]
         statuses = self._STATUSES
@@ -773,16 +770,16 @@ def message(kind):
     return register
 
 
-def _put_fields(msg, out, shared):
+def _put_fields(msg, out):
     for name, kind, _, wire_form in type(msg)._wire_plan:
         if wire_form is None:
-            kind.put(out, name, getattr(msg, name), shared)
+            kind.put(out, name, getattr(msg, name))
         else:
             out[name] = wire_form(getattr(msg, name))
     return out
 
 
-def _take_fields(cls, d, where, shared, errors=None):
+def _take_fields(cls, d, where, errors=None):
     if not isinstance(d, dict):
         raise MalformedMessage(f"{where}: expected a map, got {type(d).__name__}")
     values = {}
@@ -794,9 +791,9 @@ def _take_fields(cls, d, where, shared, errors=None):
             except _NotFast:  # not the common case: the full check takes it or names what is wrong
                 pass
         if errors is not None and getattr(kind, "tolerant", False):
-            values[name] = kind.take(d, name, where, shared, errors)
+            values[name] = kind.take(d, name, where, errors)
         else:
-            values[name] = kind.take(d, name, where, shared)
+            values[name] = kind.take(d, name, where)
     msg = cls(**values)
     check = getattr(msg, "check", None)
     if check is not None:
@@ -836,7 +833,7 @@ class Task(_Attempt):
     best episode shows (see :func:`rollout_trajectory`) with the result; it is on the wire only when set.
     """
 
-    spec: dict = wire(Spec(key="spec_key"))
+    spec: dict = wire(Spec())
     spec_key: str = wire(Text(MAX_NAME))
     weights: np.ndarray = wire(Weights())
     trajectory: bool = wire(Flag(), default=False)
@@ -869,7 +866,7 @@ class Lease:
 
     lease_id: int = wire(Count(MAX_INT63))
     deadline_s: float = wire(Number(0.0, MAX_LEASE_SECONDS))
-    tasks: list = wire(TaskBlocks(shared="specs"))
+    tasks: list = wire(TaskBlocks(specs="specs"))
     token: str = wire(Token(), default="")
 
 
@@ -945,7 +942,7 @@ def encode(message):
     kind = getattr(type(message), "_kind", None)
     if _CLASSES.get(kind) is not type(message):
         raise TypeError(f"Not a protocol message: {type(message).__name__}")
-    return msgpack.packb(_put_fields(message, {"v": PROTOCOL_VERSION, "kind": kind.value}, None), use_bin_type=True)
+    return msgpack.packb(_put_fields(message, {"v": PROTOCOL_VERSION, "kind": kind.value}), use_bin_type=True)
 
 
 def _check_depth(obj, where="message"):
@@ -1005,7 +1002,7 @@ def decode(data, expect=None):
     try:
         d = _unpack(data)
         cls = _class_of(d)
-        msg = _take_fields(cls, d, f"{cls._kind.value} message", None)
+        msg = _take_fields(cls, d, f"{cls._kind.value} message")
     except ProtocolError:
         raise
     except Exception as exc:  # a case the checks missed: still only a ProtocolError leaves decode()
@@ -1037,7 +1034,7 @@ def decode_lease_tolerant(data):
         d = _unpack(data)
         if _class_of(d) is not Lease:
             return decode(data), []
-        message = _take_fields(Lease, d, "lease message", None, errors)
+        message = _take_fields(Lease, d, "lease message", errors)
     except ProtocolError:
         raise
     except Exception as exc:

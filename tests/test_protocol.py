@@ -233,13 +233,13 @@ def test_a_flag_travels_only_when_set():
     from protocol.messages import Flag
 
     out = {}
-    Flag().put(out, "record", False, None)
+    Flag().put(out, "record", False)
     assert out == {}
-    Flag().put(out, "record", True, None)
-    assert out == {"record": True} and Flag().take(out, "record", "task message", None) is True
-    assert Flag().take({}, "record", "task message", None) is False
+    Flag().put(out, "record", True)
+    assert out == {"record": True} and Flag().take(out, "record", "task message") is True
+    assert Flag().take({}, "record", "task message") is False
     with pytest.raises(MalformedMessage, match="field 'record' must be bool, got int"):
-        Flag().take({"record": 1}, "record", "task message", None)
+        Flag().take({"record": 1}, "record", "task message")
 
 
 # --- the wire format, pinned -----------------------------------------------------------------------------------------
