@@ -35,8 +35,7 @@ def _measure(name, folder, expected):
     failed_healthy, identical = 0, True
     for out in outs:
         table, _ = faults.results(out)
-        keys = zip(table["space"], table["run"], table["generation"], table["candidate"])
-        failed_healthy += sum(1 for k, s in zip(keys, table["status"]) if s != "ok" and k != poison)
+        failed_healthy += len(faults.failed_episodes(table) - {poison})
         identical &= table["reward"] == expected["poison" if poison else "plain"]["reward"]
     return got["wall"], failed_healthy, identical
 

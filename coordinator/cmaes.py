@@ -115,7 +115,7 @@ class ReferenceCMAES:
     A candidate is ``mean + sigma B (D z)`` with z ~ N(0, I); C^(-1/2) = B D^(-1) B^T is applied to the mean shift
     as two matrix-vector products. C is updated in place in its lower triangle by one symmetric rank-(mu + 1) update
     (BLAS ``dsyrk``) and decomposed on the reference's schedule (LAPACK through :func:`numpy.linalg.eigh`), which
-    is most of the cost: about n^3 flops every ``eigen_gap`` generations.
+    is most of the cost: several n^3 flops every ``eigen_gap`` generations.
     """
 
     def __init__(self, x0, sigma0, popsize, seed):
@@ -163,16 +163,15 @@ class ReferenceCMAES:
                              f"values, got {X.shape} and {f.shape}")
         self.countiter += 1
         self.countevals += self.popsize
-        best = np.argsort(f, kind="stable")[:k.mu]
+        best = X[np.argsort(f, kind="stable")[:k.mu]]
         old, sigma = self.mean, self.sigma
-        self.mean = k.weights @ X[best]
+        self.mean = k.weights @ best
         shift = (self.mean - old) / sigma
         whitened = self.B @ ((self.B.T @ shift) / self.D) if self.count_eigen else shift
         self.ps *= 1 - k.c_sigma
         self.ps += math.sqrt(k.c_sigma * (2 - k.c_sigma) * k.mu_eff) * whitened
         norm2 = float(self.ps @ self.ps)
-        generation = self.countevals / self.popsize
-        hsig = norm2 / n / math.sqrt(1 - (1 - k.c_sigma) ** (2 * generation)) < 2 + 4 / (n + 1)
+        hsig = norm2 / n / math.sqrt(1 - (1 - k.c_sigma) ** (2 * self.countiter)) < 2 + 4 / (n + 1)
         self.pc *= 1 - k.c_c
         if hsig:
             self.pc += math.sqrt(k.c_c * (2 - k.c_c) * k.mu_eff) * shift
@@ -180,7 +179,7 @@ class ReferenceCMAES:
         # C <- (1 - c1a - c_mu) C + c_1 pc pc^T + c_mu sum_i w_i y_i y_i^T as one rank-(mu + 1) update
         A = np.empty((k.mu + 1, n), order="F")
         A[0] = math.sqrt(k.c_1) * self.pc
-        A[1:] = np.sqrt(k.c_mu * k.weights)[:, None] * ((X[best] - old) / sigma)
+        A[1:] = np.sqrt(k.c_mu * k.weights)[:, None] * ((best - old) / sigma)
         self._C = self._syrk(1.0, A, beta=1 - c1a - k.c_mu, c=self._C, trans=1, lower=1, overwrite_c=1)
         self.sigma *= math.exp(min(0.6, k.c_sigma / k.damps * (norm2 / n - 1)))
         if self.countevals - self._eigen_evals > k.eigen_interval_evaluations:

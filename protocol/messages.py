@@ -538,17 +538,11 @@ class TaskBlocks(_Field):
         specs, groups = {}, {}
         for t in value:
             specs.setdefault(t.spec_key, t.spec)
-            groups.setdefault((t.experiment, t.space, t.spec_key), []).append(t)
-        blocks = []
-        for (experiment, space, spec_key), tasks in groups.items():
-            n = len(tasks[0].weights)
-            if any(len(t.weights) != n for t in tasks):  # cannot be one matrix: one block per task
-                for t in tasks:
-                    blocks.append(self._block(experiment, space, spec_key, [t]))
-                continue
-            blocks.append(self._block(experiment, space, spec_key, tasks))
+            # the weight count too: a block's weights are one matrix (a task of another length is another block)
+            groups.setdefault((t.experiment, t.space, t.spec_key, len(t.weights)), []).append(t)
         out[self.specs] = specs
-        out[name] = blocks
+        out[name] = [self._block(experiment, space, spec_key, tasks)
+                     for (experiment, space, spec_key, _), tasks in groups.items()]
 
     @staticmethod
     def _block(experiment, space, spec_key, tasks):
@@ -618,14 +612,18 @@ class TaskBlocks(_Field):
         tasks, bad = [], []
         for row, ((key, attempt), ok, flag) in enumerate(zip(identities, finite.tolist(), flags.tolist())):
             if not ok:
-                bad.append(InvalidTask(f"Non-finite weights ({int(np.sum(~np.isfinite(W[row])))} of {n})", key,
-                                       experiment, attempt))
+                bad.append(InvalidTask(_non_finite(W[row]), key, experiment, attempt))
                 continue
             task = Task(experiment, space, key.run, key.generation, key.index, attempt, spec, spec_key, W[row],
                         flag == 1)
             task.__dict__["_key"] = key
             tasks.append(task)
         return tasks, bad
+
+
+def _non_finite(weights):
+    """The error text of a weight vector with non-finite values."""
+    return f"Non-finite weights ({int(np.sum(~np.isfinite(weights)))} of {len(weights)})"
 
 
 def _spec_mismatch(spec, space, n):
@@ -851,9 +849,8 @@ class Task(_Attempt):
         mismatch = _spec_mismatch(self.spec, self.space, len(self.weights))
         if mismatch:
             raise invalid(mismatch)
-        weights, n = self.weights, len(self.weights)
-        if not np.isfinite(weights).all():
-            raise invalid(f"Non-finite weights ({int(np.sum(~np.isfinite(weights)))} of {n})")
+        if not np.isfinite(self.weights).all():
+            raise invalid(_non_finite(self.weights))
 
 
 @message(Kind.LEASE)

@@ -60,16 +60,19 @@ class Relay:
             for src, dst in ((down, up), (up, down)):
                 threading.Thread(target=self._pump, args=(src, dst), daemon=True).start()
 
+    def _hold(self):
+        """Wait while the link is cut: TCP delivers the held bytes late, or the peer gives up."""
+        while self.cut.is_set() and not self._closed.is_set():
+            time.sleep(0.05)
+
     def _pump(self, src, dst):
         try:
             while not self._closed.is_set():
-                while self.cut.is_set() and not self._closed.is_set():
-                    time.sleep(0.05)  # hold the bytes: TCP delivers them late, or the peer gives up
+                self._hold()
                 data = src.recv(65536)
                 if not data:
                     break
-                while self.cut.is_set() and not self._closed.is_set():
-                    time.sleep(0.05)
+                self._hold()
                 dst.sendall(data)
         except OSError:
             pass
@@ -207,6 +210,12 @@ def generations(out):
     return sum(1 for r in records if "generation" in r and "process" not in r and not r.get("header"))
 
 
+def failed_episodes(table):
+    """The (space, run, generation, candidate) of the episodes of an episodes table that did not end ok."""
+    keys = zip(table["space"], table["run"], table["generation"], table["candidate"])
+    return {k for k, status in zip(keys, table["status"]) if status != "ok"}
+
+
 def results(out):
     """(episodes table as a dict of columns, summary.json) of a finished experiment folder."""
     table = pq.read_table(os.path.join(out, "episodes.parquet")).to_pydict()
@@ -214,7 +223,7 @@ def results(out):
         return table, json.load(f)
 
 
-def expected_rewards(cfg, folder, poison=None, max_attempts=None):
+def expected_rewards(cfg, folder, poison=None):
     """Rewards of ``cfg`` evaluated in this process (the reference for bit-identity); with ``poison`` (an episode
     key) that episode fails every attempt, as it does on the workers.
     """
@@ -383,8 +392,7 @@ def check(name, out, expected, poison=None):
     """
     table, summary = results(out)
     assert summary["status"] == "done", summary
-    keys = list(zip(table["space"], table["run"], table["generation"], table["candidate"]))
-    failed = {k for k, s in zip(keys, table["status"]) if s != "ok"}
+    failed = failed_episodes(table)
     assert failed == ({tuple(poison)} if poison else set()), f"{name}: failed episodes {sorted(failed)}"
     assert table["reward"] == expected["reward"], f"{name}: rewards differ from the in-process run"
     return table, summary

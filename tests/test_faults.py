@@ -18,7 +18,7 @@ def expected(tmp_path_factory):
     """In-process rewards: the plain experiment, and with the poison episode failing every attempt."""
     folder = tmp_path_factory.mktemp("expected")
     return {"plain": expected_rewards(config(1), folder / "plain"),
-            "poison": expected_rewards(config(3), folder / "poison", poison=POISON, max_attempts=3)}
+            "poison": expected_rewards(config(3), folder / "poison", poison=POISON)}
 
 
 def _run(name, tmp_path, expected, max_attempts=1):

@@ -334,8 +334,6 @@ class Worker:
             while pending is not None:
                 reply = pending.result()  # a lease prefetched before the stop is still evaluated
                 pending = None
-                if self.stop.is_set() and drain_until is None:
-                    drain_until = time.monotonic() + self.DRAIN_S
                 if reply[0] != "lease":
                     if self.stop.is_set():
                         break
