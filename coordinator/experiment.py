@@ -300,21 +300,23 @@ class Experiment:
         return tasks
 
     def record(self, space, run, generation, index, reward, info):
-        """Store one episode's reward; returns (journal record or None, new tasks). A completed generation's
-        rewards go to the pool; its successor's tasks come from :meth:`poll`.
-        """
+        """Store one episode's reward; returns the journal record of the generation it completed, or None."""
         state = self.runs[(space, run)]
         if generation != state.generation or state.done or state.X is None:
             raise ValueError(f"Result for {space}/{run}/{generation}/{index} does not belong to the current "
                              f"generation {state.generation}")
-        rewards = state.rewards
         rec = state.record(index, reward, info)
-        if rec is None:
-            return None, []
-        self.generation_records.append(rec)
-        if not state.done:
-            self.pool.tell((space, run), generation, rewards)
-        return rec, []
+        if rec is not None:
+            self.generation_records.append(rec)
+        return rec
+
+    def tell(self, record):
+        """Give a completed generation's rewards to its run's strategy (unless the run is complete); the next
+        generation's tasks come from :meth:`poll`.
+        """
+        key = (record["space"], record["run"])
+        if not self.runs[key].done:
+            self.pool.tell(key, record["generation"], record["rewards"])
 
     def poll(self, timeout=0.0):
         """Tasks of the generations the pool has asked since the last call (waits up to ``timeout`` seconds for

@@ -3,8 +3,11 @@
 :class:`Coordinator` wires the pieces together; each does one job:
 
 * :class:`coordinator.folder.OutputFolder`: the lock, the journal (resume) and the result files;
-* :class:`coordinator.engine.Engine`: the job's tasks, results, retries and verification;
-* :class:`coordinator.server.Server`: the Zenoh inbox, leases and worker liveliness;
+* :class:`coordinator.core.Core`: every decision about the job's tasks (leases, results, blame, verification), as
+  a state machine without I/O;
+* :class:`coordinator.engine.Engine`: hands the core its events and carries out its instructions (journal,
+  strategies, observers, local evaluations);
+* :class:`coordinator.server.Server`: translates Zenoh queries and liveliness into events and replies;
 * :mod:`coordinator.observers`: the progress bar and the Rerun recording.
 """
 from __future__ import annotations
@@ -44,7 +47,7 @@ class Coordinator:
     repair_journal : bool
         Resume past a damaged journal record (a copy of the file is kept).
     verify : float
-        Share of episodes evaluated a second time by another worker (see :class:`coordinator.engine.Engine`).
+        Share of episodes evaluated a second time by another worker (see :class:`coordinator.core.Core`).
     engines : int
         Processes the CMA-ES strategies are sharded over (0: this process; see :mod:`coordinator.strategies`).
         Results do not depend on it.
@@ -159,9 +162,7 @@ class Coordinator:
         return data
 
     def _counters(self):
-        sched = self.scheduler
-        return dict(self.engine.counters, requeued=sched.requeued, speculated=sched.speculated,
-                    refunded=sched.refunded)
+        return self.engine.core.summary_counters()
 
     def release(self):
         """End the job's engine processes and give up the output folder's lock (another coordinator may resume it

@@ -154,14 +154,17 @@ class Sweep:
         return [t for st in self.runs.values() for t in st.tasks()]
 
     def record(self, space, run, generation, index, reward, info):
-        """Store one episode's reward; returns (journal record or None, no new tasks)."""
+        """Store one episode's reward; returns the journal record once every offset of the space has one."""
         state = self.runs[(space, run)]
         if generation != 0 or state.done:
             raise ValueError(f"Result for {space}/{run}/{generation}/{index} does not belong to this sweep")
         rec = state.record(index, reward, info)
         if rec is not None:
             self.generation_records.append(rec)
-        return rec, []
+        return rec
+
+    def tell(self, record):
+        """A sweep has no strategy to tell."""
 
     def poll(self, timeout=0.0):
         """A sweep's tasks are all known at the start: nothing becomes ready later."""

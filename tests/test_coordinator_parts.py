@@ -117,8 +117,8 @@ def test_engine_verification_distrusts_a_lying_worker():
     for t in tasks:
         engine.handle_result(evaluate_locally(problem, t, "honest"), lease_id, token)
     assert engine.untrusted == {"liar"}
-    while engine.scheduler.queued:  # second opinions that only "honest" could give: the engine's own
-        engine.verify_locally("honest")
+    while engine.scheduler.queued:  # second opinions that only "honest" could give: the coordinator's own
+        assert engine.lease("honest") is None
     assert engine.done and engine.counters["verified"] >= 1
     assert engine.counters["mismatches"] >= 1
     assert {i["worker"] for i in exp.generation_records[0]["info"]} <= {"honest", "coordinator"}
@@ -218,23 +218,31 @@ class Query:
         pass
 
 
+def serve(server, kind, item, now=0.0):
+    """One inbox item through the server's translation, the core and back out as replies."""
+    server.engine.reply = server._reply
+    server.engine.handle(server._event(kind, item), now)
+
+
 def test_server_leases_tasks_that_ask_for_trajectories_and_applies_results():
     exp = Experiment(small(episodes=21))
     engine = Engine(exp, Scheduler(batch_size=21), trajectories=True)
     server = Server(engine)
-    held = []
     q = Query(protocol.WorkRequest("w0", 64, 0.0))
-    server._on_lease(q, held, 0.0)
-    assert server._serve_held(held, 0.0, 1.0) == [] and "w0" in engine.live_workers
+    serve(server, "lease", q)
+    assert engine.core.held == [] and "w0" in engine.live_workers
     (lease,) = q.replies
     assert isinstance(lease, protocol.Lease) and all(t.trajectory for t in lease.tasks)
     results = [evaluate_locally(exp.problems["joint"], t, "w0") for t in lease.tasks]
     r = Query(protocol.ResultBatch("w0", lease.lease_id, results, lease.token), "approxik/t/results")
-    server._on_results(r)
+    serve(server, "results", r)
     assert r.replies[0] == protocol.Ack(21, 0, 0) and engine.done
     idle = Query(protocol.WorkRequest("w0", 64, 0.0))
-    server._on_lease(idle, held, 0.0)
-    assert server._serve_held(held, 0.0, 1.0) == [] and isinstance(idle.replies[0], protocol.Wait)
+    serve(server, "lease", idle)
+    assert engine.core.held == [] and isinstance(idle.replies[0], protocol.Wait)
+    bad = Query(protocol.Wait(1.0))  # not a lease request
+    serve(server, "lease", bad)
+    assert b"malformed lease request" in bad.replies[0] and engine.counters["malformed"] == 1
 
 
 def test_a_lost_workers_waiting_request_gets_no_lease():
@@ -245,16 +253,13 @@ def test_a_lost_workers_waiting_request_gets_no_lease():
     exp = Experiment(small(episodes=21))
     engine = Engine(exp, Scheduler(batch_size=1))
     server = Server(engine)
-    held = []
-    server._on_lease(Query(protocol.WorkRequest("w0", 64, 0.0)), held, 0.0)
-    held = server._serve_held(held, 0.0, 1.0)
-    assert held == []  # w0 takes a task
+    serve(server, "lease", Query(protocol.WorkRequest("w0", 64, 0.0)))
+    assert engine.core.held == []  # w0 takes a task
     waiting = Query(protocol.WorkRequest("w1", 64, 0.0))
-    server.scheduler._queue.clear()  # nothing else queued: w1's request is held
-    server._on_lease(waiting, held, 0.0)
-    held = server._serve_held(held, 0.0, 1.0)
-    assert len(held) == 1 and waiting.replies == []
+    engine.scheduler._queue.clear()  # nothing else queued: w1's request is held
+    serve(server, "lease", waiting)
+    assert len(engine.core.held) == 1 and waiting.replies == []
     gone = type("S", (), {"key_expr": "approxik/t/alive/worker/w1", "kind": zenoh.SampleKind.DELETE})()
-    server._on_alive(gone, 0.5, held)
-    assert held == [] and isinstance(waiting.replies[0], protocol.Wait)
-    assert "w1" not in server.scheduler.workers_with_leases()
+    serve(server, "alive", gone, 0.5)
+    assert engine.core.held == [] and isinstance(waiting.replies[0], protocol.Wait)
+    assert "w1" not in engine.scheduler.workers_with_leases()

@@ -502,6 +502,8 @@ def coordinator(tmp_path_factory):
 
     cfg = ExperimentConfig(problem="viapoint", spaces=["joint"], runs=1, episodes=42)
     coord = Coordinator(cfg, str(tmp_path_factory.mktemp("fuzz")), progress=False)
+    coord.server.engine.reply = coord.server._reply
+    coord.server.engine.core.hold_s = 0.0  # a valid request gets a lease or a wait at once
     yield coord.server
     coord.release()
 
@@ -510,12 +512,10 @@ def _coordinator_handlers_answer_everything(coordinator, base, field, value, cut
     data = _mutate(base, field, value, cut, noise, mode)
     if data is None:
         return
-    held = []
     q = _Query(data, "approxik/fuzz/lease")
-    coordinator._on_lease(q, held, 0.0)
-    coordinator._serve_held(held, 10.0, 1.0)  # a valid request gets a lease or a wait
+    coordinator.engine.handle(coordinator._event("lease", q), 0.0)
     r = _Query(data, "approxik/fuzz/results")
-    coordinator._on_results(r)
+    coordinator.engine.handle(coordinator._event("results", r), 0.0)
     assert len(q.replies) == 1 and len(r.replies) == 1  # every query is answered exactly once
 
 

@@ -1,0 +1,569 @@
+"""The coordinator's core: one state machine for leases, results, blame and verification, without I/O.
+
+The core takes typed *events* (a lease was requested, results arrived, a worker appeared or went, the strategies
+made a generation ready, a local evaluation finished, time passed) with the time ``now`` (monotonic seconds) and
+returns typed *instructions* (reply with a lease, a wait, an ack or an error; append a record to the journal; tell
+the strategies a generation's rewards; evaluate an episode here; tell the observers). It owns every piece of state
+of a running job: the :class:`coordinator.scheduler.Scheduler` (queue, leases, exact blame), the held lease
+requests (long poll), the workers alive, the verification of results and the counters. It reads no clock, opens
+no socket and writes no file, so a test drives it with a list of events and compares the instructions it gets
+back; :class:`coordinator.server.Server` translates Zenoh queries into events and instructions into replies, and
+:class:`coordinator.engine.Engine` carries out the rest (journal, strategies, observers, local evaluations).
+
+Queries are opaque to the core: an event carries its query (whatever the translator uses to answer it) and the
+instruction that answers it carries the same object back.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import random
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from protocol import STATUS_OK, Ack, Lease, Result, ResultBatch, Wait, WorkRequest
+
+from .scheduler import OutcomeStatus, Scheduler
+
+__all__ = [
+    "COORDINATOR",
+    "IN_PROCESS",
+    "AppendJournal",
+    "Closing",
+    "Core",
+    "EpisodeRecorded",
+    "Evaluate",
+    "Evaluated",
+    "GenerationCompleted",
+    "LeaseRequested",
+    "MessageMalformed",
+    "Notice",
+    "ReplyAck",
+    "ReplyError",
+    "ReplyLease",
+    "ReplyWait",
+    "ResultsArrived",
+    "TasksReady",
+    "Tell",
+    "Tick",
+    "WorkerAppeared",
+    "WorkerGone",
+]
+
+log = logging.getLogger("approxik.coordinator")
+
+#: Worker names of the evaluations the coordinator's process does itself (never verified or distrusted).
+IN_PROCESS = "in-process"
+COORDINATOR = "coordinator"
+
+
+# -- events ---------------------------------------------------------------------------------------------------------
+@dataclass(frozen=True, slots=True)
+class LeaseRequested:
+    """A worker asks for work (a decoded :class:`protocol.WorkRequest`); answered by a lease or a wait."""
+
+    query: object
+    request: WorkRequest
+
+
+@dataclass(frozen=True, slots=True)
+class ResultsArrived:
+    """A worker delivers results (a decoded :class:`protocol.ResultBatch`); answered by an ack."""
+
+    query: object
+    batch: ResultBatch
+
+
+@dataclass(frozen=True, slots=True)
+class MessageMalformed:
+    """A query's message could not be decoded (``what``: e.g. "lease request"); answered by an error."""
+
+    query: object
+    what: str
+    error: str
+
+
+@dataclass(frozen=True, slots=True)
+class WorkerAppeared:
+    """A worker's liveliness token appeared."""
+
+    worker: str
+
+
+@dataclass(frozen=True, slots=True)
+class WorkerGone:
+    """A worker's liveliness token disappeared (the worker ended, died or lost its link)."""
+
+    worker: str
+
+
+@dataclass(frozen=True, slots=True)
+class TasksReady:
+    """The strategies made tasks ready (the next generations of runs; :meth:`coordinator.engine.Job.poll`)."""
+
+    tasks: tuple
+
+
+@dataclass(frozen=True, slots=True)
+class Evaluated:
+    """The result of an :class:`Evaluate` instruction."""
+
+    result: Result
+
+
+@dataclass(frozen=True, slots=True)
+class Tick:
+    """Time passed without a message (the translator sends one at least every ``poll_s``)."""
+
+
+@dataclass(frozen=True, slots=True)
+class Closing:
+    """The job stops being served: release the held requests; later requests are told to wait."""
+
+
+# -- instructions ---------------------------------------------------------------------------------------------------
+@dataclass(frozen=True, slots=True)
+class ReplyLease:
+    """Answer ``query`` with a lease."""
+
+    query: object
+    lease: Lease
+
+
+@dataclass(frozen=True, slots=True)
+class ReplyWait:
+    """Answer ``query``: no work now, ask again later."""
+
+    query: object
+    wait: Wait
+
+
+@dataclass(frozen=True, slots=True)
+class ReplyAck:
+    """``statuses``: what became of each result of the batch (:class:`coordinator.scheduler.OutcomeStatus`)."""
+
+    query: object
+    ack: Ack
+    statuses: tuple = ()
+
+
+@dataclass(frozen=True, slots=True)
+class ReplyError:
+    """Answer ``query`` with an error naming what was wrong."""
+
+    query: object
+    text: str
+
+
+@dataclass(frozen=True, slots=True)
+class AppendJournal:
+    """A generation completed: write its record (before anything else learns of it)."""
+
+    record: dict
+
+
+@dataclass(frozen=True, slots=True)
+class Tell:
+    """Give a completed generation's rewards to its strategy (:meth:`coordinator.engine.Job.tell`)."""
+
+    record: dict
+
+
+@dataclass(frozen=True, slots=True)
+class Evaluate:
+    """Evaluate ``task`` in the coordinator's process (a second opinion no worker can give, or a referee) and
+    answer with :class:`Evaluated`.
+    """
+
+    task: object
+
+
+@dataclass(frozen=True, slots=True)
+class EpisodeRecorded:
+    """An episode's reward counts (for the observers); ``trajectory`` is empty unless the task asked for it."""
+
+    key: tuple
+    reward: float
+    trajectory: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True, slots=True)
+class GenerationCompleted:
+    """A generation completed and is journalled (for the observers)."""
+
+    record: dict
+
+
+@dataclass(frozen=True, slots=True)
+class Notice:
+    """Something the person running the job should see (e.g. no worker has been there for a while)."""
+
+    text: str
+
+
+_REPLIES = (ReplyLease, ReplyWait, ReplyAck, ReplyError)
+
+
+def _path(key):
+    return "/".join(map(str, key))
+
+
+class Core:
+    """A job's coordination as a state machine: :meth:`handle` an event at ``now``, get the instructions.
+
+    Parameters
+    ----------
+    job : coordinator.engine.Job
+        The job's tasks and their bookkeeping; the core calls only its pure methods (``pending_tasks``,
+        ``record``, ``unrecord_by``, ``done``), never ``poll`` or ``tell``.
+    scheduler : coordinator.scheduler.Scheduler, optional
+    verify : float
+        Share of episodes evaluated a second time by another worker before their reward counts (rollouts are
+        bit-deterministic). On a mismatch the coordinator evaluates the episode itself (an :class:`Evaluate`); a
+        worker that delivered a wrong reward is no longer trusted: its results of the current generations are
+        dropped and evaluated again, its leases are taken back and its later results rejected.
+    trajectories : bool
+        Tasks ask for the trajectory of their episode (for a recording).
+    hold_s : float
+        A lease request that finds no work is held this long [s] (long poll), then answered with a wait.
+    poll_s : float
+        The translator's longest interval between two events [s] (it sends :class:`Tick` when nothing arrives).
+    namespace : str
+        Named in notices.
+
+    Attributes
+    ----------
+    counters : dict
+        Event counts for ``summary.json`` (with the scheduler's own: :meth:`summary_counters`).
+    live_workers : set
+        The workers seen alive (liveliness tokens and lease requests).
+    untrusted : set
+        Workers whose results are rejected.
+    best : dict
+        (space, run) -> best reward so far.
+    episodes_done : int
+        Episodes whose reward counts.
+    """
+
+    #: An interval between two events this much longer than ``poll_s`` [s] means the coordinator's process was
+    #: stopped or starved (SIGSTOP, a suspended VM): its session may have been dropped by the router, and the
+    #: losses that follow are not the workers' fault.
+    FREEZE_S = 2.0
+    #: Seconds after a freeze during which lost workers and expired leases charge nothing.
+    AFTER_FREEZE_S = 15.0
+    #: Seconds without any worker before (and between) the "waiting for workers" notices.
+    NOTICE_S = 5.0
+
+    def __init__(self, job, scheduler=None, verify=0.0, trajectories=False, hold_s=1.0, poll_s=0.05,
+                 namespace=""):
+        if not 0.0 <= float(verify) <= 1.0:
+            raise ValueError(f"Expected --verify in [0, 1], got {verify!r}")
+        self.job = job
+        self.scheduler = scheduler if scheduler is not None else Scheduler()
+        self.verify = float(verify)
+        self.trajectories = bool(trajectories)
+        self.hold_s = float(hold_s)
+        self.poll_s = float(poll_s)
+        self.namespace = namespace
+        self.counters = {"accepted": 0, "duplicates": 0, "retries": 0, "failed": 0, "malformed": 0,
+                         "lost_leases": 0, "stale": 0, "rejected": 0, "requeued_lost": 0, "handler_errors": 0,
+                         "verified": 0, "mismatches": 0, "untrusted_results": 0, "isolated": 0, "freezes": 0}
+        self.live_workers = set()
+        self.untrusted = set()
+        self.best = {key: (max(st.history) if st.history else -np.inf) for key, st in job.runs.items()}
+        self.episodes_done = job.episodes_done()
+        self.episodes_at_start = self.episodes_done
+        self.closing = False
+        self._warned = {}
+        self._verify_rng = random.Random(job.id)  # which episodes are checked: reproducible
+        self._second = {}  # key -> (first result, its task): waiting for a second opinion
+        self._local = {}  # key -> (first result or None, second result or None, task): an Evaluate in flight
+        self._held = []  # (arrival time, query, request): lease requests waiting for work
+        self._last = None  # time of the previous event
+        self._blameless_until = -math.inf  # losses before this time are the infrastructure's
+        self._alone_since = None  # since when no worker is alive
+        self._out = []
+        self._handlers = {LeaseRequested: self._on_lease, ResultsArrived: self._on_results,
+                          MessageMalformed: self._on_malformed, WorkerAppeared: self._on_appeared,
+                          WorkerGone: self._on_gone, TasksReady: self._on_tasks, Evaluated: self._on_evaluated,
+                          Tick: lambda event, now: None, Closing: self._on_closing}
+        self._queue(job.pending_tasks())
+
+    @property
+    def done(self):
+        return self.job.done
+
+    @property
+    def episodes_this_process(self):
+        return self.episodes_done - self.episodes_at_start
+
+    @property
+    def held(self):
+        """Lease requests waiting for work, as (arrival time, query, request)."""
+        return list(self._held)
+
+    def summary_counters(self):
+        """Every counter of ``summary.json``: the core's and the scheduler's (requeued, speculated, refunded)."""
+        s = self.scheduler
+        return dict(self.counters, requeued=s.requeued, speculated=s.speculated, refunded=s.refunded)
+
+    # -- the state machine ----------------------------------------------------------------------------------------
+    def handle(self, event, now):
+        """Apply ``event`` at ``now`` (monotonic seconds); returns the instructions, in the order to carry out.
+
+        No event ends the job's coordination: a handler that fails is counted (``handler_errors``), logged, and
+        its query answered with an error.
+        """
+        self._out = out = []
+        if self._last is not None and now - self._last > self.poll_s + self.FREEZE_S:
+            self._blameless_until = now + self.AFTER_FREEZE_S
+            self.counters["freezes"] += 1
+            log.warning("the coordinator did not run for %.1f s (stopped or starved); workers lost and leases "
+                        "expired in the next %.0f s charge no attempt", now - self._last, self.AFTER_FREEZE_S)
+        self._last = now
+        try:
+            self._handlers[type(event)](event, now)
+        except Exception as exc:  # no message ends the coordinator
+            self.counters["handler_errors"] += 1
+            self.warn_once("handler", "dropped a %s: %s: %s", type(event).__name__, type(exc).__name__,
+                           str(exc)[:200])
+            query = getattr(event, "query", None)
+            if query is not None and not any(isinstance(i, _REPLIES) and i.query is query for i in out):
+                out.append(ReplyError(query, "internal error"))
+        self._maintain(now)
+        return out
+
+    def _emit(self, instruction):
+        self._out.append(instruction)
+
+    def _maintain(self, now):
+        """What time alone decides: expired leases, held requests that can be answered, the lonely notice."""
+        self._lost(self.scheduler.expire(now, infrastructure=now < self._blameless_until))
+        self._serve_held(now)
+        if self.live_workers:
+            self._alone_since = None
+        elif self._alone_since is None:
+            self._alone_since = now
+        elif now - self._alone_since >= self.NOTICE_S:
+            self._alone_since = now
+            self._emit(Notice(f"waiting for workers in namespace {self.namespace}"))
+
+    # -- handlers -------------------------------------------------------------------------------------------------
+    def _on_lease(self, event, now):
+        if self.closing:
+            self._emit(ReplyWait(event.query, Wait(1.0)))
+            return
+        if event.request.worker != IN_PROCESS:  # this process's own loop is not a worker of the namespace
+            self.live_workers.add(event.request.worker)
+        self._held.append((now, event.query, event.request))
+
+    def _serve_held(self, now):
+        remaining = []
+        for arrived, query, req in self._held:
+            if req.worker in self.untrusted:
+                self._emit(ReplyError(query, "this worker is not trusted by the coordinator"))
+                continue
+            if self.scheduler.queued and not self.scheduler.eligible(req.worker):
+                if not self.live_workers - self.untrusted - {req.worker}:
+                    self._verify_here(req.worker)  # nobody else can give the second opinion
+            granted = None if self.done else self.scheduler.lease(req.worker, req.max_tasks, req.seconds_per_task,
+                                                                  max(1, len(self.live_workers)), now)
+            if granted is not None:
+                self._emit(ReplyLease(query, Lease(*granted)))
+            elif now - arrived >= self.hold_s or self.done:
+                self._emit(ReplyWait(query, Wait(0.0)))
+            else:
+                remaining.append((arrived, query, req))
+        self._held = remaining
+
+    def _on_results(self, event, now):
+        batch = event.batch
+        statuses = []
+        for result in batch.results:
+            try:
+                status = self._result(result, batch.lease_id, batch.token)
+            except (KeyError, ValueError) as exc:  # a result naming a run or candidate that does not exist
+                self.counters["malformed"] += 1
+                self.warn_once("bad-result", "result %s rejected: %s", result.key, exc)
+                status = "malformed"
+            statuses.append(status)
+        accepted = statuses.count(OutcomeStatus.ACCEPTED)
+        duplicates = statuses.count(OutcomeStatus.DUPLICATE) + statuses.count(OutcomeStatus.STALE)
+        rejected = statuses.count(OutcomeStatus.REJECTED)
+        self._emit(ReplyAck(event.query, Ack(accepted, duplicates, rejected), tuple(statuses)))
+
+    def _on_malformed(self, event, now):
+        self.counters["malformed"] += 1
+        log.warning("malformed %s: %s", event.what, event.error)
+        self._emit(ReplyError(event.query, f"malformed {event.what}: {event.error}"))
+
+    def _on_appeared(self, event, now):
+        self.live_workers.add(event.worker)
+
+    def _on_gone(self, event, now):
+        worker = event.worker
+        self.live_workers.discard(worker)
+        # its waiting requests died with it: a lease granted to one would be lost (and, for a task it would have
+        # evaluated alone, charged to that task when the lease expires)
+        for _, query, _ in [h for h in self._held if h[2].worker == worker]:
+            self._emit(ReplyWait(query, Wait(0.0)))
+        self._held = [h for h in self._held if h[2].worker != worker]
+        lost = self.scheduler.worker_gone(worker, now, infrastructure=now < self._blameless_until)
+        if lost:
+            log.warning("worker %s disappeared; %d leased tasks re-queued", worker, len(lost))
+        self._lost(lost)
+
+    def _on_tasks(self, event, now):
+        self._queue(event.tasks)
+
+    def _on_evaluated(self, event, now):
+        result = event.result
+        key = result.key
+        first, second, task = self._local.pop(key)
+        if second is None:  # a second opinion of ours
+            self._settle(key, first, task, result)
+        else:  # the referee of a mismatch
+            self._referee(key, first, second, result)
+
+    def _on_closing(self, event, now):
+        self.closing = True
+        for _, query, _ in self._held:
+            self._emit(ReplyWait(query, Wait(1.0)))  # release workers waiting for work
+        self._held = []
+
+    # -- results --------------------------------------------------------------------------------------------------
+    def _queue(self, tasks, **kw):
+        for task in tasks:
+            task.trajectory = self.trajectories
+        self.scheduler.add(tasks, **kw)
+
+    def _result(self, result, lease_id, token):
+        if result.experiment != self.job.id:
+            self.counters["stale"] += 1
+            return OutcomeStatus.STALE
+        if result.worker in self.untrusted:
+            self.counters["untrusted_results"] += 1
+            return OutcomeStatus.REJECTED
+        outcome = self.scheduler.complete(result, result.status == STATUS_OK, lease_id, token)
+        if outcome.status == OutcomeStatus.RETRY and result.status != STATUS_OK:
+            log.warning("worker %s: %s", result.worker, result.error)
+        self._apply(outcome)
+        return outcome.status
+
+    def _lost(self, outcomes):
+        """Apply the outcomes of lost leases (a vanished worker, an expired or revoked lease)."""
+        if outcomes:
+            self.counters["lost_leases"] += 1
+            self.warn_once("lost", "a lease was lost (worker gone, expired or no longer trusted): %d task(s) "
+                           "re-queued; a lost lease counts as an attempt only for a task evaluated alone",
+                           len(outcomes))
+        for outcome in outcomes:
+            self._apply(outcome)
+
+    def _record(self, key, reward, info, trajectory=None):
+        space, run, generation, index = key
+        rec = self.job.record(space, run, generation, index, reward, info)
+        self.best[(space, run)] = max(self.best[(space, run)], reward)
+        self.episodes_done += 1
+        self._emit(EpisodeRecorded(key, reward, trajectory or {}))
+        if rec is not None:
+            self._emit(AppendJournal(rec))
+            self._emit(Tell(rec))
+            self._emit(GenerationCompleted(rec))
+
+    def _apply(self, outcome):
+        status = outcome.status
+        if status == OutcomeStatus.ACCEPTED:
+            r = outcome.result
+            self.counters["accepted"] += 1
+            if outcome.key in self._second:
+                first, task = self._second.pop(outcome.key)
+                self._settle(outcome.key, first, task, r)
+            elif self.verify and r.worker != IN_PROCESS and self._verify_rng.random() < self.verify:
+                self._second[outcome.key] = (r, outcome.task)
+                self._queue([outcome.task], exclude={r.worker}, front=True)  # a second opinion, elsewhere
+            else:
+                self._record(outcome.key, r.reward, {"status": "ok", "worker": r.worker,
+                                                     "eval_seconds": r.eval_seconds, "attempts": outcome.attempts},
+                             r.trajectory)
+        elif status == OutcomeStatus.DUPLICATE:
+            self.counters["duplicates"] += 1
+        elif status == OutcomeStatus.REJECTED:
+            self.counters["rejected"] += 1
+            self.warn_once("rejected", "rejected a result for %s from %r: not from the holder of its lease "
+                           "(counted in summary.json as 'rejected')", _path(outcome.key), outcome.result.worker)
+        elif status == OutcomeStatus.STALE:  # a late answer to another coordinator (before a resume)
+            self.counters["stale"] += 1
+            self.warn_once("stale", "ignored a result for %s from %r: for a lease of another coordinator (e.g. the "
+                           "one before this resume; counted in summary.json as 'stale')", _path(outcome.key),
+                           outcome.result.worker)
+        elif status == OutcomeStatus.REQUEUED:
+            self.counters["requeued_lost"] += 1
+        elif status == OutcomeStatus.ISOLATED:
+            self.counters["isolated"] += 1
+        elif status == OutcomeStatus.RETRY:
+            self.counters["retries"] += 1
+            log.warning("task %s: attempt %d failed (%s)", _path(outcome.key), outcome.attempts, outcome.errors[-1])
+        elif status == OutcomeStatus.FAILED:
+            self.counters["failed"] += 1
+            failure_reward = self.job.config.failure_reward
+            log.error("task %s failed %d times (%s); recorded with reward %g", _path(outcome.key),
+                      len(outcome.errors), outcome.errors[-1], failure_reward)
+            self._record(outcome.key, failure_reward,
+                         {"status": "failed", "worker": "", "eval_seconds": 0.0, "attempts": len(outcome.errors),
+                          "error": outcome.errors[-1][:500]})
+
+    def warn_once(self, topic, message, *args):
+        """Log a warning the first time (and every 1000th time) a kind of event happens."""
+        n = self._warned.get(topic, 0)
+        self._warned[topic] = n + 1
+        if n % 1000 == 0:
+            log.warning(message + (f" [{n + 1} so far]" if n else ""), *args)
+
+    # -- verification ---------------------------------------------------------------------------------------------
+    def _settle(self, key, first, task, second):
+        """Compare a result with its second opinion: record the agreed reward, or ask for a referee."""
+        if first.reward == second.reward:
+            self.counters["verified"] += 1
+            info = {"status": "ok", "worker": first.worker, "eval_seconds": first.eval_seconds, "attempts": 2,
+                    "verified_by": second.worker}
+            self._record(key, first.reward, info, first.trajectory or second.trajectory)
+            return
+        self.counters["mismatches"] += 1
+        self._local[key] = (first, second, task)
+        self._emit(Evaluate(task))  # the coordinator referees
+
+    def _referee(self, key, first, second, referee):
+        reward = referee.reward
+        for r in (first, second):
+            if r.reward != reward and r.worker not in (COORDINATOR, IN_PROCESS):
+                self._untrust(r.worker, f"reward {r.reward!r} for {_path(key)}, expected {reward!r}")
+        info = {"status": "ok", "worker": COORDINATOR, "eval_seconds": first.eval_seconds, "attempts": 2,
+                "verified_by": "referee"}
+        self._record(key, reward, info, referee.trajectory)
+
+    def _untrust(self, worker, why):
+        if worker in self.untrusted:
+            return
+        self.untrusted.add(worker)
+        log.warning("worker %s is no longer trusted (%s): its results of the current generations are evaluated "
+                    "again", worker, why)
+        for key in [k for k, (r, _) in self._second.items() if r.worker == worker]:
+            self._second.pop(key)  # its second-opinion task is queued already and now counts as a first result
+        self._lost(self.scheduler.revoke(worker))
+        tasks = [t for t in self.job.unrecord_by(worker) if not self.scheduler.has(t.key)]
+        self.episodes_done -= len(tasks)
+        self._queue(tasks, front=True)
+
+    def _verify_here(self, worker):
+        """Evaluate here a second opinion that only ``worker`` could take (no other worker is there)."""
+        task = self.scheduler.take_excluded(worker)
+        if task is None:
+            return
+        held = self._second.pop(task.key, None)
+        if held is None:  # its first result's worker lost our trust meanwhile: an ordinary task again
+            self._queue([task], front=True)
+            return
+        self._local[task.key] = (held[0], None, task)
+        self._emit(Evaluate(task))

@@ -1,0 +1,244 @@
+"""The coordinator's core as a state machine: lists of events in, lists of instructions out (no Zenoh, no clock)."""
+import pytest
+
+import protocol
+from coordinator.core import (
+    Closing,
+    Core,
+    Evaluate,
+    Evaluated,
+    LeaseRequested,
+    MessageMalformed,
+    Notice,
+    ReplyAck,
+    ReplyError,
+    ReplyLease,
+    ReplyWait,
+    ResultsArrived,
+    TasksReady,
+    Tick,
+    WorkerAppeared,
+    WorkerGone,
+)
+from coordinator.scheduler import Scheduler
+
+
+class Config:
+    failure_reward = -1e6
+
+
+class Run:
+    history = ()
+
+
+class Job:
+    """The smallest job: one run of one generation of ``n`` tasks, rewards kept in a dict."""
+
+    id = "job"
+    config = Config()
+
+    def __init__(self, n=3):
+        self.tasks = [protocol.Task("job", "joint", 0, 0, i, 0, {}, "k", [float(i)]) for i in range(n)]
+        self.runs = {("joint", 0): Run()}
+        self.rewards = {}
+
+    @property
+    def done(self):
+        return len(self.rewards) == len(self.tasks)
+
+    def pending_tasks(self):
+        return [t for t in self.tasks if t.index not in self.rewards]
+
+    def record(self, space, run, generation, index, reward, info):
+        if index in self.rewards:
+            raise ValueError("recorded twice")
+        self.rewards[index] = (reward, info["worker"])
+        if not self.done:
+            return None
+        return {"space": space, "run": run, "generation": 0, "rewards": [self.rewards[i][0] for i in range(len(self.tasks))]}
+
+    def unrecord_by(self, worker):
+        gone = [i for i, (_, w) in self.rewards.items() if w == worker]
+        for i in gone:
+            del self.rewards[i]
+        return [self.tasks[i] for i in gone]
+
+    def episodes_done(self):
+        return 0
+
+
+def result(task, worker, reward=None, status="ok"):
+    reward = -float(task.index) if reward is None else reward
+    return protocol.Result("job", task.space, task.run, task.generation, task.index, task.attempt, status,
+                           reward, "boom" if status != "ok" else "", worker, 0.01)
+
+
+def request(worker, max_tasks=64):
+    return protocol.WorkRequest(worker, max_tasks, 0.0)
+
+
+def kinds(instructions):
+    return [type(i).__name__ for i in instructions]
+
+
+def drive(core, events):
+    """Feed (time, event) pairs; returns the instructions of each event."""
+    return [core.handle(event, now) for now, event in events]
+
+
+def test_a_lease_and_its_results_give_records_journal_tell_and_ack_in_order():
+    job = Job()
+    core = Core(job, Scheduler(batch_size=3))
+    (granted,) = core.handle(LeaseRequested("q1", request("w")), 0.0)
+    assert isinstance(granted, ReplyLease) and granted.query == "q1"
+    lease = granted.lease
+    assert [t.index for t in lease.tasks] == [0, 1, 2] and core.live_workers == {"w"}
+    batch = protocol.ResultBatch("w", lease.lease_id, [result(t, "w") for t in lease.tasks], lease.token)
+    out = core.handle(ResultsArrived("q2", batch), 0.1)
+    assert kinds(out) == ["EpisodeRecorded"] * 3 + ["AppendJournal", "Tell", "GenerationCompleted", "ReplyAck"]
+    assert [i.key.index for i in out[:3]] == [0, 1, 2] and [i.reward for i in out[:3]] == [0.0, -1.0, -2.0]
+    assert out[3].record is out[4].record is out[5].record and out[3].record["rewards"] == [0.0, -1.0, -2.0]
+    assert out[-1] == ReplyAck("q2", protocol.Ack(3, 0, 0), ("accepted",) * 3)
+    assert core.done and core.episodes_done == 3 and core.counters["accepted"] == 3
+    # the same batch again: duplicates, nothing recorded
+    again = core.handle(ResultsArrived("q3", batch), 0.2)
+    assert again == [ReplyAck("q3", protocol.Ack(0, 3, 0), ("duplicate",) * 3)]
+
+
+def test_a_request_without_work_is_held_then_answered_with_work_or_a_wait():
+    job = Job()
+    core = Core(job, Scheduler(batch_size=3), hold_s=1.0)
+    core.handle(LeaseRequested("a", request("w1")), 0.0)  # takes all three tasks
+    assert core.handle(LeaseRequested("b", request("w2")), 0.0) == [] and len(core.held) == 1
+    assert core.handle(Tick(), 0.5) == []  # still within hold_s
+    assert core.handle(Tick(), 1.0) == [ReplyWait("b", protocol.Wait(0.0))] and core.held == []
+    # new work wakes a held request at once
+    assert core.handle(LeaseRequested("c", request("w2")), 1.1) == []
+    extra = protocol.Task("job", "joint", 1, 0, 0, 0, {}, "k", [0.0])
+    (reply,) = core.handle(TasksReady((extra,)), 1.2)
+    assert isinstance(reply, ReplyLease) and reply.query == "c" and reply.lease.tasks == [extra]
+
+
+def test_a_gone_worker_releases_its_held_request_and_its_tasks_go_to_another():
+    job = Job()
+    core = Core(job, Scheduler(batch_size=3, min_delivered=0))
+    core.handle(WorkerAppeared("w1"), 0.0)
+    core.handle(WorkerAppeared("w2"), 0.0)
+    (first,) = core.handle(LeaseRequested("a", request("w1")), 0.0)
+    core.handle(LeaseRequested("b", request("w1")), 0.0)  # its prefetch request, held
+    out = core.handle(WorkerGone("w1"), 0.5)
+    assert out == [ReplyWait("b", protocol.Wait(0.0))] and core.live_workers == {"w2"}
+    assert core.counters["lost_leases"] == 1 and core.counters["isolated"] == 3  # it held several: suspects
+    # suspects are evaluated alone, one per lease, once the death settled
+    (lease,) = core.handle(LeaseRequested("c", request("w2")), 0.5 + Scheduler.SETTLE_S)
+    assert len(lease.lease.tasks) == 1 and lease.lease.tasks[0].key in {t.key for t in first.lease.tasks}
+
+
+def test_losses_after_a_freeze_of_the_coordinator_charge_nothing():
+    job = Job()
+    core = Core(job, Scheduler(batch_size=1), poll_s=0.05)
+    core.handle(WorkerAppeared("w1"), 0.0)
+    core.handle(LeaseRequested("a", request("w1")), 0.0)
+    core.handle(Tick(), 0.05)
+    core.handle(Tick(), 0.05 + 0.05 + Core.FREEZE_S + 0.1)  # the process did not run for ~2 s
+    assert core.counters["freezes"] == 1
+    core.handle(WorkerGone("w1"), 2.5)
+    assert core.counters["isolated"] == 0 and core.counters["retries"] == 0 and core.counters["requeued_lost"] == 1
+
+
+def test_malformed_messages_failed_handlers_and_untrusted_workers_get_errors():
+    job = Job()
+    core = Core(job, Scheduler(batch_size=1))
+    assert core.handle(MessageMalformed("q", "lease request", "bad key"), 0.0) == [
+        ReplyError("q", "malformed lease request: bad key")]
+    assert core.counters["malformed"] == 1
+    broken = protocol.ResultBatch("w", 1, [object()], "t")  # no result at all: the handler fails
+    assert core.handle(ResultsArrived("r", broken), 0.0) == [ReplyError("r", "internal error")]
+    assert core.counters["handler_errors"] == 1
+    core.untrusted.add("liar")
+    assert core.handle(LeaseRequested("l", request("liar")), 0.0) == [
+        ReplyError("l", "this worker is not trusted by the coordinator")]
+
+
+def test_closing_releases_held_requests_and_tells_later_ones_to_wait():
+    job = Job()
+    core = Core(job, Scheduler(batch_size=3))
+    core.handle(LeaseRequested("a", request("w1")), 0.0)
+    core.handle(LeaseRequested("b", request("w2")), 0.0)
+    assert core.handle(Closing(), 0.1) == [ReplyWait("b", protocol.Wait(1.0))]
+    assert core.handle(LeaseRequested("c", request("w2")), 0.2) == [ReplyWait("c", protocol.Wait(1.0))]
+
+
+def test_a_notice_when_no_worker_is_there():
+    core = Core(Job(), Scheduler(), namespace="lab")
+    assert core.handle(Tick(), 0.0) == []
+    assert core.handle(Tick(), Core.NOTICE_S) == [Notice("waiting for workers in namespace lab")]
+    assert core.handle(Tick(), Core.NOTICE_S + 1.0) == []
+    core.handle(WorkerAppeared("w"), Core.NOTICE_S + 2.0)
+    assert core.handle(Tick(), 3 * Core.NOTICE_S) == []
+
+
+def test_a_mismatch_asks_for_a_referee_and_the_liar_loses_trust():
+    job = Job()
+    core = Core(job, Scheduler(batch_size=3), verify=1.0)
+    core.handle(WorkerAppeared("liar"), 0.0)
+    core.handle(WorkerAppeared("honest"), 0.0)
+    (liar,) = core.handle(LeaseRequested("a", request("liar")), 0.0)
+    lies = [result(t, "liar", reward=5.0) for t in liar.lease.tasks]
+    out = core.handle(ResultsArrived("b", protocol.ResultBatch("liar", liar.lease.lease_id, lies,
+                                                               liar.lease.token)), 0.1)
+    assert out == [ReplyAck("b", protocol.Ack(3, 0, 0), ("accepted",) * 3)] and core.episodes_done == 0
+    (honest,) = core.handle(LeaseRequested("c", request("honest")), 0.2)  # the second opinions
+    truths = [result(t, "honest") for t in honest.lease.tasks]
+    out = core.handle(ResultsArrived("d", protocol.ResultBatch("honest", honest.lease.lease_id, truths,
+                                                               honest.lease.token)), 0.3)
+    assert kinds(out) == ["Evaluate"] * 3 + ["ReplyAck"] and core.counters["mismatches"] == 3
+    referee = core.handle(Evaluated(result(out[0].task, "coordinator")), 0.4)
+    assert kinds(referee) == ["EpisodeRecorded"] and referee[0].reward == -out[0].task.index
+    assert core.untrusted == {"liar"}
+    assert core.handle(LeaseRequested("e", request("liar")), 0.5) == [
+        ReplyError("e", "this worker is not trusted by the coordinator")]
+    for instruction in out[1:3]:
+        core.handle(Evaluated(result(instruction.task, "coordinator")), 0.6)
+    assert core.done and {w for _, w in job.rewards.values()} == {"coordinator"}
+
+
+def test_a_second_opinion_nobody_else_can_give_is_evaluated_here():
+    job = Job(n=3)
+    core = Core(job, Scheduler(batch_size=3), verify=1.0)
+    core.handle(WorkerAppeared("only"), 0.0)
+    (lease,) = core.handle(LeaseRequested("a", request("only")), 0.0)
+    batch = protocol.ResultBatch("only", lease.lease.lease_id, [result(t, "only") for t in lease.lease.tasks],
+                                 lease.lease.token)
+    core.handle(ResultsArrived("b", batch), 0.1)
+    out = core.handle(LeaseRequested("c", request("only")), 0.2)
+    for step in range(3):  # one second opinion per pass over the held request, each the coordinator's
+        (evaluate,) = [i for i in out if isinstance(i, Evaluate)]
+        out = core.handle(Evaluated(result(evaluate.task, "coordinator")), 0.3 + step)
+        assert kinds(out)[0] == "EpisodeRecorded"
+    assert core.done and core.counters["verified"] == 3 and core.counters["mismatches"] == 0
+
+
+def test_error_results_are_retried_then_failed_with_the_failure_reward():
+    job = Job(n=1)
+    core = Core(job, Scheduler(batch_size=1, max_attempts=2))
+    for attempt in range(2):
+        (lease,) = core.handle(LeaseRequested(f"q{attempt}", request("w")), float(attempt))
+        bad = result(lease.lease.tasks[0], "w", reward=0.0, status="error")
+        out = core.handle(ResultsArrived("r", protocol.ResultBatch("w", lease.lease.lease_id, [bad],
+                                                                   lease.lease.token)), attempt + 0.5)
+    assert kinds(out) == ["EpisodeRecorded", "AppendJournal", "Tell", "GenerationCompleted", "ReplyAck"]
+    assert out[0].reward == -1e6 and core.counters["retries"] == 1 and core.counters["failed"] == 1
+
+
+@pytest.mark.parametrize("verify", [-0.1, 1.5])
+def test_verify_share_outside_0_1_is_refused(verify):
+    with pytest.raises(ValueError, match=r"--verify in \[0, 1\]"):
+        Core(Job(), verify=verify)
+
+
+def test_the_core_keeps_one_set_of_counters():
+    core = Core(Job(), Scheduler())
+    counters = core.summary_counters()
+    assert {"accepted", "retries", "freezes", "isolated", "requeued", "speculated", "refunded"} <= set(counters)
+    assert all(v == 0 for v in counters.values())
