@@ -338,9 +338,15 @@ class Core:
         self._out.append(instruction)
 
     def _maintain(self, now):
-        """What time alone decides: expired leases, held requests that can be answered, the lonely notice."""
+        """What time alone decides: expired leases, held requests that can be answered, the lonely notice.
+
+        After a generation completed (a :class:`Tell`), the held requests wait for the next event: the successor's
+        tasks (:class:`TasksReady`), at once when the strategies live in the coordinator's process. Served now, they
+        would find the queue empty and take small leases or copies of other workers' tasks.
+        """
         self._lost(self.scheduler.expire(now, infrastructure=now < self._blameless_until))
-        self._serve_held(now)
+        if not any(type(i) is Tell for i in self._out):
+            self._serve_held(now)
         if self.live_workers:
             self._alone_since = None
         elif self._alone_since is None:

@@ -204,6 +204,10 @@ class Engine:
             instructions = self.core.handle(events.popleft(), t)
             for instruction in instructions:
                 self._carry_out(instruction, events)
+            if any(type(i) is Tell for i in instructions):
+                tasks = self.job.poll()  # strategies in this process answer at once: all successors in one event
+                if tasks:
+                    events.append(TasksReady(tuple(tasks)))
             done.extend(instructions)
         return done
 
@@ -217,9 +221,6 @@ class Engine:
                 self.journal.append(instruction.record)
         elif kind is Tell:
             self.job.tell(instruction.record)
-            tasks = self.job.poll()  # strategies in this process answer at once
-            if tasks:
-                events.append(TasksReady(tuple(tasks)))
         elif kind is GenerationCompleted:
             for observer in self.observers:
                 observer.generation(self, instruction.record)

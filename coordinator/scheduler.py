@@ -90,7 +90,7 @@ class LeaseRecord:
     lost_keys: frozenset = frozenset()
 
 
-@dataclass
+@dataclass(slots=True)
 class _TaskState:
     task: object
     exclude: frozenset = frozenset()  # workers that may not get this task (a verification must go elsewhere)
@@ -210,16 +210,15 @@ class Scheduler:
         and at the front of the queue.
         """
         exclude = frozenset(exclude)
+        table, put = self._tasks, self._queue.appendleft if front else self._queue.append
         for t in tasks:
-            if t.key in self._tasks:
-                raise ValueError(f"Task {t.key} is already outstanding")
-            self._tasks[t.key] = _TaskState(t, exclude)
+            key = t.key
+            if key in table:
+                raise ValueError(f"Task {key} is already outstanding")
+            table[key] = _TaskState(t, exclude)
+            put(key)
             if exclude:
                 self._excluding += 1
-            if front:
-                self._queue.appendleft(t.key)
-            else:
-                self._queue.append(t.key)
 
     def _forget(self, key, queued=True):
         """Remove an outstanding task from every table (and from the queues, unless ``queued`` is False: it is

@@ -245,6 +245,24 @@ def test_server_leases_tasks_that_ask_for_trajectories_and_applies_results():
     assert b"malformed lease request" in bad.replies[0] and engine.counters["malformed"] == 1
 
 
+def test_a_batch_that_completes_several_generations_hands_out_all_their_successors_at_once():
+    exp = Experiment(small(runs=2, episodes=42))
+    engine = Engine(exp, Scheduler(batch_size=64))
+    server = Server(engine)
+    first = Query(protocol.WorkRequest("w0", 64, 0.0))
+    serve(server, "lease", first)
+    (lease,) = first.replies
+    assert len(lease.tasks) == 42  # generation 0 of both runs
+    waiting = Query(protocol.WorkRequest("w1", 64, 0.0))
+    serve(server, "lease", waiting)
+    assert waiting.replies == []  # nothing queued: held
+    results = [evaluate_locally(exp.problems["joint"], t, "w0") for t in lease.tasks]
+    serve(server, "results", Query(protocol.ResultBatch("w0", lease.lease_id, results, lease.token)))
+    (successors,) = waiting.replies
+    assert isinstance(successors, protocol.Lease) and {(t.run, t.generation) for t in successors.tasks} == {
+        (0, 1), (1, 1)} and len(successors.tasks) == 42
+
+
 def test_a_lost_workers_waiting_request_gets_no_lease():
     # its request waited (long poll) when its token went: a lease granted to it would be lost, and a suspect in it
     # charged when it expires

@@ -41,10 +41,11 @@ class Job:
         self.tasks = [protocol.Task("job", "joint", 0, 0, i, 0, {}, "k", [float(i)]) for i in range(n)]
         self.runs = {("joint", 0): Run()}
         self.rewards = {}
+        self.more = False  # a successor generation follows
 
     @property
     def done(self):
-        return len(self.rewards) == len(self.tasks)
+        return not self.more and len(self.rewards) == len(self.tasks)
 
     def pending_tasks(self):
         return [t for t in self.tasks if t.index not in self.rewards]
@@ -53,7 +54,7 @@ class Job:
         if index in self.rewards:
             raise ValueError("recorded twice")
         self.rewards[index] = (reward, info["worker"])
-        if not self.done:
+        if len(self.rewards) < len(self.tasks):
             return None
         return {"space": space, "run": run, "generation": 0, "rewards": [self.rewards[i][0] for i in range(len(self.tasks))]}
 
@@ -242,3 +243,19 @@ def test_the_core_keeps_one_set_of_counters():
     counters = core.summary_counters()
     assert {"accepted", "retries", "freezes", "isolated", "requeued", "speculated", "refunded"} <= set(counters)
     assert all(v == 0 for v in counters.values())
+
+
+def test_held_requests_wait_for_the_successors_of_a_completed_generation():
+    # served in the same step they would find the queue empty: the successor's tasks come with the next event
+    job = Job(n=3)
+    job.more = True
+    core = Core(job, Scheduler(batch_size=8))
+    (lease,) = core.handle(LeaseRequested("a", request("w1")), 0.0)
+    assert core.handle(LeaseRequested("b", request("w2")), 0.0) == []
+    batch = protocol.ResultBatch("w1", lease.lease.lease_id, [result(t, "w1") for t in lease.lease.tasks],
+                                 lease.lease.token)
+    out = core.handle(ResultsArrived("r", batch), 0.1)
+    assert "Tell" in kinds(out) and not any(isinstance(i, (ReplyLease, ReplyWait)) for i in out)
+    successors = tuple(protocol.Task("job", "joint", 0, 1, i, 0, {}, "k", [0.0]) for i in range(3))
+    (reply,) = core.handle(TasksReady(successors), 0.1)
+    assert isinstance(reply, ReplyLease) and reply.query == "b" and len(reply.lease.tasks) == 3
