@@ -56,7 +56,8 @@ test-compose: install
 	OPENBLAS_NUM_THREADS=1 $(BIN)/python -m pytest -q -m compose -rs
 
 # The unit tier: no processes started, no packages built (well under a minute once the kernels are compiled).
-# ruff: pyflakes, pycodestyle and numpydoc docstring rules (configured in pyproject.toml)
+# ruff: pyflakes, pycodestyle, numpydoc docstrings, import order, bugbear, sorted __all__, no unused noqa
+# (configured in pyproject.toml)
 lint: install
 	$(BIN)/ruff check .
 

@@ -6,13 +6,13 @@ from .problems import PROBLEMS, Problem, Rollout, make_problem, problem_from_spe
 from .robot import IIWA14_URDF, Robot, iiwa14
 
 __all__ = [
+    "DMP",
+    "IIWA14_URDF",
     "PROBLEMS",
     "SPACES",
     "ApproximateIK",
     "CartesianDMP",
-    "DMP",
     "ExactIK",
-    "IIWA14_URDF",
     "IKResult",
     "Problem",
     "Robot",

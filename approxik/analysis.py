@@ -14,9 +14,21 @@ import pyarrow.parquet as pq
 
 from .problems import definition as _definition
 
-__all__ = ["report", "report_table", "study_report", "study_table", "plot_study", "plot_learning_curves",
-           "plot_surface", "plot_compare_ik", "load", "episodes_to_reach", "best_so_far_curves", "sem",
-           "TABLE_EPISODES"]
+__all__ = [
+    "TABLE_EPISODES",
+    "best_so_far_curves",
+    "episodes_to_reach",
+    "load",
+    "plot_compare_ik",
+    "plot_learning_curves",
+    "plot_study",
+    "plot_surface",
+    "report",
+    "report_table",
+    "sem",
+    "study_report",
+    "study_table",
+]
 
 SPACE_COLORS = {"joint": "#1f77b4", "cartesian-approx": "#2ca02c", "cartesian-exact": "#d62728"}
 SPACE_LABELS = {"joint": "joint space", "cartesian-approx": "Cartesian, approximate IK",
@@ -345,7 +357,7 @@ def plot_compare_ik(name, desired, results, path):
     axp.legend(fontsize=7)
     axj = fig.add_subplot(2, 2, 3)
     styles = ["-", "--", ":"]
-    for k, (label, r) in enumerate(results.items()):
+    for k, r in enumerate(results.values()):
         axj.plot(r["joints"], styles[k % 3], lw=1.0)
     axj.set_title("joint angles [rad] (" + ", ".join(f"{s} {lbl}" for s, lbl in zip(styles, results)) + ")")
     axj.set_xlabel("waypoint")

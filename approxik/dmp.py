@@ -35,7 +35,7 @@ from ._dmp_kernels import ALPHA, BETA, SUB_STEPS, DMPTables, position_step, quat
 from ._validation import check_pose, check_positive, check_vector, check_weights
 from .rotations import quaternion_log, quaternion_multiply
 
-__all__ = ["DMPConstants", "dmp_constants", "DMP", "CartesianDMP", "ALPHA", "BETA", "N_FEATURES"]
+__all__ = ["ALPHA", "BETA", "DMP", "N_FEATURES", "CartesianDMP", "DMPConstants", "dmp_constants"]
 
 #: RBFs per dimension of the reference experiments.
 N_FEATURES = 50

@@ -23,7 +23,7 @@ from ._lbfgsb import LBFGSBSettings
 from ._validation import check_pose, check_positive, check_vector
 from .rotations import matrix_from_quaternion
 
-__all__ = ["IKResult", "ApproximateIK", "ExactIK", "METHODS"]
+__all__ = ["METHODS", "ApproximateIK", "ExactIK", "IKResult"]
 
 #: Methods of the approximate IK.
 METHODS = ("lm", "lbfgsb", "scipy")

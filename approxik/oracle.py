@@ -23,8 +23,15 @@ from .dmp import ALPHA, BETA
 from .ik import IKResult
 from .policies import EpisodeTrace, apply_command
 
-__all__ = ["PinocchioChain", "position_dmp_step", "quaternion_dmp_step", "solve_approximate", "solve_exact",
-           "run_joint_episode", "run_cartesian_episode"]
+__all__ = [
+    "PinocchioChain",
+    "position_dmp_step",
+    "quaternion_dmp_step",
+    "run_cartesian_episode",
+    "run_joint_episode",
+    "solve_approximate",
+    "solve_exact",
+]
 
 _SUB_STEPS = 4
 

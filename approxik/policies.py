@@ -40,8 +40,16 @@ if TYPE_CHECKING:  # annotations only: ik imports this module's neighbours
     from .ik import ApproximateIK, ExactIK
     from .robot import Robot
 
-__all__ = ["SPACES", "PolicySpace", "policy_space", "EpisodeTrace", "apply_command", "run_joint_episode",
-           "run_cartesian_episode", "kernels_compiled"]
+__all__ = [
+    "SPACES",
+    "EpisodeTrace",
+    "PolicySpace",
+    "apply_command",
+    "kernels_compiled",
+    "policy_space",
+    "run_cartesian_episode",
+    "run_joint_episode",
+]
 
 
 @dataclass(frozen=True)

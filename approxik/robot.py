@@ -10,13 +10,13 @@ import os
 from importlib import resources
 
 import numpy as np
-from numpy.typing import ArrayLike
 import pinocchio as pin
+from numpy.typing import ArrayLike
 
 from . import _kinematics
 from ._validation import check_vector
 
-__all__ = ["Robot", "iiwa14", "IIWA14_URDF"]
+__all__ = ["IIWA14_URDF", "Robot", "iiwa14"]
 
 #: Path of the shipped KUKA LBR iiwa 14 R820 URDF (chain ``link_0`` -> ``link_7``).
 IIWA14_URDF = str(resources.files("approxik") / "data" / "iiwa14.urdf")

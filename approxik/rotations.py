@@ -18,15 +18,15 @@ import math
 from numba import njit
 
 __all__ = [
-    "matrix_from_quaternion",
-    "quaternion_from_matrix",
-    "rotvec_from_matrix",
-    "log_map",
-    "quaternion_multiply",
-    "quaternion_conjugate",
-    "quaternion_log",
-    "quaternion_exp",
     "left_jacobian_inverse",
+    "log_map",
+    "matrix_from_quaternion",
+    "quaternion_conjugate",
+    "quaternion_exp",
+    "quaternion_from_matrix",
+    "quaternion_log",
+    "quaternion_multiply",
+    "rotvec_from_matrix",
 ]
 
 #: Angle tolerance of KDL's ``GetRot`` (``KDL::epsilon``).

@@ -21,8 +21,8 @@ import tempfile
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "tests"))
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-import fault_cluster as faults  # noqa: E402
-from _table import print_table  # noqa: E402
+import fault_cluster as faults
+from _table import print_table
 
 SCENARIOS = ["clean", "router restart", "worker frozen", "coordinator frozen", "partition", "graceful stop",
              "young kills", "poison batch 8", "poison adaptive", "straggler", "two namespaces"]

@@ -21,11 +21,11 @@ import time
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(__file__))
-from _table import print_table  # noqa: E402
+from _table import print_table
 
-import approxik  # noqa: E402
-from approxik import ApproximateIK, ExactIK  # noqa: E402
-from approxik.rotations import log_map, matrix_from_quaternion, quaternion_from_matrix  # noqa: E402
+import approxik
+from approxik import ApproximateIK, ExactIK
+from approxik.rotations import log_map, matrix_from_quaternion, quaternion_from_matrix
 
 TOL = 1e-5
 SHOULDER = np.array([0.0, 0.0, 0.36])
@@ -168,7 +168,7 @@ def main():
             far.append(np.r_[SHOULDER + 1.5 * u, stretch_orientation(u)])
 
     # warm up (numba compilation) outside the timings
-    for cold, warm, unreach in methods.values():
+    for cold, warm, _ in methods.values():
         run(cold, targets[0], zero)
         run(warm, targets[0], zero)
 

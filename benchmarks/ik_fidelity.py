@@ -17,9 +17,9 @@ import time
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(__file__))
-from _table import print_table  # noqa: E402
+from _table import print_table
 
-import approxik  # noqa: E402
+import approxik
 
 FIXTURE = os.path.join(os.path.dirname(__file__), "..", "tests", "fixtures", "learned_policies.npz")
 METHODS = [("lbfgsb, analytic (default)", {}), ("lbfgsb, central", {"ik_gradient": "central"}),

@@ -30,7 +30,7 @@ import tempfile
 import time
 
 sys.path.insert(0, os.path.dirname(__file__))
-from _table import print_table  # noqa: E402
+from _table import print_table
 
 NS_A = "approxik-a"
 PORT = 7447

@@ -14,10 +14,10 @@ import sys
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(__file__))
-from _table import print_table  # noqa: E402
+from _table import print_table
 
-import approxik  # noqa: E402
-from approxik.policies import run_cartesian_episode, run_joint_episode  # noqa: E402
+import approxik
+from approxik.policies import run_cartesian_episode, run_joint_episode
 
 SIGMAS = (10.0, 20.0, 30.0, 45.0, 60.0, 90.0)
 

@@ -34,21 +34,20 @@ import time
 
 import numpy as np
 
-
 sys.path.insert(0, os.path.dirname(__file__))
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-import zenoh  # noqa: E402
-from _table import print_table  # noqa: E402
+import zenoh
+from _table import print_table
 
-import approxik  # noqa: E402
-import protocol  # noqa: E402
-from coordinator.experiment import ExperimentConfig  # noqa: E402
-from coordinator.launcher import free_port, start_router  # noqa: E402
-from coordinator.service import Coordinator  # noqa: E402
-from coordinator.strategies import default_engines  # noqa: E402
-from protocol import Keys  # noqa: E402
-from protocol.session import zenoh_config  # noqa: E402
-from worker.main import Worker  # noqa: E402
+import approxik
+import protocol
+from coordinator.experiment import ExperimentConfig
+from coordinator.launcher import free_port, start_router
+from coordinator.service import Coordinator
+from coordinator.strategies import default_engines
+from protocol import Keys
+from protocol.session import zenoh_config
+from worker.main import Worker
 
 
 def cpu_seconds(pid):

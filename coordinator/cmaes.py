@@ -30,7 +30,7 @@ import warnings
 
 import numpy as np
 
-__all__ = ["PRESETS", "ReferenceConstants", "ReferenceCMAES", "preset_options", "make_strategy", "effective_options"]
+__all__ = ["PRESETS", "ReferenceCMAES", "ReferenceConstants", "effective_options", "make_strategy", "preset_options"]
 
 #: Names of the CMA-ES presets.
 PRESETS = ("reference", "pycma")

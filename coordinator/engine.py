@@ -36,7 +36,7 @@ from .core import (
     Tell,
 )
 
-__all__ = ["Job", "Observer", "Engine", "evaluate_locally"]
+__all__ = ["Engine", "Job", "Observer", "evaluate_locally"]
 
 log = logging.getLogger("approxik.coordinator")
 

@@ -28,7 +28,7 @@ from protocol import Task
 from . import cmaes
 from .strategies import Strategies, candidates_digest, make_pool
 
-__all__ = ["ExperimentConfig", "RunState", "Experiment"]
+__all__ = ["Experiment", "ExperimentConfig", "RunState"]
 
 
 @dataclass

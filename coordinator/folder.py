@@ -22,8 +22,17 @@ import numpy as np
 from .journal import Journal, JournalDamaged, JournalUnrepairable, atomic_write, read_journal, repair_journal
 from .outputs import summary, write_episodes, write_summary
 
-__all__ = ["OutputFolder", "OutputFolderError", "lock_folder", "JOURNAL", "EPISODES", "SUMMARY", "RECORDING", "BEST",
-           "LOCK"]
+__all__ = [
+    "BEST",
+    "EPISODES",
+    "JOURNAL",
+    "LOCK",
+    "RECORDING",
+    "SUMMARY",
+    "OutputFolder",
+    "OutputFolderError",
+    "lock_folder",
+]
 
 log = logging.getLogger("approxik.coordinator")
 

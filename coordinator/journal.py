@@ -15,8 +15,16 @@ import zlib
 
 import msgpack
 
-__all__ = ["Journal", "atomic_write", "read_journal", "scan_journal", "JournalDamaged", "JournalUnrepairable",
-           "DiskError", "repair_journal"]
+__all__ = [
+    "DiskError",
+    "Journal",
+    "JournalDamaged",
+    "JournalUnrepairable",
+    "atomic_write",
+    "read_journal",
+    "repair_journal",
+    "scan_journal",
+]
 
 
 class DiskError(OSError):

@@ -15,7 +15,7 @@ import uuid
 from protocol import Keys, check_namespace
 from protocol.session import zenoh_config
 
-__all__ = ["run_embedded", "free_port", "start_router", "start_workers", "stop"]
+__all__ = ["free_port", "run_embedded", "start_router", "start_workers", "stop"]
 
 
 def _die_with_parent():

@@ -113,7 +113,8 @@ class Recording(Observer):
         if caught_up:
             recorder.catch_up()
         for rec in history:
-            self._generation(engine, rec, lambda state: engine.trajectory(rec["space"], state.best_weights))
+            space = rec["space"]
+            self._generation(engine, rec, lambda state, space=space: engine.trajectory(space, state.best_weights))
 
     def episode(self, engine, key, reward, trajectory):
         """Keep the trajectory of the episode until its generation is complete."""

@@ -24,12 +24,27 @@ from .journal import DiskError
 from .observers import silence
 from .scheduler import Scheduler
 from .server import NamespaceBusy
-from .strategies import EngineFailed, default_engines
 from .service import Coordinator
+from .strategies import EngineFailed, default_engines
 
-__all__ = ["EXIT_OK", "EXIT_ERROR", "EXIT_USAGE", "EXIT_FAILED_EPISODES", "EXIT_INTERRUPTED",
-           "EXPERIMENT_EXIT_CODES", "USAGE", "add_cma_argument", "add_experiment_arguments", "experiment_config",
-           "make_coordinator", "prepare", "finish", "serve_and_finish", "say", "fail"]
+__all__ = [
+    "EXIT_ERROR",
+    "EXIT_FAILED_EPISODES",
+    "EXIT_INTERRUPTED",
+    "EXIT_OK",
+    "EXIT_USAGE",
+    "EXPERIMENT_EXIT_CODES",
+    "USAGE",
+    "add_cma_argument",
+    "add_experiment_arguments",
+    "experiment_config",
+    "fail",
+    "finish",
+    "make_coordinator",
+    "prepare",
+    "say",
+    "serve_and_finish",
+]
 
 EXIT_OK, EXIT_ERROR, EXIT_USAGE = ExitCode.OK, ExitCode.ERROR, ExitCode.USAGE
 EXIT_FAILED_EPISODES, EXIT_INTERRUPTED = ExitCode.FAILED_EPISODES, ExitCode.INTERRUPTED
@@ -200,7 +215,7 @@ def prepare(parser, args):
         warm_up(spaces=cfg.spaces, notice=lambda text: say(f"{parser.prog}: {text}", sys.stderr))
         return cfg, make_coordinator(args, cfg)
     except (ValueError, OutputFolderError, OSError) as exc:  # OSError: e.g. --out not writable
-        raise SystemExit(fail(parser, exc))
+        raise SystemExit(fail(parser, exc)) from None
 
 
 def serve_and_finish(parser, coord, serve):

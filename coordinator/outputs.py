@@ -17,7 +17,7 @@ from approxik.environment import numerical_environment
 from . import cmaes
 from .journal import atomic_write
 
-__all__ = ["episode_table", "write_episodes", "summary", "write_summary", "SUMMARY_EPISODES", "sem"]
+__all__ = ["SUMMARY_EPISODES", "episode_table", "sem", "summary", "write_episodes", "write_summary"]
 
 #: Episodes at which the summary reports the mean and standard error of the best-so-far reward.
 SUMMARY_EPISODES = (21, 100, 200, 500, 1000, 2000, 5000)

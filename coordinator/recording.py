@@ -31,7 +31,7 @@ from approxik.problems.pouring import R_FLANGE_BOTTLE
 from approxik.rotations import matrix_from_quaternion, quaternion_from_matrix
 from protocol.session import tcp_reachable
 
-__all__ = ["Recorder", "SPACE_COLORS", "visual_urdf", "next_segment", "write_surface"]
+__all__ = ["SPACE_COLORS", "Recorder", "next_segment", "visual_urdf", "write_surface"]
 
 log = logging.getLogger("approxik.recording")
 

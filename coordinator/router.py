@@ -14,7 +14,7 @@ from protocol.cli import (
 )
 from protocol.session import open_session, session_endpoints
 
-__all__ = ["main", "build_parser"]
+__all__ = ["build_parser", "main"]
 
 #: Seconds a stopped router waits for its session to close before it exits anyway.
 CLOSE_S = 10.0

@@ -47,7 +47,7 @@ from dataclasses import dataclass, field
 
 from protocol import new_token
 
-__all__ = ["Scheduler", "LeaseRecord", "LeaseKind", "Outcome", "OutcomeStatus"]
+__all__ = ["LeaseKind", "LeaseRecord", "Outcome", "OutcomeStatus", "Scheduler"]
 
 
 class OutcomeStatus(enum.StrEnum):

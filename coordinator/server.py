@@ -33,7 +33,7 @@ from .core import (
     WorkerGone,
 )
 
-__all__ = ["Server", "NamespaceBusy"]
+__all__ = ["NamespaceBusy", "Server"]
 
 log = logging.getLogger("approxik.coordinator")
 

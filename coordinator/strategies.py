@@ -28,8 +28,15 @@ import numpy as np
 
 from . import cmaes
 
-__all__ = ["EngineFailed", "LocalPool", "ProcessPool", "make_pool", "default_engines", "candidates_digest",
-           "single_threaded_blas"]
+__all__ = [
+    "EngineFailed",
+    "LocalPool",
+    "ProcessPool",
+    "candidates_digest",
+    "default_engines",
+    "make_pool",
+    "single_threaded_blas",
+]
 
 log = logging.getLogger("approxik.coordinator")
 

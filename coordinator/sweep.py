@@ -18,7 +18,7 @@ from protocol import Task
 from .experiment import spec_key
 from .strategies import candidates_digest
 
-__all__ = ["SweepConfig", "Sweep", "parse_offsets"]
+__all__ = ["Sweep", "SweepConfig", "parse_offsets"]
 
 
 def parse_offsets(text):

@@ -13,9 +13,20 @@ import re
 import signal
 from enum import IntEnum
 
-__all__ = ["LOG_LEVELS", "STOP_SIGNALS", "ExitCode", "CommandParser", "exit_codes_epilog", "add_zenoh_arguments",
-           "add_log_argument", "check_endpoint", "check_zenoh_arguments", "finite_float", "setup_logging",
-           "install_stop_handlers"]
+__all__ = [
+    "LOG_LEVELS",
+    "STOP_SIGNALS",
+    "CommandParser",
+    "ExitCode",
+    "add_log_argument",
+    "add_zenoh_arguments",
+    "check_endpoint",
+    "check_zenoh_arguments",
+    "exit_codes_epilog",
+    "finite_float",
+    "install_stop_handlers",
+    "setup_logging",
+]
 
 #: Accepted values of ``--log-level``.
 LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL")

@@ -16,7 +16,7 @@ from __future__ import annotations
 import json
 import os
 
-__all__ = ["router_config", "client_config", "access_control", "write_configs", "ROLES"]
+__all__ = ["ROLES", "access_control", "client_config", "router_config", "write_configs"]
 
 #: The two client roles and what the router allows them (see the module docstring).
 ROLES = ("coordinator", "worker")

@@ -12,8 +12,17 @@ import socket
 import sys
 import threading
 
-__all__ = ["zenoh_config", "read_zenoh_config", "open_session", "open_session_waiting", "session_endpoints",
-           "tcp_reachable", "SessionInterrupted", "SessionRefused", "ZenohConfigError"]
+__all__ = [
+    "SessionInterrupted",
+    "SessionRefused",
+    "ZenohConfigError",
+    "open_session",
+    "open_session_waiting",
+    "read_zenoh_config",
+    "session_endpoints",
+    "tcp_reachable",
+    "zenoh_config",
+]
 
 log = logging.getLogger("approxik.session")
 

@@ -16,7 +16,7 @@ import time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from worker import main as worker_main  # noqa: E402
+from worker import main as worker_main
 
 
 def _key(text):

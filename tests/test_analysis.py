@@ -144,8 +144,8 @@ def test_surface_through_the_service(tmp_path):
 
 @pytest.mark.slow
 def test_compare_ik_shows_why_the_approximate_ik_helps(tmp_path):
-    from approxik.trajectories import trajectory
     from approxik.ik_comparison import compare_ik
+    from approxik.trajectories import trajectory
 
     for name in ("line", "viapoint", "spiral"):
         poses = trajectory(name)

@@ -59,6 +59,7 @@ def test_interrupt_with_a_closed_pipe_still_writes_the_outputs(tmp_path):
     try:
         journal = out / "checkpoint.journal"
         from conftest import wait_for
+
         from coordinator.journal import read_journal
 
         assert wait_for(lambda: journal.exists() and len(read_journal(str(journal))[0]) >= 3, timeout=300)
@@ -151,6 +152,7 @@ def _run_with_children(out, records):
     ``records`` records: (the process, the pids of its children: the router and the workers).
     """
     from conftest import wait_for
+
     from coordinator.journal import read_journal
 
     cmd = [sys.executable, "-m", "coordinator", "run", "--problem", "viapoint", "--space", "joint", "--runs", "2",

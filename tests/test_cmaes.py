@@ -100,7 +100,7 @@ def test_reference_preset_is_bit_deterministic_and_refuses_bad_input():
     runs = []
     for _ in range(2):
         es = _strategy("reference", 50, 13, 2.0, seed=4)
-        for g in range(30):
+        for _ in range(30):
             X = es.ask()
             es.tell(X, np.sum(X**2, axis=1))
         runs.append((es.ask(), es.mean, es.sigma, es.C))

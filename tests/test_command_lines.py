@@ -5,9 +5,8 @@ import os
 
 import pytest
 
-from coordinator import cli, options
+from coordinator import cli, options, router
 from coordinator import main as coordinator_main
-from coordinator import router
 from coordinator.experiment import ExperimentConfig
 from coordinator.folder import OutputFolderError
 from coordinator.service import Coordinator

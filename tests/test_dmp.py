@@ -2,8 +2,8 @@ import numpy as np
 import pytest
 
 import approxik
-from approxik.dmp import DMP, CartesianDMP, dmp_constants
 from approxik import oracle
+from approxik.dmp import DMP, CartesianDMP, dmp_constants
 from approxik.policies import run_cartesian_episode, run_joint_episode
 from approxik.rotations import quaternion_exp, quaternion_multiply
 

@@ -46,7 +46,7 @@ def test_objective_is_the_reference_metric_and_its_gradient(central):
         Rd, pd = _target(pose)
         f = _lbfgsb.objective(q, Rd, pd, SW, CHAIN, central, g, ws)
         assert f == pytest.approx(_quaternion_distance(q, pose), rel=1e-9, abs=1e-14)
-        numeric = approx_fprime(q, lambda x: _quaternion_distance(x, pose), 1e-7)
+        numeric = approx_fprime(q, lambda x, pose=pose: _quaternion_distance(x, pose), 1e-7)
         np.testing.assert_allclose(g, numeric, rtol=1e-4, atol=1e-6)
 
 

@@ -11,7 +11,6 @@ from approxik.rotations import (
     rotvec_from_matrix,
 )
 
-
 # Also run with NUMBA_DISABLE_JIT=1 (make test-nojit): the kernels as plain Python.
 pytestmark = pytest.mark.kernels
 

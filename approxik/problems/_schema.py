@@ -10,7 +10,7 @@ from typing import Callable
 
 import numpy as np
 
-__all__ = ["Field", "ProblemDefinition", "COMMON", "MAX_MAGNITUDE", "MAX_STEPS", "MAX_SUBSTEPS", "validate"]
+__all__ = ["COMMON", "MAX_MAGNITUDE", "MAX_STEPS", "MAX_SUBSTEPS", "Field", "ProblemDefinition", "validate"]
 
 #: Largest coordinate or penalty magnitude accepted [m or reward units].
 MAX_MAGNITUDE = 1e6

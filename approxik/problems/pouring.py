@@ -47,7 +47,7 @@ from ..rotations import matrix_from_quaternion, quaternion_from_matrix
 from ._kinematic import scene_item
 from ._schema import MAX_SUBSTEPS, Field, ProblemDefinition
 
-__all__ = ["DEFINITION", "POURING", "PouringScene", "demonstration", "bottle_to_flange", "pouring_reward"]
+__all__ = ["DEFINITION", "POURING", "PouringScene", "bottle_to_flange", "demonstration", "pouring_reward"]
 
 FIELDS = {
     "execution_time": Field(2.0, positive=True, upper=60.0, doc="T [s]"),
