@@ -33,6 +33,31 @@ def table(out):
     return pq.read_table(os.path.join(str(out), "episodes.parquet")).to_pydict()
 
 
+def holds_a_lease(served, worker):
+    """Whether ``worker`` holds a lease of the served coordinator now (read from another thread: retried)."""
+    for _ in range(10):
+        try:
+            return worker in served.coord.scheduler.workers_with_leases()
+        except RuntimeError:  # the serve thread changed the table while it was copied
+            continue
+    return False
+
+
+def freeze_holding_a_lease(proc, served, worker, attempts=200):
+    """SIGSTOP ``proc`` at a moment when its worker holds a lease, so that killing it then loses that lease
+    (stopped, it cannot deliver it). Returns whether it got there.
+    """
+    for _ in range(attempts):
+        proc.send_signal(signal.SIGSTOP)
+        # results it sent just before the stop may still complete a lease: wait until the table has settled
+        if wait_for(lambda: holds_a_lease(served, worker), timeout=0.5) and wait_for(
+                lambda: not holds_a_lease(served, worker), timeout=0.3) is False:
+            return True
+        proc.send_signal(signal.SIGCONT)
+        wait_for(lambda: holds_a_lease(served, worker), timeout=1.0)  # working again
+    return False
+
+
 class Served:
     """A coordinator serving in a background thread."""
 
@@ -101,11 +126,17 @@ def test_killed_worker_frozen_worker_and_late_joiner(tmp_path, router, processes
     # the strategies in 2 engine processes: the faults and the sharding change nothing
     served = Served(cfg, tmp_path / "dist", router, "t2", engines=2, lease_timeout=1.5, batch_size=4)
     assert wait_for(lambda: {"w0", "w1"} <= served.workers_with_results(), timeout=180)
+    assert freeze_holding_a_lease(w0, served, "w0")
     w0.send_signal(signal.SIGKILL)  # dies holding a lease: re-queued through liveliness
     assert wait_for(lambda: served.coord.counters["lost_leases"] >= 1, timeout=120)
-    w1.send_signal(signal.SIGSTOP)  # frozen: its lease expires after 1.5 s
+    lost = served.coord.counters["lost_leases"]
+    for _ in range(50):
+        w1.send_signal(signal.SIGSTOP)  # frozen: a lease it holds expires after 1.5 s (stopped idle: try again)
+        if wait_for(lambda: served.coord.counters["lost_leases"] > lost, timeout=10):
+            break
+        w1.send_signal(signal.SIGCONT)
     frozen_at = served.accepted
-    assert wait_for(lambda: served.coord.counters["lost_leases"] >= 2, timeout=120)
+    assert served.coord.counters["lost_leases"] > lost
     start_worker(router, "t2", "late", processes)  # joins mid-run
     data = served.wait()
     w1.send_signal(signal.SIGCONT)
@@ -220,12 +251,12 @@ def test_worker_answers_invalid_tasks_with_errors_and_keeps_serving(router, proc
 
 
 def test_resume_after_killing_the_coordinator(tmp_path, router, processes):
-    # 60 generations: after the 6th (or 3rd) is journaled, a second or more of work is left for the kill to land in
+    # the only worker is stopped before the coordinator is killed (or stopped), so work is left whatever the speed
     args = ["--problem", "obstacle", "--space", "joint", "--space", "cartesian-approx", "--runs", "2",
             "--episodes", "315", "--no-progress"]
     cfg = ExperimentConfig(problem="obstacle", spaces=["joint", "cartesian-approx"], runs=2, episodes=315)
     expected = rewards_in_process(cfg, tmp_path / "local")
-    start_worker(router, "t5", "w0", processes)
+    worker = start_worker(router, "t5", "w0", processes)
     out = str(tmp_path / "dist")
     cmd = ["-m", "coordinator", "coordinator", "--connect", router, "--namespace", "t5", "--out", out, *args]
     coord = spawn(cmd + ["--engines", "2"])  # killed with 2 engine processes, resumed with none
@@ -234,9 +265,11 @@ def test_resume_after_killing_the_coordinator(tmp_path, router, processes):
     from coordinator.journal import read_journal
 
     assert wait_for(lambda: os.path.exists(journal) and len(read_journal(journal)[0]) >= 6, timeout=120)
+    worker.send_signal(signal.SIGSTOP)  # the coordinator cannot finish now, however fast the machine
     coord.send_signal(signal.SIGKILL)
     coord.wait()
-    assert not os.path.exists(os.path.join(out, "summary.json"))
+    worker.send_signal(signal.SIGCONT)
+    assert len(read_journal(journal)[0]) < 60 and not os.path.exists(os.path.join(out, "summary.json"))
     resumed = spawn(cmd + ["--resume", "--engines", "0"])
     processes.append(resumed)
     assert resumed.wait(240) == 0
@@ -248,8 +281,10 @@ def test_resume_after_killing_the_coordinator(tmp_path, router, processes):
     processes.append(c2)
     journal2 = os.path.join(out2, "checkpoint.journal")
     assert wait_for(lambda: os.path.exists(journal2) and len(read_journal(journal2)[0]) >= 3, timeout=120)
+    worker.send_signal(signal.SIGSTOP)
     c2.send_signal(signal.SIGTERM)
     assert c2.wait(60) == 130
+    worker.send_signal(signal.SIGCONT)
     summary = json.load(open(os.path.join(out2, "summary.json")))
     assert summary["status"] == "interrupted"
     c3 = spawn(cmd2 + ["--resume"])
