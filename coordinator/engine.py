@@ -10,6 +10,8 @@ whoever asked (``Engine.reply``: the Zenoh server), or nowhere when the job runs
 """
 from __future__ import annotations
 
+import contextlib
+import gc
 import logging
 import time
 from collections import deque
@@ -121,6 +123,25 @@ class Observer:
 
     def close(self, engine):
         """The job's outputs are being written: flush and close."""
+
+
+#: Allocations between two collections of the youngest generation while a job runs (Python's default: 700).
+GC_THRESHOLD = 20_000
+
+
+@contextlib.contextmanager
+def few_collections():
+    """Collect the youngest generation every :data:`GC_THRESHOLD` allocations instead of every 700 while a job
+    runs: a job allocates a few short-lived objects per episode (results, tasks, outcomes) beside many long-lived
+    ones (problems, strategies, the tables of the scheduler), and frequent collections scanned them too (measured:
+    the core's results path 21 -> 15 us per episode). The earlier thresholds are restored afterwards.
+    """
+    before = gc.get_threshold()
+    gc.set_threshold(GC_THRESHOLD, *before[1:])
+    try:
+        yield
+    finally:
+        gc.set_threshold(*before)
 
 
 def evaluate_locally(problem, task, worker):
@@ -279,16 +300,17 @@ class Engine:
         or "interrupted".
         """
         deliver = deliver or self.handle_result
-        while not self.done:
-            if stop.is_set():
-                return "interrupted"
-            lease = self.lease(IN_PROCESS)
-            if lease is None:  # every run waits for its next generation from the strategy pool
-                self.pump(timeout=1.0)
-                continue
-            for task in lease.tasks:
-                deliver(evaluate_locally(self.job.problems[task.space], task, IN_PROCESS), lease.lease_id,
-                        lease.token)
+        with few_collections():
+            while not self.done:
+                if stop.is_set():
+                    return "interrupted"
+                lease = self.lease(IN_PROCESS)
+                if lease is None:  # every run waits for its next generation from the strategy pool
+                    self.pump(timeout=1.0)
+                    continue
+                for task in lease.tasks:
+                    deliver(evaluate_locally(self.job.problems[task.space], task, IN_PROCESS), lease.lease_id,
+                            lease.token)
         return "done"
 
     def trajectory(self, space, weights):

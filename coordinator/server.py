@@ -32,6 +32,7 @@ from .core import (
     WorkerAppeared,
     WorkerGone,
 )
+from .engine import few_collections
 
 __all__ = ["NamespaceBusy", "Server"]
 
@@ -85,24 +86,25 @@ class Server:
         token = session.liveliness().declare_token(keys.coordinator_alive(session.zid()))
         engine.job.set_notify(lambda: inbox.put(("engine", None)))  # wake the loop when new tasks are ready
         try:
-            while not engine.done and not stop.is_set():
-                try:
-                    kind, item = inbox.get(timeout=poll_s)
-                except queue.Empty:
-                    kind, item = None, None
-                engine.handle(self._event(kind, item), time.monotonic())
-                engine.pump()  # outside the core: a failed engine process ends the serve loop
-            status = "done" if engine.done else "interrupted"
-            engine.handle(Closing())
-            # answer what is still in the inbox so late result batches are not lost
-            while True:
-                try:
-                    kind, item = inbox.get_nowait()
-                except queue.Empty:
-                    break
-                if kind in ("results", "lease", "evaluated"):
-                    engine.handle(self._event(kind, item))
-            return status
+            with few_collections():  # the serve loop allocates a few short-lived objects per episode
+                while not engine.done and not stop.is_set():
+                    try:
+                        kind, item = inbox.get(timeout=poll_s)
+                    except queue.Empty:
+                        kind, item = None, None
+                    engine.handle(self._event(kind, item), time.monotonic())
+                    engine.pump()  # outside the core: a failed engine process ends the serve loop
+                status = "done" if engine.done else "interrupted"
+                engine.handle(Closing())
+                # answer what is still in the inbox so late result batches are not lost
+                while True:
+                    try:
+                        kind, item = inbox.get_nowait()
+                    except queue.Empty:
+                        break
+                    if kind in ("results", "lease", "evaluated"):
+                        engine.handle(self._event(kind, item))
+                return status
         finally:
             aside.shutdown(wait=False, cancel_futures=True)
             engine.job.set_notify(None)

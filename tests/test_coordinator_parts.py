@@ -281,3 +281,23 @@ def test_a_lost_workers_waiting_request_gets_no_lease():
     serve(server, "alive", gone, 0.5)
     assert engine.core.held == [] and isinstance(waiting.replies[0], protocol.Wait)
     assert "w1" not in engine.scheduler.workers_with_leases()
+
+
+def test_a_running_job_collects_garbage_less_often_and_restores_the_thresholds():
+    import gc
+
+    from coordinator.engine import GC_THRESHOLD, few_collections
+
+    before = gc.get_threshold()
+    seen = []
+
+    class Seeing(Observer):
+        def episode(self, engine, key, reward, trajectory):
+            seen.append(gc.get_threshold()[0])
+
+    engine = Engine(Experiment(small(episodes=21)), Scheduler(), observers=[Seeing()])
+    assert engine.run_in_process(threading.Event()) == "done"
+    assert seen and set(seen) == {GC_THRESHOLD} and gc.get_threshold() == before
+    with pytest.raises(KeyError), few_collections():
+        raise KeyError("an error inside")
+    assert gc.get_threshold() == before
