@@ -284,6 +284,7 @@ class Core:
         self._blameless_until = -math.inf  # losses before this time are the infrastructure's
         self._alone_since = None  # since when no worker is alive
         self._out = []
+        self._told = False  # the event being handled completed a generation
         self._handlers = {LeaseRequested: self._on_lease, ResultsArrived: self._on_results,
                           MessageMalformed: self._on_malformed, WorkerAppeared: self._on_appeared,
                           WorkerGone: self._on_gone, TasksReady: self._on_tasks, Evaluated: self._on_evaluated,
@@ -316,6 +317,7 @@ class Core:
         its query answered with an error.
         """
         self._out = out = []
+        self._told = False
         if self._last is not None and now - self._last > self.poll_s + self.FREEZE_S:
             self._blameless_until = now + self.AFTER_FREEZE_S
             self.counters["freezes"] += 1
@@ -345,7 +347,7 @@ class Core:
         would find the queue empty and take small leases or copies of other workers' tasks.
         """
         self._lost(self.scheduler.expire(now, infrastructure=now < self._blameless_until))
-        if not any(type(i) is Tell for i in self._out):
+        if not self._told:
             self._serve_held(now)
         if self.live_workers:
             self._alone_since = None
@@ -476,6 +478,7 @@ class Core:
         if rec is not None:
             self._emit(AppendJournal(rec))
             self._emit(Tell(rec))
+            self._told = True
             self._emit(GenerationCompleted(rec))
 
     def _apply(self, outcome):

@@ -223,9 +223,10 @@ class Engine:
         while events:
             t = time.monotonic() if now is None else now
             instructions = self.core.handle(events.popleft(), t)
+            told = False
             for instruction in instructions:
-                self._carry_out(instruction, events)
-            if any(type(i) is Tell for i in instructions):
+                told |= self._carry_out(instruction, events)
+            if told:
                 tasks = self.job.poll()  # strategies in this process answer at once: all successors in one event
                 if tasks:
                     events.append(TasksReady(tuple(tasks)))
@@ -233,6 +234,7 @@ class Engine:
         return done
 
     def _carry_out(self, instruction, events):
+        """Carry out one instruction (events it causes go to ``events``); returns whether it was a tell."""
         kind = type(instruction)
         if kind is EpisodeRecorded:
             for observer in self.observers:
@@ -242,6 +244,7 @@ class Engine:
                 self.journal.append(instruction.record)
         elif kind is Tell:
             self.job.tell(instruction.record)
+            return True
         elif kind is GenerationCompleted:
             for observer in self.observers:
                 observer.generation(self, instruction.record)
@@ -257,6 +260,7 @@ class Engine:
                 log.info("%s", instruction.text)
         elif self.reply is not None:
             self.reply(instruction)
+        return False
 
     def evaluate_here(self, task):
         """Evaluate ``task`` in this process as the coordinator (a :class:`protocol.Result`)."""

@@ -39,6 +39,10 @@ __all__ = ["NamespaceBusy", "Server"]
 log = logging.getLogger("approxik.coordinator")
 
 
+#: The field of each reply instruction that holds its message.
+_MESSAGE = {ReplyLease: "lease", ReplyWait: "wait", ReplyAck: "ack"}
+
+
 class NamespaceBusy(RuntimeError):
     """Another coordinator is alive in the namespace."""
 
@@ -161,8 +165,7 @@ class Server:
             if kind is ReplyError:
                 query.reply_err(instruction.text.encode())
             else:
-                message = {ReplyLease: "lease", ReplyWait: "wait", ReplyAck: "ack"}[kind]
-                query.reply(str(query.key_expr), protocol.encode(getattr(instruction, message)))
+                query.reply(str(query.key_expr), protocol.encode(getattr(instruction, _MESSAGE[kind])))
         except Exception as exc:  # a querier that has gone never stops the loop
             log.debug("reply failed: %s", exc)
         finally:
