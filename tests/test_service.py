@@ -33,31 +33,6 @@ def table(out):
     return pq.read_table(os.path.join(str(out), "episodes.parquet")).to_pydict()
 
 
-def holds_a_lease(served, worker):
-    """Whether ``worker`` holds a lease of the served coordinator now (read from another thread: retried)."""
-    for _ in range(10):
-        try:
-            return worker in served.coord.scheduler.workers_with_leases()
-        except RuntimeError:  # the serve thread changed the table while it was copied
-            continue
-    return False
-
-
-def freeze_holding_a_lease(proc, served, worker, attempts=200):
-    """SIGSTOP ``proc`` at a moment when its worker holds a lease, so that killing it then loses that lease
-    (stopped, it cannot deliver it). Returns whether it got there.
-    """
-    for _ in range(attempts):
-        proc.send_signal(signal.SIGSTOP)
-        # results it sent just before the stop may still complete a lease: wait until the table has settled
-        if wait_for(lambda: holds_a_lease(served, worker), timeout=0.5) and wait_for(
-                lambda: not holds_a_lease(served, worker), timeout=0.3) is False:
-            return True
-        proc.send_signal(signal.SIGCONT)
-        wait_for(lambda: holds_a_lease(served, worker), timeout=1.0)  # working again
-    return False
-
-
 class Served:
     """A coordinator serving in a background thread."""
 
@@ -126,17 +101,11 @@ def test_killed_worker_frozen_worker_and_late_joiner(tmp_path, router, processes
     # the strategies in 2 engine processes: the faults and the sharding change nothing
     served = Served(cfg, tmp_path / "dist", router, "t2", engines=2, lease_timeout=1.5, batch_size=4)
     assert wait_for(lambda: {"w0", "w1"} <= served.workers_with_results(), timeout=180)
-    assert freeze_holding_a_lease(w0, served, "w0")
     w0.send_signal(signal.SIGKILL)  # dies holding a lease: re-queued through liveliness
     assert wait_for(lambda: served.coord.counters["lost_leases"] >= 1, timeout=120)
-    lost = served.coord.counters["lost_leases"]
-    for _ in range(50):
-        w1.send_signal(signal.SIGSTOP)  # frozen: a lease it holds expires after 1.5 s (stopped idle: try again)
-        if wait_for(lambda: served.coord.counters["lost_leases"] > lost, timeout=10):
-            break
-        w1.send_signal(signal.SIGCONT)
+    w1.send_signal(signal.SIGSTOP)  # frozen: its lease expires after 1.5 s
     frozen_at = served.accepted
-    assert served.coord.counters["lost_leases"] > lost
+    assert wait_for(lambda: served.coord.counters["lost_leases"] >= 2, timeout=120)
     start_worker(router, "t2", "late", processes)  # joins mid-run
     data = served.wait()
     w1.send_signal(signal.SIGCONT)
