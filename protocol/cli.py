@@ -11,6 +11,7 @@ import math
 import os
 import re
 import signal
+import threading
 from enum import IntEnum
 
 __all__ = [
@@ -166,9 +167,26 @@ def check_zenoh_arguments(parser, args, mode):
 
 
 def install_stop_handlers(stop_event):
-    """:data:`STOP_SIGNALS` set ``stop_event``; the process's loops then finish their work and exit cleanly."""
+    """:data:`STOP_SIGNALS` set ``stop_event``; the process's loops then finish their work and exit cleanly.
+
+    The handler only writes a byte to a pipe and a helper thread sets the event: a Python signal handler runs in the
+    main thread between two bytecodes, and setting a :class:`threading.Event` there deadlocks when the main thread
+    was interrupted holding that event's lock (inside ``stop_event.wait()``) or when a second signal arrives while
+    the first handler holds it (a router stopped by its parent's death and by ``docker stop`` at once).
+    """
+    read_fd, write_fd = os.pipe()
+    os.set_blocking(write_fd, False)
+
     def handler(signum, frame):
+        try:
+            os.write(write_fd, b"\0")
+        except BlockingIOError:  # the pipe is full: a stop is pending already
+            pass
+
+    def relay():
+        os.read(read_fd, 1)
         stop_event.set()
 
+    threading.Thread(target=relay, name="stop-signal", daemon=True).start()
     for sig in STOP_SIGNALS:
         signal.signal(sig, handler)

@@ -191,3 +191,30 @@ def test_warm_up_says_so_before_it_compiles(monkeypatch):
     monkeypatch.setattr(policies, "kernels_compiled", lambda: False)
     problems.warm_up(spaces=["joint"], notice=told.append)
     assert len(told) == 1 and told[0].startswith("first run: compiling the numerical kernels")
+
+
+_SIGNALS_WHILE_WAITING = """
+import os, signal, threading
+from protocol.cli import install_stop_handlers
+
+stop = threading.Event()
+install_stop_handlers(stop)
+with stop._cond:  # a signal lands while the main thread holds the event's lock (inside stop.wait())
+    for _ in range(50):  # and more arrive while the first one is handled
+        os.kill(os.getpid(), signal.SIGTERM)
+    os.kill(os.getpid(), signal.SIGHUP)
+print("stopped" if stop.wait(60) else "not stopped", flush=True)
+"""
+
+
+def test_stop_signals_never_deadlock_the_process_they_stop():
+    # a router stopped by its parent's death and by a second SIGTERM at once hung in its handler for good
+    import subprocess
+    import sys
+
+    from conftest import ROOT, _env
+
+    res = subprocess.run([sys.executable, "-c", _SIGNALS_WHILE_WAITING], cwd=ROOT, env=_env(), capture_output=True,
+                         text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.strip() == "stopped"
