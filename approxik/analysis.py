@@ -179,7 +179,8 @@ def plot_learning_curves(summary, cols, path):
     """Mean +- s.e.m. of the best-so-far reward vs episodes, one line per space; saves PNG and SVG."""
     plt = _plt()
     problem = summary["options"]["problem"]
-    scale, ylim = _definition(problem).axes
+    d = _definition(problem)
+    (scale, ylim), widen = d.axes, d.widen_ylim
     fig, ax = plt.subplots(figsize=(6.4, 4.2), dpi=120)
     top = -np.inf
     for s in summary["options"]["spaces"]:
@@ -193,7 +194,7 @@ def plot_learning_curves(summary, cols, path):
     if scale == "symlog":
         _symlog(ax)
     if ylim is not None:  # the paper's limits, widened where the curves go beyond them
-        low = ylim[0] if problem == "viapoint" else min(ylim[0], ax.get_ylim()[0])
+        low = min(ylim[0], ax.get_ylim()[0]) if widen else ylim[0]
         high = max(ylim[1], top * 0.7 if top < 0 else top * 1.3 + 1e-9)
         ax.set_ylim(low, min(high, 0.0) if ylim[1] <= 0 else high)
     ax.set_xlabel("episode")

@@ -17,7 +17,7 @@ import time
 from collections import deque
 from typing import Protocol, runtime_checkable
 
-from protocol import STATUS_OK, Result, ResultBatch, WorkRequest, rollout_trajectory
+from protocol import STATUS_OK, Result, ResultBatch, WorkRequest
 from protocol.messages import MAX_TASKS
 
 from .core import (
@@ -115,7 +115,7 @@ class Observer:
 
     def episode(self, engine, key, reward, trajectory):
         """The reward of episode ``key`` = (space, run, generation, index) was recorded; ``trajectory`` is what
-        its evaluation returned (:func:`protocol.rollout_trajectory`, empty when the task did not ask or failed).
+        its evaluation returned (:meth:`approxik.Problem.trajectory`, empty when the task did not ask or failed).
         """
 
     def generation(self, engine, record):
@@ -151,7 +151,7 @@ def evaluate_locally(problem, task, worker):
     t0 = time.perf_counter()
     if task.trajectory:
         rollout = problem.rollout(task.weights)
-        reward, trajectory = rollout.reward, rollout_trajectory(rollout)
+        reward, trajectory = rollout.reward, problem.trajectory(rollout)
     else:
         reward, trajectory = problem.evaluate(task.weights), {}
     return Result(task.experiment, task.space, task.run, task.generation, task.index, task.attempt, STATUS_OK,
@@ -321,7 +321,8 @@ class Engine:
         """The trajectory of an episode with ``weights`` in ``space``, evaluated here (for a recording that starts
         after the episode was evaluated: the history of a resumed job).
         """
-        return rollout_trajectory(self.job.problems[space].rollout(weights))
+        problem = self.job.problems[space]
+        return problem.trajectory(problem.rollout(weights))
 
     def close(self):
         """Tell the observers that the job's outputs are being written."""

@@ -71,8 +71,7 @@ class ExperimentConfig:
 
     def validate(self):
         """Raise ValueError naming the first bad option."""
-        if self.problem not in approxik.PROBLEMS:
-            raise ValueError(f"Unknown problem {self.problem!r}; expected one of {', '.join(approxik.PROBLEMS)}")
+        approxik.problems.definition(self.problem)  # ValueError naming the known problems
         if not self.spaces:
             raise ValueError("Expected at least one policy space")
         for s in self.spaces:

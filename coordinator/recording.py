@@ -12,7 +12,8 @@ Entities and timelines:
 * ``/robot-<space>/...``: the robot (URDF with meshes), animated on the ``step`` timeline along the best episode of
   the space so far, and ``/scene/paths/<space>``: that episode's end-effector path, in the space's colour; both are
   logged again (at the ``episode`` of the improvement) whenever a run of the space finds a better episode, from the
-  trajectory its evaluation returned (see :func:`protocol.rollout_trajectory`);
+  trajectory its evaluation returned (see :meth:`approxik.Problem.trajectory`), with what the problem draws
+  at the end of it (:meth:`approxik.Problem.final_scene`, e.g. pouring's marbles and bottle);
 * ``/log``: text events (improvements).
 
 The default blueprint shows the learning curves and the 3D view side by side.
@@ -27,8 +28,7 @@ import numpy as np
 
 import approxik
 from approxik.analysis import sem
-from approxik.problems.pouring import R_FLANGE_BOTTLE
-from approxik.rotations import matrix_from_quaternion, quaternion_from_matrix
+from approxik.rotations import matrix_from_quaternion
 from protocol.session import tcp_reachable
 
 __all__ = ["SPACE_COLORS", "Recorder", "next_segment", "visual_urdf", "write_surface"]
@@ -172,29 +172,32 @@ class Recorder:
                                        colors=[(255, 0, 0), (0, 255, 0), (0, 0, 255)],
                                        labels=[label, "", ""]), static=True)
 
+    def _archetype(self, item, color=None):
+        """The Rerun archetype of one plain-data scene item (:func:`approxik.problems._kinematic.scene_item`)."""
+        rr = self.rr
+        kind = item["kind"]
+        color = [item["color"] if item["color"] is not None else color or (128, 128, 128)]
+        if kind == "points":
+            return rr.Points3D(item["positions"], radii=item["radius"], colors=color, labels=item.get("labels"))
+        if kind == "spheres":
+            r = item["radius"]
+            return rr.Ellipsoids3D(centers=item["centers"], half_sizes=[[r, r, r]] * len(item["centers"]),
+                                   colors=color, fill_mode="solid")
+        if kind == "boxes":
+            return rr.Boxes3D(centers=item["centers"], half_sizes=item["half_sizes"], colors=color,
+                              fill_mode="solid")
+        if kind == "cylinders":
+            quaternions = [rr.Quaternion(xyzw=[q[1], q[2], q[3], q[0]]) for q in item.get("quaternions", ())]
+            return rr.Cylinders3D(centers=item["centers"], lengths=item["lengths"], radii=item["radii"],
+                                  colors=color, fill_mode="solid", quaternions=quaternions or None)
+        raise ValueError(f"Unknown scene item kind {kind!r}; expected points, spheres, boxes or cylinders")
+
     def _log_scene(self):
-        rr, rec = self.rr, self.rec
         problem = next(iter(self.experiment.problems.values()))
-        self._log_frame("/scene/start", problem.x0, "start")
-        self._log_frame("/scene/goal", problem.goal, "goal")
-        for item in problem.scene():  # the problem's own plain-data scene (approxik.problems._kinematic.scene_item)
-            path, kind, color = f"/scene/{item['name']}", item["kind"], [item["color"]]
-            if kind == "points":
-                archetype = rr.Points3D(item["positions"], radii=item["radius"], colors=color,
-                                        labels=item.get("labels"))
-            elif kind == "spheres":
-                r = item["radius"]
-                archetype = rr.Ellipsoids3D(centers=item["centers"], half_sizes=[[r, r, r]] * len(item["centers"]),
-                                            colors=color, fill_mode="solid")
-            elif kind == "boxes":
-                archetype = rr.Boxes3D(centers=item["centers"], half_sizes=item["half_sizes"], colors=color,
-                                       fill_mode="solid")
-            elif kind == "cylinders":
-                archetype = rr.Cylinders3D(centers=item["centers"], lengths=item["lengths"], radii=item["radii"],
-                                           colors=color, fill_mode="solid")
-            else:
-                raise ValueError(f"Unknown scene item kind {kind!r}; expected points, spheres, boxes or cylinders")
-            rec.log(path, archetype, static=True)
+        self._log_frame("/scene/start", problem.start.x0, "start")
+        self._log_frame("/scene/goal", problem.start.goal, "goal")
+        for item in problem.scene():  # the problem's own plain-data scene
+            self.rec.log(f"/scene/{item['name']}", self._archetype(item), static=True)
 
     def _log_robots(self):
         rr, rec = self.rr, self.rec
@@ -237,7 +240,8 @@ class Recorder:
 
     def improved(self, space, run, episode, reward, trajectory):
         """A new best episode of ``space``: its end-effector path and the robot along it, from the ``trajectory``
-        its evaluation returned (:func:`protocol.rollout_trajectory`); only the text event without one.
+        its evaluation returned (:meth:`approxik.Problem.trajectory`) and what the problem draws at its end; only
+        the text event without one.
         """
         rr, rec = self.rr, self.rec
         self.best[space] = reward
@@ -250,9 +254,14 @@ class Recorder:
         rec.log(f"/scene/paths/{space}", rr.LineStrips3D([trajectory["positions"]], colors=[color], radii=0.004,
                                                           labels=[f"{space}: {reward:.4g}"]))
         joints = trajectory["joints"]
-        if "marbles" in trajectory:  # pouring: where the marbles ended and the bottle's final pose
-            rec.log(f"/scene/marbles/{space}", rr.Points3D(trajectory["marbles"], radii=0.008, colors=[color]))
-            self._log_bottle(space, joints[-1])
+        # what the problem draws at the end of the episode (pouring: the marbles and the bottle)
+        try:
+            final = self.experiment.problems[space].final_scene(trajectory)
+        except (KeyError, IndexError, ValueError) as exc:  # a trajectory without what the problem draws
+            log.warning("could not draw the end of the best %s episode: %s", space, exc)
+            final = []
+        for item in final:
+            rec.log(f"/scene/{item['name']}/{space}", self._archetype(item, color))
         robot = self._joints.get(space)
         if robot:
             steps = np.arange(len(joints))
@@ -261,20 +270,6 @@ class Recorder:
                                  indexes=[rr.TimeColumn("step", sequence=steps)],
                                  columns=joint.compute_transform_columns(joints[:, k].tolist(), clamp=False))
         rec.reset_time()
-
-    def _log_bottle(self, space, q):
-        """The bottle at the flange pose of the final joints ``q``."""
-        problem = self.experiment.problems[space]
-        spec = problem.spec
-        T = problem.robot.forward_transform(q)
-        R = T[:3, :3] @ R_FLANGE_BOTTLE
-        p = T[:3, 3] + T[:3, :3] @ np.array([0.0, 0.0, spec["bottle_offset"]])
-        q = np.empty(4)
-        quaternion_from_matrix(R, q)
-        centre = p + R[:, 2] * spec["bottle_height"] / 2
-        self.rec.log(f"/scene/bottle/{space}", self.rr.Cylinders3D(
-            centers=[centre], lengths=[spec["bottle_height"]], radii=[spec["bottle_radius"]],
-            quaternions=[self.rr.Quaternion(xyzw=[q[1], q[2], q[3], q[0]])], colors=[(150, 200, 255, 120)]))
 
     def catch_up(self):
         """Continue after a resume: what the earlier processes recorded is in the earlier files, log only new data."""

@@ -128,8 +128,7 @@ class Sweep:
     """All evaluations of a sweep (a :class:`coordinator.engine.Job`)."""
 
     def __init__(self, config: SweepConfig):
-        if config.problem not in approxik.PROBLEMS:
-            raise ValueError(f"Unknown problem {config.problem!r}")
+        approxik.problems.definition(config.problem)  # ValueError naming the known problems
         self.config = config
         self.id = config.experiment_id
         self.problems = {s: approxik.make_problem(config.problem, s, **config.overrides) for s in config.spaces}

@@ -25,7 +25,6 @@ from .messages import (
     encode,
     encode_weights,
     new_token,
-    rollout_trajectory,
 )
 
 __all__ = [
@@ -56,5 +55,4 @@ __all__ = [
     "encode",
     "encode_weights",
     "new_token",
-    "rollout_trajectory",
 ]

@@ -61,7 +61,6 @@ __all__ = [
     "encode",
     "encode_weights",
     "new_token",
-    "rollout_trajectory",
 ]
 
 PROTOCOL_VERSION = 3
@@ -828,7 +827,7 @@ class Task(_Attempt):
 
     ``spec`` is the complete problem spec (see :func:`approxik.problem_from_spec`); ``spec_key`` a short digest of
     it that workers use to cache built problems. ``trajectory`` asks the worker to return what the recording of a
-    best episode shows (see :func:`rollout_trajectory`) with the result; it is on the wire only when set.
+    best episode shows (see :meth:`approxik.Problem.trajectory`) with the result; it is on the wire only when set.
     """
 
     spec: dict = wire(Spec())
@@ -885,7 +884,7 @@ class WorkRequest:
 
 @message(Kind.RESULT)
 class Result(_Attempt):
-    """The outcome of one task. ``trajectory`` holds the arrays of :func:`rollout_trajectory` (name -> float64
+    """The outcome of one task. ``trajectory`` holds the arrays of :meth:`approxik.Problem.trajectory` (name -> float64
     array) when the task asked for them, else nothing.
 
     ``reward`` is finite for every status (0 for an error result).
@@ -918,19 +917,6 @@ class Ack:
     accepted: int = wire(Count(MAX_INT63))
     duplicates: int = wire(Count(MAX_INT63))
     rejected: int = wire(Count(MAX_INT63), default=0)
-
-
-def rollout_trajectory(rollout):
-    """What the recording of a best episode shows, from an executed episode (an :class:`approxik.Rollout`):
-    ``joints`` (n_steps, 7) [rad], the end-effector ``positions`` (n_steps, 3) [m] and, for pouring, where the
-    ``marbles`` ended (n_marbles, 3) [m]. Workers and the coordinator's own evaluations both use it, so that a
-    recording does not depend on where an episode ran.
-    """
-    out = {"joints": np.asarray(rollout.joints, dtype=np.float64),
-           "positions": np.asarray(rollout.poses, dtype=np.float64)[:, :3]}
-    if "marbles" in rollout.info:
-        out["marbles"] = np.asarray(rollout.info["marbles"], dtype=np.float64)
-    return out
 
 
 # --- encoding and decoding -------------------------------------------------------------------------------------------

@@ -78,8 +78,8 @@ def test_zero_weights_follow_the_straight_line():
     np.testing.assert_allclose(r.poses[-1, :3], [0.2, -0.5, 0.8], atol=2e-3)
     assert np.abs(r.poses[:, 1] + 0.5).max() < 1e-3 and np.abs(r.poses[:, 2] - 0.8).max() < 1e-3
     joint = make_problem("viapoint", "joint").rollout(np.zeros(350))
-    np.testing.assert_allclose(joint.joints[0], p.joint_start, atol=0)
-    np.testing.assert_allclose(joint.joints[-1], p.joint_goal, atol=2e-3)
+    np.testing.assert_allclose(joint.joints[0], p.start.joint_start, atol=0)
+    np.testing.assert_allclose(joint.joints[-1], p.start.joint_goal, atol=2e-3)
 
 
 def _evaluate_in_child(spec, weights, queue):
@@ -251,26 +251,54 @@ def test_every_definition_declares_a_consistent_schema_and_a_plain_data_scene():
         problems.definition("juggling")
 
 
+_REACH = """
+import numpy as np
+from approxik.problems._kinematic import REACHING_FIELDS, REACHING_SIGMA, check_reaching, kinematic_rollout, scene_item
+from approxik.problems._kinematic import start_from_poses
+from approxik.problems._schema import ProblemDefinition, default_trajectory
+
+def reward(spec, Q, P):
+    return -float(np.linalg.norm(P[-1, :3] - np.asarray(spec['goal'][:3])))
+
+def trajectory(problem, rollout):  # its own: plus where the flange ended
+    return {**default_trajectory(problem, rollout), 'end': np.asarray(rollout.poses[-1, :3])}
+
+def final_scene(problem, trajectory):
+    return [scene_item('points', 'reached', positions=[trajectory['end']], radius=0.02, color=None)]
+
+DEFINITION = ProblemDefinition(
+    name='reach', fields=dict(REACHING_FIELDS), initial_sigma=REACHING_SIGMA, budget=100,
+    thresholds=(-0.1, -0.05, -0.01), axes=('linear', None), start=start_from_poses, rollout=kinematic_rollout(reward),
+    scene=lambda spec: [scene_item('points', 'target', positions=[spec['goal'][:3]], radius=0.02, color=(0, 0, 0))],
+    check=check_reaching, trajectory=trajectory, final_scene=final_scene, rank=10)
+"""
+
+
 def test_a_problem_is_one_module(tmp_path, monkeypatch):
-    # a new problem: reach the goal, reward = minus the final distance; nothing else is touched
-    (tmp_path / "reach.py").write_text(
-        "import numpy as np\n"
-        "from approxik.problems._kinematic import REACHING_FIELDS, REACHING_SIGMA, check_reaching, kinematic_rollout,"
-        " scene_item, setup_from_poses\n"
-        "from approxik.problems._schema import ProblemDefinition\n"
-        "def reward(spec, Q, P):\n"
-        "    return -float(np.linalg.norm(P[-1, :3] - np.asarray(spec['goal'][:3])))\n"
-        "DEFINITION = ProblemDefinition(name='reach', fields=dict(REACHING_FIELDS), initial_sigma=REACHING_SIGMA,"
-        " budget=100, thresholds=(-0.1, -0.05, -0.01), axes=('linear', None), setup=setup_from_poses,"
-        " rollout=kinematic_rollout(reward), scene=lambda spec: [scene_item('points', 'goal',"
-        " positions=[spec['goal'][:3]], radius=0.02, color=(0, 0, 0))], check=check_reaching)\n")
+    # a new problem: reach the goal, reward = minus the final distance, its own scene, trajectory and final scene;
+    # nothing else is touched, and the service evaluates and records it
+    from rerun.chunk import RrdReader
+
+    from coordinator.experiment import ExperimentConfig
+    from coordinator.service import Coordinator
+
+    (tmp_path / "reach.py").write_text(_REACH)
     monkeypatch.setattr(problems, "__path__", list(problems.__path__) + [str(tmp_path)])
     registry = problems._discover()
-    assert list(registry)[:4] == ["viapoint", "obstacle", "pendulum", "pouring"] and "reach" in registry
+    assert list(registry) == ["viapoint", "obstacle", "pendulum", "pouring", "reach"]  # by rank
     monkeypatch.setattr(problems, "_REGISTRY", registry)
     for space in approxik.SPACES:
         p = make_problem("reach", space)
         w = np.zeros(p.n_weights)
-        assert p.evaluate(w) == pytest.approx(-np.linalg.norm(p.rollout(w).poses[-1, :3] - p.goal[:3]))
+        assert p.evaluate(w) == pytest.approx(-np.linalg.norm(p.rollout(w).poses[-1, :3] - p.start.goal[:3]))
         assert p.evaluate(w) > -0.01  # the DMP with zero weights ends at the goal
+        assert set(p.trajectory(p.rollout(w))) == {"joints", "positions", "end"}
     assert problem_from_spec(make_problem("reach", "joint").spec).name == "reach"
+    out = tmp_path / "out"
+    cfg = ExperimentConfig(problem="reach", spaces=["joint", "cartesian-approx"], runs=1, episodes=8, popsize=4)
+    coord = Coordinator(cfg, str(out), progress=False, record=True)
+    coord.finish(coord.run_in_process())
+    entities = {ch.entity_path for ch in RrdReader(str(out / "recording.rrd")).stream().collect().stream()}
+    for e in ("/scene/target", "/scene/start", "/scene/reached/joint", "/scene/reached/cartesian-approx",
+              "/scene/paths/joint", "/learning/cartesian-approx/mean"):
+        assert e in entities, e

@@ -88,14 +88,6 @@ def test_result_trajectories_round_trip_and_are_bounded():
             decode(msgpack.packb(data, use_bin_type=True))
 
 
-def test_rollout_trajectory_holds_what_the_recording_shows():
-    problem = approxik.make_problem("viapoint", "joint")
-    rollout = problem.rollout(np.zeros(problem.n_weights))
-    t = protocol.rollout_trajectory(rollout)
-    assert set(t) == {"joints", "positions"} and t["positions"].shape == (len(rollout.joints), 3)
-    assert rollout.reward == problem.evaluate(np.zeros(problem.n_weights))  # what a worker then reports
-
-
 def test_weights_travel_as_raw_little_endian_float64():
     t = _task()
     raw = msgpack.unpackb(encode(t), raw=False)

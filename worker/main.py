@@ -178,7 +178,7 @@ class Worker:
             problem = self._problem(task)
             if task.trajectory:  # the same reward as evaluate(), plus what the recording shows
                 rollout = problem.rollout(task.weights)
-                reward, trajectory = float(rollout.reward), protocol.rollout_trajectory(rollout)
+                reward, trajectory = float(rollout.reward), problem.trajectory(rollout)
             else:
                 reward = float(problem.evaluate(task.weights))
             status, error = STATUS_OK, ""

@@ -6,8 +6,8 @@
 >>> reward = problem.evaluate(np.zeros(problem.n_weights))
 
 ``problem.spec`` is plain data (str, bool, numbers, lists); ``problem_from_spec(problem.spec)`` rebuilds an
-identical problem in another process, and ``make_problem(name, space, **overrides)`` defines variants (other via
-points, other penalties, ...) without code.
+identical problem in another process (in the same thread it returns the problem already built), and
+``make_problem(name, space, **overrides)`` defines variants (other via points, other penalties, ...) without code.
 
 Each problem is one module of this package that defines ``DEFINITION``, a :class:`ProblemDefinition`: its spec
 schema (types, shapes, bounds and defaults), initial step sizes, the reference's budget, report thresholds, how an
@@ -20,6 +20,8 @@ import copy
 import importlib
 import json
 import pkgutil
+import threading
+from collections import OrderedDict
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -29,11 +31,10 @@ from .. import policies
 from .._validation import check_weights
 from ..dmp import DMPConstants, dmp_constants
 from ..ik import ApproximateIK, ExactIK
-from ..robot import iiwa14
-from ._schema import Field, ProblemDefinition, validate
+from ._schema import Field, ProblemDefinition, Start, validate
 
-__all__ = ["PROBLEMS", "SPACES", "Field", "Problem", "ProblemDefinition", "Rollout", "check_problem", "default_spec",
-           "definition", "make_problem", "problem_from_spec", "spec_n_weights", "warm_up"]
+__all__ = ["PROBLEMS", "SPACES", "Field", "Problem", "ProblemDefinition", "Rollout", "Start", "check_problem",
+           "default_spec", "definition", "make_problem", "problem_from_spec", "spec_n_weights", "warm_up"]
 
 SPACES = policies.SPACES
 
@@ -47,8 +48,7 @@ def _discover():
         d = getattr(module, "DEFINITION", None)
         if isinstance(d, ProblemDefinition):
             found[d.name] = d
-    order = ("viapoint", "obstacle", "pendulum", "pouring")  # the paper's order first
-    return {k: found[k] for k in sorted(found, key=lambda k: (order.index(k) if k in order else len(order), k))}
+    return {k: found[k] for k in sorted(found, key=lambda k: (found[k].rank, k))}
 
 
 _REGISTRY = _discover()
@@ -119,14 +119,20 @@ class Problem:
         The complete, serialisable definition (JSON/msgpack-ready).
     definition : ProblemDefinition
     policy_space : approxik.policies.PolicySpace
+    robot : approxik.robot.Robot
+        The problem's robot (:attr:`ProblemDefinition.robot` of the spec).
+    constants : approxik.dmp.DMPConstants
+        The DMP's time constants and basis tables.
     n_weights : int
         Length of the weight vector (350 for ``joint``, 300 for the Cartesian spaces with 50 RBFs).
+    start : Start
+        Where the episodes begin (:attr:`ProblemDefinition.start`).
     initial_weights : array, shape (n_weights,)
         The CMA-ES mean at the start (zeros for the kinematic problems, as in the reference).
     initial_sigma : float
         The initial CMA-ES step size for this space.
-    ik : ApproximateIK, ExactIK or None
-        The IK of the policy space.
+    exact_ik, approx_ik : ExactIK, ApproximateIK
+        The spec's IKs; ``ik`` is the one of the policy space (None in ``joint``).
     """
 
     def __init__(self, spec: dict):
@@ -136,10 +142,9 @@ class Problem:
         self.space = spec["space"]
         self.definition = definition(self.name)
         self.policy_space = policies.policy_space(self.space)
-        self.robot = iiwa14()
+        self.robot = self.definition.robot(spec)
         self.constants: DMPConstants = dmp_constants(spec["execution_time"], spec["dt"], spec["n_features"])
         self.n_weights = self.policy_space.n_weights(self.robot.n_joints, self.constants.n_features)
-        self.initial_weights = np.zeros(self.n_weights)
         self.initial_sigma = float(spec["initial_sigma"])
         self.exact_ik = ExactIK(self.robot, spec["exact_eps"], spec["exact_max_iter"])
         method = spec["approx_method"]
@@ -149,7 +154,9 @@ class Problem:
                                        position_tolerance=spec["ik_tolerance"],
                                        rotation_tolerance=spec["ik_tolerance"], gradient=spec["ik_gradient"])
         self.ik = {None: None, "approximate": self.approx_ik, "exact": self.exact_ik}[self.policy_space.ik]
-        self.definition.setup(self)
+        self.start: Start = self.definition.start(self)
+        w = self.start.initial_weights
+        self.initial_weights = np.zeros(self.n_weights) if w is None else self.check_weights(w).copy()
 
     def check_weights(self, weights: ArrayLike) -> np.ndarray:
         """Return ``weights`` as a finite float64 vector of length ``n_weights`` or raise ValueError."""
@@ -176,6 +183,16 @@ class Problem:
         """
         return self.definition.scene(self.spec)
 
+    def trajectory(self, rollout: Rollout) -> dict:
+        """What a result carries for the recording of a best episode (:attr:`ProblemDefinition.trajectory`):
+        name -> float64 array, at least ``joints`` (n_steps, n_joints) [rad] and ``positions`` (n_steps, 3) [m].
+        """
+        return self.definition.trajectory(self, rollout)
+
+    def final_scene(self, trajectory: dict) -> list[dict]:
+        """What a recording draws at the end of a best episode, from its :meth:`trajectory` (scene items)."""
+        return self.definition.final_scene(self, trajectory)
+
     def __repr__(self):
         return f"Problem({self.name!r}, {self.space!r}, n_weights={self.n_weights})"
 
@@ -187,12 +204,12 @@ def spec_n_weights(spec: dict) -> int:
     """
     if not isinstance(spec, dict):
         raise ValueError(f"Expected a problem spec as a dict, got {type(spec).__name__}")
-    definition(spec.get("problem"))
+    d = definition(spec.get("problem"))
     space = policies.policy_space(spec.get("space"))
     nf = spec.get("n_features")
     if isinstance(nf, bool) or not isinstance(nf, int) or nf < 2:
         raise ValueError(f"Expected n_features as an integer >= 2, got {nf!r}")
-    return space.n_weights(7, nf)
+    return space.n_weights(d.robot(spec).n_joints, nf)
 
 
 def _spec_with(name, space, overrides):
@@ -240,7 +257,29 @@ def make_problem(name: str, space: str, **overrides) -> Problem:
     ValueError
         Unknown problem, space or spec key, or a value of the wrong type or shape.
     """
-    return Problem(_spec_with(name, space, overrides))
+    return _built(_spec_with(name, space, overrides))
+
+
+#: Problems built by this thread, by spec (least recently used last out): a problem holds compiled settings, IK
+#: workspaces and, for pouring, a physics client, so that one is neither rebuilt per use nor shared by threads.
+_BUILT = threading.local()
+CACHE_SIZE = 16
+
+
+def _built(spec):
+    """The problem of ``spec``, built once per thread and spec."""
+    spec = _validate(spec)
+    key = json.dumps(spec, sort_keys=True)
+    cache = getattr(_BUILT, "problems", None)
+    if cache is None:
+        cache = _BUILT.problems = OrderedDict()
+    problem = cache.get(key)
+    if problem is None:
+        problem = cache[key] = Problem(spec)
+        if len(cache) > CACHE_SIZE:
+            cache.popitem(last=False)
+    cache.move_to_end(key)
+    return problem
 
 
 def problem_from_spec(spec: dict | str | bytes) -> Problem:
@@ -257,7 +296,7 @@ def problem_from_spec(spec: dict | str | bytes) -> Problem:
         except (json.JSONDecodeError, UnicodeDecodeError) as exc:
             raise ValueError(f"Malformed problem spec: {exc}") from exc
     try:
-        return Problem(spec)
+        return _built(spec)
     except ValueError:
         raise
     except Exception as exc:  # a spec that passes the schema but cannot be built

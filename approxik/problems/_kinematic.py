@@ -10,7 +10,7 @@ are zero. All rewards use the FK of the executed (clipped) joints.
 import numpy as np
 
 from .. import oracle, policies
-from ._schema import pose
+from ._schema import Start, pose
 
 #: Flange pointing down: 180 degrees about x.
 ANGLE_X_180 = [0.0, 1.0, 0.0, 0.0]
@@ -30,37 +30,36 @@ def check_reaching(spec):
             raise ValueError(f"Expected a non-zero quaternion in {key}[3:]")
 
 
-def setup_from_poses(problem):
+def start_from_poses(problem):
     """Start and goal are poses; the robot starts at the exact IK solution of the start pose from q = 0 (the
     approximate IK's own solution in ``cartesian-approx``). The joint space moves between the exact IK solutions
-    of start and goal.
+    of start and goal. Returns a :class:`approxik.problems.Start`.
     """
     spec, robot = problem.spec, problem.robot
     zero = np.zeros(robot.n_joints)
-    problem.x0 = np.asarray(spec["start"], dtype=np.float64)
-    problem.goal = np.asarray(spec["goal"], dtype=np.float64)
-    problem.x0[3:] /= np.linalg.norm(problem.x0[3:])
-    problem.goal[3:] /= np.linalg.norm(problem.goal[3:])
-    start = problem.exact_ik.solve(problem.x0, zero)
-    problem.joint_start = start.q
-    problem.joint_goal = problem.exact_ik.solve(problem.goal, start.q).q
+    x0 = np.asarray(spec["start"], dtype=np.float64)
+    goal = np.asarray(spec["goal"], dtype=np.float64)
+    x0[3:] /= np.linalg.norm(x0[3:])
+    goal[3:] /= np.linalg.norm(goal[3:])
+    start = problem.exact_ik.solve(x0, zero)
+    joint_goal = problem.exact_ik.solve(goal, start.q).q
     if problem.policy_space.ik == "approximate":
-        q_init = problem.approx_ik.solve(problem.x0, zero).q
+        q_init = problem.approx_ik.solve(x0, zero).q
     else:
         q_init = start.q
-    problem.q_init = robot.clip(q_init) if spec["clip"] else q_init
+    return Start(q_init=robot.clip(q_init) if spec["clip"] else q_init, x0=x0, goal=goal, joint_start=start.q,
+                 joint_goal=joint_goal)
 
 
-def setup_from_joints(problem):
+def start_from_joints(problem):
     """The robot starts at ``start_joints`` and the joint space moves to ``goal_joints``; the Cartesian DMP moves
-    between their flange poses.
+    between their flange poses. Returns a :class:`approxik.problems.Start`.
     """
     spec, robot = problem.spec, problem.robot
     q0 = np.asarray(spec["start_joints"], dtype=np.float64)
     qg = np.asarray(spec["goal_joints"], dtype=np.float64)
-    problem.joint_start, problem.joint_goal = q0, qg
-    problem.x0, problem.goal = robot.forward(q0), robot.forward(qg)
-    problem.q_init = robot.clip(q0) if spec["clip"] else q0.copy()
+    return Start(q_init=robot.clip(q0) if spec["clip"] else q0, x0=robot.forward(q0), goal=robot.forward(qg),
+                 joint_start=q0, joint_goal=qg)
 
 
 def execute(problem, weights):
@@ -68,12 +67,13 @@ def execute(problem, weights):
     nf = problem.constants.n_features
     clip = problem.spec["clip"]
     W = weights.reshape(-1, nf)
+    start = problem.start
     if problem.policy_space.dmp == "joint":
-        return policies.run_joint_episode(problem.robot, problem.constants, W, problem.joint_start,
-                                          problem.joint_goal, clip)
+        return policies.run_joint_episode(problem.robot, problem.constants, W, start.joint_start, start.joint_goal,
+                                          clip)
     oracle_ik = problem.policy_space.ik == "approximate" and problem.spec["approx_method"] == "scipy"
     run = oracle.run_cartesian_episode if oracle_ik else policies.run_cartesian_episode
-    return run(problem.robot, problem.constants, W, problem.x0, problem.goal, problem.q_init, problem.ik, clip)
+    return run(problem.robot, problem.constants, W, start.x0, start.goal, start.q_init, problem.ik, clip)
 
 
 def kinematic_rollout(reward, info=None):
@@ -92,7 +92,9 @@ def scene_item(kind, name, **data):
 
     ``kind`` is "points" (``positions`` (m, 3), ``radius``, ``color``, optional ``labels``), "spheres"
     (``centers``, ``radius``, ``color``), "boxes" (``centers``, ``half_sizes``, ``color``) or "cylinders"
-    (``centers``, ``lengths``, ``radii``, ``color``); lengths in metres, colours RGB(A) 0-255.
+    (``centers``, ``lengths``, ``radii``, optional ``quaternions`` (qw, qx, qy, qz), ``color``); lengths in
+    metres, colours RGB(A) 0-255; in a final scene (:attr:`ProblemDefinition.final_scene`) a ``color`` of None is
+    the recording's colour of the episode's policy space.
     """
     return {"kind": kind, "name": name, **data}
 

@@ -10,7 +10,8 @@ from typing import Callable
 
 import numpy as np
 
-__all__ = ["COMMON", "MAX_MAGNITUDE", "MAX_STEPS", "MAX_SUBSTEPS", "Field", "ProblemDefinition", "validate"]
+__all__ = ["COMMON", "MAX_MAGNITUDE", "MAX_STEPS", "MAX_SUBSTEPS", "Field", "ProblemDefinition", "Start",
+           "default_robot", "default_trajectory", "no_final_scene", "validate"]
 
 #: Largest coordinate or penalty magnitude accepted [m or reward units].
 MAX_MAGNITUDE = 1e6
@@ -160,6 +161,61 @@ def validate(spec, fields, name):
 
 
 @dataclass(frozen=True)
+class Start:
+    """Where a problem's episodes begin and what their policy moves between, computed once per problem.
+
+    Attributes
+    ----------
+    q_init : array, shape (n_joints,)
+        The joints the robot starts every episode at [rad].
+    x0, goal : array, shape (7,)
+        Start and goal poses (x, y, z, qw, qx, qy, qz) of the Cartesian DMP [m], unit quaternions.
+    joint_start, joint_goal : array, shape (n_joints,)
+        Start and goal of the joint-space DMP [rad].
+    initial_weights : array, shape (n_weights,) or None
+        The CMA-ES mean at the start of a search; None: zeros (the DMP's straight movement).
+    task : object, optional
+        What else the problem's own rollout needs, owned by its module (pouring: its physics task).
+
+    A problem is built once per spec and thread, and shared: treat the arrays as read-only.
+    """
+
+    q_init: np.ndarray
+    x0: np.ndarray
+    goal: np.ndarray
+    joint_start: np.ndarray
+    joint_goal: np.ndarray
+    initial_weights: np.ndarray | None = None
+    task: object = None
+
+    def __post_init__(self):
+        for name in ("q_init", "x0", "goal", "joint_start", "joint_goal", "initial_weights"):
+            value = getattr(self, name)
+            if value is not None:
+                object.__setattr__(self, name, np.ascontiguousarray(value, dtype=np.float64))
+
+
+def default_robot(spec):
+    """The robot of the shipped problems, whatever the spec: the KUKA LBR iiwa 14 R820."""
+    from ..robot import iiwa14
+
+    return iiwa14()
+
+
+def default_trajectory(problem, rollout):
+    """What a result carries for the recording of a best episode: ``joints`` (n_steps, n_joints) [rad] and the
+    flange ``positions`` (n_steps, 3) [m] (name -> float64 array, see :class:`protocol.Result`).
+    """
+    return {"joints": np.asarray(rollout.joints, dtype=np.float64),
+            "positions": np.asarray(rollout.poses, dtype=np.float64)[:, :3]}
+
+
+def no_final_scene(problem, trajectory):
+    """Nothing drawn at the end of a best episode besides its path and the robot."""
+    return []
+
+
+@dataclass(frozen=True)
 class ProblemDefinition:
     """Everything that makes a problem, declared once.
 
@@ -177,15 +233,25 @@ class ProblemDefinition:
         Rewards for the report's "episodes to reach" columns.
     axes : tuple (str, tuple or None)
         The paper's y scale ("symlog" or "linear") and y limits of the learning curves.
-    setup : callable(Problem) -> None
-        Sets the episode's start: ``x0``, ``goal``, ``q_init`` (and for the kinematic problems ``joint_start``,
-        ``joint_goal``), optionally ``initial_weights``.
+    start : callable(Problem) -> Start
+        Where the episodes begin, from the problem's spec, robot and IKs (see :class:`Start`).
     rollout : callable(Problem, weights) -> (EpisodeTrace, float, dict)
         One episode: the trace, the reward and problem-specific extras.
     scene : callable(dict) -> list of dict
-        What a recording draws (plain data, see :func:`approxik.problems._kinematic.scene_item`).
+        What a recording draws of the problem (plain data, see :func:`approxik.problems._kinematic.scene_item`).
     check : callable(dict) -> None, optional
         Cross-field checks of a normalised spec (ValueError).
+    trajectory : callable(Problem, Rollout) -> dict of str to array
+        What a result carries for the recording of a best episode (default: :func:`default_trajectory`).
+    final_scene : callable(Problem, dict) -> list of dict
+        What a recording draws at the end of a best episode, from that episode's ``trajectory`` (scene items as
+        for ``scene``, logged per policy space; default: nothing).
+    robot : callable(dict) -> approxik.robot.Robot
+        The robot of a spec (default: :func:`default_robot`); it also sets the number of weights.
+    rank : int
+        Where the problem is listed (lower first; then by name).
+    widen_ylim : bool
+        Whether the learning curves' y limits widen to show curves beyond ``axes`` (True), or stay the paper's.
     """
 
     name: str
@@ -194,10 +260,15 @@ class ProblemDefinition:
     budget: int
     thresholds: tuple
     axes: tuple
-    setup: Callable
+    start: Callable
     rollout: Callable
     scene: Callable
     check: Callable | None = None
+    trajectory: Callable = default_trajectory
+    final_scene: Callable = no_final_scene
+    robot: Callable = default_robot
+    rank: int = 100
+    widen_ylim: bool = True
 
     def schema(self):
         """All fields of a spec of this problem: the common ones, then its own."""

@@ -13,7 +13,7 @@ from ._kinematic import (
     joint_velocity_penalties,
     kinematic_rollout,
     scene_item,
-    setup_from_poses,
+    start_from_poses,
 )
 from ._schema import Field, ProblemDefinition
 
@@ -50,5 +50,5 @@ def scene(spec):
 
 DEFINITION = ProblemDefinition(
     name="obstacle", fields=FIELDS, initial_sigma=REACHING_SIGMA, budget=2000, thresholds=(-100.0, -50.0, -25.0),
-    axes=("symlog", None), setup=setup_from_poses, rollout=kinematic_rollout(obstacle_reward), scene=scene,
-    check=check_reaching)
+    axes=("symlog", None), start=start_from_poses, rollout=kinematic_rollout(obstacle_reward), scene=scene,
+    check=check_reaching, rank=1)

@@ -7,7 +7,7 @@ import math
 
 import numpy as np
 
-from ._kinematic import kinematic_rollout, scene_item, setup_from_joints
+from ._kinematic import kinematic_rollout, scene_item, start_from_joints
 from ._schema import Field, ProblemDefinition
 
 FIELDS = {
@@ -77,5 +77,5 @@ def scene(spec):
 
 DEFINITION = ProblemDefinition(
     name="pendulum", fields=FIELDS, initial_sigma=INITIAL_SIGMA, budget=600, thresholds=(-0.3, -0.1, -0.03),
-    axes=("linear", (-0.5, 0)), setup=setup_from_joints, rollout=kinematic_rollout(pendulum_reward, pendulum_info),
-    scene=scene)
+    axes=("linear", (-0.5, 0)), start=start_from_joints, rollout=kinematic_rollout(pendulum_reward, pendulum_info),
+    scene=scene, rank=2)

@@ -45,7 +45,7 @@ from ..policies import EpisodeTrace, apply_command
 from ..robot import Robot
 from ..rotations import matrix_from_quaternion, quaternion_from_matrix
 from ._kinematic import scene_item
-from ._schema import MAX_SUBSTEPS, Field, ProblemDefinition
+from ._schema import MAX_SUBSTEPS, Field, ProblemDefinition, Start, default_trajectory
 
 __all__ = ["DEFINITION", "POURING", "PouringScene", "bottle_to_flange", "demonstration", "pouring_reward"]
 
@@ -509,19 +509,45 @@ def check(spec):
         raise ValueError("Expected at least two keyframes with strictly increasing times")
 
 
-def setup(problem):
-    """The demonstration, the start joints and the weights that imitate the demonstration (the search's start)."""
+def start(problem):
+    """The demonstration, the start joints and the weights that imitate the demonstration (the search's start);
+    the physics task of the problem's policy space is the start's ``task``.
+    """
     task = PouringTask(problem.spec, problem.space, problem.robot, problem.constants, problem.ik)
-    problem.pouring = task
-    problem.initial_weights = task.initial_weights.copy()
-    problem.q_init = task.q_init
-    problem.x0, problem.goal = task.demo[0], task.demo[-1]
+    return Start(q_init=task.q_init, x0=task.demo[0], goal=task.demo[-1], joint_start=task.demo_joints[0],
+                 joint_goal=task.demo_joints[-1], initial_weights=task.initial_weights, task=task)
 
 
 def rollout(problem, weights):
     """One physics episode: (trace, reward, info without the reward)."""
-    trace, info = problem.pouring.execute(weights)
+    trace, info = problem.start.task.execute(weights)
     return trace, info.pop("reward"), info
+
+
+def trajectory(problem, rollout):
+    """The joints and flange positions of the episode and where its ``marbles`` ended (15, 3) [m]."""
+    return {**default_trajectory(problem, rollout), "marbles": np.asarray(rollout.info["marbles"], dtype=np.float64)}
+
+
+def bottle_pose(spec, robot, q):
+    """The bottle's base centre (3,) [m] and orientation (qw, qx, qy, qz) when the robot is at joints ``q``."""
+    T = robot.forward_transform(q)
+    R = T[:3, :3] @ R_FLANGE_BOTTLE
+    p = T[:3, 3] + T[:3, :3] @ np.array([0.0, 0.0, spec["bottle_offset"]])
+    quat = np.empty(4)
+    quaternion_from_matrix(R, quat)
+    return p, R, quat
+
+
+def final_scene(problem, trajectory):
+    """Where the marbles ended and the bottle at the episode's final joints."""
+    spec = problem.spec
+    p, R, quat = bottle_pose(spec, problem.robot, np.asarray(trajectory["joints"])[-1])
+    centre = p + R[:, 2] * spec["bottle_height"] / 2
+    return [scene_item("points", "marbles", positions=np.asarray(trajectory["marbles"]), radius=0.008,
+                       color=None),
+            scene_item("cylinders", "bottle", centers=np.asarray([centre]), lengths=[spec["bottle_height"]],
+                       radii=[spec["bottle_radius"]], quaternions=[quat.tolist()], color=(150, 200, 255, 120))]
 
 
 def scene(spec):
@@ -537,4 +563,5 @@ def scene(spec):
 
 DEFINITION = ProblemDefinition(
     name="pouring", fields=FIELDS, initial_sigma=INITIAL_SIGMA, budget=300, thresholds=(10.0, 13.0, 15.0),
-    axes=("linear", None), setup=setup, rollout=rollout, scene=scene, check=check)
+    axes=("linear", None), start=start, rollout=rollout, scene=scene, check=check, trajectory=trajectory,
+    final_scene=final_scene, rank=3)

@@ -14,7 +14,7 @@ from ._kinematic import (
     joint_velocity_penalties,
     kinematic_rollout,
     scene_item,
-    setup_from_poses,
+    start_from_poses,
 )
 from ._schema import Field, ProblemDefinition
 
@@ -48,5 +48,5 @@ def scene(spec):
 
 DEFINITION = ProblemDefinition(
     name="viapoint", fields=FIELDS, initial_sigma=REACHING_SIGMA, budget=2000, thresholds=(-50.0, -20.0, -10.0),
-    axes=("symlog", (-100, -5)), setup=setup_from_poses, rollout=kinematic_rollout(viapoint_reward), scene=scene,
-    check=check_reaching)
+    axes=("symlog", (-100, -5)), start=start_from_poses, rollout=kinematic_rollout(viapoint_reward), scene=scene,
+    check=check_reaching, rank=0, widen_ylim=False)
