@@ -70,9 +70,9 @@ test-nojit: install
 	NUMBA_DISABLE_JIT=1 OPENBLAS_NUM_THREADS=1 $(BIN)/python -m pytest -q -m "kernels and not slow"
 
 bench: install
-	OPENBLAS_NUM_THREADS=1 $(BIN)/python benchmarks/ik.py
-	OPENBLAS_NUM_THREADS=1 $(BIN)/python benchmarks/rollout.py
-	OPENBLAS_NUM_THREADS=1 $(BIN)/python benchmarks/service.py
+	OPENBLAS_NUM_THREADS=1 $(BIN)/python -m benchmarks.ik
+	OPENBLAS_NUM_THREADS=1 $(BIN)/python -m benchmarks.rollout
+	OPENBLAS_NUM_THREADS=1 $(BIN)/python -m benchmarks.service
 
 clean:
 	rm -rf $(VENV) $(LOCK_TOOLS) build *.egg-info

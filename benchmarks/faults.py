@@ -10,7 +10,7 @@ The table: fault, runs, healthy episodes failed (summed over the runs), runs who
 median wall time (coordinator start to exit) against the clean runs' median. Freezes and the partition last 13 s
 by design (longer than the router's 10 s lease): their wall times include them.
 
-Run: ``python benchmarks/faults.py [--repeats 3] [--only NAME ...]``.
+Run: ``python -m benchmarks.faults [--repeats 3] [--only NAME ...]``.
 """
 import argparse
 import os
@@ -18,11 +18,8 @@ import statistics
 import sys
 import tempfile
 
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "tests"))
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-
-import fault_cluster as faults
-from _table import print_table
+from benchmarks._table import print_table
+from tests import fault_cluster as faults
 
 SCENARIOS = ["clean", "router restart", "worker frozen", "coordinator frozen", "partition", "graceful stop",
              "young kills", "poison batch 8", "poison adaptive", "straggler", "two namespaces"]
@@ -44,7 +41,10 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=3, help="runs per scenario (default: 3)")
     parser.add_argument("--only", nargs="+", choices=SCENARIOS, default=None, help="these scenarios (and clean)")
+    parser.add_argument("--quick", action="store_true", help="clean and graceful stop, once each (a smoke test)")
     args = parser.parse_args(argv)
+    if args.quick:
+        args.repeats, args.only = 1, ["graceful stop"]
     names = SCENARIOS if args.only is None else ["clean"] + [n for n in args.only if n != "clean"]
     with tempfile.TemporaryDirectory() as tmp:
         expected = {"plain": faults.expected_rewards(faults.config(1), os.path.join(tmp, "plain")),

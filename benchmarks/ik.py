@@ -11,21 +11,17 @@ Methods alternate in blocks (50 targets, one path, one unreachable target), so m
   direction from the shoulder, so the best achievable pose is the stretched arm: 0.901 m reach, a position gap of
   0.599 m, exact orientation. Excess = achieved position error - 0.599 m. Default weights (1, 0.001), from q = 0.
 
-Run: ``python benchmarks/ik.py [--targets 1000]``.
+Run: ``python -m benchmarks.ik [--targets 1000]``.
 """
 import argparse
-import os
-import sys
 import time
 
 import numpy as np
 
-sys.path.insert(0, os.path.dirname(__file__))
-from _table import print_table
-
 import approxik
 from approxik import ApproximateIK, ExactIK
 from approxik.rotations import log_map, matrix_from_quaternion, quaternion_from_matrix
+from benchmarks._table import print_table
 
 TOL = 1e-5
 SHOULDER = np.array([0.0, 0.0, 0.36])
@@ -111,7 +107,10 @@ def main():
     parser.add_argument("--targets", type=int, default=1000, help="targets of the q = 0 protocol")
     parser.add_argument("--paths", type=int, default=20, help="trajectories of 101 waypoints")
     parser.add_argument("--unreachable", type=int, default=200, help="unreachable targets")
+    parser.add_argument("--quick", action="store_true", help="20 targets, 2 paths, 5 unreachable (a smoke test)")
     args = parser.parse_args()
+    if args.quick:
+        args.targets, args.paths, args.unreachable = 20, 2, 5
 
     robot = approxik.iiwa14()
     methods = {

@@ -6,22 +6,20 @@ with scipy's L-BFGS-B with the reference's stopping rules (``approx_method="scip
 the reference's optimiser. Prints one table (medians over the policies of the relative differences) and, with
 ``--json``, the figures.
 
-Run: ``python benchmarks/ik_fidelity.py [--json]``.
+Run: ``python -m benchmarks.ik_fidelity [--json]``.
 """
 import argparse
 import json
 import os
-import sys
 import time
 
 import numpy as np
 
-sys.path.insert(0, os.path.dirname(__file__))
-from _table import print_table
-
 import approxik
+from benchmarks import ROOT
+from benchmarks._table import print_table
 
-FIXTURE = os.path.join(os.path.dirname(__file__), "..", "tests", "fixtures", "learned_policies.npz")
+FIXTURE = os.path.join(ROOT, "tests", "fixtures", "learned_policies.npz")
 METHODS = [("lbfgsb, analytic (default)", {}), ("lbfgsb, central", {"ik_gradient": "central"}),
            ("lm", {"approx_method": "lm"})]
 
@@ -45,11 +43,12 @@ def measure(problem, weights, kw):
 def main():
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--json", action="store_true", help="also print the figures as JSON")
+    parser.add_argument("--quick", action="store_true", help="3 policies per problem (a smoke test)")
     args = parser.parse_args()
     data = np.load(FIXTURE)
     rows, figures = [], {}
     for problem in ("viapoint", "obstacle"):
-        W = data[f"{problem}/weights"]
+        W = data[f"{problem}/weights"][:3 if args.quick else None]
         ref_r, ref_l, ref_t = measure(problem, W, {"approx_method": "scipy"})
         for name, kw in METHODS:
             r, length, t = measure(problem, W, kw)
@@ -67,7 +66,7 @@ def main():
     print_table(["problem", "IK", "reward diff. median", "max", "joint path diff. median", "max", "mean reward",
                  "mean joint path rad", "ms / episode"], rows,
                 title="Approximate-IK methods vs scipy's L-BFGS-B with the reference's stopping rules, "
-                      "30 learned policies per problem")
+                      f"{len(W)} learned policies per problem")
     if args.json:
         print(json.dumps(figures, indent=2))
 

@@ -17,7 +17,7 @@ The console scripts run as users run them (``approxik-router``, ``approxik-coord
 from this interpreter's environment). The table gives each scenario's episodes per second (from the coordinator's
 ``summary.json``, the whole run) and its status. Needs root (``ip netns``); the namespaces are removed at the end.
 All namespaces share this machine's cores: the figures measure the routers and the links, not more CPU.
-Run: ``sudo python benchmarks/multihost.py [--synthetic 100 --hosts 4]``.
+Run: ``sudo python -m benchmarks.multihost [--synthetic 100 --hosts 4]``.
 """
 import argparse
 import json
@@ -29,8 +29,8 @@ import sys
 import tempfile
 import time
 
-sys.path.insert(0, os.path.dirname(__file__))
-from _table import print_table
+from benchmarks import ROOT
+from benchmarks._table import print_table
 
 NS_A = "approxik-a"
 PORT = 7447
@@ -97,7 +97,7 @@ def remove_hosts(n_hosts):
 def start(ns, *cmd, log=None):
     """A process in namespace ``ns`` (its output to ``log``)."""
     return subprocess.Popen(["ip", "netns", "exec", ns, *cmd], stdout=log or subprocess.DEVNULL,
-                            stderr=subprocess.STDOUT, start_new_session=True)
+                            stderr=subprocess.STDOUT, start_new_session=True, cwd=ROOT)
 
 
 def stop(procs):
@@ -159,8 +159,8 @@ def scenario(name, placement, spaces, runs, episodes, folder):
                 procs += [start(ns, script("approxik-worker"), "--connect", endpoint, "--namespace", namespace,
                                 "--id", f"h{host}-w{i}", log=logs) for i in range(count)]
             else:
-                procs.append(start(ns, sys.executable, os.path.join(os.path.dirname(__file__), "service.py"),
-                                   "--synthetic-host", endpoint, namespace, str(count), f"h{host}", log=logs))
+                procs.append(start(ns, sys.executable, "-m", "benchmarks.service", "--synthetic-host", endpoint,
+                                   namespace, str(count), f"h{host}", log=logs))
         experiment(namespace, os.path.join(folder, slug + "-warm"), spaces, 2, 42)
         return experiment(namespace, os.path.join(folder, slug), spaces, runs, episodes)
     finally:
@@ -178,7 +178,11 @@ def main():
     parser.add_argument("--synthetic", type=int, default=0, help="synthetic workers of the capacity scenarios")
     parser.add_argument("--hosts", type=int, default=4, help="worker hosts the synthetic workers are spread over")
     parser.add_argument("--keep", metavar="DIR", default=None, help="keep the output folders and logs in DIR")
+    parser.add_argument("--quick", action="store_true", help="2 runs x 42 episodes, 1 worker, no delays or synthetic "
+                                                             "workers (a smoke test)")
     args = parser.parse_args()
+    if args.quick:
+        args.runs, args.episodes, args.workers, args.delay_ms, args.synthetic = 2, 42, 1, [], 0
     if os.geteuid() != 0 or shutil.which("ip") is None:
         raise SystemExit("needs root and iproute2 (ip netns, tc)")
     n_hosts = max(1, args.hosts if args.synthetic else 1)

@@ -7,19 +7,15 @@ NumPy DMP, pinocchio kinematics and scipy's L-BFGS-B approximate IK of :mod:`app
 (``approx_method="scipy"``). The last column compares each row with the joint-space episode of the same problem.
 Weights are drawn like the first CMA-ES generation (the space's sigma).
 
-Run: ``python benchmarks/rollout.py [--episodes 50] [--baseline-episodes 5]``.
+Run: ``python -m benchmarks.rollout [--episodes 50] [--baseline-episodes 5]``.
 """
 import argparse
-import os
-import sys
 import time
 
 import numpy as np
 
-sys.path.insert(0, os.path.dirname(__file__))
-from _table import print_table
-
 import approxik
+from benchmarks._table import print_table
 
 
 def timed(fn, w):
@@ -34,7 +30,11 @@ def main():
     parser.add_argument("--baseline-episodes", type=int, default=5, help="episodes of the slow baseline")
     parser.add_argument("--problems", nargs="*", default=["viapoint", "obstacle", "pendulum"])
     parser.add_argument("--pouring-episodes", type=int, default=10, help="pouring episodes per space (0: skip)")
+    parser.add_argument("--quick", action="store_true", help="3 episodes, 1 baseline and 1 pouring episode per row "
+                                                             "(a smoke test)")
     args = parser.parse_args()
+    if args.quick:
+        args.episodes, args.baseline_episodes, args.pouring_episodes = 3, 1, 1
 
     rows = []
     for name in args.problems:

@@ -10,7 +10,7 @@ For each space (viapoint, ``joint`` and ``cartesian-approx``) the same experimen
 Workers are started and warmed up (problems built, kernels loaded) before the clock starts; the time is the
 coordinator's serve loop from the first lease to the last result. The last column is the CPU time of the
 coordinator (CMA-ES ask/tell, scheduling, journal) and the router relative to the CPU time of the workers: on a
-2-core machine it is what keeps 2 workers from being twice as fast as one. Run: ``python benchmarks/service.py``.
+2-core machine it is what keeps 2 workers from being twice as fast as one. Run: ``python -m benchmarks.service``.
 
 ``--capacity`` measures what router + coordinator can serve: synthetic workers (``approxik-worker``'s loop with an
 instant, deterministic reward instead of a rollout: ``-|w|^2 / n``) answer every task, so the episodes per second
@@ -33,14 +33,12 @@ import threading
 import time
 
 import numpy as np
-
-sys.path.insert(0, os.path.dirname(__file__))
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import zenoh
-from _table import print_table
 
 import approxik
 import protocol
+from benchmarks import ROOT
+from benchmarks._table import print_table
 from coordinator.experiment import ExperimentConfig
 from coordinator.launcher import free_port, start_router
 from coordinator.service import Coordinator
@@ -128,8 +126,8 @@ def start_synthetic(endpoint, namespace, n_workers, env, hosts=4):
     procs = []
     per = [n_workers // hosts + (i < n_workers % hosts) for i in range(min(hosts, n_workers))]
     for h, count in enumerate(per):
-        procs.append(subprocess.Popen([sys.executable, os.path.abspath(__file__), "--synthetic-host", endpoint,
-                                       namespace, str(count), f"s{h}"], env=env))
+        procs.append(subprocess.Popen([sys.executable, "-m", "benchmarks.service", "--synthetic-host", endpoint,
+                                       namespace, str(count), f"s{h}"], env=env, cwd=ROOT))
     return procs
 
 
@@ -378,7 +376,13 @@ def main():
     parser.add_argument("--repeats", type=int, default=3, help="--capacity: runs per figure (the median counts)")
     parser.add_argument("--real-runs", type=int, default=20)
     parser.add_argument("--real-episodes", type=int, default=210)
+    parser.add_argument("--quick", action="store_true", help="2 runs x 42 episodes, one space (with --capacity: 1 run, "
+                                                             "1 engine, 2 and 3 synthetic workers, once; a smoke test)")
     args = parser.parse_args()
+    if args.quick:
+        args.runs, args.episodes = args.runs or (1 if args.capacity else 2), args.episodes or 42
+        args.spaces, args.repeats, args.max_engines = args.spaces[:1], 1, 1
+        args.capacity_workers, args.workers, args.real_runs, args.real_episodes = 2, [1, 3], 1, 42
     if args.from_json:
         try:
             with open(args.from_json) as f:

@@ -13,7 +13,11 @@ import threading
 import time
 
 import pyarrow.parquet as pq
-from conftest import free_port, wait_for
+
+try:
+    from conftest import free_port, wait_for
+except ImportError:  # imported by benchmarks/faults.py, outside pytest
+    from tests.conftest import free_port, wait_for
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 FAULT_WORKER = os.path.join(ROOT, "tests", "fault_worker.py")

@@ -1,5 +1,5 @@
-"""The capacity benchmark runs end to end and prints the figures it documents (tiny sizes: a smoke test, not a
-measurement)."""
+"""Every benchmark runs end to end at its ``--quick`` size and prints its tables, and the capacity benchmark the
+figures it documents (smoke tests, not measurements: a broken benchmark fails the slow tier)."""
 import json
 import os
 import subprocess
@@ -8,14 +8,27 @@ import sys
 import pytest
 from conftest import ROOT
 
-pytestmark = pytest.mark.slow  # starts a router, synthetic and real workers
+pytestmark = pytest.mark.slow  # starts routers, synthetic and real workers
+
+
+def _benchmark(name, *args, timeout=900, cwd=ROOT):
+    cmd = [sys.executable, "-m", f"benchmarks.{name}", *args]
+    env = dict(os.environ, PYTHONPATH=ROOT, OPENBLAS_NUM_THREADS="1")
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, cwd=cwd, env=env)
+
+
+@pytest.mark.parametrize("name", ["ik", "ik_fidelity", "rollout", "pouring_sigma", "service", "faults", "multihost"])
+def test_every_benchmark_runs_quick_and_prints_its_tables(name):
+    done = _benchmark(name, "--quick")
+    assert done.returncode == 0, done.stderr[-3000:]
+    lines = done.stdout.splitlines()
+    rules = [i for i, line in enumerate(lines) if line.startswith("|--")]  # under each table's header
+    assert rules and all(lines[i + 1].startswith("| ") for i in rules), done.stdout  # every table has rows
+    assert "nan" not in done.stdout.lower(), done.stdout
 
 
 def test_capacity_benchmark_prints_its_json_figures(tmp_path):
-    cmd = [sys.executable, os.path.join(ROOT, "benchmarks", "service.py"), "--capacity", "--json", "--runs", "1",
-           "--episodes", "42", "--repeats", "1", "--max-engines", "1", "--capacity-workers", "2", "--workers", "1", "3",
-           "--real-runs", "1", "--real-episodes", "42"]
-    done = subprocess.run(cmd, capture_output=True, text=True, timeout=900, cwd=str(tmp_path))
+    done = _benchmark("service", "--capacity", "--json", "--quick")
     assert done.returncode == 0, done.stderr[-3000:]
     out = json.loads(done.stdout)
     assert set(out["capacity"]) == {"0", "1"} and set(out["scaling"]) == {"1", "3"}
@@ -31,6 +44,5 @@ def test_capacity_benchmark_prints_its_json_figures(tmp_path):
     # the tables print from the saved figures
     saved = tmp_path / "capacity.json"
     saved.write_text(done.stdout)
-    shown = subprocess.run([sys.executable, os.path.join(ROOT, "benchmarks", "service.py"), "--from-json", str(saved)],
-                           capture_output=True, text=True, timeout=120)
+    shown = _benchmark("service", "--from-json", str(saved), timeout=120, cwd=str(tmp_path))
     assert shown.returncode == 0 and "Strategy pool alone" in shown.stdout and "Coordinator capacity" in shown.stdout
