@@ -9,12 +9,20 @@ from __future__ import annotations
 
 import os
 import sys
+from dataclasses import dataclass
+from typing import Callable
 
-from protocol.cli import CommandParser, ExitCode, add_log_argument, exit_codes_epilog, finite_float, setup_logging
+from protocol.cli import (
+    CommandParser,
+    ExitCode,
+    add_log_argument,
+    exit_codes_epilog,
+    fail,
+    finite_float,
+    setup_logging,
+)
 
-__all__ = ["build_parser", "main"]
-
-EXIT_OK, EXIT_INTERRUPTED = ExitCode.OK, ExitCode.INTERRUPTED
+__all__ = ["Command", "build_parser", "main"]
 
 
 def _run_options(run):
@@ -44,7 +52,8 @@ def _surface_options(srf):
     srf.add_argument("--space", action="append", dest="spaces", metavar="SPACE", choices=SPACES,
                      help=f"policy space (repeatable; default: all of {', '.join(SPACES)})")
     srf.add_argument("--weight-index", type=int, default=50, help="the swept weight (default: 50)")
-    srf.add_argument("--offsets", default="-3000:3000:101", help="START:STOP:NUM (default: -3000:3000:101)")
+    srf.add_argument("--offsets", default="-3000:3000:101", dash_value=True,
+                     help="START:STOP:NUM (default: -3000:3000:101)")
     srf.add_argument("--episodes", type=int, default=1000, help="learning episodes before the sweep (default: 1000)")
     srf.add_argument("--run", type=int, default=0, help="the CMA-ES run (seed) that learns (default: 0)")
     add_cma_argument(srf)
@@ -64,20 +73,67 @@ def _compare_ik_options(cik):
     cik.add_argument("--out", default=None, help="figure path (default: out/compare-ik-<trajectory>.png)")
 
 
-#: name: (help, description, options, exit codes)
-COMMANDS = {
-    "run": ("run an experiment on this machine (router and workers started for you)",
-            "Run an experiment: a Zenoh router on a free loopback port, N worker processes and the coordinator; "
-            "everything is shut down at the end.", _run_options, tuple(ExitCode)),
-    "report": ("learning-curve figure (PNG + SVG) and Markdown table of an output folder, or the comparison of "
-               "several (a study)", None, _report_options, (ExitCode.OK, ExitCode.USAGE)),
-    "surface": ("the paper's reward-surface figure (g): learn, then sweep one weight", None, _surface_options,
-                (ExitCode.OK, ExitCode.USAGE, ExitCode.INTERRUPTED)),
-    "compare-ik": ("approximate vs exact IK along a built-in trajectory (a figure)", None, _compare_ik_options,
-                   (ExitCode.OK, ExitCode.USAGE)),
-    "coordinator": ("the coordinator alone (same as approxik-coordinator)", None, None, ()),
-    "router": ("a Zenoh router (same as approxik-router)", None, None, ()),
-}
+def _coordinator_options(p):
+    from .main import add_arguments
+
+    add_arguments(p)
+
+
+def _router_options(p):
+    from .router import add_arguments
+
+    add_arguments(p)
+
+
+def _coordinator_main(args, parser):
+    from .main import run
+
+    return run(args, parser)
+
+
+def _router_main(args, parser):
+    from .router import run
+
+    return run(args, parser)
+
+
+@dataclass(frozen=True)
+class Command:
+    """One ``approxik`` command: its help line, description, options, exit codes and what runs it."""
+
+    help: str
+    options: Callable
+    main: Callable
+    codes: tuple
+    description: str | None = None
+    usage: str | None = None
+    meanings: dict | None = None  # the command's own words for some exit codes
+
+
+def _commands():
+    # the router's module is light (protocol only); the coordinator's description is repeated here because its
+    # module loads the science
+    from .router import DESCRIPTION as ROUTER
+    from .router import EXIT_CODES as ROUTER_CODES
+
+    usage = "%(prog)s --problem NAME [options]"
+    return {
+        "run": Command("run an experiment on this machine (router and workers started for you)", _run_options,
+                       run_main, tuple(ExitCode), "Run an experiment: a Zenoh router on a free loopback port, N "
+                       "worker processes and the coordinator; everything is shut down at the end.", usage),
+        "report": Command("learning-curve figure (PNG + SVG) and Markdown table of an output folder, or the "
+                          "comparison of several (a study)", _report_options, report_main,
+                          (ExitCode.OK, ExitCode.USAGE)),
+        "surface": Command("the paper's reward-surface figure (g): learn, then sweep one weight", _surface_options,
+                           surface_main, (ExitCode.OK, ExitCode.USAGE, ExitCode.INTERRUPTED)),
+        "compare-ik": Command("approximate vs exact IK along a built-in trajectory (a figure)", _compare_ik_options,
+                              compare_ik_main, (ExitCode.OK, ExitCode.USAGE)),
+        "coordinator": Command("the coordinator alone (same as approxik-coordinator)", _coordinator_options,
+                               _coordinator_main, tuple(ExitCode), "Run an experiment whose rollouts are done by "
+                               "approxik-worker processes connected to a router.", usage),
+        "router": Command("a Zenoh router (same as approxik-router)", _router_options, _router_main,
+                          tuple(ROUTER_CODES), ROUTER, meanings=ROUTER_CODES),
+    }
 
 
 def build_parser(command=None):
@@ -85,49 +141,29 @@ def build_parser(command=None):
     parser = CommandParser(prog="approxik", description="approxik: experiments, recordings and analysis.",
                            epilog=exit_codes_epilog(*ExitCode))
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for name, (help_text, description, options, codes) in COMMANDS.items():
-        kwargs = {"usage": "%(prog)s --problem NAME [options]"} if name == "run" else {}
-        p = sub.add_parser(name, help=help_text, description=description or help_text[0].upper() + help_text[1:],
-                           epilog=exit_codes_epilog(*codes) if codes else None, add_help=options is not None,
-                           **kwargs)
-        p.set_defaults(_parser=p)  # the subcommand's errors name it: "approxik run: error: ..."
-        if options is not None and command in (name, "all"):
-            options(p)
+    for name, c in _commands().items():
+        p = sub.add_parser(name, help=c.help, description=c.description or c.help[0].upper() + c.help[1:],
+                           epilog=exit_codes_epilog(*c.codes, meanings=c.meanings), usage=c.usage)
+        p.set_defaults(_parser=p, _main=c.main)  # the subcommand's errors name it: "approxik run: error: ..."
+        if command in (name, "all"):
+            c.options(p)
     return parser
 
 
 def main(argv=None):
     """approxik: experiments, recordings and analysis."""
     argv = sys.argv[1:] if argv is None else list(argv)
-    if argv and argv[0] == "coordinator":
-        from .main import main as coordinator_main
-
-        return coordinator_main(argv[1:])
-    if argv and argv[0] == "router":
-        from . import router
-
-        return router.main(argv[1:])
-    for i in range(len(argv) - 1):  # "--offsets -3000:3000:101": a value starting with "-" is not an option
-        if argv[i] == "--offsets" and argv[i + 1].startswith("-"):
-            argv[i:i + 2] = [f"--offsets={argv[i + 1]}"]
-            break
     parser = build_parser(argv[0] if argv else None)
     args = parser.parse_args(argv)
-    subparser = args._parser
-    if args.command == "run":
-        if args.workers < 0:
-            subparser.error(f"--workers must be >= 0, got {args.workers}")
-        return run_main(args, subparser)
-    if args.command == "report":
-        return report_main(args, subparser)
-    if args.command == "surface":
-        return surface_main(args, subparser)
-    return compare_ik_main(args, subparser)
+    return args._main(args, args._parser)
 
 
 def run_main(args, parser):
     """``approxik run``: an experiment on this machine (router and workers started for it)."""
     from protocol.cli import install_stop_handlers
+
+    if args.workers < 0:
+        parser.error(f"--workers must be >= 0, got {args.workers}")
 
     from .launcher import run_embedded
     from .options import prepare, serve_and_finish
@@ -141,7 +177,6 @@ def report_main(args, parser):
     """``approxik report``: the learning-curve figure and the Markdown table of an output folder (or of several)."""
     from approxik.analysis import report, study_report
 
-    from .options import fail
 
     try:
         if len(args.output_dir) == 1:
@@ -152,7 +187,7 @@ def report_main(args, parser):
         return fail(parser, exc)
     print(text)
     print(f"wrote {png}, {svg}, {md}")
-    return EXIT_OK
+    return ExitCode.OK
 
 
 def _coordinator(cfg, out, job=None, progress=True, record=False):
@@ -188,7 +223,6 @@ def surface_main(args, parser):
     from .experiment import ExperimentConfig
     from .folder import OutputFolderError
     from .journal import atomic_write
-    from .options import fail
     from .recording import write_surface
     from .sweep import Sweep, SweepConfig, parse_offsets
 
@@ -212,7 +246,7 @@ def surface_main(args, parser):
     except (ValueError, OutputFolderError, OSError) as exc:
         return fail(parser, exc)
     if not _run(learn, args):
-        return EXIT_INTERRUPTED
+        return ExitCode.INTERRUPTED
     base = {s: learn.experiment.runs[(s, args.run)].best_weights.tolist() for s in spaces}
     try:
         sweep_cfg = SweepConfig(problem=args.problem, spaces=spaces, weight_index=args.weight_index,
@@ -224,7 +258,7 @@ def surface_main(args, parser):
     except (ValueError, OutputFolderError, OSError) as exc:
         return fail(parser, exc)
     if not _run(coord, args):
-        return EXIT_INTERRUPTED
+        return ExitCode.INTERRUPTED
     rewards = {s: np.array(sweep.runs[(s, 0)].rewards) for s in spaces}
     # the numbers first: a figure that cannot be drawn loses nothing
     import io
@@ -240,7 +274,7 @@ def surface_main(args, parser):
         print(f"{s:17s} reward at offset 0: {r[np.argmin(np.abs(offsets))]:.4g}, range {r.min():.4g} .. "
               f"{r.max():.4g}, mean |second difference| {rough:.3g}")
     print(f"wrote {os.path.join(out, 'surface.npz')}, {png}, {svg}, {os.path.join(out, 'surface.rrd')}")
-    return EXIT_OK
+    return ExitCode.OK
 
 
 def compare_ik_main(args, parser):
@@ -251,7 +285,6 @@ def compare_ik_main(args, parser):
     from approxik.ik_comparison import compare_ik
     from approxik.trajectories import trajectory
 
-    from .options import fail
 
     path = args.out or os.path.join("out", f"compare-ik-{args.trajectory}.png")
     try:
@@ -275,7 +308,7 @@ def compare_ik_main(args, parser):
         print(f"| {label} | {r['position_error'].mean():.4f} | {r['position_error'].max():.4f} | "
               f"{r['rotation_error'].mean():.4f} | {100 * r['failed'].mean():.0f} % | {step:.3f} |")
     print(f"wrote {png}, {svg}")
-    return EXIT_OK
+    return ExitCode.OK
 
 
 if __name__ == "__main__":

@@ -26,24 +26,36 @@ from .options import (
     serve_and_finish,
 )
 
-__all__ = ["build_parser", "main"]
+__all__ = ["add_arguments", "build_parser", "main", "run"]
+
+
+DESCRIPTION = "Run an experiment whose rollouts are done by approxik-worker processes connected to a router."
 
 
 def build_parser():
     """The command line of ``approxik-coordinator``."""
-    parser = CommandParser(prog="approxik-coordinator", usage=USAGE,
-                           description="Run an experiment whose rollouts are done by approxik-worker processes "
-                                       "connected to a router.",
+    parser = CommandParser(prog="approxik-coordinator", usage=USAGE, description=DESCRIPTION,
                            epilog=exit_codes_epilog(*EXPERIMENT_EXIT_CODES))
-    add_zenoh_arguments(parser, "client", "tcp/127.0.0.1:7447")
-    add_experiment_arguments(parser)
+    add_arguments(parser)
     return parser
 
 
+def add_arguments(parser):
+    """The options of ``approxik-coordinator`` (also those of ``approxik coordinator``)."""
+    add_zenoh_arguments(parser, "client", "tcp/127.0.0.1:7447")
+    add_experiment_arguments(parser)
+
+
 def main(argv=None):
-    """Run an experiment whose rollouts are done by ``approxik-worker`` processes connected to a router."""
+    """``approxik-coordinator``: run an experiment whose rollouts are done by ``approxik-worker`` processes
+    connected to a router.
+    """
     parser = build_parser()
-    args = parser.parse_args(argv)
+    return run(parser.parse_args(argv), parser)
+
+
+def run(args, parser):
+    """Run the experiment of the parsed ``args`` of ``parser``; returns the exit code."""
     try:
         keys = Keys(args.namespace)
     except ValueError as exc:

@@ -15,7 +15,7 @@ import sys
 
 from approxik import SPACES
 from approxik.problems import PROBLEMS, definition, warm_up
-from protocol.cli import ExitCode, add_log_argument, finite_float, setup_logging
+from protocol.cli import ExitCode, add_log_argument, fail, finite_float, setup_logging
 
 from .cmaes import PRESETS
 from .experiment import ExperimentConfig
@@ -246,7 +246,3 @@ def serve_and_finish(parser, coord, serve):
     return finish(coord, status)
 
 
-def fail(parser, message):
-    """Print ``<prog>: error: message`` to stderr; returns the usage exit code."""
-    print(f"{parser.prog}: error: {message}", file=sys.stderr)
-    return EXIT_USAGE

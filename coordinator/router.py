@@ -9,23 +9,34 @@ from protocol.cli import (
     add_log_argument,
     add_zenoh_arguments,
     check_zenoh_arguments,
+    exit_codes_epilog,
     install_stop_handlers,
     setup_logging,
 )
 from protocol.session import open_session, session_endpoints
 
-__all__ = ["build_parser", "main"]
+__all__ = ["add_arguments", "build_parser", "main", "run"]
 
 #: Seconds a stopped router waits for its session to close before it exits anyway.
 CLOSE_S = 10.0
+DESCRIPTION = "Run a Zenoh router until SIGINT, SIGTERM or SIGHUP."
+
+
+#: What the router's exit codes mean.
+EXIT_CODES = {ExitCode.OK: "stopped by SIGINT, SIGTERM or SIGHUP", ExitCode.ERROR: "cannot listen (e.g. the port is "
+              "taken)", ExitCode.USAGE: "bad input, named in one line on stderr"}
 
 
 def build_parser():
     """The command line of ``approxik-router``."""
-    parser = CommandParser(prog="approxik-router", description=main.__doc__,
-                           epilog="exit codes:\n  0   stopped by SIGINT, SIGTERM or SIGHUP\n"
-                                  "  1   cannot listen (e.g. the port is taken)\n"
-                                  "  2   bad input, named in one line on stderr")
+    parser = CommandParser(prog="approxik-router", description=DESCRIPTION,
+                           epilog=exit_codes_epilog(*EXIT_CODES, meanings=EXIT_CODES))
+    add_arguments(parser)
+    return parser
+
+
+def add_arguments(parser):
+    """The options of ``approxik-router`` (also those of ``approxik router``)."""
     # loopback unless told otherwise: a router that other machines can reach is a decision (see "Securing a
     # cluster" in the README)
     add_zenoh_arguments(parser, "router", "tcp/127.0.0.1:7447")
@@ -34,13 +45,16 @@ def build_parser():
                              "in which the clients of every router reach each other (one router per machine or "
                              "site)")
     add_log_argument(parser)
-    return parser
 
 
 def main(argv=None):
-    """Run a Zenoh router until SIGINT/SIGTERM."""
+    """``approxik-router``: run a Zenoh router until SIGINT, SIGTERM or SIGHUP."""
     parser = build_parser()
-    args = parser.parse_args(argv)
+    return run(parser.parse_args(argv), parser)
+
+
+def run(args, parser):
+    """Run a Zenoh router with the parsed ``args`` of ``parser`` until a stop signal; returns the exit code."""
     setup_logging(parser, args.log_level)
     check_zenoh_arguments(parser, args, "router")
     stop = threading.Event()

@@ -11,6 +11,7 @@ import math
 import os
 import re
 import signal
+import sys
 import threading
 from enum import IntEnum
 
@@ -24,6 +25,7 @@ __all__ = [
     "check_endpoint",
     "check_zenoh_arguments",
     "exit_codes_epilog",
+    "fail",
     "finite_float",
     "install_stop_handlers",
     "setup_logging",
@@ -51,29 +53,59 @@ class ExitCode(IntEnum):
     INTERRUPTED = 130
 
 
-def exit_codes_epilog(*codes):
-    """An ``--help`` epilog listing ``codes`` (ExitCode members) with what each means."""
+def exit_codes_epilog(*codes, meanings=None):
+    """An ``--help`` epilog listing ``codes`` (ExitCode members) with what each means (``meanings``: the command's
+    own words for some of them).
+    """
     text = {ExitCode.OK: "done",
             ExitCode.ERROR: "a disk error, a failed engine process or a router that cannot listen (a message says "
                             "which)",
             ExitCode.USAGE: "bad input, named in one line on stderr; nothing is written",
             ExitCode.FAILED_EPISODES: "done, but some episodes failed every attempt (listed in summary.json)",
-            ExitCode.INTERRUPTED: "stopped by SIGINT, SIGTERM or SIGHUP; what was done is written"}
+            ExitCode.INTERRUPTED: "stopped by SIGINT, SIGTERM or SIGHUP; what was done is written",
+            **(meanings or {})}
     return "exit codes:\n" + "\n".join(f"  {int(c):<4d}{text[c]}" for c in codes)
 
 
 class CommandParser(argparse.ArgumentParser):
     """An ``argparse.ArgumentParser`` whose errors are one line, ``<prog>: error: <message> (see <prog> --help)``,
     and exit with :attr:`ExitCode.USAGE`; the epilog keeps its line breaks.
+
+    ``add_argument(..., dash_value=True)`` declares an option whose value may start with "-" without being a
+    number (``--offsets -3000:3000:101``), which argparse would otherwise read as an unknown option.
     """
 
     def __init__(self, *args, **kwargs):
         kwargs.setdefault("formatter_class", argparse.RawDescriptionHelpFormatter)
         super().__init__(*args, **kwargs)
+        self._dash_values = set()
+
+    def add_argument(self, *args, dash_value=False, **kwargs):
+        """``argparse.ArgumentParser.add_argument``, plus ``dash_value`` (see the class)."""
+        action = super().add_argument(*args, **kwargs)
+        if dash_value:
+            self._dash_values.update(action.option_strings)
+        return action
+
+    def parse_known_args(self, args=None, namespace=None):
+        """Parse like argparse, reading ``OPTION -VALUE`` of a ``dash_value`` option as ``OPTION=-VALUE``."""
+        given, args = list(sys.argv[1:] if args is None else args), []
+        while given:
+            arg = given.pop(0)
+            if arg in self._dash_values and given and given[0].startswith("-"):
+                arg = f"{arg}={given.pop(0)}"
+            args.append(arg)
+        return super().parse_known_args(args, namespace)
 
     def error(self, message):
         """Print ``message`` in one line and exit with :attr:`ExitCode.USAGE`."""
         self.exit(ExitCode.USAGE, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def fail(parser, message):
+    """Print ``<prog>: error: message`` to stderr; returns :attr:`ExitCode.USAGE`."""
+    print(f"{parser.prog}: error: {message}", file=sys.stderr)
+    return ExitCode.USAGE
 
 
 def finite_float(text):

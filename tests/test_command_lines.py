@@ -59,6 +59,26 @@ def test_every_command_lists_its_exit_codes(make):
     assert "exit codes:" in text and "  0 " in text and "  2 " in text
 
 
+def test_an_option_may_take_a_value_that_starts_with_a_dash():
+    args = cli.build_parser("surface").parse_args(["surface", "--problem", "viapoint", "--offsets", "-10:10:5",
+                                                   "--run", "1"])
+    assert args.offsets == "-10:10:5" and args.run == 1
+    with pytest.raises(SystemExit):  # an option without dash_value keeps argparse's rule
+        cli.build_parser("surface").parse_args(["surface", "--problem", "viapoint", "--episodes", "-1:2"])
+
+
+@pytest.mark.parametrize("command,module", [("coordinator", coordinator_main), ("router", router)])
+def test_the_service_commands_of_approxik_are_the_console_scripts(command, module):
+    # `approxik coordinator ...` parses with the same options as `approxik-coordinator ...` and runs the same code
+    extra = ["--problem", "viapoint"] if command == "coordinator" else []
+    sub = cli.build_parser(command).parse_args([command, *extra])
+    own = module.build_parser()
+    assert sub._main.__name__ == f"_{command}_main"
+    assert ({a.dest for a in sub._parser._actions} == {a.dest for a in own._actions})
+    assert {o for a in sub._parser._actions for o in a.option_strings} == {
+        o for a in own._actions for o in a.option_strings}
+
+
 def test_run_help_lists_problems_spaces_and_exit_codes():
     sub = cli.build_parser("run").parse_args(["run", "--problem", "viapoint"])._parser
     text = sub.format_help()

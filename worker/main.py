@@ -46,6 +46,7 @@ from protocol.cli import (
     add_log_argument,
     add_zenoh_arguments,
     check_zenoh_arguments,
+    exit_codes_epilog,
     install_stop_handlers,
     setup_logging,
 )
@@ -373,13 +374,17 @@ class Worker:
                      100.0 * max(0.0, cpu - self.rollout_cpu) / cpu if cpu > 0 else 0.0)
 
 
+#: What the worker's exit codes mean.
+EXIT_CODES = {ExitCode.OK: "stopped by a signal after serving (a clean shutdown)",
+              ExitCode.USAGE: "bad input, named in one line on stderr",
+              ExitCode.INTERRUPTED: "stopped by a signal before a router was reached"}
+
+
 def build_parser():
     """The command line of ``approxik-worker``."""
     parser = CommandParser(prog="approxik-worker", description="Serve rollouts for a coordinator until SIGINT, "
                                                                "SIGTERM or SIGHUP.",
-                           epilog="exit codes:\n  0   stopped by a signal after serving (a clean shutdown)\n"
-                                  "  2   bad input, named in one line on stderr\n"
-                                  "  130 stopped by a signal before a router was reached")
+                           epilog=exit_codes_epilog(*EXIT_CODES, meanings=EXIT_CODES))
     add_zenoh_arguments(parser, "client", "tcp/127.0.0.1:7447",
                         namespace_help="namespace(s) to serve, comma-separated (a study's experiments, one coordinator "
                                        "each: asked for work in turn; default: $APPROXIK_NAMESPACE or default)")
