@@ -238,3 +238,24 @@ def test_stop_signals_never_deadlock_the_process_they_stop():
                          text=True, timeout=120)
     assert res.returncode == 0, res.stderr
     assert res.stdout.strip() == "stopped"
+
+
+def test_the_science_commands_load_no_service_module(tmp_path):
+    # `approxik report` and `approxik compare-ik` need neither Zenoh nor the coordinator's service
+    import subprocess
+    import sys
+
+    from conftest import ROOT, _env
+
+    code = ("import sys, contextlib, io\n"
+            "from coordinator import cli\n"
+            "with contextlib.redirect_stderr(io.StringIO()):\n"
+            f"    assert cli.main(['report', {str(tmp_path / 'nothing')!r}]) == 2\n"
+            f"    assert cli.main(['compare-ik', '--out', {str(tmp_path / 'no' / 'x.png')!r}]) in (0, 2)\n"
+            "print(sorted(m for m in ('zenoh', 'coordinator.service', 'coordinator.server', 'coordinator.options')"
+            " if m in sys.modules))\n")
+    (tmp_path / "no").write_text("a file where compare-ik wants a folder")
+    res = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=_env(), capture_output=True, text=True,
+                         timeout=300)
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.strip() == "[]", res.stdout
