@@ -601,14 +601,58 @@ def _projected_gradient_norm(x, g, lo, hi):
     return worst
 
 
+class SolverWorkspace(NamedTuple):
+    """The scratch arrays of :func:`minimize` for an n-joint chain with a history of m = :data:`HISTORY` pairs
+    (allocated once by :func:`solver_workspace`, reused for every solve).
+
+    Attributes
+    ----------
+    objective : tuple
+        The scratch arrays of :func:`objective` (:func:`workspace`).
+    S, Y : array, shape (n, m)
+        The correction pairs: steps and gradient changes.
+    W : array, shape (n, 2 m)
+        [Y, theta S], the limited-memory matrix's columns.
+    M, MM, scratch, N : array, shape (2 m, 2 m)
+        The middle matrix, its factorisation and the Cauchy point's and subspace minimisation's scratch.
+    vecs : array, shape (7, 2 m)
+        Vectors of length 2 m: c, p, M c, M p, W^T b, M W^T b, v.
+    nvec : array, shape (12, n)
+        Vectors of length n, in this order: x_old, g_old, xc (the Cauchy point), t, d, rr, du, sm, g (the
+        gradient), step, xt and gt (the line search's trial point and its gradient).
+    order, free : int array, shape (n,)
+        Breakpoint order and free variables.
+    pivots : int array, shape (2 m,)
+        LU pivots.
+    column : array, shape (2 m,)
+        One column of the middle matrix.
+    """
+
+    objective: tuple
+    S: np.ndarray
+    Y: np.ndarray
+    W: np.ndarray
+    M: np.ndarray
+    MM: np.ndarray
+    scratch: np.ndarray
+    N: np.ndarray
+    vecs: np.ndarray
+    nvec: np.ndarray
+    order: np.ndarray
+    free: np.ndarray
+    pivots: np.ndarray
+    column: np.ndarray
+
+
 @njit(cache=True, error_model="numpy")
 def solver_workspace(n):
-    """All scratch arrays of :func:`minimize` for an n-joint chain (allocate once, reuse for every solve)."""
+    """A :class:`SolverWorkspace` for an n-joint chain (allocate once, reuse for every solve)."""
     m = HISTORY
-    return (workspace(n), np.zeros((n, m)), np.zeros((n, m)), np.zeros((n, 2 * m)), np.zeros((2 * m, 2 * m)),
-            np.zeros((2 * m, 2 * m)), np.zeros((2 * m, 2 * m)), np.zeros((2 * m, 2 * m)), np.zeros((7, 2 * m)),
-            np.zeros((12, n)), np.zeros(n, dtype=np.int64), np.zeros(n, dtype=np.int64),
-            np.zeros(2 * m, dtype=np.int64), np.zeros(2 * m))
+    return SolverWorkspace(workspace(n), np.zeros((n, m)), np.zeros((n, m)), np.zeros((n, 2 * m)),
+                           np.zeros((2 * m, 2 * m)), np.zeros((2 * m, 2 * m)), np.zeros((2 * m, 2 * m)),
+                           np.zeros((2 * m, 2 * m)), np.zeros((7, 2 * m)), np.zeros((12, n)),
+                           np.zeros(n, dtype=np.int64), np.zeros(n, dtype=np.int64), np.zeros(2 * m, dtype=np.int64),
+                           np.zeros(2 * m))
 
 
 @njit(cache=True, error_model="numpy")
@@ -620,7 +664,7 @@ def minimize(x, lo, hi, Rd, pd, chain, lb, lw):
     sw, max_iter, central = lb
     n = x.shape[0]
     m = HISTORY
-    ws, S, Y, W, M, MM, scratch, N, vecs, nvec, order, free, piv, col = lw
+    ws, S, Y, W, M, MM, scratch, N, vecs, nvec, order, free, piv, col = lw  # a SolverWorkspace
     g = nvec[8]
     f = objective(x, Rd, pd, sw, chain, central, g, ws)
     x_old, g_old, xc, t, d, rr, du, sm = nvec[0], nvec[1], nvec[2], nvec[3], nvec[4], nvec[5], nvec[6], nvec[7]

@@ -35,7 +35,7 @@ from ._dmp_kernels import ALPHA, BETA, SUB_STEPS, DMPTables, position_step, quat
 from ._validation import check_pose, check_positive, check_vector, check_weights
 from .rotations import quaternion_log, quaternion_multiply
 
-__all__ = ["ALPHA", "BETA", "DMP", "N_FEATURES", "CartesianDMP", "DMPConstants", "dmp_constants"]
+__all__ = ["ALPHA", "BETA", "DMP", "N_FEATURES", "CartesianDMP", "DMPConstants", "WeightedPrimitive", "dmp_constants"]
 
 #: RBFs per dimension of the reference experiments.
 N_FEATURES = 50
@@ -135,7 +135,33 @@ def dmp_constants(execution_time, dt, n_features=N_FEATURES):
     return _CONSTANTS[key]
 
 
-class DMP:
+class WeightedPrimitive:
+    """What every DMP of this module shares: the forcing-term weights and the step schedule.
+
+    A subclass sets ``constants`` (:class:`DMPConstants`), ``weight_dims`` (the rows of the weight matrix) and
+    ``weights`` (flat, row-major, ``weight_dims * n_features``) and defines ``reset`` and ``step``.
+    """
+
+    constants: DMPConstants
+    weight_dims: int
+    weights: np.ndarray
+    _n_steps: int
+
+    @property
+    def n_weights(self):
+        """Number of weights (weight_dims * n_features)."""
+        return self.weights.size
+
+    def set_weights(self, weights):
+        """Set the flat weight vector (row-major: ``weight_dims`` blocks of n_features RBF weights)."""
+        self.weights = check_weights(weights, self.weight_dims, self.constants.n_features).ravel().copy()
+
+    def can_step(self):
+        """True until the episode's n_phases outputs have been produced."""
+        return self._n_steps < self.constants.n_phases
+
+
+class DMP(WeightedPrimitive):
     """Position DMP for n_dims dimensions (joint space, or the translation of a Cartesian DMP).
 
     Parameters
@@ -158,21 +184,12 @@ class DMP:
     """
 
     def __init__(self, n_dims, execution_time=1.0, dt=0.01, n_features=N_FEATURES):
-        self.n_dims = int(n_dims)
+        self.n_dims = self.weight_dims = int(n_dims)
         self.constants = dmp_constants(execution_time, dt, n_features)
         self.weights = np.zeros(self.n_dims * self.constants.n_features)
         self.start = None
         self.goal = np.zeros(self.n_dims)
         self.reset()
-
-    @property
-    def n_weights(self):
-        """Number of weights (n_dims * n_features)."""
-        return self.weights.size
-
-    def set_weights(self, weights):
-        """Set the flat, dimension-major weight vector."""
-        self.weights = check_weights(weights, self.n_dims, self.constants.n_features).ravel().copy()
 
     def configure(self, start=None, goal=None):
         """Set the start (None: the first measured position) and the goal."""
@@ -186,10 +203,6 @@ class DMP:
         self._n_steps = 0
         self._z = np.zeros(self.n_dims)
         self._y0 = None
-
-    def can_step(self):
-        """True until the episode's n_phases outputs have been produced."""
-        return self._n_steps < self.constants.n_phases
 
     def step(self, y):
         """Advance one step from the measured position ``y`` (n_dims,) and return the desired position."""
@@ -278,12 +291,14 @@ def _weight_response(c):
     return _RESPONSES[key]
 
 
-class CartesianDMP:
+class CartesianDMP(WeightedPrimitive):
     """Cartesian DMP: a 3-D position DMP and a quaternion DMP sharing one phase.
 
     Poses are (x, y, z, qw, qx, qy, qz). The weight vector has 6 * n_features entries: x, y, z, then the three
     rotation dimensions, each block of n_features RBFs.
     """
+
+    weight_dims = 6
 
     def __init__(self, execution_time=1.0, dt=0.01, n_features=N_FEATURES):
         self.constants = dmp_constants(execution_time, dt, n_features)
@@ -291,15 +306,6 @@ class CartesianDMP:
         self.start = np.array([0, 0, 0, 1.0, 0, 0, 0])
         self.goal = np.array([0, 0, 0, 1.0, 0, 0, 0])
         self.reset()
-
-    @property
-    def n_weights(self):
-        """Number of weights (6 * n_features)."""
-        return self.weights.size
-
-    def set_weights(self, weights):
-        """Set the flat weight vector (position block, then rotation block)."""
-        self.weights = check_weights(weights, 6, self.constants.n_features).ravel().copy()
 
     def configure(self, start=None, goal=None):
         """Set start and goal poses (x, y, z, qw, qx, qy, qz); quaternions are normalised."""
@@ -313,10 +319,6 @@ class CartesianDMP:
         self._n_steps = 0
         self._z = np.zeros(3)
         self._eta = np.zeros(3)
-
-    def can_step(self):
-        """True until the episode's n_phases outputs have been produced."""
-        return self._n_steps < self.constants.n_phases
 
     def step(self, pose):
         """Advance one step from the measured pose (7,) and return the desired pose."""

@@ -13,6 +13,7 @@ truncated-SVD pseudo-inverse and joint clamping); it reports failure and leaves 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import ClassVar, NamedTuple, Protocol
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -23,12 +24,135 @@ from ._lbfgsb import LBFGSBSettings
 from ._validation import check_pose, check_positive, check_vector
 from .rotations import matrix_from_quaternion
 
-__all__ = ["METHODS", "ApproximateIK", "ExactIK", "IKResult"]
+__all__ = ["LBFGSB", "LM", "METHODS", "ApproximateIK", "EpisodeSolver", "ExactIK", "IKResult", "IKSolver",
+           "ScipyLBFGSB"]
 
-#: Methods of the approximate IK.
-METHODS = ("lm", "lbfgsb", "scipy")
 #: Iteration cap of the reference's approximate IK (``maxiter`` of its L-BFGS-B).
 REFERENCE_MAX_ITER = 100000
+
+
+def _check_max_iter(max_iter):
+    if isinstance(max_iter, bool) or int(max_iter) != max_iter or max_iter < 1:
+        raise ValueError(f"Expected max_iter as an integer >= 1, got {max_iter!r}")
+    return int(max_iter)
+
+
+@dataclass(frozen=True)
+class LM:
+    """The approximate IK's damped least squares / Levenberg-Marquardt (compiled), with an active set for the
+    joint limits: the precise closest pose, to the solver's ``position_tolerance`` / ``rotation_tolerance``.
+
+    Attributes
+    ----------
+    max_iter : int (default: 100)
+        Iterations per start.
+    """
+
+    max_iter: int = 100
+    name: ClassVar[str] = "lm"
+
+    def __post_init__(self):
+        object.__setattr__(self, "max_iter", _check_max_iter(self.max_iter))
+
+
+@dataclass(frozen=True)
+class LBFGSB:
+    """The reference experiments' optimiser (cppoptlib's bounded L-BFGS-B, compiled, see
+    :mod:`approxik._lbfgsb`): stops on the weighted objective (projected gradient < 1e-4, decrease < 1e-8), so with
+    a small ``rotation_weight`` it leaves some orientation error and moves the joints less; the seed and the result
+    are clipped into the limits and a start where it does not move is retried with the target shifted by 1 mm, as
+    in the reference. The IK of the ``cartesian-approx`` policy space.
+
+    Attributes
+    ----------
+    max_iter : int (default: the reference's 100000)
+        Iteration cap per start (its stopping rules end a solve after tens).
+    gradient : {"analytic", "central"} (default: "analytic")
+        Gradient of d(q): analytic (one FK + Jacobian per evaluation) or the reference's central differences
+        (h = 2.2204e-6, 2 n FK per evaluation; isotropic rotation weights only). Both give the same solutions to
+        about 1e-9 rad; analytic is 2-4 times faster.
+    """
+
+    max_iter: int = REFERENCE_MAX_ITER
+    gradient: str = "analytic"
+    name: ClassVar[str] = "lbfgsb"
+
+    def __post_init__(self):
+        object.__setattr__(self, "max_iter", _check_max_iter(self.max_iter))
+        if self.gradient not in ("analytic", "central"):
+            raise ValueError(f"Expected gradient 'analytic' or 'central', got {self.gradient!r}")
+
+
+@dataclass(frozen=True)
+class ScipyLBFGSB:
+    """scipy's L-BFGS-B on d(q) with the analytic gradient: another implementation of the reference's method (on
+    this package's compiled kinematics), the oracle of the tests. Not available inside the compiled episodes.
+
+    Attributes
+    ----------
+    max_iter : int (default: 100)
+        Iteration cap per start (times 10: scipy counts iterations differently).
+    gradient_tolerance, function_tolerance : float (default: 1e-4, 1e-8)
+        scipy's ``gtol`` and ``ftol``: the reference's two stopping rules.
+    """
+
+    max_iter: int = 100
+    gradient_tolerance: float = 1e-4
+    function_tolerance: float = 1e-8
+    name: ClassVar[str] = "scipy"
+
+    def __post_init__(self):
+        object.__setattr__(self, "max_iter", _check_max_iter(self.max_iter))
+        object.__setattr__(self, "gradient_tolerance", check_positive(self.gradient_tolerance,
+                                                                      "gradient_tolerance"))
+        object.__setattr__(self, "function_tolerance", check_positive(self.function_tolerance,
+                                                                      "function_tolerance"))
+
+
+#: The approximate IK's methods by name, each with its default settings.
+METHOD_SETTINGS = {cls.name: cls for cls in (LM, LBFGSB, ScipyLBFGSB)}
+#: Names of the approximate IK's methods.
+METHODS = tuple(METHOD_SETTINGS)
+
+
+class EpisodeSolver(NamedTuple):
+    """An IK as the compiled Cartesian episode takes it: the method (``IK_LM``, ``IK_LBFGSB`` or ``IK_EXACT``),
+    whether a command that does not reach its target is still executed (the solver's acceptance rule), and the
+    settings of each method (placeholders of the same types for the methods it does not use).
+    """
+
+    method: int
+    accept_unreached: bool
+    lm: LMSettings
+    lb: LBFGSBSettings
+    nr: NRSettings
+
+
+class IKSolver(Protocol):
+    """What the policies need of an IK: :class:`ApproximateIK` and :class:`ExactIK` are the two of this package.
+
+    Attributes
+    ----------
+    robot : approxik.robot.Robot
+    kind : {"approximate", "exact"}
+        The IK of a policy space it serves (:attr:`approxik.policies.PolicySpace.ik`).
+    accept_unreached : bool
+        The closed loop's acceptance rule: whether a result that does not reach its target is executed (the
+        approximate IK: yes, it is the closest reachable pose; the exact IK: no, the previous command holds).
+    """
+
+    robot: object
+    kind: str
+    accept_unreached: bool
+
+    def solve(self, pose: ArrayLike, q_seed: ArrayLike) -> IKResult:
+        """Joint angles for ``pose`` (7,) from ``q_seed`` (n_joints,)."""
+
+    def accepts(self, result: IKResult) -> bool:
+        """Whether the closed loop executes ``result`` (``accept_unreached`` or a reached target)."""
+
+    def episode_solver(self) -> EpisodeSolver:
+        """The solver with its acceptance rule as the compiled Cartesian episode takes it."""
 # placeholders of the compiled episode's solver tuple for the methods a solver does not use (same types)
 _UNUSED_LM = LMSettings(np.ones(6), 1e-5, 1e-5, 1)
 _UNUSED_LB = LBFGSBSettings(np.ones(6), 1, False)
@@ -104,23 +228,9 @@ class ApproximateIK:
         Per-axis weights replacing ``position_weight`` and ``rotation_weight``: x, y, z position error in base
         axes and the rotation error about the x, y, z axes of the *target* frame. A zero weight leaves that axis
         free (for example rotation about the tool axis of a symmetric tool).
-    method : {"lm", "lbfgsb", "scipy"}, optional (default: "lm")
-        "lm": damped least squares / Levenberg-Marquardt with an active set for the joint limits (compiled): the
-        precise closest pose (to ``position_tolerance`` / ``rotation_tolerance``).
-        "lbfgsb": the reference experiments' optimiser (cppoptlib's bounded L-BFGS-B, compiled, see
-        :mod:`approxik._lbfgsb`): stops on the weighted objective (projected gradient < 1e-4, decrease < 1e-8), so
-        with a small ``rotation_weight`` it leaves some orientation error and moves the joints less; the seed and
-        the result are clipped into the limits and a start where the solver does not move is retried with the
-        target shifted by 1 mm, as in the reference. This is the IK of the ``cartesian-approx`` policy space.
-        "scipy": scipy's L-BFGS-B on d(q) with the analytic gradient and the same two stopping rules
-        (``gradient_tolerance``, ``function_tolerance``); another implementation of the same method, used as an
-        oracle in tests.
-    max_iter : int, optional
-        Iteration cap per start (default: 100 for "lm" and "scipy", the reference's 100000 for "lbfgsb").
-    gradient : {"analytic", "central"}, optional (default: "analytic")
-        Gradient of d(q) for ``method="lbfgsb"``: analytic (one FK + Jacobian per evaluation) or the reference's
-        central differences (h = 2.2204e-6, 2 n FK per evaluation; isotropic weights only). Both give the same
-        solutions to about 1e-9 rad; analytic is 2-4 times faster.
+    method : {"lm", "lbfgsb", "scipy"} or LM, LBFGSB, ScipyLBFGSB, optional (default: "lm")
+        The optimiser, by name (with its default settings) or as its settings: :class:`LM` (precise),
+        :class:`LBFGSB` (the reference's, the IK of ``cartesian-approx``) or :class:`ScipyLBFGSB` (an oracle).
     position_tolerance : float, optional (default: 1e-5)
         Per-component position tolerance [m] at which a target counts as reached (LM stops there).
     rotation_tolerance : float, optional (default: 1e-5)
@@ -134,12 +244,12 @@ class ApproximateIK:
         makes the arm jump); use a few for cold starts.
     seed : int, optional (default: 0)
         Seed of the restart configurations. The solver stays deterministic: the same call gives the same result.
-    gradient_tolerance, function_tolerance : float, optional (default: 1e-4, 1e-8)
-        Stopping rules of ``method="scipy"``.
     """
 
     #: The IK of a policy space it serves (:attr:`approxik.policies.PolicySpace.ik`).
     kind = "approximate"
+    #: Every result is executed: it is the closest reachable pose.
+    accept_unreached = True
 
     def __init__(
         self,
@@ -148,15 +258,11 @@ class ApproximateIK:
         rotation_weight=0.001,
         dof_weights=None,
         method="lm",
-        max_iter=None,
         position_tolerance=1e-5,
         rotation_tolerance=1e-5,
         max_step=None,
         restarts=0,
         seed=0,
-        gradient_tolerance=1e-4,
-        function_tolerance=1e-8,
-        gradient="analytic",
     ):
         self.robot = robot
         if dof_weights is None:
@@ -169,23 +275,24 @@ class ApproximateIK:
                 raise ValueError(f"Expected non-negative dof_weights, got {weights}")
         if not np.any(weights > 0):
             raise ValueError("Expected at least one positive weight; all position and rotation weights are zero")
-        if method not in METHODS:
-            raise ValueError(f"Expected method in {METHODS}, got {method!r}")
-        if gradient not in ("analytic", "central"):
-            raise ValueError(f"Expected gradient 'analytic' or 'central', got {gradient!r}")
-        if gradient == "central" and not (weights[3] == weights[4] == weights[5]):
+        if isinstance(method, str):
+            if method not in METHOD_SETTINGS:
+                raise ValueError(f"Expected method in {METHODS}, got {method!r}")
+            method = METHOD_SETTINGS[method]()
+        elif not isinstance(method, tuple(METHOD_SETTINGS.values())):
+            raise ValueError(f"Expected method as one of {METHODS} or LM, LBFGSB, ScipyLBFGSB settings, got "
+                             f"{method!r}")
+        central = isinstance(method, LBFGSB) and method.gradient == "central"
+        if central and not (weights[3] == weights[4] == weights[5]):
             raise ValueError("gradient='central' needs one rotation weight for all axes (the reference's metric)")
-        self.gradient = gradient
+        #: The method's settings (:class:`LM`, :class:`LBFGSB` or :class:`ScipyLBFGSB`).
+        self.settings = method
         self.weights = weights
         self.position_weight = float(weights[0]) if dof_weights is None else None
         self.rotation_weight = float(weights[3]) if dof_weights is None else None
         self._sw = np.sqrt(weights)
-        self.method = method
-        if max_iter is None:
-            max_iter = REFERENCE_MAX_ITER if method == "lbfgsb" else 100
-        self.max_iter = int(max_iter)
-        if self.max_iter < 1:
-            raise ValueError(f"Expected max_iter >= 1, got {max_iter!r}")
+        self.method = method.name
+        self.max_iter = method.max_iter
         self.position_tolerance = check_positive(position_tolerance, "position_tolerance")
         self.rotation_tolerance = check_positive(rotation_tolerance, "rotation_tolerance")
         self.max_step = None if max_step is None else check_positive(max_step, "max_step")
@@ -193,26 +300,23 @@ class ApproximateIK:
         if int(restarts) < 0:
             raise ValueError(f"Expected restarts >= 0, got {restarts!r}")
         self.restarts = int(restarts)
-        self.gradient_tolerance = check_positive(gradient_tolerance, "gradient_tolerance")
-        self.function_tolerance = check_positive(function_tolerance, "function_tolerance")
         rng = np.random.default_rng(seed)
         seeds = [0.5 * (robot.lower + robot.upper)]
         seeds += list(rng.uniform(robot.lower, robot.upper, size=(max(self.restarts - 1, 0), robot.n_joints)))
         self._seeds = np.ascontiguousarray(np.array(seeds)[: self.restarts].reshape(self.restarts, robot.n_joints))
         self._lm = LMSettings(self._sw, self.position_tolerance, self.rotation_tolerance, self.max_iter)
-        self._lb = LBFGSBSettings(self._sw, self.max_iter, self.gradient == "central")
+        self._lb = LBFGSBSettings(self._sw, self.max_iter, central)
 
     def accepts(self, result: IKResult) -> bool:
-        """The closed loop's acceptance rule of this solver: every result (it is the closest reachable pose)."""
-        return True
+        """The closed loop's acceptance rule of this solver (see :attr:`IKSolver.accept_unreached`)."""
+        return self.accept_unreached or bool(result.success)
 
-    def episode_solver(self):
-        """The solver as the compiled Cartesian episode takes it: (method, LM settings, L-BFGS-B settings,
-        Newton settings).
-        """
+    def episode_solver(self) -> EpisodeSolver:
+        """The solver as the compiled Cartesian episode takes it (see :class:`EpisodeSolver`)."""
         if self.method == "scipy":
             raise ValueError("The compiled episode has no scipy IK; use approxik.oracle.run_cartesian_episode")
-        return (IK_LM if self.method == "lm" else IK_LBFGSB, self._lm, self._lb, _UNUSED_NR)
+        return EpisodeSolver(IK_LM if self.method == "lm" else IK_LBFGSB, self.accept_unreached, self._lm,
+                             self._lb, _UNUSED_NR)
 
     def _box(self, q):
         lo, hi = self.robot.lower, self.robot.upper
@@ -291,8 +395,8 @@ class ApproximateIK:
             res = minimize(
                 lambda x: _ik_kernels.weighted_distance(np.ascontiguousarray(x), *args),
                 start, jac=True, method="L-BFGS-B", bounds=list(zip(lo, hi)),
-                options={"maxcor": 10, "maxiter": self.max_iter * 10, "gtol": self.gradient_tolerance,
-                         "ftol": self.function_tolerance},
+                options={"maxcor": 10, "maxiter": self.max_iter * 10, "gtol": self.settings.gradient_tolerance,
+                         "ftol": self.settings.function_tolerance},
             )
             total += int(res.nit)
             q = np.clip(res.x, lo, hi)  # L-BFGS-B iterates are feasible; this only removes rounding dust
@@ -349,6 +453,8 @@ class ExactIK:
 
     #: The IK of a policy space it serves (:attr:`approxik.policies.PolicySpace.ik`).
     kind = "exact"
+    #: Only a reached target is executed; otherwise the previous command holds.
+    accept_unreached = False
 
     def __init__(self, robot, eps=1e-5, max_iter=150):
         self.robot = robot
@@ -359,12 +465,12 @@ class ExactIK:
         self._nr = NRSettings(self.eps, self.max_iter)
 
     def accepts(self, result: IKResult) -> bool:
-        """The closed loop's acceptance rule of this solver: only a reached target (``result.success``)."""
-        return bool(result.success)
+        """The closed loop's acceptance rule of this solver (see :attr:`IKSolver.accept_unreached`)."""
+        return self.accept_unreached or bool(result.success)
 
-    def episode_solver(self):
-        """The solver as the compiled Cartesian episode takes it (see :meth:`ApproximateIK.episode_solver`)."""
-        return (IK_EXACT, _UNUSED_LM, _UNUSED_LB, self._nr)
+    def episode_solver(self) -> EpisodeSolver:
+        """The solver as the compiled Cartesian episode takes it (see :class:`EpisodeSolver`)."""
+        return EpisodeSolver(IK_EXACT, self.accept_unreached, _UNUSED_LM, _UNUSED_LB, self._nr)
 
     def solve(self, pose: ArrayLike, q_seed: ArrayLike) -> IKResult:
         """Newton-Raphson from ``q_seed`` towards ``pose``.

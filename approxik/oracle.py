@@ -20,7 +20,7 @@ import numpy as np
 import pinocchio as pin
 
 from .dmp import ALPHA, BETA
-from .ik import IKResult
+from .ik import IKResult, ScipyLBFGSB
 from .policies import EpisodeTrace, apply_command
 
 __all__ = [
@@ -235,6 +235,8 @@ def run_cartesian_episode(robot, constants, weights, x0, goal, q_init, ik, clip=
     c = constants
     W = np.asarray(weights, dtype=np.float64).reshape(6, c.n_features)
     exact = ik.kind == "exact"
+    if not exact:  # scipy's stopping rules: the solver's own, else the reference's
+        rules = ik.settings if isinstance(ik.settings, ScipyLBFGSB) else ScipyLBFGSB(ik.max_iter)
     tr = EpisodeTrace.allocate(c.n_phases, robot.n_joints, 7)
     q = np.array(q_init, dtype=np.float64)
     x0, goal = np.asarray(x0, dtype=np.float64), np.asarray(goal, dtype=np.float64)
@@ -249,8 +251,8 @@ def run_cartesian_episode(robot, constants, weights, x0, goal, q_init, ik, clip=
         if exact:
             q_cmd, success = solve_exact(chain, desired, q, ik.eps, ik.max_iter)
         else:
-            q_cmd = solve_approximate(chain, desired, q, ik.weights, ik.max_iter, ik.gradient_tolerance,
-                                      ik.function_tolerance)
+            q_cmd = solve_approximate(chain, desired, q, ik.weights, ik.max_iter, rules.gradient_tolerance,
+                                      rules.function_tolerance)
             success = True
         achieved = chain.pose(q_cmd)
         dp = np.linalg.norm(achieved[:3] - desired[:3])

@@ -37,7 +37,7 @@ from ._lbfgsb import reference_ik, solver_workspace
 
 if TYPE_CHECKING:  # annotations only: ik imports this module's neighbours
     from .dmp import DMPConstants
-    from .ik import ApproximateIK, ExactIK
+    from .ik import IKSolver
     from .robot import Robot
 
 __all__ = [
@@ -191,12 +191,12 @@ def joint_episode(W, q_start, goal, chain, lower, upper, clip, tables, trace):
 
 @njit(cache=True)
 def cartesian_episode(W, x0, goal, q_init, chain, lower, upper, clip, solver, tables, trace):
-    """Cartesian episode (weights ``W`` (6, n_features)) through the IK described by ``solver`` (see
-    :meth:`approxik.ik.ApproximateIK.episode_solver`); fills the ``trace`` arrays.
+    """Cartesian episode (weights ``W`` (6, n_features)) through the IK described by ``solver`` (an
+    :class:`approxik.ik.EpisodeSolver`: method, acceptance rule, settings); fills the ``trace`` arrays.
     """
     Q, P, D, err_p, err_r, failed = trace
     activations, goal_basis, T, dt, n_steps = tables
-    kind, lm, lb, nr = solver
+    kind, accept_unreached, lm, lb, nr = solver
     n = q_init.shape[0]
     q = q_init.copy()
     z = np.zeros(3)
@@ -223,18 +223,19 @@ def cartesian_episode(W, x0, goal, q_init, chain, lower, upper, clip, solver, ta
             for k in range(3):
                 des[k] = y[k]
         pose_target(des, Rd, pd)
-        ok = True  # the approximate IK accepts every result: it returns its closest pose
         if kind == IK_LM:
             clamp(q, lower, upper, cmd)
             it, E, reached, err_p[t], err_r[t] = lm_solve(cmd, lower, upper, Rd, pd, chain, lm)
-        elif kind == IK_LBFGSB:
+        elif kind == IK_LBFGSB:  # the reference's solver reports no "reached": it serves accept_unreached solvers
             reference_ik(q, lower, upper, Rd, pd, chain, lb, cmd, lw)
             err_p[t], err_r[t] = pose_errors(cmd, Rd, pd, chain)
+            reached = True
         else:
             cmd[:] = q
-            it, ok = nr_solve(cmd, lower, upper, Rd, pd, chain, nr)  # the exact IK accepts a reached target
+            it, reached = nr_solve(cmd, lower, upper, Rd, pd, chain, nr)
             err_p[t], err_r[t] = pose_errors(cmd, Rd, pd, chain)
-        if apply_command(cmd, ok, lower, upper, clip, q):
+        # the solver's acceptance rule (IKSolver.accept_unreached): a refused command leaves the previous one
+        if apply_command(cmd, reached or accept_unreached, lower, upper, clip, q):
             forward_pose(q, chain, pose)  # the measurement of the next step
         else:
             failed[t] = True
@@ -281,7 +282,7 @@ def run_joint_episode(robot: Robot, constants: DMPConstants, weights: np.ndarray
 
 
 def run_cartesian_episode(robot: Robot, constants: DMPConstants, weights: np.ndarray, x0: np.ndarray,
-                          goal: np.ndarray, q_init: np.ndarray, ik: ApproximateIK | ExactIK,
+                          goal: np.ndarray, q_init: np.ndarray, ik: IKSolver,
                           clip: bool = True) -> EpisodeTrace:
     """Execute a Cartesian DMP episode through an IK.
 
@@ -294,7 +295,7 @@ def run_cartesian_episode(robot: Robot, constants: DMPConstants, weights: np.nda
         Start and goal poses of the DMP.
     q_init : array, shape (n_joints,)
         The robot's joints at reset [rad].
-    ik : ApproximateIK or ExactIK
+    ik : approxik.ik.IKSolver (ApproximateIK or ExactIK)
         The solver; its :meth:`episode_solver` gives the compiled loop its method and settings (``restarts`` and
         ``max_step`` are not used along the trajectory).
     clip : bool, optional (default: True)

@@ -20,6 +20,7 @@ import numpy as np
 
 import approxik
 from approxik import ApproximateIK, ExactIK
+from approxik.ik import ScipyLBFGSB
 from approxik.rotations import log_map, matrix_from_quaternion, quaternion_from_matrix
 from benchmarks._table import print_table
 
@@ -113,6 +114,7 @@ def main():
         args.targets, args.paths, args.unreachable = 20, 2, 5
 
     robot = approxik.iiwa14()
+    tight = ScipyLBFGSB(gradient_tolerance=1e-12, function_tolerance=1e-16)
     methods = {
         "approximate IK (LM)": (
             ApproximateIK(robot, 1.0, 1.0, restarts=20),
@@ -125,10 +127,9 @@ def main():
             ApproximateIK(robot, method="lbfgsb"),
         ),
         "approximate IK (scipy L-BFGS-B, tight)": (
-            ApproximateIK(robot, 1.0, 1.0, method="scipy", restarts=5, gradient_tolerance=1e-12,
-                          function_tolerance=1e-16),
-            ApproximateIK(robot, 1.0, 1.0, method="scipy", gradient_tolerance=1e-12, function_tolerance=1e-16),
-            ApproximateIK(robot, method="scipy", gradient_tolerance=1e-12, function_tolerance=1e-16),
+            ApproximateIK(robot, 1.0, 1.0, method=tight, restarts=5),
+            ApproximateIK(robot, 1.0, 1.0, method=tight),
+            ApproximateIK(robot, method=tight),
         ),
         "approximate IK (scipy L-BFGS-B, reference stopping)": (
             ApproximateIK(robot, 1.0, 1.0, method="scipy", restarts=5),

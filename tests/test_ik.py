@@ -6,6 +6,7 @@ from hypothesis import strategies as st
 
 import approxik
 from approxik import ApproximateIK, ExactIK, _ik_kernels
+from approxik.ik import LBFGSB, ScipyLBFGSB
 from approxik.rotations import matrix_from_quaternion
 
 # Also run with NUMBA_DISABLE_JIT=1 (make test-nojit): the kernels as plain Python.
@@ -53,8 +54,8 @@ def test_exact_ik_reports_failure_with_last_iterate():
 @pytest.mark.parametrize("method", ["lm", "lbfgsb", "scipy"])
 def test_reachable_targets_are_reached(method):
     rng = np.random.default_rng(0)
-    ik = ApproximateIK(ROBOT, 1.0, 1.0, method=method, restarts=10, gradient_tolerance=1e-10,
-                       function_tolerance=1e-16)
+    how = ScipyLBFGSB(gradient_tolerance=1e-10, function_tolerance=1e-16) if method == "scipy" else method
+    ik = ApproximateIK(ROBOT, 1.0, 1.0, method=how, restarts=10)
     for _ in range(20):
         q_goal = rng.uniform(ROBOT.lower, ROBOT.upper)
         target = ROBOT.forward(q_goal)
@@ -84,8 +85,8 @@ NO_JIT = bool(numba.config.DISABLE_JIT)
 def test_results_never_leave_the_joint_limits(q_target, q_seed, offset, method, max_step):
     target = ROBOT.forward(ROBOT.clip(q_target))
     target[:3] += offset  # often unreachable
-    max_iter = 1000 if NO_JIT and method == "lbfgsb" else None
-    ik = ApproximateIK(ROBOT, method=method, max_step=max_step, restarts=2, max_iter=max_iter)
+    how = LBFGSB(max_iter=1000) if NO_JIT and method == "lbfgsb" else method
+    ik = ApproximateIK(ROBOT, method=how, max_step=max_step, restarts=2)
     res = ik.solve(target, np.array(q_seed))
     assert np.all(res.q >= ROBOT.lower) and np.all(res.q <= ROBOT.upper)
     if max_step is not None:
@@ -261,6 +262,37 @@ def test_bad_inputs():
         ApproximateIK(ROBOT, rotation_weight=np.nan)
     with pytest.raises(ValueError, match="eps"):
         ExactIK(ROBOT, eps=0)
+    with pytest.raises(ValueError, match="max_iter"):
+        LBFGSB(max_iter=0)
+    with pytest.raises(ValueError, match="gradient"):
+        LBFGSB(gradient="forward")
+    with pytest.raises(ValueError, match="gradient_tolerance"):
+        ScipyLBFGSB(gradient_tolerance=-1.0)
+    with pytest.raises(ValueError, match="one rotation weight"):
+        ApproximateIK(ROBOT, dof_weights=[1, 1, 1, 1, 1, 0], method=LBFGSB(gradient="central"))
+    with pytest.raises(ValueError, match="method"):
+        ApproximateIK(ROBOT, method=ExactIK(ROBOT))
+
+
+def test_a_method_by_name_is_its_default_settings():
+    for name, settings_type in approxik.ik.METHOD_SETTINGS.items():
+        by_name, by_settings = ApproximateIK(ROBOT, method=name), ApproximateIK(ROBOT, method=settings_type())
+        assert by_name.settings == by_settings.settings and by_name.method == name
+        assert by_name.max_iter == settings_type().max_iter
+    target = ROBOT.forward(np.array([0.3, 0.4, -0.2, -1.1, 0.2, 0.7, 0.1]))
+    a = ApproximateIK(ROBOT, method="lbfgsb").solve(target, np.zeros(7))
+    b = ApproximateIK(ROBOT, method=LBFGSB()).solve(target, np.zeros(7))
+    np.testing.assert_array_equal(a.q, b.q)
+
+
+def test_the_solvers_declare_their_acceptance_rule_once():
+    # the Python rule (accepts) and the compiled episode's rule (episode_solver) come from accept_unreached
+    unreached = approxik.ik.IKResult(np.zeros(7), False, 0.1, 0.1, 5, 0.02)
+    for ik in (ApproximateIK(ROBOT, method="lm"), ApproximateIK(ROBOT, method="lbfgsb"), ExactIK(ROBOT)):
+        assert ik.accepts(unreached) is ik.accept_unreached
+        assert ik.episode_solver().accept_unreached is ik.accept_unreached
+        assert ik.accepts(approxik.ik.IKResult(np.zeros(7), True, 0.0, 0.0, 1, 0.0))
+    assert ApproximateIK(ROBOT).accept_unreached and not ExactIK(ROBOT).accept_unreached
 
 
 def test_non_unit_quaternion_is_normalised():

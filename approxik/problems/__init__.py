@@ -30,7 +30,7 @@ from numpy.typing import ArrayLike
 from .. import policies
 from .._validation import check_weights
 from ..dmp import DMPConstants, dmp_constants
-from ..ik import ApproximateIK, ExactIK
+from ..ik import LBFGSB, LM, ApproximateIK, ExactIK, ScipyLBFGSB
 from ._schema import Field, ProblemDefinition, Start, validate
 
 __all__ = ["PROBLEMS", "SPACES", "Field", "Problem", "ProblemDefinition", "Rollout", "Start", "check_problem",
@@ -147,12 +147,12 @@ class Problem:
         self.n_weights = self.policy_space.n_weights(self.robot.n_joints, self.constants.n_features)
         self.initial_sigma = float(spec["initial_sigma"])
         self.exact_ik = ExactIK(self.robot, spec["exact_eps"], spec["exact_max_iter"])
-        method = spec["approx_method"]
-        self.approx_ik = ApproximateIK(self.robot, spec["position_weight"], spec["rotation_weight"],
-                                       method=method,
-                                       max_iter=spec["lbfgsb_max_iter"] if method == "lbfgsb" else spec["ik_max_iter"],
+        method = {"lbfgsb": lambda: LBFGSB(spec["lbfgsb_max_iter"], spec["ik_gradient"]),
+                  "lm": lambda: LM(spec["ik_max_iter"]),
+                  "scipy": lambda: ScipyLBFGSB(spec["ik_max_iter"])}[spec["approx_method"]]()
+        self.approx_ik = ApproximateIK(self.robot, spec["position_weight"], spec["rotation_weight"], method=method,
                                        position_tolerance=spec["ik_tolerance"],
-                                       rotation_tolerance=spec["ik_tolerance"], gradient=spec["ik_gradient"])
+                                       rotation_tolerance=spec["ik_tolerance"])
         self.ik = {None: None, "approximate": self.approx_ik, "exact": self.exact_ik}[self.policy_space.ik]
         self.start: Start = self.definition.start(self)
         w = self.start.initial_weights
