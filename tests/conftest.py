@@ -63,10 +63,24 @@ def processes():
     stop(procs)
 
 
-def start_worker(endpoint, namespace, worker_id, procs):
-    p = spawn(["-m", "worker", "--connect", endpoint, "--namespace", namespace, "--id", worker_id])
+def start_worker(endpoint, namespace, worker_id, procs, fault=()):
+    """An ``approxik-worker`` process; with ``fault`` (options of ``tests/fault_worker.py``) one with that fault."""
+    args = ["--connect", endpoint, "--namespace", namespace, "--id", worker_id]
+    if fault:
+        p = spawn([os.path.join(ROOT, "tests", "fault_worker.py"), *fault, "--", *args])
+    else:
+        p = spawn(["-m", "worker", *args])
     procs.append(p)
     return p
+
+
+def stopped(proc):
+    """Whether ``proc`` is stopped (SIGSTOP: state T in /proc)."""
+    try:
+        with open(f"/proc/{proc.pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] in ("T", "t")
+    except FileNotFoundError:
+        return False
 
 
 def client_session(endpoint):

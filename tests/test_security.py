@@ -4,7 +4,7 @@ import threading
 
 import numpy as np
 import pytest
-from conftest import client_session, start_worker, wait_for
+from conftest import client_session, start_worker, stopped, wait_for
 from test_service import Served, rewards_in_process, table
 
 import protocol
@@ -49,12 +49,11 @@ def test_workers_ignore_a_fake_coordinator(tmp_path, router, processes):
     served = Served(cfg, tmp_path / "dist", router, "sec2", batch_size=4)  # many lease requests per generation
     with client_session(router) as probe:
         assert wait_for(lambda: bool(Server.live_coordinators(probe, keys)), timeout=60)
-    worker = start_worker(router, "sec2", "w0", processes)
-    assert wait_for(lambda: served.accepted > 0, timeout=120)
-    # the only worker is held while the impostor appears: the experiment (5 generations, each asked only when the
-    # previous one is complete) cannot end before the worker has asked for work again
-    worker.send_signal(signal.SIGSTOP)
-    assert served.status is None and served.accepted < 105
+    # the only worker stops itself after its first acknowledged batch, holding its next lease: the impostor appears
+    # while the experiment cannot end, on any machine
+    worker = start_worker(router, "sec2", "w0", processes, fault=["--freeze-after-acks", "1"])
+    assert wait_for(lambda: stopped(worker), timeout=180)
+    assert served.status is None and 0 < served.accepted < 105
     space = cfg.spaces[0]
     spec = served.coord.experiment.problems[space].spec
     poison = dict(spec, exact_max_iter=1000)

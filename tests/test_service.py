@@ -9,7 +9,7 @@ import threading
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
-from conftest import ROOT, client_session, spawn, start_worker, stop, wait_for, wait_for_workers
+from conftest import ROOT, client_session, spawn, start_worker, stop, stopped, wait_for, wait_for_workers
 
 import protocol
 from coordinator.experiment import ExperimentConfig
@@ -94,19 +94,20 @@ def test_two_workers_equal_in_process_and_the_reference(tmp_path, router, proces
 
 
 def test_killed_worker_frozen_worker_and_late_joiner(tmp_path, router, processes):
+    # each fault happens where the worker code says: after its first acknowledged batch w0 dies and after its second
+    # w1 freezes, both while evaluating a task of a lease they hold, so both leases are lost on any machine
     cfg = ExperimentConfig(problem="viapoint", spaces=["cartesian-exact"], runs=3, episodes=105)
     expected = rewards_in_process(cfg, tmp_path / "local")
-    w0 = start_worker(router, "t2", "w0", processes)
-    w1 = start_worker(router, "t2", "w1", processes)
+    w0 = start_worker(router, "t2", "w0", processes, fault=["--die-after-acks", "1"])
+    w1 = start_worker(router, "t2", "w1", processes, fault=["--freeze-after-acks", "2"])
+    wait_for_workers(router, "t2", ["w0", "w1"])
     # the strategies in 2 engine processes: the faults and the sharding change nothing
     served = Served(cfg, tmp_path / "dist", router, "t2", engines=2, lease_timeout=1.5, batch_size=4)
-    assert wait_for(lambda: {"w0", "w1"} <= served.workers_with_results(), timeout=180)
-    w0.send_signal(signal.SIGKILL)  # dies holding a lease: re-queued through liveliness
-    assert wait_for(lambda: served.coord.counters["lost_leases"] >= 1, timeout=120)
-    w1.send_signal(signal.SIGSTOP)  # frozen: its lease expires after 1.5 s
-    frozen_at = served.accepted
+    assert w0.wait(180) == -signal.SIGKILL  # died holding a lease: re-queued through liveliness
+    assert wait_for(lambda: stopped(w1), timeout=180)  # frozen holding a lease: it expires after 1.5 s
     assert wait_for(lambda: served.coord.counters["lost_leases"] >= 2, timeout=120)
-    start_worker(router, "t2", "late", processes)  # joins mid-run
+    frozen_at = served.accepted
+    start_worker(router, "t2", "late", processes)  # joins mid-run: the only one left
     data = served.wait()
     w1.send_signal(signal.SIGCONT)
     assert data["status"] == "done"
