@@ -56,10 +56,12 @@ test-compose: install
 	OPENBLAS_NUM_THREADS=1 $(BIN)/python -m pytest -q -m compose -rs
 
 # The unit tier: no processes started, no packages built (well under a minute once the kernels are compiled).
-# ruff: pyflakes, pycodestyle, numpydoc docstrings, import order, bugbear, sorted __all__, no unused noqa
+# ruff: pyflakes, pycodestyle, numpydoc docstrings, import order, bugbear, sorted __all__, no unused noqa;
+# mypy: approxik/ and protocol/
 # (configured in pyproject.toml)
 lint: install
 	$(BIN)/ruff check .
+	$(BIN)/mypy
 
 test-unit: install
 	OPENBLAS_NUM_THREADS=1 $(BIN)/python -m pytest -q -m "not slow"

@@ -47,7 +47,7 @@ def sem(values):
 
 def best_so_far_curves(cols, space):
     """Best-so-far reward per run of one space: array (n_runs, n_episodes) (runs of unequal length cut)."""
-    runs = {}
+    runs: dict = {}
     for s, run, ep, b in zip(cols["space"], cols["run"], cols["episode"], cols["best_so_far"]):
         if s == space:
             runs.setdefault(run, []).append((ep, b))

@@ -30,6 +30,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from ._dmp_kernels import ALPHA, BETA, SUB_STEPS, DMPTables, position_step, quaternion_step
 from ._validation import check_pose, check_positive, check_vector, check_weights
@@ -124,7 +125,7 @@ class DMPConstants:
         return s[:, None] * psi / psi.sum(axis=1, keepdims=True)
 
 
-_CONSTANTS = {}
+_CONSTANTS: dict[tuple, DMPConstants] = {}
 
 
 def dmp_constants(execution_time, dt, n_features=N_FEATURES):
@@ -148,15 +149,15 @@ class WeightedPrimitive:
     _n_steps: int
 
     @property
-    def n_weights(self):
+    def n_weights(self) -> int:
         """Number of weights (weight_dims * n_features)."""
         return self.weights.size
 
-    def set_weights(self, weights):
+    def set_weights(self, weights: ArrayLike) -> None:
         """Set the flat weight vector (row-major: ``weight_dims`` blocks of n_features RBF weights)."""
         self.weights = check_weights(weights, self.weight_dims, self.constants.n_features).ravel().copy()
 
-    def can_step(self):
+    def can_step(self) -> bool:
         """True until the episode's n_phases outputs have been produced."""
         return self._n_steps < self.constants.n_phases
 
@@ -183,7 +184,8 @@ class DMP(WeightedPrimitive):
         Start y0 of the moving goal and goal g. ``start`` may be None: then the first measured position is used.
     """
 
-    def __init__(self, n_dims, execution_time=1.0, dt=0.01, n_features=N_FEATURES):
+    def __init__(self, n_dims: int, execution_time: float = 1.0, dt: float = 0.01,
+                 n_features: int = N_FEATURES) -> None:
         self.n_dims = self.weight_dims = int(n_dims)
         self.constants = dmp_constants(execution_time, dt, n_features)
         self.weights = np.zeros(self.n_dims * self.constants.n_features)
@@ -191,22 +193,24 @@ class DMP(WeightedPrimitive):
         self.goal = np.zeros(self.n_dims)
         self.reset()
 
-    def configure(self, start=None, goal=None):
+    def configure(self, start: ArrayLike | None = None, goal: ArrayLike | None = None) -> None:
         """Set the start (None: the first measured position) and the goal."""
         if start is not None:
             self.start = _check_state(start, self.n_dims, "start")
         if goal is not None:
             self.goal = _check_state(goal, self.n_dims, "goal")
 
-    def reset(self):
+    def reset(self) -> None:
         """Restart the schedule: the next :meth:`step` returns its input unchanged."""
         self._n_steps = 0
         self._z = np.zeros(self.n_dims)
-        self._y0 = None
+        self._y0: np.ndarray | None = None
 
-    def step(self, y):
+    def step(self, y: ArrayLike) -> np.ndarray:
         """Advance one step from the measured position ``y`` (n_dims,) and return the desired position."""
-        y = _check_state(y, self.n_dims, "y").copy()
+        return self._step(_check_state(y, self.n_dims, "y").copy())
+
+    def _step(self, y: np.ndarray) -> np.ndarray:
         if not self.can_step():
             raise RuntimeError("The DMP episode is over; call reset() first")
         if self._n_steps == 0:
@@ -219,7 +223,7 @@ class DMP(WeightedPrimitive):
         self._n_steps += 1
         return y
 
-    def open_loop(self, start=None):
+    def open_loop(self, start: ArrayLike | None = None) -> np.ndarray:
         """Roll the DMP out on its own output: positions of shape (n_phases, n_dims)."""
         start = self.start if start is None else _check_state(start, self.n_dims, "start")
         if start is None:
@@ -231,7 +235,7 @@ class DMP(WeightedPrimitive):
         self.reset()
         return np.array(Y)
 
-    def imitate(self, Y, regularization=1e-8):
+    def imitate(self, Y: ArrayLike, regularization: float = 1e-8) -> None:
         """Learn weights, start and goal from a demonstration sampled every dt.
 
         The rollout of a position DMP on its own output is affine in the weights, ``Y(w) = Y(0) + M w`` per
@@ -278,7 +282,7 @@ def _open_loop_kernel(y0, g, W, c):
     return Y
 
 
-_RESPONSES = {}
+_RESPONSES: dict[tuple, np.ndarray] = {}
 
 
 def _weight_response(c):
@@ -300,29 +304,31 @@ class CartesianDMP(WeightedPrimitive):
 
     weight_dims = 6
 
-    def __init__(self, execution_time=1.0, dt=0.01, n_features=N_FEATURES):
+    def __init__(self, execution_time: float = 1.0, dt: float = 0.01, n_features: int = N_FEATURES) -> None:
         self.constants = dmp_constants(execution_time, dt, n_features)
         self.weights = np.zeros(6 * self.constants.n_features)
         self.start = np.array([0, 0, 0, 1.0, 0, 0, 0])
         self.goal = np.array([0, 0, 0, 1.0, 0, 0, 0])
         self.reset()
 
-    def configure(self, start=None, goal=None):
+    def configure(self, start: ArrayLike | None = None, goal: ArrayLike | None = None) -> None:
         """Set start and goal poses (x, y, z, qw, qx, qy, qz); quaternions are normalised."""
         if start is not None:
             self.start = check_pose(start, "start")
         if goal is not None:
             self.goal = check_pose(goal, "goal")
 
-    def reset(self):
+    def reset(self) -> None:
         """Restart the schedule: the next :meth:`step` returns its input unchanged."""
         self._n_steps = 0
         self._z = np.zeros(3)
         self._eta = np.zeros(3)
 
-    def step(self, pose):
+    def step(self, pose: ArrayLike) -> np.ndarray:
         """Advance one step from the measured pose (7,) and return the desired pose."""
-        pose = check_pose(pose, "pose")
+        return self._step(check_pose(pose, "pose"))
+
+    def _step(self, pose: np.ndarray) -> np.ndarray:
         if not self.can_step():
             raise RuntimeError("The DMP episode is over; call reset() first")
         out = pose.copy()
@@ -339,7 +345,7 @@ class CartesianDMP(WeightedPrimitive):
         self._n_steps += 1
         return out
 
-    def open_loop(self):
+    def open_loop(self) -> np.ndarray:
         """Roll out on its own output from ``start``: poses of shape (n_phases, 7)."""
         self.reset()
         P = [self.step(self.start)]
@@ -348,7 +354,7 @@ class CartesianDMP(WeightedPrimitive):
         self.reset()
         return np.array(P)
 
-    def imitate(self, P, regularization=1e-8):
+    def imitate(self, P: ArrayLike, regularization: float = 1e-8) -> None:
         """Learn weights, start and goal from a demonstrated pose trajectory sampled every dt.
 
         The position part is fitted as in :meth:`DMP.imitate`; the rotation part inverts the discrete quaternion

@@ -36,7 +36,7 @@ def _cpu():
     """The CPU as the kernels see it: LLVM's name for it and its math features, numba's target, NumPy's SIMD
     features, OpenBLAS's kernel set.
     """
-    cpu = {"llvm_host": None, "features": [], "numba_target": None, "numpy_simd": [], "blas": None}
+    cpu: dict = {"llvm_host": None, "features": [], "numba_target": None, "numpy_simd": [], "blas": None}
     try:
         import llvmlite.binding as ll
         import numba
@@ -44,7 +44,7 @@ def _cpu():
         cpu["llvm_host"] = ll.get_host_cpu_name()
         flags = ll.get_host_cpu_features()
         cpu["features"] = sorted(f for f in _MATH_FEATURES if flags.get(f, False))
-        cpu["numba_target"] = numba.config.CPU_NAME or cpu["llvm_host"]
+        cpu["numba_target"] = getattr(numba.config, "CPU_NAME", None) or cpu["llvm_host"]
     except Exception:  # pragma: no cover - numba not importable
         pass
     try:

@@ -22,6 +22,7 @@ from . import _ik_kernels, _lbfgsb
 from ._ik_kernels import IK_EXACT, IK_LBFGSB, IK_LM, LMSettings, NRSettings
 from ._lbfgsb import LBFGSBSettings
 from ._validation import check_pose, check_positive, check_vector
+from .robot import Robot
 from .rotations import matrix_from_quaternion
 
 __all__ = ["LBFGSB", "LM", "METHODS", "ApproximateIK", "EpisodeSolver", "ExactIK", "IKResult", "IKSolver",
@@ -141,9 +142,12 @@ class IKSolver(Protocol):
         approximate IK: yes, it is the closest reachable pose; the exact IK: no, the previous command holds).
     """
 
-    robot: object
-    kind: str
-    accept_unreached: bool
+    kind: ClassVar[str]
+    accept_unreached: ClassVar[bool]
+
+    @property
+    def robot(self) -> Robot:
+        """The kinematic chain."""
 
     def solve(self, pose: ArrayLike, q_seed: ArrayLike) -> IKResult:
         """Joint angles for ``pose`` (7,) from ``q_seed`` (n_joints,)."""
@@ -247,23 +251,23 @@ class ApproximateIK:
     """
 
     #: The IK of a policy space it serves (:attr:`approxik.policies.PolicySpace.ik`).
-    kind = "approximate"
+    kind: ClassVar[str] = "approximate"
     #: Every result is executed: it is the closest reachable pose.
-    accept_unreached = True
+    accept_unreached: ClassVar[bool] = True
 
     def __init__(
         self,
-        robot,
-        position_weight=1.0,
-        rotation_weight=0.001,
-        dof_weights=None,
-        method="lm",
-        position_tolerance=1e-5,
-        rotation_tolerance=1e-5,
-        max_step=None,
-        restarts=0,
-        seed=0,
-    ):
+        robot: Robot,
+        position_weight: float = 1.0,
+        rotation_weight: float = 0.001,
+        dof_weights: ArrayLike | None = None,
+        method: str | LM | LBFGSB | ScipyLBFGSB = "lm",
+        position_tolerance: float = 1e-5,
+        rotation_tolerance: float = 1e-5,
+        max_step: float | None = None,
+        restarts: int = 0,
+        seed: int = 0,
+    ) -> None:
         self.robot = robot
         if dof_weights is None:
             wp = check_positive(position_weight, "position_weight", allow_zero=True)
@@ -374,6 +378,7 @@ class ApproximateIK:
                 best = (q, total, float(d), reached)
             if reached:
                 break
+        assert best is not None  # at least the seed was tried
         return best[0], total, best[2], best[3]
 
     def _reached(self, q, Rd, pd):
@@ -391,12 +396,14 @@ class ApproximateIK:
         starts = [q0] + [np.clip(s, lo, hi) for s in self._seeds]
         best = None
         total = 0
+        rules = self.settings
+        assert isinstance(rules, ScipyLBFGSB)  # only the scipy method comes here
         for start in starts:
             res = minimize(
                 lambda x: _ik_kernels.weighted_distance(np.ascontiguousarray(x), *args),
                 start, jac=True, method="L-BFGS-B", bounds=list(zip(lo, hi)),
-                options={"maxcor": 10, "maxiter": self.max_iter * 10, "gtol": self.settings.gradient_tolerance,
-                         "ftol": self.settings.function_tolerance},
+                options={"maxcor": 10, "maxiter": self.max_iter * 10, "gtol": rules.gradient_tolerance,
+                         "ftol": rules.function_tolerance},
             )
             total += int(res.nit)
             q = np.clip(res.x, lo, hi)  # L-BFGS-B iterates are feasible; this only removes rounding dust
@@ -405,6 +412,7 @@ class ApproximateIK:
                 best = (q, total, float(res.fun), reached)
             if reached:
                 break
+        assert best is not None  # at least the seed was tried
         return best[0], total, best[2], best[3]
 
     def solve_trajectory(self, poses: ArrayLike, q_seed: ArrayLike) -> list[IKResult]:
@@ -452,11 +460,11 @@ class ExactIK:
     """
 
     #: The IK of a policy space it serves (:attr:`approxik.policies.PolicySpace.ik`).
-    kind = "exact"
+    kind: ClassVar[str] = "exact"
     #: Only a reached target is executed; otherwise the previous command holds.
-    accept_unreached = False
+    accept_unreached: ClassVar[bool] = False
 
-    def __init__(self, robot, eps=1e-5, max_iter=150):
+    def __init__(self, robot: Robot, eps: float = 1e-5, max_iter: int = 150) -> None:
         self.robot = robot
         self.eps = check_positive(eps, "eps")
         self.max_iter = int(max_iter)

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .ik import ApproximateIK, ExactIK
+from .ik import ApproximateIK, ExactIK, IKSolver
 from .policies import apply_command
 from .robot import iiwa14
 
@@ -24,7 +24,7 @@ def compare_ik(poses):
     """
     robot = iiwa14()
     out = {}
-    solvers = {"approximate IK": ApproximateIK(robot), "exact IK": ExactIK(robot)}
+    solvers: dict[str, IKSolver] = {"approximate IK": ApproximateIK(robot), "exact IK": ExactIK(robot)}
     cold = ApproximateIK(robot, restarts=10)
     q0 = cold.solve(poses[0], np.zeros(robot.n_joints)).q  # the same start for both
     for label, ik in solvers.items():
@@ -38,7 +38,7 @@ def compare_ik(poses):
             achieved = robot.forward(q)
             err_p.append(np.linalg.norm(achieved[:3] - pose[:3]))
             err_r.append(2 * np.arccos(min(1.0, abs(float(achieved[3:] @ pose[3:])))))
-        Q = np.array(Q)
-        out[label] = {"joints": Q, "poses": robot.forward_batch(Q), "position_error": np.array(err_p),
+        joints = np.array(Q)
+        out[label] = {"joints": joints, "poses": robot.forward_batch(joints), "position_error": np.array(err_p),
                       "rotation_error": np.array(err_r), "failed": np.array(failed)}
     return out

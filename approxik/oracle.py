@@ -258,7 +258,7 @@ def run_cartesian_episode(robot, constants, weights, x0, goal, q_init, ik, clip=
         dp = np.linalg.norm(achieved[:3] - desired[:3])
         dr = 2.0 * np.arccos(min(1.0, abs(achieved[3:] @ desired[3:]) / np.linalg.norm(desired[3:])))
         tr.ik_position_error[t], tr.ik_rotation_error[t] = dp, dr
-        result = IKResult(q_cmd, success, dp, dr, 0, np.nan)
+        result = IKResult(q_cmd, success, float(dp), float(dr), 0, np.nan)
         if apply_command(q_cmd, ik.accepts(result), robot.lower, robot.upper, clip, q):
             pose = chain.pose(q)
         else:

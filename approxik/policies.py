@@ -125,7 +125,7 @@ class EpisodeTrace:
         return cls(np.empty((n_steps, n_joints)), np.empty((n_steps, 7)), np.empty((n_steps, desired_dim)),
                    np.zeros(n_steps), np.zeros(n_steps), np.zeros(n_steps, dtype=bool))
 
-    def arrays(self):
+    def arrays(self) -> tuple:
         """The arrays as the tuple the compiled episodes fill: (joints, poses, desired, ik_position_error,
         ik_rotation_error, ik_failed).
         """
@@ -250,7 +250,7 @@ def kernels_compiled() -> bool:
     """
     for kernel in (joint_episode, cartesian_episode):
         try:
-            if not os.path.exists(kernel._cache._cache_file._index_path):
+            if not os.path.exists(kernel._cache._cache_file._index_path):  # type: ignore[union-attr]
                 return False
         except AttributeError:  # another numba version: assume nothing about its cache
             return True

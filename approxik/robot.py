@@ -53,7 +53,8 @@ class Robot:
         (n_joints + 1, 4, 4), joint axes (n_joints, 3) and axis kinds (n_joints,) int64.
     """
 
-    def __init__(self, urdf_path, base_link, tip_link, joint_names, fixed, axes, axis_kind, lower, upper):
+    def __init__(self, urdf_path: str, base_link: str, tip_link: str, joint_names: tuple, fixed: np.ndarray,
+                 axes: np.ndarray, axis_kind: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> None:
         self.urdf_path = urdf_path
         self.base_link = base_link
         self.tip_link = tip_link
@@ -147,7 +148,7 @@ class Robot:
             hi = check_vector(upper, n, "upper")
         if np.any(lo > hi) or not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
             raise ValueError(f"Expected finite joint limits with lower <= upper, got lower={lo}, upper={hi}")
-        return cls(urdf_path, base_link, tip_link, names, fixed, axes, kinds, lo, hi)
+        return cls(urdf_path, base_link, tip_link, tuple(names), fixed, axes, kinds, lo, hi)
 
     # -- kinematics ------------------------------------------------------------------------------------------
     def _check_q(self, q):
@@ -216,7 +217,7 @@ class Robot:
         """``q`` clipped into the joint limits."""
         return np.minimum(np.maximum(np.asarray(q, dtype=np.float64), self.lower), self.upper)
 
-    def pinocchio_model(self):
+    def pinocchio_model(self) -> tuple:
         """The full pinocchio model of the URDF, for cross-checks (``model, data, base_frame_id, tip_frame_id``)."""
         model = pin.buildModelFromUrdf(self.urdf_path)
         return model, model.createData(), model.getFrameId(self.base_link), model.getFrameId(self.tip_link)

@@ -29,7 +29,7 @@ import enum
 import math
 import re
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import NamedTuple, dataclass_transform
 
 import msgpack
 import numpy as np
@@ -126,7 +126,7 @@ class EpisodeKey(NamedTuple):
     space: str
     run: int
     generation: int
-    index: int
+    index: int  # type: ignore[assignment]  # (shadows tuple.index, which an episode key never needs)
 
 
 class ProtocolError(ValueError):
@@ -219,6 +219,8 @@ class _Field:
     """
 
     late = False
+    #: The Python types the wire value may have (checked by ``take`` before ``check``).
+    types: tuple = ()
 
     def fast_take(self, name):
         return None
@@ -534,7 +536,8 @@ class TaskBlocks(_Field):
 
     def put(self, out, name, value):
         """Write the tasks ``value`` (a list of :class:`Task`) as blocks, grouped by experiment, space and spec."""
-        specs, groups = {}, {}
+        specs: dict = {}
+        groups: dict = {}
         for t in value:
             specs.setdefault(t.spec_key, t.spec)
             # the weight count too: a block's weights are one matrix (a task of another length is another block)
@@ -589,8 +592,8 @@ class TaskBlocks(_Field):
         k = Count(self.limit, lo=1).take(block, "n_tasks", at)
         n = Count(1 << 20).take(block, "n_weights", at)
         ids = [_column(block, c, "<i4", k, at, 0, MAX_INT32).tolist() for c in _ID_COLUMNS]
-        flags = (_column(block, "trajectory", "u1", k, at, 0, 1) if "trajectory" in block
-                 else np.zeros(k, dtype=np.uint8))
+        flags: np.ndarray = (_column(block, "trajectory", "u1", k, at, 0, 1) if "trajectory" in block
+                             else np.zeros(k, dtype=np.uint8))
         if spec_key not in specs or not isinstance(specs[spec_key], dict):
             raise MalformedMessage(f"{at}: refers to an unknown spec")
         spec = specs[spec_key]
@@ -607,7 +610,7 @@ class TaskBlocks(_Field):
         if mismatch:
             return all_invalid(mismatch)
         W = np.frombuffer(data, dtype="<f8").reshape(k, n).astype(np.float64)
-        finite = np.isfinite(W).all(axis=1)
+        finite = np.asarray(np.isfinite(W).all(axis=1))
         tasks, bad = [], []
         for row, ((key, attempt), ok, flag) in enumerate(zip(identities, finite.tolist(), flags.tolist())):
             if not ok:
@@ -664,7 +667,7 @@ class ResultColumns(_Field):
 
     def put(self, out, name, value):
         """Write the results ``value`` (a list of :class:`Result`) as columns."""
-        rows = {"n": len(value)}
+        rows: dict = {"n": len(value)}
         cols = list(zip(*[(r.experiment, r.space, r.worker, r.run, r.generation, r.index, r.attempt, r.status,
                            r.reward, r.eval_seconds) for r in value])) or [()] * 10
         for col, table, names in zip(("experiment", "space", "worker"), ("experiments", "spaces", "workers"), cols):
@@ -737,16 +740,17 @@ class ResultColumns(_Field):
         return dict(zip(which, values))
 
 
-def wire(kind, **kw):
-    """A dataclass field that travels as ``kind``; keywords (``default``, ``default_factory``) as for
+def wire(kind, *, default=dataclasses.MISSING, default_factory=dataclasses.MISSING):
+    """A dataclass field that travels as ``kind``; ``default`` and ``default_factory`` as for
     :func:`dataclasses.field`.
     """
-    return dataclasses.field(metadata={"wire": kind}, **kw)
+    return dataclasses.field(metadata={"wire": kind}, default=default, default_factory=default_factory)
 
 
-_CLASSES = {}  # Kind -> message class
+_CLASSES: dict = {}  # Kind -> message class
 
 
+@dataclass_transform(field_specifiers=(wire,))
 def message(kind):
     """Class decorator: a dataclass whose fields are all declared with :func:`wire` becomes the message ``kind``."""
 
@@ -799,7 +803,13 @@ def _take_fields(cls, d, where, errors=None):
 
 
 # --- the messages ----------------------------------------------------------------------------------------------------
-@dataclass
+@dataclass_transform(field_specifiers=(wire,))
+def _fields(cls):
+    """A dataclass of :func:`wire` fields that is not a message itself (a base of messages)."""
+    return dataclass(cls)
+
+
+@_fields
 class _Attempt:
     """The fields a task and its result begin with: which attempt at which episode of which experiment."""
 
@@ -923,7 +933,7 @@ class Ack:
 def encode(message):
     """Msgpack bytes of a message dataclass (not validated: decoding checks)."""
     kind = getattr(type(message), "_kind", None)
-    if _CLASSES.get(kind) is not type(message):
+    if kind is None or _CLASSES.get(kind) is not type(message):
         raise TypeError(f"Not a protocol message: {type(message).__name__}")
     return msgpack.packb(_put_fields(message, {"v": PROTOCOL_VERSION, "kind": kind.value}), use_bin_type=True)
 
@@ -1012,7 +1022,7 @@ def decode_lease_tolerant(data):
     ProtocolError
         The message is not readable at all, or the lease's own fields are invalid.
     """
-    errors = []
+    errors: list = []
     try:
         d = _unpack(data)
         if _class_of(d) is not Lease:

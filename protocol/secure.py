@@ -122,9 +122,11 @@ def write_configs(folder, endpoint, certs, passwords):
     host, port = address.rsplit(":", 1)
     listen = endpoint if host in ("127.0.0.1", "localhost") else f"{proto}/0.0.0.0:{port}"
     files = {"users": users}
-    configs = {"router": router_config([listen], certs["ca"], *certs["router"], users)}
+    cert, key = certs["router"]
+    configs = {"router": router_config([listen], certs["ca"], cert, key, users)}
     for role in ROLES:
-        configs[role] = client_config([endpoint], certs["ca"], *certs[role], role, passwords[role])
+        cert, key = certs[role]
+        configs[role] = client_config([endpoint], certs["ca"], cert, key, role, passwords[role])
     for name, cfg in configs.items():
         path = os.path.join(folder, f"{name}.json5")
         fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)  # they name keys and passwords

@@ -62,3 +62,43 @@ def test_one_cli_module_per_console_script_without_cycles():
         return any(n == goal or (n not in seen and reaches(n, goal, (*seen, n))) for n in graph[start])
 
     assert not any(reaches(m, m) for m in modules), graph
+
+
+def _public_callables(obj, name):
+    """(qualified name, function) of a public function, or of a class's public methods (inherited ones too)."""
+    import inspect
+
+    if inspect.isfunction(obj):
+        return [(name, obj)]
+    if not inspect.isclass(obj):
+        return []
+    out = []
+    for klass in obj.__mro__:
+        if klass is object or not klass.__module__.startswith("approxik"):
+            continue
+        for key, value in vars(klass).items():
+            if key.startswith("_") and key != "__init__":
+                continue
+            if isinstance(value, property):
+                value = value.fget
+            if inspect.isfunction(value):
+                out.append((f"{name}.{key}", value))
+    return out
+
+
+def test_the_public_api_is_annotated():
+    # approxik.__all__ is typed throughout (mypy checks the annotations in `make lint`)
+    import inspect
+
+    import approxik
+
+    missing = []
+    for name in approxik.__all__:
+        for qualname, fn in _public_callables(getattr(approxik, name), name):
+            sig = inspect.signature(fn)
+            for p in sig.parameters.values():
+                if p.name not in ("self", "cls") and p.annotation is inspect.Parameter.empty:
+                    missing.append(f"{qualname}({p.name})")
+            if sig.return_annotation is inspect.Signature.empty:
+                missing.append(f"{qualname} -> ?")
+    assert not missing, missing

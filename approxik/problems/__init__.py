@@ -68,7 +68,7 @@ def default_spec(name: str, space: str) -> dict:
     """The default spec of problem ``name`` in policy space ``space`` (a fresh dict)."""
     d = definition(name)
     policies.policy_space(space)
-    spec = {"problem": name, "space": space}
+    spec: dict = {"problem": name, "space": space}
     spec.update({key: copy.deepcopy(f.default) for key, f in d.schema().items()})
     spec["initial_sigma"] = float(d.initial_sigma[space])
     return spec
@@ -135,7 +135,7 @@ class Problem:
         The spec's IKs; ``ik`` is the one of the policy space (None in ``joint``).
     """
 
-    def __init__(self, spec: dict):
+    def __init__(self, spec: dict) -> None:
         spec = _validate(spec)
         self.spec = spec
         self.name = spec["problem"]
@@ -147,9 +147,13 @@ class Problem:
         self.n_weights = self.policy_space.n_weights(self.robot.n_joints, self.constants.n_features)
         self.initial_sigma = float(spec["initial_sigma"])
         self.exact_ik = ExactIK(self.robot, spec["exact_eps"], spec["exact_max_iter"])
-        method = {"lbfgsb": lambda: LBFGSB(spec["lbfgsb_max_iter"], spec["ik_gradient"]),
-                  "lm": lambda: LM(spec["ik_max_iter"]),
-                  "scipy": lambda: ScipyLBFGSB(spec["ik_max_iter"])}[spec["approx_method"]]()
+        method: LBFGSB | LM | ScipyLBFGSB
+        if spec["approx_method"] == "lbfgsb":
+            method = LBFGSB(spec["lbfgsb_max_iter"], spec["ik_gradient"])
+        elif spec["approx_method"] == "lm":
+            method = LM(spec["ik_max_iter"])
+        else:
+            method = ScipyLBFGSB(spec["ik_max_iter"])
         self.approx_ik = ApproximateIK(self.robot, spec["position_weight"], spec["rotation_weight"], method=method,
                                        position_tolerance=spec["ik_tolerance"],
                                        rotation_tolerance=spec["ik_tolerance"])
@@ -204,8 +208,8 @@ def spec_n_weights(spec: dict) -> int:
     """
     if not isinstance(spec, dict):
         raise ValueError(f"Expected a problem spec as a dict, got {type(spec).__name__}")
-    d = definition(spec.get("problem"))
-    space = policies.policy_space(spec.get("space"))
+    d = definition(spec.get("problem"))  # type: ignore[arg-type]  # (anything else is refused by name)
+    space = policies.policy_space(spec.get("space"))  # type: ignore[arg-type]
     nf = spec.get("n_features")
     if isinstance(nf, bool) or not isinstance(nf, int) or nf < 2:
         raise ValueError(f"Expected n_features as an integer >= 2, got {nf!r}")
@@ -222,7 +226,7 @@ def _spec_with(name, space, overrides):
     return spec
 
 
-def check_problem(name: str, space: str, **overrides) -> dict:
+def check_problem(name: str, space: str, **overrides: object) -> dict:
     """The validated spec of :func:`make_problem` with the same arguments, without building the problem (nothing
     is compiled or simulated); raises the same ValueError for a bad name, space or setting.
     """
@@ -242,7 +246,7 @@ def warm_up(name: str | None = None, spaces=SPACES, notice=None) -> None:
         problem.evaluate(problem.initial_weights)
 
 
-def make_problem(name: str, space: str, **overrides) -> Problem:
+def make_problem(name: str, space: str, **overrides: object) -> Problem:
     """Build a problem by name in a policy space, with optional overrides of its spec.
 
     Parameters

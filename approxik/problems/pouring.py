@@ -283,7 +283,7 @@ class PouringScene:
         r = s["marble_radius"]
         col = pb.createCollisionShape(pb.GEOM_SPHERE, radius=r, physicsClientId=c)
         vis = pb.createVisualShape(pb.GEOM_SPHERE, radius=r, rgbaColor=[0.9, 0.6, 0.1, 1], physicsClientId=c)
-        slots = []
+        slots: list = []
         ring = s["bottle_radius"] - r - 0.001
         layer = 0
         while len(slots) < s["marbles"]:
@@ -419,6 +419,7 @@ class PouringTask:
             Q.append(track.solve(pose, Q[-1]).q)
         self.demo_joints = np.array(Q)
         nf = constants.n_features
+        dmp: DMP | CartesianDMP
         if space == "joint":
             dmp = DMP(robot.n_joints, constants.execution_time, constants.dt, nf)
             dmp.imitate(self.demo_joints)
@@ -427,7 +428,7 @@ class PouringTask:
             dmp.imitate(self.demo)
         self.initial_weights = dmp.weights.copy()
         self.dmp_goal = dmp.goal.copy()
-        self.dmp_start = dmp.start.copy()
+        self.dmp_start = np.array(dmp.start)  # set by imitate
         self._scene = None
 
     @property
@@ -447,6 +448,7 @@ class PouringTask:
         tr = EpisodeTrace.allocate(N, n, n if self.space == "joint" else 7)
         Q, P, D = tr.joints, tr.poses, tr.desired
         err_p, err_r, failed = tr.ik_position_error, tr.ik_rotation_error, tr.ik_failed
+        dmp: DMP | CartesianDMP
         if self.space == "joint":
             dmp = DMP(n, c.execution_time, c.dt, c.n_features)
             dmp.configure(goal=self.dmp_goal)
