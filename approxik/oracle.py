@@ -1,5 +1,5 @@
 """An independent implementation of the kinematic episodes in NumPy, pinocchio and scipy: the oracle of the compiled
-kernels, and the ``approx_method="scipy"`` path of the kinematic problems.
+kernels, and the ``approx_method="oracle"`` path of the kinematic problems.
 
 Nothing here calls the compiled kernels of :mod:`approxik._kinematics`, :mod:`approxik._ik_kernels`,
 :mod:`approxik._lbfgsb` or :mod:`approxik._dmp_kernels`:

@@ -2,7 +2,7 @@
 
 For the 60 learned cartesian-approx policies of ``tests/fixtures/learned_policies.npz`` (30 viapoint, 30 obstacle)
 the episode return and the joint path length (sum over steps of |q_t - q_(t-1)|, [rad]) of every method are compared
-with scipy's L-BFGS-B with the reference's stopping rules (``approx_method="scipy"``), another implementation of
+with scipy's L-BFGS-B with the reference's stopping rules (``approx_method="oracle"``), another implementation of
 the reference's optimiser. Prints one table (medians over the policies of the relative differences) and, with
 ``--json``, the figures.
 
@@ -49,7 +49,7 @@ def main():
     rows, figures = [], {}
     for problem in ("viapoint", "obstacle"):
         W = data[f"{problem}/weights"][:3 if args.quick else None]
-        ref_r, ref_l, ref_t = measure(problem, W, {"approx_method": "scipy"})
+        ref_r, ref_l, ref_t = measure(problem, W, {"approx_method": "oracle"})
         for name, kw in METHODS:
             r, length, t = measure(problem, W, kw)
             dr = np.abs(r - ref_r) / np.abs(ref_r)

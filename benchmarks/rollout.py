@@ -4,7 +4,7 @@ Every space runs as one compiled episode kernel; ``cartesian-approx`` gets one r
 reference's L-BFGS-B with analytic gradient, the default; the same with the reference's central differences; the
 LM). The ratio baseline, measured in the same run, is the straightforward path: ``cartesian-approx`` with the
 NumPy DMP, pinocchio kinematics and scipy's L-BFGS-B approximate IK of :mod:`approxik.oracle`
-(``approx_method="scipy"``). The last column compares each row with the joint-space episode of the same problem.
+(``approx_method="oracle"``). The last column compares each row with the joint-space episode of the same problem.
 Weights are drawn like the first CMA-ES generation (the space's sigma).
 
 Run: ``python -m benchmarks.rollout [--episodes 50] [--baseline-episodes 5]``.
@@ -38,7 +38,7 @@ def main():
 
     rows = []
     for name in args.problems:
-        baseline = approxik.make_problem(name, "cartesian-approx", approx_method="scipy")
+        baseline = approxik.make_problem(name, "cartesian-approx", approx_method="oracle")
         approx = approxik.make_problem(name, "cartesian-approx")
         rng = np.random.default_rng(0)
         Wb = rng.normal(0.0, approx.initial_sigma, (args.baseline_episodes, approx.n_weights))

@@ -222,7 +222,7 @@ def test_learned_policies_against_scipy(problem):
     data = np.load(LEARNED)
     W = data[f"{problem}/weights"][:12]
     ours = approxik.make_problem(problem, "cartesian-approx")
-    oracle = approxik.make_problem(problem, "cartesian-approx", approx_method="scipy")
+    oracle = approxik.make_problem(problem, "cartesian-approx", approx_method="oracle")
     lm = approxik.make_problem(problem, "cartesian-approx", approx_method="lm")
     r_ours = np.array([ours.evaluate(w) for w in W])
     r_oracle = np.array([oracle.evaluate(w) for w in W])

@@ -167,6 +167,8 @@ def test_bad_inputs():
         p.rollout(np.r_[np.inf, np.zeros(299)])
     with pytest.raises(ValueError, match="Unknown problem"):
         make_problem("juggling", "joint")
+    with pytest.raises(ValueError, match="oracle"):  # one name per meaning: the oracle episode is "oracle"
+        make_problem("viapoint", "cartesian-approx", approx_method="scipy")
     with pytest.raises(ValueError, match="Unknown policy space"):
         make_problem("viapoint", "task-space")
     with pytest.raises(ValueError, match="Unknown viapoint setting"):

@@ -152,7 +152,7 @@ class Problem:
             method = LBFGSB(spec["lbfgsb_max_iter"], spec["ik_gradient"])
         elif spec["approx_method"] == "lm":
             method = LM(spec["ik_max_iter"])
-        else:
+        else:  # "oracle": approxik.oracle's episode with scipy's L-BFGS-B (these settings give its stopping rules)
             method = ScipyLBFGSB(spec["ik_max_iter"])
         self.approx_ik = ApproximateIK(self.robot, spec["position_weight"], spec["rotation_weight"], method=method,
                                        position_tolerance=spec["ik_tolerance"],

@@ -1,6 +1,6 @@
 """The kinematic environment shared by viapoint, obstacle and pendulum: the robot executes every accepted command
 exactly (no dynamics), the episode runs in the compiled kernels of :mod:`approxik.policies` (or in
-:mod:`approxik.oracle` for ``approx_method="scipy"``), and the reward is a function of the executed joints and
+:mod:`approxik.oracle` for ``approx_method="oracle"``), and the reward is a function of the executed joints and
 their flange poses. Rewards follow the reference code, which produced the published curves, where it differs from
 the paper's formulas (see each problem's module).
 
@@ -71,7 +71,7 @@ def execute(problem, weights):
     if problem.policy_space.dmp == "joint":
         return policies.run_joint_episode(problem.robot, problem.constants, W, start.joint_start, start.joint_goal,
                                           clip)
-    oracle_ik = problem.policy_space.ik == "approximate" and problem.spec["approx_method"] == "scipy"
+    oracle_ik = problem.policy_space.ik == "approximate" and problem.spec["approx_method"] == "oracle"
     run = oracle.run_cartesian_episode if oracle_ik else policies.run_cartesian_episode
     return run(problem.robot, problem.constants, W, start.x0, start.goal, start.q_init, problem.ik, clip)
 

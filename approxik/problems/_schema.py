@@ -120,11 +120,12 @@ COMMON = {
     "n_features": Field(50, integer=True, upper=200, doc="RBFs per DMP dimension"),
     "clip": Field(True, doc="clip commands to the joint limits"),
     "initial_sigma": Field(1.0, positive=True, upper=1e6, doc="initial CMA-ES step size"),
-    # approximate IK of cartesian-approx: the reference's L-BFGS-B ("lbfgsb"), the precise LM ("lm") or scipy's
-    # L-BFGS-B on pinocchio's kinematics ("scipy", slow: the oracle of the tests)
+    # approximate IK of cartesian-approx: the reference's L-BFGS-B ("lbfgsb"), the precise LM ("lm") or the whole
+    # episode in approxik.oracle ("oracle": NumPy DMP, pinocchio kinematics, scipy's L-BFGS-B; slow, the tests'
+    # independent implementation)
     "position_weight": Field(1.0, doc="w_pos [1/m^2]"),
     "rotation_weight": Field(0.001, doc="w_rot [1/rad^2]"),
-    "approx_method": Field("lbfgsb", choices=("lbfgsb", "lm", "scipy"), doc="approximate IK"),
+    "approx_method": Field("lbfgsb", choices=("lbfgsb", "lm", "oracle"), doc="approximate IK"),
     "lbfgsb_max_iter": Field(100000, integer=True, upper=100000,
                              doc="L-BFGS-B iterations per solve (the reference's cap; its stopping rules end a "
                                  "solve after tens)"),
