@@ -15,9 +15,9 @@ import time
 import pyarrow.parquet as pq
 
 try:
-    from conftest import free_port, wait_for
+    from conftest import free_port, wait_for, wait_for_workers
 except ImportError:  # imported by benchmarks/faults.py, outside pytest
-    from tests.conftest import free_port, wait_for
+    from tests.conftest import free_port, wait_for, wait_for_workers
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 FAULT_WORKER = os.path.join(ROOT, "tests", "fault_worker.py")
@@ -356,6 +356,8 @@ def run_scenario(name, folder, max_attempts=1):
                     facts["restarts"] = facts.get("restarts", 0) + 1
         elif name in ("worker frozen", "coordinator frozen"):
             target = workers[0] if name == "worker frozen" else coord
+            if name == "worker frozen":
+                wait_for_workers(c.endpoint, "f", ["w0"])  # frozen while it serves, not while it starts
             if _at_generation(coord, 6):
                 target.send_signal(signal.SIGSTOP)
                 time.sleep(FAULT_S)  # the fault's duration
@@ -366,6 +368,9 @@ def run_scenario(name, folder, max_attempts=1):
                 c.relay.partition(FAULT_S)
                 facts["partitioned"] = True
         elif name == "graceful stop":
+            # stopped while it serves: a worker stopped before it reached the router exits 130 by design, and the
+            # other worker can reach generation 6 while this one still loads its kernels
+            wait_for_workers(c.endpoint, "f", ["w0"])
             if _at_generation(coord, 6):
                 workers[0].send_signal(signal.SIGTERM)
                 facts["stop_rc"] = workers[0].wait(120)
