@@ -53,7 +53,7 @@ class ExitCode(IntEnum):
     INTERRUPTED = 130
 
 
-def exit_codes_epilog(*codes, meanings=None):
+def exit_codes_epilog(*codes: ExitCode, meanings: dict | None = None) -> str:
     """An ``--help`` epilog listing ``codes`` (ExitCode members) with what each means (``meanings``: the command's
     own words for some of them).
     """
@@ -102,13 +102,13 @@ class CommandParser(argparse.ArgumentParser):
         self.exit(ExitCode.USAGE, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
-def fail(parser, message):
+def fail(parser: argparse.ArgumentParser, message: object) -> ExitCode:
     """Print ``<prog>: error: message`` to stderr; returns :attr:`ExitCode.USAGE`."""
     print(f"{parser.prog}: error: {message}", file=sys.stderr)
     return ExitCode.USAGE
 
 
-def finite_float(text):
+def finite_float(text: str) -> float:
     """A finite float (an argparse ``type``): "nan", "inf" and what is no number are refused."""
     try:
         value = float(text)
@@ -125,7 +125,7 @@ _OTHER_PROTOCOLS = ("unixsock-stream", "unixpipe", "vsock", "serial")
 _ENDPOINT = re.compile(r"^(?P<proto>[A-Za-z0-9-]+)/(?P<address>[^?#]+)(\?[^#]*)?(#.*)?$")
 
 
-def check_endpoint(text):
+def check_endpoint(text: str) -> str:
     """Return a Zenoh endpoint (``tcp/HOST:PORT``, ``tls/HOST:PORT``, ...) unchanged or raise ValueError naming
     what is wrong with it.
     """
@@ -144,7 +144,8 @@ def check_endpoint(text):
     return text
 
 
-def add_zenoh_arguments(parser, mode, default_endpoint=None, namespace_help=None):
+def add_zenoh_arguments(parser: argparse.ArgumentParser, mode: str, default_endpoint: str | None = None,
+                        namespace_help: str | None = None) -> None:
     """Add ``--connect`` (clients) or ``--listen`` (router), ``--zenoh-config`` and ``--namespace`` (described by
     ``namespace_help`` if given) to a parser.
     """
@@ -160,13 +161,13 @@ def add_zenoh_arguments(parser, mode, default_endpoint=None, namespace_help=None
     parser.set_defaults(_default_endpoint=default)
 
 
-def add_log_argument(parser):
+def add_log_argument(parser: argparse.ArgumentParser) -> None:
     """``--log-level`` (default: ``$APPROXIK_LOG`` or WARNING)."""
     parser.add_argument("--log-level", default=os.environ.get("APPROXIK_LOG", "WARNING"), type=str.upper,
                         metavar="LEVEL", help=f"{', '.join(LOG_LEVELS)} (default: $APPROXIK_LOG or WARNING)")
 
 
-def setup_logging(parser, level):
+def setup_logging(parser: argparse.ArgumentParser, level: str) -> None:
     """Configure logging to stderr at ``level``, or end with a usage error (exit 2) naming the accepted levels.
 
     Logging never raises on a closed stderr (``logging.raiseExceptions`` is off).
@@ -177,7 +178,7 @@ def setup_logging(parser, level):
     logging.basicConfig(level=level, format="%(asctime)s %(name)s %(levelname)s %(message)s")
 
 
-def check_zenoh_arguments(parser, args, mode):
+def check_zenoh_arguments(parser: argparse.ArgumentParser, args: argparse.Namespace, mode: str) -> None:
     """Check the Zenoh options of parsed ``args`` before anything else happens: every endpoint (flags, peers and
     ``$APPROXIK_CONNECT``/``$APPROXIK_LISTEN``) and the ``--zenoh-config`` file, which must exist and parse. A
     problem ends the process with one line naming it and :attr:`ExitCode.USAGE`.
@@ -198,7 +199,7 @@ def check_zenoh_arguments(parser, args, mode):
         parser.exit(ExitCode.USAGE, f"{parser.prog}: error: {exc}\n")
 
 
-def install_stop_handlers(stop_event):
+def install_stop_handlers(stop_event: threading.Event) -> None:
     """:data:`STOP_SIGNALS` set ``stop_event``; the process's loops then finish their work and exit cleanly.
 
     The handler only writes a byte to a pipe and a helper thread sets the event: a Python signal handler runs in the

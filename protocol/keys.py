@@ -16,7 +16,7 @@ ROOT = "approxik"
 _NAME = re.compile(r"^[A-Za-z0-9_.\-]+$")
 
 
-def check_namespace(namespace):
+def check_namespace(namespace: object) -> str:
     """Return ``namespace`` if it is a valid single key chunk (letters, digits, ``_ . -``), else raise ValueError."""
     if not isinstance(namespace, str) or not _NAME.match(namespace):
         raise ValueError(f"Expected a namespace of letters, digits, '_', '.' or '-', got {namespace!r}")
@@ -26,7 +26,7 @@ def check_namespace(namespace):
 class Keys:
     """The key expressions of one namespace."""
 
-    def __init__(self, namespace=DEFAULT_NAMESPACE):
+    def __init__(self, namespace: str = DEFAULT_NAMESPACE) -> None:
         self.namespace = check_namespace(namespace)
         base = f"{ROOT}/{self.namespace}"
         self.lease = f"{base}/lease"
@@ -34,15 +34,15 @@ class Keys:
         self.workers_alive = f"{base}/alive/worker/*"
         self.coordinators_alive = f"{base}/alive/coordinator/*"
 
-    def coordinator_alive(self, zid):
+    def coordinator_alive(self, zid: object) -> str:
         """The liveliness key of the coordinator whose Zenoh session id is ``zid``."""
         return f"{ROOT}/{self.namespace}/alive/coordinator/{check_namespace(str(zid))}"
 
-    def worker_alive(self, worker_id):
+    def worker_alive(self, worker_id: str) -> str:
         """The liveliness key of one worker."""
         return f"{ROOT}/{self.namespace}/alive/worker/{check_namespace(worker_id)}"
 
     @staticmethod
-    def worker_of(key_expr):
+    def worker_of(key_expr: object) -> str:
         """The worker id at the end of a worker liveliness key."""
         return str(key_expr).rsplit("/", 1)[-1]
