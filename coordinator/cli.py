@@ -104,7 +104,7 @@ class Command:
     help: str
     options: Callable
     main: Callable
-    codes: tuple
+    codes: tuple  # empty: those of ``meanings``
     description: str | None = None
     usage: str | None = None
     meanings: dict | None = None  # the command's own words for some exit codes
@@ -131,8 +131,8 @@ def _commands():
         "coordinator": Command("the coordinator alone (same as approxik-coordinator)", _coordinator_options,
                                _coordinator_main, tuple(ExitCode), "Run an experiment whose rollouts are done by "
                                "approxik-worker processes connected to a router.", usage),
-        "router": Command("a Zenoh router (same as approxik-router)", _router_options, _router_main,
-                          tuple(ROUTER_CODES), ROUTER, meanings=ROUTER_CODES),
+        "router": Command("a Zenoh router (same as approxik-router)", _router_options, _router_main, (), ROUTER,
+                          meanings=ROUTER_CODES),
     }
 
 

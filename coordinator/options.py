@@ -227,8 +227,7 @@ def serve_and_finish(parser, coord, serve):
         status = serve()
     except NamespaceBusy as exc:
         coord.abandon()
-        print(f"{parser.prog}: error: {exc}", file=sys.stderr)
-        return EXIT_USAGE
+        return fail(parser, exc)
     except DiskError as exc:
         coord.release()
         print(f"{parser.prog}: error: {exc}. Every completed generation is in {coord.journal_path}: fix the disk "

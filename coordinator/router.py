@@ -30,7 +30,7 @@ EXIT_CODES = {ExitCode.OK: "stopped by SIGINT, SIGTERM or SIGHUP", ExitCode.ERRO
 def build_parser():
     """The command line of ``approxik-router``."""
     parser = CommandParser(prog="approxik-router", description=DESCRIPTION,
-                           epilog=exit_codes_epilog(*EXIT_CODES, meanings=EXIT_CODES))
+                           epilog=exit_codes_epilog(meanings=EXIT_CODES))
     add_arguments(parser)
     return parser
 

@@ -55,7 +55,7 @@ class ExitCode(IntEnum):
 
 def exit_codes_epilog(*codes: ExitCode, meanings: dict | None = None) -> str:
     """An ``--help`` epilog listing ``codes`` (ExitCode members) with what each means (``meanings``: the command's
-    own words for some of them).
+    own words for some of them; without ``codes``, the codes it names).
     """
     text = {ExitCode.OK: "done",
             ExitCode.ERROR: "a disk error, a failed engine process or a router that cannot listen (a message says "
@@ -64,7 +64,7 @@ def exit_codes_epilog(*codes: ExitCode, meanings: dict | None = None) -> str:
             ExitCode.FAILED_EPISODES: "done, but some episodes failed every attempt (listed in summary.json)",
             ExitCode.INTERRUPTED: "stopped by SIGINT, SIGTERM or SIGHUP; what was done is written",
             **(meanings or {})}
-    return "exit codes:\n" + "\n".join(f"  {int(c):<4d}{text[c]}" for c in codes)
+    return "exit codes:\n" + "\n".join(f"  {int(c):<4d}{text[c]}" for c in codes or meanings or ())
 
 
 class CommandParser(argparse.ArgumentParser):

@@ -47,6 +47,7 @@ from protocol.cli import (
     add_zenoh_arguments,
     check_zenoh_arguments,
     exit_codes_epilog,
+    fail,
     install_stop_handlers,
     setup_logging,
 )
@@ -384,7 +385,7 @@ def build_parser():
     """The command line of ``approxik-worker``."""
     parser = CommandParser(prog="approxik-worker", description="Serve rollouts for a coordinator until SIGINT, "
                                                                "SIGTERM or SIGHUP.",
-                           epilog=exit_codes_epilog(*EXIT_CODES, meanings=EXIT_CODES))
+                           epilog=exit_codes_epilog(meanings=EXIT_CODES))
     add_zenoh_arguments(parser, "client", "tcp/127.0.0.1:7447",
                         namespace_help="namespace(s) to serve, comma-separated (a study's experiments, one coordinator "
                                        "each: asked for work in turn; default: $APPROXIK_NAMESPACE or default)")
@@ -431,8 +432,7 @@ def main(argv=None):
     except SessionInterrupted:
         return ExitCode.INTERRUPTED
     except SessionRefused as exc:
-        print(f"{parser.prog}: error: {exc}", file=sys.stderr)
-        return ExitCode.USAGE
+        return fail(parser, exc)
     with session:
         worker = Worker(session, keys, worker_id, max_tasks=args.max_tasks, coordinator=args.coordinator)
         worker.stop = stop

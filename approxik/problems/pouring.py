@@ -532,7 +532,9 @@ def trajectory(problem, rollout):
 
 
 def bottle_pose(spec, robot, q):
-    """The bottle's base centre (3,) [m] and orientation (qw, qx, qy, qz) when the robot is at joints ``q``."""
+    """Where the bottle is when the robot is at joints ``q``: its base centre (3,) [m], its orientation as a
+    matrix (3, 3) and as a quaternion (qw, qx, qy, qz).
+    """
     T = robot.forward_transform(q)
     R = T[:3, :3] @ R_FLANGE_BOTTLE
     p = T[:3, 3] + T[:3, :3] @ np.array([0.0, 0.0, spec["bottle_offset"]])
