@@ -14,7 +14,8 @@ import os
 import sys
 
 from approxik import SPACES
-from approxik.problems import PROBLEMS, definition, warm_up
+from approxik.problems import PROBLEMS, definition, for_robot, warm_up
+from approxik.robot import ROBOTS, urdf_section
 from protocol.cli import ExitCode, add_log_argument, fail, finite_float, setup_logging
 
 from .cmaes import PRESETS
@@ -42,6 +43,7 @@ __all__ = [
     "finish",
     "make_coordinator",
     "prepare",
+    "robot_option",
     "say",
     "serve_and_finish",
 ]
@@ -87,6 +89,12 @@ def add_experiment_arguments(parser, embedded=False):
     add_cma_argument(g)
     g.add_argument("--set", action="append", type=_override, default=[], metavar="KEY=VALUE",
                    help="override a problem setting, VALUE as JSON (e.g. --set penalty_vel=0)")
+    g.add_argument("--robot", default=None, metavar="ROBOT",
+                   help=f"the robot: a shipped one ({', '.join(ROBOTS)}; default: iiwa14) or FILE.urdf:BASE:TIP, "
+                        "a URDF and the links its chain runs between (the URDF travels to the workers)")
+    g.add_argument("--fit-task", action="store_true",
+                   help="move the task's positions to the robot's reach (viapoint, obstacle: see "
+                        "approxik.problems.for_robot); settings given with --set win")
     g.add_argument("--out", default=None, help="output folder (default: out/<problem>)")
     g.add_argument("--resume", action="store_true", help="continue the experiment in --out (its journal)")
     g.add_argument("--resume-if-present", action="store_true",
@@ -134,6 +142,23 @@ def _viewer_url(text):
     return text
 
 
+def robot_option(text):
+    """The ``robot`` section of a ``--robot`` value: a shipped robot's name or ``FILE.urdf:BASE_LINK:TIP_LINK``
+    (the file is read here; its text travels in the spec). Raises ValueError naming what is wrong.
+    """
+    if text in ROBOTS:
+        return text
+    path, sep, links = text.partition(":")
+    base, sep2, tip = links.partition(":")
+    if not (sep and sep2 and path and base and tip) or ":" in tip:
+        raise ValueError(f"Expected --robot as one of {', '.join(ROBOTS)} or FILE.urdf:BASE_LINK:TIP_LINK, got "
+                         f"{text!r}")
+    try:
+        return urdf_section(path, base, tip)
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ValueError(f"--robot: cannot read the URDF {path}: {exc}") from None
+
+
 def experiment_config(args):
     """ExperimentConfig from parsed arguments; raises ValueError on bad input."""
     for key, flag in (("problem", "--problem"), ("space", "--space"), ("spaces", "--space")):
@@ -142,8 +167,17 @@ def experiment_config(args):
     if args.out is not None and os.path.exists(args.out) and not os.path.isdir(args.out):
         raise ValueError(f"--out {args.out} is a file; expected a folder (it is created when missing)")
     episodes = args.episodes if args.episodes is not None else definition(args.problem).budget
+    overrides = dict(args.set)
+    robot = args.robot
+    if robot is not None and "robot" in overrides:
+        raise ValueError("Expected the robot once: --robot or --set robot=..., not both")
+    robot = robot_option(robot) if robot is not None else overrides.get("robot", "iiwa14")
+    if args.fit_task:
+        overrides = {**for_robot(args.problem, robot), **overrides}
+    elif args.robot is not None:
+        overrides["robot"] = robot
     cfg = ExperimentConfig(problem=args.problem, spaces=args.spaces or list(SPACES),
-                           runs=args.runs, episodes=episodes, popsize=args.popsize, overrides=dict(args.set),
+                           runs=args.runs, episodes=episodes, popsize=args.popsize, overrides=overrides,
                            failure_reward=args.failure_reward, max_attempts=args.max_attempts, cma=args.cma)
     cfg.validate()
     if not (0 < args.lease_timeout <= 7 * 24 * 3600):

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import logging
 import os
+import tempfile
 from urllib.parse import urlparse
 
 import numpy as np
@@ -67,10 +68,14 @@ def viewer_executable():
         return None
 
 
-def visual_urdf():
-    """A URDF with meshes for display: pybullet_data's KUKA iiwa (same kinematics as the shipped model), or the
-    shipped URDF (cylinders) when pybullet_data is missing. Returns (path, joint names in chain order).
+def visual_urdf(robot=None):
+    """A URDF with meshes for displaying ``robot`` (an :class:`approxik.Robot`; default the iiwa 14): for the
+    iiwa pybullet_data's KUKA iiwa (same kinematics as the shipped model, with meshes), or the shipped URDF
+    (cylinders) when pybullet_data is missing; for another robot read from a file that file. Returns (path, joint
+    names in chain order); path None for a robot given as URDF text (see :meth:`Recorder._log_robots`).
     """
+    if robot is not None and robot.urdf_path != approxik.IIWA14_URDF:
+        return (None if robot.urdf_text is not None else robot.urdf_path), list(robot.joint_names)
     try:
         import pybullet_data
 
@@ -200,8 +205,20 @@ class Recorder:
             self.rec.log(f"/scene/{item['name']}", self._archetype(item), static=True)
 
     def _log_robots(self):
+        robot = next(iter(self.experiment.problems.values())).robot
+        path, names = visual_urdf(robot)
+        if path is not None:
+            self._log_robot_tree(path, names)
+            return
+        # a URDF that travelled as text: Rerun reads files (meshes it names by relative path are not found)
+        with tempfile.TemporaryDirectory(prefix="approxik-urdf-") as folder:
+            path = os.path.join(folder, os.path.basename(robot.urdf_path) or "robot.urdf")
+            with open(path, "w", encoding="utf-8") as f:
+                f.write(robot.urdf_text)
+            self._log_robot_tree(path, names)
+
+    def _log_robot_tree(self, path, names):
         rr, rec = self.rr, self.rec
-        path, names = visual_urdf()
         for space in self.config.spaces:
             try:
                 tree = rr.urdf.UrdfTree.from_file_path(path, entity_path_prefix=f"robot-{space}",

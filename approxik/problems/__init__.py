@@ -34,7 +34,7 @@ from ..ik import LBFGSB, LM, ApproximateIK, ExactIK, ScipyLBFGSB
 from ._schema import Field, ProblemDefinition, Start, validate
 
 __all__ = ["PROBLEMS", "SPACES", "Field", "Problem", "ProblemDefinition", "Rollout", "Start", "check_problem",
-           "default_spec", "definition", "make_problem", "problem_from_spec", "spec_n_weights", "warm_up"]
+           "default_spec", "definition", "for_robot", "make_problem", "problem_from_spec", "spec_n_weights", "warm_up"]
 
 SPACES = policies.SPACES
 
@@ -214,6 +214,45 @@ def spec_n_weights(spec: dict) -> int:
     if isinstance(nf, bool) or not isinstance(nf, int) or nf < 2:
         raise ValueError(f"Expected n_features as an integer >= 2, got {nf!r}")
     return space.n_weights(d.robot(spec).n_joints, nf)
+
+
+def _shoulder_and_reach(robot):
+    """The second joint's origin at q = 0 (the shoulder) [m] and the largest flange distance from it over 100,000
+    fixed pseudo-random joint vectors within the limits [m].
+    """
+    fixed = robot.chain[0]
+    shoulder = (fixed[0] @ fixed[1])[:3, 3] if robot.n_joints > 1 else fixed[0][:3, 3]
+    Q = np.random.RandomState(0).uniform(robot.lower, robot.upper, size=(100_000, robot.n_joints))
+    return shoulder, float(np.linalg.norm(robot.forward_batch(Q)[:, :3] - shoulder, axis=1).max())
+
+
+def for_robot(name: str, robot: str | dict) -> dict:
+    """Overrides that move problem ``name``'s task from the iiwa 14 to ``robot`` (a ``robot`` section): every
+    position p of the task becomes ``shoulder + s (p - shoulder_iiwa)`` with ``s = reach / reach_iiwa``, where the
+    shoulder is the second joint's origin and the reach the flange's largest distance from it; orientations,
+    times, penalties and CMA-ES settings stay. The result includes ``robot``: ``make_problem(name, space,
+    **for_robot(name, "panda"))``.
+
+    Raises
+    ------
+    ValueError
+        For an unknown problem or robot, or a problem whose task does not move (no ``rescale``).
+    """
+    from ..robot import check_robot_section, iiwa14, robot_from_section
+
+    d = definition(name)
+    if d.rescale is None:
+        raise ValueError(f"Problem {name!r} does not define how its task moves to another robot")
+    section = check_robot_section(robot)
+    target, reference = robot_from_section(section), iiwa14()
+    (s0, r0), (s1, r1) = _shoulder_and_reach(reference), _shoulder_and_reach(target)
+    scale = r1 / r0
+
+    def move(points):
+        return s1 + scale * (np.atleast_2d(np.asarray(points, dtype=np.float64)) - s0)
+
+    spec = default_spec(name, SPACES[0])
+    return {"robot": section, **d.rescale(spec, move, scale)}
 
 
 def _spec_with(name, space, overrides):

@@ -31,24 +31,46 @@ def check_reaching(spec):
 
 
 def start_from_poses(problem):
-    """Start and goal are poses; the robot starts at the exact IK solution of the start pose from q = 0 (the
-    approximate IK's own solution in ``cartesian-approx``). The joint space moves between the exact IK solutions
-    of start and goal. Returns a :class:`approxik.problems.Start`.
+    """Start and goal are poses; the robot starts at the exact IK solution of the start pose from the middle of
+    its joint ranges (q = 0 for the iiwa, as in the reference; the approximate IK's own solution in
+    ``cartesian-approx``). The joint space moves between the exact IK solutions of start and goal. Returns a
+    :class:`approxik.problems.Start`.
     """
     spec, robot = problem.spec, problem.robot
-    zero = np.zeros(robot.n_joints)
+    zero = 0.5 * (robot.lower + robot.upper)  # all zeros for symmetric limits
     x0 = np.asarray(spec["start"], dtype=np.float64)
     goal = np.asarray(spec["goal"], dtype=np.float64)
     x0[3:] /= np.linalg.norm(x0[3:])
     goal[3:] /= np.linalg.norm(goal[3:])
-    start = problem.exact_ik.solve(x0, zero)
-    joint_goal = problem.exact_ik.solve(goal, start.q).q
+    start = solve_with_restarts(problem.exact_ik, x0, zero)
+    joint_goal = solve_with_restarts(problem.exact_ik, goal, start.q).q
     if problem.policy_space.ik == "approximate":
         q_init = problem.approx_ik.solve(x0, zero).q
     else:
         q_init = start.q
     return Start(q_init=robot.clip(q_init) if spec["clip"] else q_init, x0=x0, goal=goal, joint_start=start.q,
                  joint_goal=joint_goal)
+
+
+def solve_with_restarts(ik, pose, seed, n_restarts=20):
+    """``ik.solve(pose, seed)``; when that fails, solves from up to ``n_restarts`` fixed pseudo-random seeds in the
+    middle half of the joint ranges and returns the first success (else the closest result). Newton's method from
+    one seed misses reachable poses of some arms (e.g. the xArm 6 from the middle of its ranges); the seeds are
+    fixed, so a problem's start is the same in every process.
+    """
+    best = ik.solve(pose, seed)
+    if best.success:
+        return best
+    robot = ik.robot
+    mid, half = 0.5 * (robot.lower + robot.upper), 0.5 * (robot.upper - robot.lower)
+    rng = np.random.RandomState(0)
+    for _ in range(n_restarts):
+        r = ik.solve(pose, rng.uniform(mid - 0.5 * half, mid + 0.5 * half))
+        if r.success:
+            return r
+        if r.position_error + r.rotation_error < best.position_error + best.rotation_error:
+            best = r
+    return best
 
 
 def start_from_joints(problem):
@@ -85,6 +107,11 @@ def kinematic_rollout(reward, info=None):
         extras = {} if info is None else info(problem.spec, trace.poses)
         return trace, reward(problem.spec, trace.joints, trace.poses), extras
     return rollout
+
+
+def rescale_reaching(spec, move, scale):
+    """The start and goal poses of a reaching task on another robot: positions moved, orientations kept."""
+    return {key: move(np.asarray(spec[key][:3]))[0].tolist() + list(spec[key][3:]) for key in ("start", "goal")}
 
 
 def scene_item(kind, name, **data):

@@ -10,8 +10,8 @@ from typing import Callable
 
 import numpy as np
 
-__all__ = ["COMMON", "MAX_MAGNITUDE", "MAX_STEPS", "MAX_SUBSTEPS", "Field", "ProblemDefinition", "Start",
-           "default_robot", "default_trajectory", "no_final_scene", "validate"]
+__all__ = ["COMMON", "MAX_MAGNITUDE", "MAX_STEPS", "MAX_SUBSTEPS", "Field", "ProblemDefinition", "RobotSection",
+           "Start", "default_robot", "default_trajectory", "no_final_scene", "validate"]
 
 #: Largest coordinate or penalty magnitude accepted [m or reward units].
 MAX_MAGNITUDE = 1e6
@@ -45,6 +45,8 @@ class Field:
         Numbers: the largest value accepted.
     max_rows : int
         Arrays with a free first dimension: most rows.
+    per_joint : bool
+        A vector with one value per joint of the spec's robot (its length is checked against the robot's).
     doc : str
         What it is, with its unit.
     """
@@ -58,9 +60,12 @@ class Field:
     upper: float = MAX_MAGNITUDE
     max_rows: int = 1000
     doc: str = ""
+    per_joint: bool = False
 
     def check(self, key, value):
         """``value`` normalised (plain Python types) or ValueError."""
+        if self.per_joint:
+            return _array(key, value, (-1,), self.max_rows)
         if self.shape is not None:
             return _array(key, value, self.shape, self.max_rows)
         if isinstance(self.default, bool):
@@ -107,6 +112,17 @@ def _array(key, value, want, max_rows):
     return arr.tolist()
 
 
+class RobotSection(Field):
+    """The ``robot`` setting: a shipped robot's name or a URDF section (see
+    :func:`approxik.robot.check_robot_section`).
+    """
+
+    def check(self, key, value):
+        from ..robot import check_robot_section
+
+        return check_robot_section(value)
+
+
 def pose(default, doc):
     """A pose field (x, y, z, qw, qx, qy, qz) [m]."""
     return Field(default, shape=(7,), doc=doc)
@@ -115,6 +131,8 @@ def pose(default, doc):
 #: Settings of every problem: the policy (DMP), the IKs and the search's start, with the reference experiments'
 #: values. A problem's own fields may change these defaults.
 COMMON = {
+    "robot": RobotSection("iiwa14", doc="a shipped robot (iiwa14, panda, xarm6) or a URDF section "
+                                        "(approxik.robot.urdf_section)"),
     "execution_time": Field(1.0, positive=True, upper=60.0, doc="T [s]"),
     "dt": Field(0.01, positive=True, doc="policy step [s]"),
     "n_features": Field(50, integer=True, upper=200, doc="RBFs per DMP dimension"),
@@ -141,8 +159,11 @@ COMMON = {
 def validate(spec, fields, name):
     """Check a full spec against ``fields`` ({key: Field}); return a normalised copy.
 
-    Besides the fields the spec has its ``problem`` and ``space`` keys (checked by the caller).
+    Besides the fields the spec has its ``problem`` and ``space`` keys (checked by the caller). A spec without
+    ``robot`` is the iiwa 14's (specs written before the robot was a setting).
     """
+    if "robot" in fields and "robot" not in spec:
+        spec = {**spec, "robot": fields["robot"].default}
     known = set(fields) | {"problem", "space"}
     missing = sorted(known - set(spec))
     unknown = sorted(set(spec) - known)
@@ -158,6 +179,15 @@ def validate(spec, fields, name):
                          f"{out['execution_time'] / out['dt'] + 1:.0f}")
     if out["position_weight"] == 0 and out["rotation_weight"] == 0:
         raise ValueError("Expected position_weight or rotation_weight > 0")
+    per_joint = [key for key, f in fields.items() if f.per_joint]
+    if per_joint:
+        from ..robot import robot_from_section
+
+        n = robot_from_section(out["robot"]).n_joints
+        for key in per_joint:
+            if len(out[key]) != n:
+                raise ValueError(f"Expected {key} with {n} values (one per joint of the robot), got "
+                                 f"{len(out[key])}")
     return out
 
 
@@ -197,10 +227,12 @@ class Start:
 
 
 def default_robot(spec):
-    """The robot of the shipped problems, whatever the spec: the KUKA LBR iiwa 14 R820."""
-    from ..robot import iiwa14
+    """The robot of a spec's ``robot`` setting (the KUKA LBR iiwa 14 R820 by default), see
+    :func:`approxik.robot.robot_from_section`.
+    """
+    from ..robot import robot_from_section
 
-    return iiwa14()
+    return robot_from_section(spec.get("robot", "iiwa14"))
 
 
 def default_trajectory(problem, rollout):
@@ -253,6 +285,10 @@ class ProblemDefinition:
         Where the problem is listed (lower first; then by name).
     widen_ylim : bool
         Whether the learning curves' y limits widen to show curves beyond ``axes`` (True), or stay the paper's.
+    rescale : callable(dict, callable, float) -> dict, optional
+        How the task's geometry moves to another robot (see :func:`approxik.problems.for_robot`): given the
+        default spec, a function mapping points (m, 3) [m] and the length scale, the overrides of the spec's
+        positions and lengths. None: the problem does not move (it has no Cartesian geometry or is robot-bound).
     """
 
     name: str
@@ -270,6 +306,7 @@ class ProblemDefinition:
     robot: Callable = default_robot
     rank: int = 100
     widen_ylim: bool = True
+    rescale: Callable | None = None
 
     def schema(self):
         """All fields of a spec of this problem: the common ones, then its own."""

@@ -12,6 +12,7 @@ from ._kinematic import (
     check_reaching,
     joint_velocity_penalties,
     kinematic_rollout,
+    rescale_reaching,
     scene_item,
     start_from_poses,
 )
@@ -48,7 +49,13 @@ def scene(spec):
                        color=(128, 128, 128, 80))]
 
 
+def rescale(spec, move, scale):
+    """The obstacles move with the start and goal; their cost distance scales."""
+    return {**rescale_reaching(spec, move, scale), "obstacles": move(np.asarray(spec["obstacles"])).tolist(),
+            "obstacle_dist": spec["obstacle_dist"] * scale}
+
+
 DEFINITION = ProblemDefinition(
     name="obstacle", fields=FIELDS, initial_sigma=REACHING_SIGMA, budget=2000, thresholds=(-100.0, -50.0, -25.0),
     axes=("symlog", None), start=start_from_poses, rollout=kinematic_rollout(obstacle_reward), scene=scene,
-    check=check_reaching, rank=1)
+    check=check_reaching, rank=1, rescale=rescale)

@@ -12,8 +12,8 @@ from ._schema import Field, ProblemDefinition
 
 FIELDS = {
     # joint start and goal; the Cartesian DMP uses their FK
-    "start_joints": Field([0.0] * 7, shape=(7,), doc="joints at the start [rad]"),
-    "goal_joints": Field([math.pi / 8, math.pi / 3, 0.0, -math.pi / 3, 0.0, math.pi / 3, 0.0], shape=(7,),
+    "start_joints": Field([0.0] * 7, per_joint=True, doc="joints at the start [rad]"),
+    "goal_joints": Field([math.pi / 8, math.pi / 3, 0.0, -math.pi / 3, 0.0, math.pi / 3, 0.0], per_joint=True,
                          doc="goal of the joint-space DMP [rad]"),
     "sphere": Field([0.6, 0.0, 1.0], shape=(3,), doc="the bob at rest (x, y, z) [m]"),
     "pendulum_length": Field(0.5, positive=True, doc="[m]"),

@@ -502,7 +502,12 @@ class PouringTask:
 
 
 def check(spec):
-    """Cross-field checks: physics steps per policy step, increasing keyframe times."""
+    """Cross-field checks: the robot (the scene is built around the iiwa 14's flange, its PyBullet model and
+    torque limits), physics steps per policy step, increasing keyframe times.
+    """
+    if spec["robot"] != "iiwa14":
+        raise ValueError("Expected robot 'iiwa14' for pouring: its PyBullet scene, bottle mount and joint forces "
+                         "are built for the iiwa 14")
     if spec["dt"] / spec["sim_dt"] > MAX_SUBSTEPS:
         raise ValueError(f"Expected at most {MAX_SUBSTEPS} physics steps per policy step (dt / sim_dt), got "
                          f"{spec['dt'] / spec['sim_dt']:.0f}")

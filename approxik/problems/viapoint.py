@@ -13,6 +13,7 @@ from ._kinematic import (
     check_reaching,
     joint_velocity_penalties,
     kinematic_rollout,
+    rescale_reaching,
     scene_item,
     start_from_poses,
 )
@@ -46,7 +47,14 @@ def scene(spec):
                        labels=[f"t = {t:g} s" for t in via[:, 0]])]
 
 
+def rescale(spec, move, scale):
+    """The via points move with the start and goal; their times stay."""
+    via = np.asarray(spec["viapoints"], dtype=np.float64)
+    return {**rescale_reaching(spec, move, scale),
+            "viapoints": np.column_stack([via[:, 0], move(via[:, 1:])]).tolist()}
+
+
 DEFINITION = ProblemDefinition(
     name="viapoint", fields=FIELDS, initial_sigma=REACHING_SIGMA, budget=2000, thresholds=(-50.0, -20.0, -10.0),
     axes=("symlog", (-100, -5)), start=start_from_poses, rollout=kinematic_rollout(viapoint_reward), scene=scene,
-    check=check_reaching, rank=0, widen_ylim=False)
+    check=check_reaching, rank=0, widen_ylim=False, rescale=rescale)
