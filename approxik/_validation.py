@@ -2,6 +2,12 @@
 import numpy as np
 
 
+class ProblemNotInstalled(ValueError):
+    """A valid problem spec that this installation cannot run: a plug-in's distribution or a shipped robot's
+    files are not installed here (or do not load).
+    """
+
+
 def check_vector(value, length, name):
     """Return ``value`` as a finite float64 vector of the given length.
 

@@ -17,7 +17,7 @@ import pinocchio as pin
 from numpy.typing import ArrayLike
 
 from . import _kinematics
-from ._validation import check_pose, check_vector
+from ._validation import ProblemNotInstalled, check_pose, check_vector
 
 __all__ = ["IIWA14_URDF", "ROBOTS", "Robot", "check_robot_section", "iiwa14", "robot_from_section", "shipped_robot",
            "urdf_section"]
@@ -478,7 +478,7 @@ def robot_from_section(section) -> Robot:
         try:
             robot = Robot.from_urdf(path, s.get("base_link", base), s.get("tip_link", tip), **options)
         except FileNotFoundError as exc:
-            raise ValueError(f"The shipped robot {s['name']!r} is not installed here: {exc}") from None
+            raise ProblemNotInstalled(f"The shipped robot {s['name']!r} is not installed here: {exc}") from None
     else:
         robot = Robot.from_urdf_text(s["urdf"], s["base_link"], s["tip_link"], name=s["file"], **options)
     if robot.n_joints > MAX_JOINTS:

@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from protocol import STATUS_OK, Ack, Lease, Result, ResultBatch, Wait, WorkRequest
+from protocol import STATUS_OK, STATUS_UNSUPPORTED, Ack, Lease, Result, ResultBatch, Wait, WorkRequest
 
 from .scheduler import OutcomeStatus, Scheduler
 
@@ -47,6 +47,7 @@ __all__ = [
     "TasksReady",
     "Tell",
     "Tick",
+    "Unsupported",
     "WorkerAppeared",
     "WorkerGone",
 ]
@@ -202,6 +203,16 @@ class Notice:
     text: str
 
 
+@dataclass(frozen=True, slots=True)
+class Unsupported:
+    """A lease holder cannot run the job's problem at all (a plug-in or robot its installation lacks): the job
+    cannot go on as the cluster is, so its coordination stops (the task is not charged an attempt).
+    """
+
+    worker: str
+    text: str
+
+
 _REPLIES = (ReplyLease, ReplyWait, ReplyAck, ReplyError)
 
 
@@ -268,7 +279,8 @@ class Core:
         self.namespace = namespace
         self.counters = {"accepted": 0, "duplicates": 0, "retries": 0, "failed": 0, "malformed": 0,
                          "lost_leases": 0, "stale": 0, "rejected": 0, "requeued_lost": 0, "handler_errors": 0,
-                         "verified": 0, "mismatches": 0, "untrusted_results": 0, "isolated": 0, "freezes": 0}
+                         "verified": 0, "mismatches": 0, "untrusted_results": 0, "isolated": 0, "freezes": 0,
+                         "unsupported": 0}
         self.live_workers = set()
         self.untrusted = set()
         self.best = {key: (max(st.history) if st.history else -np.inf) for key, st in job.runs.items()}
@@ -453,6 +465,13 @@ class Core:
         if result.worker in self.untrusted:
             self.counters["untrusted_results"] += 1
             return OutcomeStatus.REJECTED
+        if result.status == STATUS_UNSUPPORTED:
+            if not self.scheduler.holds(result.key, lease_id, token):
+                self.counters["rejected"] += 1
+                return OutcomeStatus.REJECTED
+            self.counters["unsupported"] += 1
+            self._emit(Unsupported(result.worker, result.error))
+            return OutcomeStatus.REQUEUED
         outcome = self.scheduler.complete(result, result.status == STATUS_OK, lease_id, token)
         if outcome.status == OutcomeStatus.RETRY and result.status != STATUS_OK:
             log.warning("worker %s: %s", result.worker, result.error)

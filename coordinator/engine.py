@@ -36,6 +36,7 @@ from .core import (
     ResultsArrived,
     TasksReady,
     Tell,
+    Unsupported,
 )
 
 __all__ = ["Engine", "Job", "Observer", "evaluate_locally"]
@@ -195,6 +196,7 @@ class Engine:
         self.reply = None
         self.evaluate = None
         self.notice = None
+        self.unsupported = None  # the first Unsupported instruction: the job cannot go on with this cluster
         self.t0 = time.perf_counter()
 
     # the core's state, read by observers and callers
@@ -253,6 +255,9 @@ class Engine:
                 self.evaluate(instruction.task)
             else:
                 events.append(Evaluated(self.evaluate_here(instruction.task)))
+        elif kind is Unsupported:
+            if self.unsupported is None:
+                self.unsupported = instruction
         elif kind is Notice:
             if self.notice is not None:
                 self.notice(instruction.text)

@@ -24,7 +24,7 @@ from .folder import JOURNAL, OutputFolderError
 from .journal import DiskError
 from .observers import silence
 from .scheduler import Scheduler
-from .server import NamespaceBusy
+from .server import NamespaceBusy, ProblemUnsupported
 from .service import Coordinator
 from .strategies import EngineFailed, default_engines
 
@@ -56,6 +56,17 @@ EXPERIMENT_EXIT_CODES = tuple(ExitCode)
 USAGE = "%(prog)s --problem NAME [--space SPACE ...] [--runs R] [--episodes E] [--out DIR] [options]"
 
 
+def _budgets():
+    """"name budget" of every problem that loads here (a broken plug-in is named when it is used)."""
+    out = []
+    for name in PROBLEMS:
+        try:
+            out.append(f"{name} {definition(name).budget}")
+        except ValueError:
+            pass
+    return out
+
+
 def _override(text):
     if "=" not in text:
         raise argparse.ArgumentTypeError(f"expected KEY=VALUE (VALUE as JSON), got {text!r}")
@@ -84,7 +95,7 @@ def add_experiment_arguments(parser, embedded=False):
     g.add_argument("--runs", type=int, default=30, help="runs 0..R-1 per space, run r seeded with r (default: 30)")
     g.add_argument("--episodes", type=int, default=None,
                    help="episodes per run (default: the problem's budget: "
-                        + ", ".join(f"{name} {definition(name).budget}" for name in PROBLEMS) + ")")
+                        + ", ".join(_budgets()) + ")")
     g.add_argument("--popsize", type=int, default=21, help="CMA-ES population size (default: 21)")
     add_cma_argument(g)
     g.add_argument("--set", action="append", type=_override, default=[], metavar="KEY=VALUE",
@@ -262,6 +273,13 @@ def serve_and_finish(parser, coord, serve):
     except NamespaceBusy as exc:
         coord.abandon()
         return fail(parser, exc)
+    except ProblemUnsupported as exc:
+        if coord.engine.episodes_this_process == 0:
+            coord.abandon()
+            return fail(parser, f"{exc}; {coord.out_dir} is as it was")
+        coord.release()
+        return fail(parser, f"{exc}, then run the same command with --resume (every completed generation is in "
+                            f"{coord.journal_path})")
     except DiskError as exc:
         coord.release()
         print(f"{parser.prog}: error: {exc}. Every completed generation is in {coord.journal_path}: fix the disk "

@@ -207,15 +207,22 @@ class Recorder:
     def _log_robots(self):
         robot = next(iter(self.experiment.problems.values())).robot
         path, names = visual_urdf(robot)
-        if path is not None:
-            self._log_robot_tree(path, names)
-            return
-        # a URDF that travelled as text: Rerun reads files (meshes it names by relative path are not found)
+        if path is None:  # a URDF that travelled as text (meshes it names by relative path are not found)
+            text = robot.urdf_text
+        else:
+            with open(path, encoding="utf-8") as f:
+                text = f.read()
+            if "package://" not in text:
+                self._log_robot_tree(path, names)
+                return
+            # ROS package URIs (pybullet_data's Panda): Rerun resolves them only through ROS_PACKAGE_PATH
+            text = text.replace("package://", os.path.dirname(os.path.abspath(path)) + os.sep)
+        # Rerun reads URDFs from files
         with tempfile.TemporaryDirectory(prefix="approxik-urdf-") as folder:
-            path = os.path.join(folder, os.path.basename(robot.urdf_path) or "robot.urdf")
-            with open(path, "w", encoding="utf-8") as f:
-                f.write(robot.urdf_text)
-            self._log_robot_tree(path, names)
+            copy = os.path.join(folder, os.path.basename(robot.urdf_path) or "robot.urdf")
+            with open(copy, "w", encoding="utf-8") as f:
+                f.write(text)
+            self._log_robot_tree(copy, names)
 
     def _log_robot_tree(self, path, names):
         rr, rec = self.rr, self.rec

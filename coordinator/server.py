@@ -34,13 +34,17 @@ from .core import (
 )
 from .engine import few_collections
 
-__all__ = ["NamespaceBusy", "Server"]
+__all__ = ["NamespaceBusy", "ProblemUnsupported", "Server"]
 
 log = logging.getLogger("approxik.coordinator")
 
 
 #: The field of each reply instruction that holds its message.
 _MESSAGE = {ReplyLease: "lease", ReplyWait: "wait", ReplyAck: "ack"}
+
+
+class ProblemUnsupported(RuntimeError):
+    """A worker cannot run the job's problem (a plug-in or robot its installation lacks)."""
 
 
 class NamespaceBusy(RuntimeError):
@@ -91,7 +95,7 @@ class Server:
         engine.job.set_notify(lambda: inbox.put(("engine", None)))  # wake the loop when new tasks are ready
         try:
             with few_collections():  # the serve loop allocates a few short-lived objects per episode
-                while not engine.done and not stop.is_set():
+                while not engine.done and not stop.is_set() and engine.unsupported is None:
                     try:
                         kind, item = inbox.get(timeout=poll_s)
                     except queue.Empty:
@@ -100,6 +104,10 @@ class Server:
                     engine.pump()  # outside the core: a failed engine process ends the serve loop
                 status = "done" if engine.done else "interrupted"
                 engine.handle(Closing())
+                if engine.unsupported is not None:
+                    u = engine.unsupported
+                    raise ProblemUnsupported(f"worker {u.worker!r} cannot run this experiment's problem: {u.text}. "
+                                             "Install it on every worker of the namespace")
                 # answer what is still in the inbox so late result batches are not lost
                 while True:
                     try:

@@ -39,6 +39,7 @@ __all__ = [
     "PROTOCOL_VERSION",
     "STATUS_ERROR",
     "STATUS_OK",
+    "STATUS_UNSUPPORTED",
     "Ack",
     "EpisodeKey",
     "InvalidTask",
@@ -106,14 +107,19 @@ class Kind(enum.StrEnum):
 
 
 class Status(enum.StrEnum):
-    """The status of a :class:`Result`: the episode was evaluated, or the worker failed to evaluate it."""
+    """The status of a :class:`Result`: the episode was evaluated, the worker failed to evaluate it, or the worker
+    cannot run the task's problem at all (``unsupported``: a plug-in or robot it does not have installed; retrying
+    elsewhere in the same cluster does not help, so the coordinator stops).
+    """
 
     OK = "ok"
     ERROR = "error"
+    UNSUPPORTED = "unsupported"
 
 
 STATUS_OK = Status.OK
 STATUS_ERROR = Status.ERROR
+STATUS_UNSUPPORTED = Status.UNSUPPORTED
 
 
 class EpisodeKey(NamedTuple):
@@ -147,14 +153,16 @@ class InvalidTask(ProtocolError):
 
     The task's identity is kept as far as it could be read, so that an error result can be sent: ``key`` is its
     :class:`EpisodeKey` (None unless space, run, generation and index were all readable), ``experiment`` and
-    ``attempt`` its other identifying fields (None where not readable).
+    ``attempt`` its other identifying fields (None where not readable). ``unsupported``: the task is valid, but
+    this installation lacks its problem (:class:`approxik.problems.ProblemNotInstalled`).
     """
 
-    def __init__(self, message, key=None, experiment=None, attempt=None):
+    def __init__(self, message, key=None, experiment=None, attempt=None, unsupported=False):
         super().__init__(message)
         self.key = key
         self.experiment = experiment
         self.attempt = attempt
+        self.unsupported = unsupported
 
 
 def encode_weights(weights):
@@ -600,15 +608,15 @@ class TaskBlocks(_Field):
         data = _typed(block, "weights", (bytes,), at)
         identities = [(EpisodeKey(space, r, g, i), a) for r, g, i, a in zip(*ids)]
 
-        def all_invalid(text):
-            return [], [InvalidTask(text, key, experiment, a) for key, a in identities]
+        def all_invalid(text, unsupported=False):
+            return [], [InvalidTask(text, key, experiment, a, unsupported) for key, a in identities]
 
         if len(data) != 8 * k * n:
             return all_invalid(f"{at}: field 'weights' must hold {k} x {n} float64 weights ({8 * k * n} bytes), got "
                                f"{len(data)} bytes")
         mismatch = _spec_mismatch(spec, space, n)
         if mismatch:
-            return all_invalid(mismatch)
+            return all_invalid(*mismatch)
         W = np.frombuffer(data, dtype="<f8").reshape(k, n).astype(np.float64)
         finite = np.asarray(np.isfinite(W).all(axis=1))
         tasks, bad = [], []
@@ -629,18 +637,22 @@ def _non_finite(weights):
 
 
 def _spec_mismatch(spec, space, n):
-    """Why tasks in ``space`` with ``n`` weights cannot run under ``spec`` (None: they can)."""
-    from approxik.problems import spec_n_weights
+    """Why tasks in ``space`` with ``n`` weights cannot run under ``spec``: None (they can) or (text, whether only
+    this installation lacks the spec's problem).
+    """
+    from approxik.problems import ProblemNotInstalled, spec_n_weights
 
     if spec.get("space") != space:
-        return f"Task space {_short(space)!r} does not match its spec's space {_short(spec.get('space'))!r}"
+        return f"Task space {_short(space)!r} does not match its spec's space {_short(spec.get('space'))!r}", False
     try:
         expected = spec_n_weights(spec)
+    except ProblemNotInstalled as exc:
+        return str(exc), True
     except ValueError as exc:
-        return f"Invalid problem spec: {exc}"
+        return f"Invalid problem spec: {exc}", False
     if n != expected:
         return (f"Weight vector of length {n} does not match the problem ({spec.get('problem')}/{space} needs "
-                f"{expected})")
+                f"{expected})"), False
     return None
 
 
@@ -653,14 +665,14 @@ def _block_identity(block):
 class ResultColumns(_Field):
     """The results of a batch as columns: ``n`` rows; experiment, space and worker as indices (little-endian
     int32) into the string tables ``experiments``, ``spaces`` and ``workers``; ``run``, ``generation``,
-    ``index``, ``attempt`` int32; ``status`` uint8 (0 ok, 1 error); ``reward`` and ``eval_seconds`` float64;
-    only for the rows that have them, the error texts (``error_rows``, int32, and the list ``errors``) and the
-    trajectories (``trajectory_rows`` and the list ``trajectories`` of :class:`Arrays` maps). Decoded into
-    :class:`Result` objects.
+    ``index``, ``attempt`` int32; ``status`` uint8 (0 ok, 1 error, 2 unsupported); ``reward`` and
+    ``eval_seconds`` float64; only for the rows that have them, the error texts (``error_rows``, int32, and the
+    list ``errors``) and the trajectories (``trajectory_rows`` and the list ``trajectories`` of :class:`Arrays`
+    maps). Decoded into :class:`Result` objects.
     """
 
     types = (dict,)
-    _STATUSES = (Status.OK, Status.ERROR)
+    _STATUSES = (Status.OK, Status.ERROR, Status.UNSUPPORTED)
 
     def __init__(self, limit=MAX_TASKS):
         self.limit = limit
@@ -676,7 +688,8 @@ class ResultColumns(_Field):
             rows[col] = np.array([index[text] for text in names], dtype="<i4").tobytes()
         for col, values in zip(_ID_COLUMNS, cols[3:7]):
             rows[col] = np.array(values, dtype="<i4").tobytes()
-        rows["status"] = np.array([status == Status.ERROR for status in cols[7]], dtype="u1").tobytes()
+        codes = {status: code for code, status in enumerate(self._STATUSES)}
+        rows["status"] = np.array([codes[status] for status in cols[7]], dtype="u1").tobytes()
         rows["reward"] = np.array(cols[8], dtype="<f8").tobytes()
         rows["eval_seconds"] = np.array(cols[9], dtype="<f8").tobytes()
         for rows_name, values_name, wire_form, attr in (("error_rows", "errors", str, "error"),
@@ -700,7 +713,7 @@ class ResultColumns(_Field):
         if k and any(not tables[t] for t in tables):
             raise MalformedMessage(f"{at}: empty name table for {k} rows")
         ids = [_column(rows, c, "<i4", k, at, 0, MAX_INT32).tolist() for c in _ID_COLUMNS]
-        status = _column(rows, "status", "u1", k, at, 0, 1).tolist()
+        status = _column(rows, "status", "u1", k, at, 0, len(self._STATUSES) - 1).tolist()
         reward = _column(rows, "reward", "<f8", k, at)
         seconds = _column(rows, "eval_seconds", "<f8", k, at)
         if not np.isfinite(reward).all():
@@ -852,12 +865,12 @@ class Task(_Attempt):
         ------
         InvalidTask
         """
-        def invalid(text):
-            return InvalidTask(text, self.key, self.experiment, self.attempt)
+        def invalid(text, unsupported=False):
+            return InvalidTask(text, self.key, self.experiment, self.attempt, unsupported)
 
         mismatch = _spec_mismatch(self.spec, self.space, len(self.weights))
         if mismatch:
-            raise invalid(mismatch)
+            raise invalid(*mismatch)
         if not np.isfinite(self.weights).all():
             raise invalid(_non_finite(self.weights))
 

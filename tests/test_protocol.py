@@ -194,7 +194,7 @@ def test_columns_are_checked_whole():
     for field, value, match in [("reward", np.array([0.0, np.inf, 1.0]).tobytes(), "'reward' must be finite"),
                                 ("reward", b"\x00" * 8, "must hold 3 values"),
                                 ("eval_seconds", np.array([0.0, -1.0, 1.0]).tobytes(), "eval_seconds"),
-                                ("status", bytes([0, 2, 0]), r"'status' must be in \[0, 1\]"),
+                                ("status", bytes([0, 3, 0]), r"'status' must be in \[0, 2\]"),
                                 ("run", np.array([0, -1, 0], "<i4").tobytes(), "'run' must be in"),
                                 ("space", np.array([0, 1, 0], "<i4").tobytes(), "'space' must be in"),
                                 ("n", 5000, "'n' must be in"),
@@ -217,7 +217,7 @@ def test_status_and_kind_are_enums_that_travel_as_strings():
     assert back.status is Status.ERROR and back.status == "error" and protocol.STATUS_OK is Status.OK
     assert msgpack.unpackb(encode(_result(status=Status.OK)), raw=False)["status"] == "ok"
     assert msgpack.unpackb(encode(Wait(1.0)), raw=False)["kind"] == protocol.Kind.WAIT == "wait"
-    with pytest.raises(MalformedMessage, match="field 'status' must be 'ok' or 'error', got 'maybe'"):
+    with pytest.raises(MalformedMessage, match="field 'status' must be 'ok' or 'error' or 'unsupported', got 'maybe'"):
         decode(encode(_result(status="maybe")))
 
 

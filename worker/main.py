@@ -32,6 +32,7 @@ import protocol
 from protocol import (
     STATUS_ERROR,
     STATUS_OK,
+    STATUS_UNSUPPORTED,
     Keys,
     Lease,
     ProtocolError,
@@ -118,6 +119,7 @@ class Worker:
         self.max_tasks = max(1, min(int(max_tasks), protocol.messages.MAX_TASKS))
         self.cache_size = cache_size
         self._problems = OrderedDict()
+        self._unsupported: set = set()  # reasons already logged (a plug-in this installation lacks)
         self._last_spec = (None, None)  # (spec object, its digest): the tasks of a lease share one spec object
         self.stop = threading.Event()
         self._wake = threading.Event()
@@ -185,8 +187,15 @@ class Worker:
                 reward = float(problem.evaluate(task.weights))
             status, error = STATUS_OK, ""
         except Exception as exc:  # a bad spec or a crash inside the rollout: report it, keep serving
-            reward, status, error, trajectory = 0.0, STATUS_ERROR, f"{type(exc).__name__}: {exc}", {}
-            log.warning("task %s failed: %s", task.key, error)
+            from approxik.problems import ProblemNotInstalled  # loaded with the problem
+
+            reward, error, trajectory = 0.0, f"{type(exc).__name__}: {exc}", {}
+            if isinstance(exc, ProblemNotInstalled):
+                status = STATUS_UNSUPPORTED
+                self.warn_unsupported(str(exc))
+            else:
+                status = STATUS_ERROR
+                log.warning("task %s failed: %s", task.key, error)
         dt = time.perf_counter() - t0
         self.rollout_cpu += time.thread_time() - c0
         self.evaluated += 1
@@ -195,11 +204,20 @@ class Worker:
         return Result(task.experiment, task.space, task.run, task.generation, task.index, task.attempt, status,
                       reward, error, self.worker_id, dt, trajectory)
 
+    def warn_unsupported(self, text):
+        """Say once per reason that this worker cannot run a problem it was given (a plug-in it lacks)."""
+        if text not in self._unsupported and len(self._unsupported) < 64:
+            self._unsupported.add(text)
+            log.error("cannot run a leased problem: %s", text)
+
     def _error_result(self, exc):
         """The error result answering an :class:`protocol.InvalidTask`, or None when its episode is unknown."""
         if exc.key is None:
             return None  # not even the task's identity is readable; the lease will expire
-        return Result(exc.experiment or "", *exc.key, exc.attempt or 0, STATUS_ERROR, 0.0,
+        status = STATUS_UNSUPPORTED if exc.unsupported else STATUS_ERROR
+        if exc.unsupported:
+            self.warn_unsupported(str(exc))
+        return Result(exc.experiment or "", *exc.key, exc.attempt or 0, status, 0.0,
                       f"{type(exc).__name__}: {exc}", self.worker_id, 0.0)
 
     # -- messaging ------------------------------------------------------------------------------------------------

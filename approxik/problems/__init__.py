@@ -13,13 +13,27 @@ Each problem is one module of this package that defines ``DEFINITION``, a :class
 schema (types, shapes, bounds and defaults), initial step sizes, the reference's budget, report thresholds, how an
 episode runs and is rewarded, and the scene a recording draws. The registry finds the modules itself: adding a
 problem is adding a module.
+
+Other distributions add problems without touching this package: a module defining ``DEFINITION``, declared in the
+entry point group ``approxik.problems`` of its ``pyproject.toml``::
+
+    [project.entry-points."approxik.problems"]
+    reach = "approxik_reach.reach"
+
+is problem ``approxik-reach:reach`` (``<distribution>:<entry point name>``) everywhere a problem is named, in the
+command lines, the specs and the service; its module is imported when the problem is first used. The kinematic
+environment's helpers (:func:`kinematic_rollout`, :func:`start_from_poses`, :func:`scene_item`, ...) are part of
+this package's API for them.
 """
 from __future__ import annotations
 
 import copy
+import dataclasses
 import importlib
+import importlib.metadata
 import json
 import pkgutil
+import re
 import threading
 from collections import OrderedDict
 from dataclasses import dataclass, field
@@ -28,13 +42,45 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from .. import policies
-from .._validation import check_weights
+from .._validation import ProblemNotInstalled, check_weights
 from ..dmp import DMPConstants, dmp_constants
 from ..ik import LBFGSB, LM, ApproximateIK, ExactIK, ScipyLBFGSB
-from ._schema import Field, ProblemDefinition, Start, validate
+from ._kinematic import (
+    joint_velocity_penalties,
+    kinematic_rollout,
+    rescale_reaching,
+    scene_item,
+    start_from_joints,
+    start_from_poses,
+)
+from ._schema import Field, ProblemDefinition, Start, pose, validate
 
-__all__ = ["PROBLEMS", "SPACES", "Field", "Problem", "ProblemDefinition", "Rollout", "Start", "check_problem",
-           "default_spec", "definition", "for_robot", "make_problem", "problem_from_spec", "spec_n_weights", "warm_up"]
+__all__ = [
+    "ENTRY_POINT_GROUP",
+    "PROBLEMS",
+    "SPACES",
+    "Field",
+    "Problem",
+    "ProblemDefinition",
+    "ProblemNotInstalled",
+    "Rollout",
+    "Start",
+    "check_problem",
+    "default_spec",
+    "definition",
+    "for_robot",
+    "joint_velocity_penalties",
+    "kinematic_rollout",
+    "make_problem",
+    "pose",
+    "problem_from_spec",
+    "rescale_reaching",
+    "scene_item",
+    "spec_n_weights",
+    "start_from_joints",
+    "start_from_poses",
+    "warm_up",
+]
 
 SPACES = policies.SPACES
 
@@ -51,17 +97,77 @@ def _discover():
     return {k: found[k] for k in sorted(found, key=lambda k: (found[k].rank, k))}
 
 
+#: The entry point group in which installed distributions declare their problems.
+ENTRY_POINT_GROUP = "approxik.problems"
+
+
+def _distribution_name(name):
+    """A distribution's name in its normal form (PEP 503: lower case, runs of ``-_.`` as one ``-``)."""
+    return re.sub(r"[-_.]+", "-", name).lower()
+
+
+def _discover_plugins():
+    """The problems other installed distributions declare, by name ``<distribution>:<entry point name>``, not
+    loaded (a plug-in's module is imported when its problem is first used).
+    """
+    found = {}
+    for ep in importlib.metadata.entry_points(group=ENTRY_POINT_GROUP):
+        dist = getattr(ep, "dist", None)
+        if dist is None or not dist.name:
+            continue
+        found[f"{_distribution_name(dist.name)}:{ep.name}"] = ep
+    return dict(sorted(found.items()))
+
+
 _REGISTRY = _discover()
-#: Names of the problems.
-PROBLEMS = tuple(_REGISTRY)
+_PLUGINS = _discover_plugins()
+#: Names of the problems: the shipped ones, then those of installed plug-ins (``<distribution>:<name>``).
+PROBLEMS = tuple(_REGISTRY) + tuple(_PLUGINS)
+
+
+def _load_plugin(name, ep):
+    """The :class:`ProblemDefinition` an entry point names (a definition, or a module defining ``DEFINITION``),
+    named as the registry names it.
+    """
+    dist = name.split(":", 1)[0]
+    try:
+        obj = ep.load()
+    except Exception as exc:  # the plug-in's own code: an ImportError, a bug at import time, ...
+        raise ProblemNotInstalled(f"Problem {name!r} of distribution {dist!r} does not load here "
+                                  f"({type(exc).__name__}: {str(exc)[:200]})") from exc
+    d = getattr(obj, "DEFINITION", obj)
+    if not isinstance(d, ProblemDefinition):
+        raise ProblemNotInstalled(f"Entry point {ep.name!r} of distribution {dist!r} (group {ENTRY_POINT_GROUP!r}) "
+                                  f"names {ep.value!r}, which is not a ProblemDefinition nor a module defining "
+                                  "DEFINITION")
+    return dataclasses.replace(d, name=name) if d.name != name else d
 
 
 def definition(name: str) -> ProblemDefinition:
-    """The :class:`ProblemDefinition` of problem ``name`` (ValueError naming the known ones otherwise)."""
-    try:
-        return _REGISTRY[name]
-    except (KeyError, TypeError):
-        raise ValueError(f"Unknown problem {name!r}; expected one of {', '.join(PROBLEMS)}") from None
+    """The :class:`ProblemDefinition` of problem ``name``.
+
+    Raises
+    ------
+    ProblemNotInstalled
+        For a plug-in's name (``<distribution>:<name>``) whose distribution is not installed or does not load; the
+        message names the distribution.
+    ValueError
+        For any other unknown name (naming the known ones).
+    """
+    d = _REGISTRY.get(name) if isinstance(name, str) else None
+    if d is not None:
+        return d
+    ep = _PLUGINS.get(name) if isinstance(name, str) else None
+    if ep is not None:
+        d = _load_plugin(name, ep)
+        _REGISTRY[name] = d
+        return d
+    if isinstance(name, str) and ":" in name and len(name) <= 200:
+        dist, short = name.split(":", 1)
+        raise ProblemNotInstalled(f"Problem {name!r} is not installed here: install the distribution {dist!r} (it "
+                                  f"declares {short!r} in its {ENTRY_POINT_GROUP!r} entry points); installed "
+                                  f"problems are {', '.join(PROBLEMS)}")
+    raise ValueError(f"Unknown problem {str(name)[:200]!r}; expected one of {', '.join(PROBLEMS)}")
 
 
 def default_spec(name: str, space: str) -> dict:
