@@ -11,6 +11,37 @@ import pytest
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
+def fresh_venv(tmp, sources):
+    """A new virtual environment with the wheels built from ``sources`` (project folders) and nothing else
+    installed; the dependencies come from this environment's site-packages, added after the new environment's own
+    (so the wheels' modules win over an editable install of this project). Returns ``{"bin", "python", "env",
+    "cwd", "wheels"}`` (``cwd``: an empty folder outside the source tree).
+    """
+    import sysconfig
+    import venv
+
+    dist = tmp / "dist"
+    for source in sources:
+        subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(dist), str(source)],
+                       check=True, cwd=str(tmp))
+    wheels = sorted(dist.glob("*.whl"))
+    env_dir = tmp / "venv"
+    venv.EnvBuilder(with_pip=False).create(env_dir)
+    python = env_dir / "bin" / "python"
+    purelib = subprocess.run([str(python), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
+                             check=True, capture_output=True, text=True).stdout.strip()
+    # install first, into the empty environment (pip must not see this project's editable install below)
+    clean = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    subprocess.run([sys.executable, "-m", "pip", "--python", str(python), "install", "--no-deps", "--no-index", "-q",
+                    "--force-reinstall", *map(str, wheels)], check=True, env=clean)
+    with open(os.path.join(purelib, "_dependencies.pth"), "w") as f:
+        f.write(f"import site; site.addsitedir({sysconfig.get_paths()['purelib']!r})\n")
+    work = tmp / "elsewhere"
+    work.mkdir()
+    return {"wheels": wheels, "bin": env_dir / "bin", "python": python, "env": dict(clean, OPENBLAS_NUM_THREADS="1"),
+            "cwd": work}
+
+
 def free_port():
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

@@ -141,31 +141,10 @@ def test_the_core_stops_on_an_unsupported_result_of_the_lease_holder_only():
 # -- the example plug-in as users install it -----------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def plugin_env(tmp_path_factory):
-    """A fresh virtual environment with the wheels of approxik and of the example plug-in (dependencies from this
-    environment's site-packages, see tests/test_wheel.py)."""
-    import os
-    import subprocess
-    import sysconfig
-    import venv
+    """A fresh virtual environment with the wheels of approxik and of the example plug-in."""
+    from conftest import fresh_venv
 
-    tmp = tmp_path_factory.mktemp("plugin")
-    dist = tmp / "dist"
-    for source in (ROOT, EXAMPLE):
-        subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(dist), source],
-                       check=True, cwd=str(tmp))
-    env_dir = tmp / "venv"
-    venv.EnvBuilder(with_pip=False).create(env_dir)
-    python = env_dir / "bin" / "python"
-    purelib = subprocess.run([str(python), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
-                             check=True, capture_output=True, text=True).stdout.strip()
-    clean = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
-    subprocess.run([sys.executable, "-m", "pip", "--python", str(python), "install", "--no-deps", "--no-index", "-q",
-                    *map(str, sorted(dist.glob("*.whl")))], check=True, env=clean)
-    with open(os.path.join(purelib, "_dependencies.pth"), "w") as f:
-        f.write(f"import site; site.addsitedir({sysconfig.get_paths()['purelib']!r})\n")
-    work = tmp / "elsewhere"
-    work.mkdir()
-    return {"bin": env_dir / "bin", "env": dict(clean, OPENBLAS_NUM_THREADS="1"), "cwd": work}
+    return fresh_venv(tmp_path_factory.mktemp("plugin"), [ROOT, EXAMPLE])
 
 
 @pytest.mark.slow

@@ -2,41 +2,19 @@
 scripts from another directory (no source tree on the path)."""
 import os
 import subprocess
-import sys
-import sysconfig
-import venv
 import zipfile
 
 import pytest
-from conftest import ROOT
+from conftest import ROOT, fresh_venv
 
 pytestmark = pytest.mark.slow
 
 
 @pytest.fixture(scope="module")
 def installed(tmp_path_factory):
-    tmp = tmp_path_factory.mktemp("wheel")
-    dist = tmp / "dist"
-    subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(dist), ROOT], check=True,
-                   cwd=str(tmp))
-    (wheel,) = dist.glob("approxik-*.whl")
-    env_dir = tmp / "venv"
-    venv.EnvBuilder(with_pip=False).create(env_dir)
-    python = env_dir / "bin" / "python"
-    purelib = subprocess.run([str(python), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
-                             check=True, capture_output=True, text=True).stdout.strip()
-    # install first, into the empty environment (pip must not see this project's editable install below)
-    clean = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
-    subprocess.run([sys.executable, "-m", "pip", "--python", str(python), "install", "--no-deps", "--no-index", "-q",
-                    "--force-reinstall", str(wheel)], check=True, env=clean)
-    # the dependencies come from this environment's site-packages, added after the new environment's own (so the
-    # wheel's modules win over an editable install of this project there, which test_installed_modules_... checks)
-    with open(os.path.join(purelib, "_dependencies.pth"), "w") as f:
-        f.write(f"import site; site.addsitedir({sysconfig.get_paths()['purelib']!r})\n")
-    env = dict(clean, OPENBLAS_NUM_THREADS="1")
-    work = tmp / "elsewhere"
-    work.mkdir()
-    return {"wheel": wheel, "bin": env_dir / "bin", "python": python, "env": env, "cwd": work}
+    env = fresh_venv(tmp_path_factory.mktemp("wheel"), [ROOT])
+    (wheel,) = env["wheels"]
+    return dict(env, wheel=wheel)
 
 
 def test_wheel_contains_every_subpackage_and_the_data(installed):
