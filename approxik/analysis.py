@@ -18,6 +18,7 @@ __all__ = [
     "TABLE_EPISODES",
     "best_so_far_curves",
     "episodes_to_reach",
+    "learning_curves_figure",
     "load",
     "plot_compare_ik",
     "plot_learning_curves",
@@ -175,13 +176,17 @@ def report_table(summary, cols, thresholds=None):
     return "\n".join(lines) + "\n"
 
 
-def plot_learning_curves(summary, cols, path):
-    """Mean +- s.e.m. of the best-so-far reward vs episodes, one line per space; saves PNG and SVG."""
-    plt = _plt()
+def learning_curves_figure(summary, cols):
+    """Mean +- s.e.m. of the best-so-far reward vs episodes, one line per space: a matplotlib ``Figure`` (not
+    managed by pyplot: a notebook shows it, ``fig.savefig`` writes it).
+    """
+    from matplotlib.figure import Figure  # here, not at the top: matplotlib takes about a second to import
+
     problem = summary["options"]["problem"]
     d = _definition(problem)
     (scale, ylim), widen = d.axes, d.widen_ylim
-    fig, ax = plt.subplots(figsize=(6.4, 4.2), dpi=120)
+    fig = Figure(figsize=(6.4, 4.2), dpi=120)
+    ax = fig.subplots()
     top = -np.inf
     for s in summary["options"]["spaces"]:
         curves = best_so_far_curves(cols, s)
@@ -203,7 +208,19 @@ def plot_learning_curves(summary, cols, path):
     ax.set_title(f"{problem}: mean +- s.e.m. over {n} runs")
     ax.grid(True, alpha=0.3)
     ax.legend(loc="lower right")
-    return _save(plt, fig, path)
+    fig.tight_layout()
+    return fig
+
+
+def plot_learning_curves(summary, cols, path):
+    """:func:`learning_curves_figure` saved as PNG and SVG (``path`` without or with any extension); returns
+    both paths.
+    """
+    fig = learning_curves_figure(summary, cols)
+    base = os.path.splitext(path)[0]
+    fig.savefig(base + ".png")
+    fig.savefig(base + ".svg")
+    return base + ".png", base + ".svg"
 
 
 def report(out_dir, fig_path=None, thresholds=None):

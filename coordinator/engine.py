@@ -1,6 +1,6 @@
 """The engine: carries out what the coordinator's core decides, except the replies to workers.
 
-A job (:class:`Job`: an :class:`coordinator.experiment.Experiment` or a :class:`coordinator.sweep.Sweep`) says which
+A job (:class:`Job`: an :class:`coordinator.experiment.ExperimentJob` or a :class:`coordinator.sweep.Sweep`) says which
 tasks to evaluate and takes their rewards. The :class:`coordinator.core.Core` decides everything about them (leases,
 results, blame, verification); the :class:`Engine` hands it events and carries out its instructions: journal
 appends, tells to the job's strategies, evaluations in this process (referees, second opinions no worker can give)

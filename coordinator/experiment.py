@@ -28,7 +28,7 @@ from protocol import Task
 from . import cmaes
 from .strategies import Strategies, candidates_digest, make_pool
 
-__all__ = ["Experiment", "ExperimentConfig", "RunState"]
+__all__ = ["ExperimentConfig", "ExperimentJob", "RunState"]
 
 
 @dataclass
@@ -239,7 +239,7 @@ class RunState:
         self._close(best_row)
 
 
-class Experiment:
+class ExperimentJob:
     """All runs of an experiment and the rewards they received (a :class:`coordinator.engine.Job`).
 
     Parameters

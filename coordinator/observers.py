@@ -32,10 +32,11 @@ class ProgressBar(Observer):
     compilation on a first run, workers joining). A closed stderr ends the bar, never the job.
     """
 
-    def __init__(self, desc, spaces, stream=None):
+    def __init__(self, desc, spaces, stream=None, factory=None):
         self.desc = desc
         self.spaces = list(spaces)
         self.stream = stream
+        self.factory = tqdm if factory is None else factory  # e.g. tqdm.auto.tqdm: a widget in a notebook
         self.bar = None
         self._want = True
         self._last_postfix = 0.0
@@ -43,7 +44,7 @@ class ProgressBar(Observer):
     def _start(self, engine):
         self._want = False
         try:
-            self.bar = tqdm(total=engine.job.total_episodes, initial=engine.episodes_done - 1, unit="ep",
+            self.bar = self.factory(total=engine.job.total_episodes, initial=engine.episodes_done - 1, unit="ep",
                             dynamic_ncols=True, desc=self.desc, file=self.stream)
         except OSError:
             self._drop()

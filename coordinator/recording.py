@@ -94,7 +94,7 @@ class Recorder:
     ----------
     path : str
         The ``.rrd`` file.
-    experiment : coordinator.experiment.Experiment
+    experiment : coordinator.experiment.ExperimentJob
     viewer : bool
         Also spawn a Rerun viewer and stream to it.
     connect : str, optional

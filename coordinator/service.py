@@ -17,7 +17,7 @@ import threading
 import time
 
 from .engine import Engine
-from .experiment import Experiment, ExperimentConfig
+from .experiment import ExperimentConfig, ExperimentJob
 from .folder import RECORDING, OutputFolder, OutputFolderError
 from .observers import ProgressBar, Recording
 from .recording import Recorder, next_segment
@@ -43,7 +43,7 @@ class Coordinator:
     record, viewer, viewer_url
         Write ``recording.rrd`` / also stream to a spawned viewer / also stream to a viewer at this URL.
     job : Job, optional
-        Run this job instead of ``Experiment(config)`` (e.g. a :class:`coordinator.sweep.Sweep`).
+        Run this job instead of ``ExperimentJob(config)`` (e.g. a :class:`coordinator.sweep.Sweep`).
     repair_journal : bool
         Resume past a damaged journal record (a copy of the file is kept).
     verify : float
@@ -57,7 +57,7 @@ class Coordinator:
                  record=False, viewer=False, viewer_url=None, job=None, repair_journal=False, verify=0.0, engines=0):
         self.config = config
         self.out_dir = out_dir
-        self.experiment = job if job is not None else Experiment(config, engines=engines)
+        self.experiment = job if job is not None else ExperimentJob(config, engines=engines)
         try:
             self.folder = OutputFolder(out_dir, self.experiment.id, config, resume=resume,
                                        repair_journal=repair_journal)

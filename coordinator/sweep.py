@@ -1,6 +1,6 @@
 """A parameter sweep: evaluate one weight vector per space with one weight shifted over a range of offsets.
 
-It is a job (:class:`coordinator.engine.Job`) like :class:`coordinator.experiment.Experiment`, so its evaluations go
+It is a job (:class:`coordinator.engine.Job`) like :class:`coordinator.experiment.ExperimentJob`, so its evaluations go
 through the scheduler and the workers like any other work. The paper's reward-surface figure (g) is a sweep of
 weight 50 of the best policy after 1000 episodes over -3000 .. 3000.
 """

@@ -9,7 +9,7 @@ import pytest
 import protocol
 from approxik.problems import Problem
 from coordinator.engine import Engine, Job, Observer, evaluate_locally
-from coordinator.experiment import Experiment, ExperimentConfig
+from coordinator.experiment import ExperimentConfig, ExperimentJob
 from coordinator.folder import JOURNAL, OutputFolder, OutputFolderError
 from coordinator.observers import ProgressBar, Recording
 from coordinator.scheduler import Scheduler
@@ -65,7 +65,7 @@ def test_folder_lock_header_and_resume_checks(tmp_path):
 
 # -- engine -----------------------------------------------------------------------------------------------------------
 def test_engine_runs_a_job_in_process_and_tells_its_observers():
-    exp = Experiment(small())
+    exp = ExperimentJob(small())
     journal, events = [], Events()
     engine = Engine(exp, Scheduler(), journal=journal, observers=[events])
     assert isinstance(exp, Job)
@@ -81,14 +81,14 @@ def test_engine_runs_a_job_in_process_and_tells_its_observers():
 
 
 def test_engine_stops_when_asked():
-    engine = Engine(Experiment(small()), Scheduler())
+    engine = Engine(ExperimentJob(small()), Scheduler())
     stop = threading.Event()
     stop.set()
     assert engine.run_in_process(stop) == "interrupted" and engine.episodes_done == 0
 
 
 def test_in_process_trajectories_are_the_workers_and_keep_the_reward():
-    exp = Experiment(small())
+    exp = ExperimentJob(small())
     events = Events()
     engine = Engine(exp, Scheduler(), trajectories=True, observers=[events])
     x = exp.runs[("joint", 0)].X[0].copy()
@@ -104,7 +104,7 @@ def test_in_process_trajectories_are_the_workers_and_keep_the_reward():
 
 
 def test_engine_verification_distrusts_a_lying_worker():
-    exp = Experiment(small(episodes=21))
+    exp = ExperimentJob(small(episodes=21))
     engine = Engine(exp, Scheduler(batch_size=21), verify=1.0)
     lease_id, _, tasks, token = engine.scheduler.lease("liar", 21, 0.0, 2, 0.0)
     for t in tasks:
@@ -141,7 +141,7 @@ def test_a_sweep_is_a_job_and_forgets_an_untrusted_workers_rewards():
 def test_progress_bar_counts_episodes():
     stream = io.StringIO()
     bar = ProgressBar("viapoint", ["joint"], stream=stream)
-    engine = Engine(Experiment(small()), Scheduler(), observers=[bar])
+    engine = Engine(ExperimentJob(small()), Scheduler(), observers=[bar])
     engine.run_in_process(threading.Event())
     assert bar.bar.n == 42 and "workers 0" in bar.postfix(engine)
     engine.close()
@@ -168,7 +168,7 @@ class FakeRecorder:
 
 
 def test_recording_shows_the_returned_trajectory_and_runs_no_rollout(monkeypatch):
-    exp = Experiment(small(runs=2))
+    exp = ExperimentJob(small(runs=2))
     recorder = FakeRecorder(["joint"])
     engine = Engine(exp, Scheduler(), trajectories=True)
     engine.observers.append(Recording(recorder, engine))
@@ -225,7 +225,7 @@ def serve(server, kind, item, now=0.0):
 
 
 def test_server_leases_tasks_that_ask_for_trajectories_and_applies_results():
-    exp = Experiment(small(episodes=21))
+    exp = ExperimentJob(small(episodes=21))
     engine = Engine(exp, Scheduler(batch_size=21), trajectories=True)
     server = Server(engine)
     q = Query(protocol.WorkRequest("w0", 64, 0.0))
@@ -246,7 +246,7 @@ def test_server_leases_tasks_that_ask_for_trajectories_and_applies_results():
 
 
 def test_a_batch_that_completes_several_generations_hands_out_all_their_successors_at_once():
-    exp = Experiment(small(runs=2, episodes=42))
+    exp = ExperimentJob(small(runs=2, episodes=42))
     engine = Engine(exp, Scheduler(batch_size=64))
     server = Server(engine)
     first = Query(protocol.WorkRequest("w0", 64, 0.0))
@@ -268,7 +268,7 @@ def test_a_lost_workers_waiting_request_gets_no_lease():
     # charged when it expires
     import zenoh
 
-    exp = Experiment(small(episodes=21))
+    exp = ExperimentJob(small(episodes=21))
     engine = Engine(exp, Scheduler(batch_size=1))
     server = Server(engine)
     serve(server, "lease", Query(protocol.WorkRequest("w0", 64, 0.0)))
@@ -295,7 +295,7 @@ def test_a_running_job_collects_garbage_less_often_and_restores_the_thresholds()
         def episode(self, engine, key, reward, trajectory):
             seen.append(gc.get_threshold()[0])
 
-    engine = Engine(Experiment(small(episodes=21)), Scheduler(), observers=[Seeing()])
+    engine = Engine(ExperimentJob(small(episodes=21)), Scheduler(), observers=[Seeing()])
     assert engine.run_in_process(threading.Event()) == "done"
     assert seen and set(seen) == {GC_THRESHOLD} and gc.get_threshold() == before
     with pytest.raises(KeyError), few_collections():

@@ -8,7 +8,7 @@ import pyarrow.parquet as pq
 import pytest
 from conftest import ROOT
 
-from coordinator.experiment import Experiment, ExperimentConfig
+from coordinator.experiment import ExperimentConfig, ExperimentJob
 from coordinator.outputs import sem
 from coordinator.service import Coordinator, OutputFolderError
 
@@ -70,7 +70,7 @@ def test_first_generation_matches_the_reference():
     cases = json.load(open(FIXTURE))["cases"]
     for problem in ("viapoint", "obstacle"):
         cfg = ExperimentConfig(problem=problem, spaces=["joint"], runs=1, episodes=21)
-        exp = Experiment(cfg)
+        exp = ExperimentJob(cfg)
         (state,) = exp.runs.values()
         rewards = [exp.problems["joint"].evaluate(x) for x in state.X]
         # the reference preset starts from C = I exactly, so the first generation is the reference's samples
