@@ -3,7 +3,7 @@
 
 >>> from coordinator import Experiment
 >>> results = Experiment("viapoint", spaces=["joint", "cartesian-approx"], runs=5, episodes=500).run(workers=2)
->>> results.table().to_pandas()          # one row per episode
+>>> results.table()                      # one row per episode (a pyarrow.Table)
 >>> print(results.report())              # the table of ``approxik report``
 >>> results.plot()                       # the learning curves (a matplotlib Figure)
 >>> results.best_weights["joint", 0]     # the best weights of run 0 in joint space

@@ -126,3 +126,16 @@ def test_a_script_stopped_with_ctrl_c_continues_and_agrees_with_the_command_line
 
     assert rewards(out) == rewards(cli)
     assert os.path.exists(out / "recording.2.rrd")  # the resumed process continued the recording
+
+
+def test_the_readme_quick_start_runs(tmp_path, monkeypatch):
+    with open(os.path.join(ROOT, "README.md")) as f:
+        readme = f.read()
+    block = readme.split("From Python", 1)[1].split("```python\n", 1)[1].split("```", 1)[0]
+    assert len(block.strip().splitlines()) <= 10
+    small = block.replace("runs=10, episodes=1000", "runs=2, episodes=21").replace("workers=2", "workers=0")
+    assert small != block
+    monkeypatch.chdir(tmp_path)
+    scope: dict = {}
+    exec(compile(small, "README.md", "exec"), scope)
+    assert scope["results"].status == "done" and (tmp_path / "out" / "viapoint-panda" / "summary.json").exists()

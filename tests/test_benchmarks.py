@@ -17,7 +17,8 @@ def _benchmark(name, *args, timeout=900, cwd=ROOT):
     return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, cwd=cwd, env=env)
 
 
-@pytest.mark.parametrize("name", ["ik", "ik_fidelity", "rollout", "pouring_sigma", "service", "faults", "multihost"])
+@pytest.mark.parametrize("name", ["ik", "ik_fidelity", "rollout", "pouring_sigma", "service", "faults", "multihost",
+                                  "api", "robots"])
 def test_every_benchmark_runs_quick_and_prints_its_tables(name):
     done = _benchmark(name, "--quick")
     assert done.returncode == 0, done.stderr[-3000:]

@@ -168,3 +168,20 @@ def test_an_experiment_on_another_arm_records_that_arm(tmp_path, as_text):
     assert any(e.startswith("/robot-joint/") and "link6" in e for e in entities), sorted(entities)[:20]
     assert not any("lbr_iiwa" in e for e in entities)
     assert "/robot-cartesian-exact/joint_transforms" in entities
+
+
+def test_a_urdf_spec_travels_in_a_lease():
+    import protocol
+
+    section = urdf_section(*ROBOTS["xarm6"]())
+    spec = check_problem("viapoint", "cartesian-exact", **for_robot("viapoint", section))
+    tasks = [protocol.Task("e", "cartesian-exact", 0, 0, i, 0, spec, "k", np.zeros(300)) for i in range(3)]
+    lease = protocol.decode(protocol.encode(protocol.Lease(1, 30.0, tasks, protocol.new_token())))
+    assert [t.spec for t in lease.tasks] == [spec] * 3  # the URDF text once in the lease, bit for bit
+    assert problem_from_spec(lease.tasks[0].spec).robot.n_joints == 6
+    # a spec whose text does not match its digest is refused before anything runs
+    forged = dict(spec, robot=dict(section, urdf=section["urdf"].replace("link6", "link7")))
+    _, bad = protocol.decode_lease_tolerant(protocol.encode(protocol.Lease(
+        1, 30.0, [protocol.Task("e", "cartesian-exact", 0, 0, 0, 0, forged, "k", np.zeros(300))],
+        protocol.new_token())))
+    assert "robot.sha256 does not match the URDF text" in str(bad[0]) and not bad[0].unsupported
