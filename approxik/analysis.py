@@ -157,6 +157,14 @@ def _mean_sem(curves):
     return mean, err
 
 
+def _title(options):
+    """The problem, and its robot when it is not the iiwa 14 (e.g. "viapoint on panda")."""
+    robot = (options.get("overrides") or {}).get("robot", "iiwa14")
+    if isinstance(robot, dict):
+        robot = robot.get("name") or robot.get("file", "a URDF")
+    return options["problem"] if robot == "iiwa14" else f"{options['problem']} on {robot}"
+
+
 def report_table(summary, cols, thresholds=None):
     """The Markdown report: mean +- s.e.m. of the best-so-far reward at selected episodes and the median
     episodes to reach each threshold, per space.
@@ -167,7 +175,7 @@ def report_table(summary, cols, thresholds=None):
     episodes = _table_episodes(budget)
     thresholds = list(thresholds or _definition(options["problem"]).thresholds)
     head = ["space"] + [f"episode {e}" for e in episodes] + [f"median episodes to {t:g}" for t in thresholds]
-    lines = [f"**{options['problem']}**: mean +- s.e.m. of the best-so-far reward over "
+    lines = [f"**{_title(options)}**: mean +- s.e.m. of the best-so-far reward over "
              f"{best_so_far_curves(cols, spaces[0]).shape[0]} runs", "",
              "| " + " | ".join(head) + " |", "|" + "|".join("---" for _ in head) + "|"]
     for s in spaces:
@@ -205,7 +213,7 @@ def learning_curves_figure(summary, cols):
     ax.set_xlabel("episode")
     ax.set_ylabel("best reward so far")
     n = best_so_far_curves(cols, summary["options"]["spaces"][0]).shape[0]
-    ax.set_title(f"{problem}: mean +- s.e.m. over {n} runs")
+    ax.set_title(f"{_title(summary['options'])}: mean +- s.e.m. over {n} runs")
     ax.grid(True, alpha=0.3)
     ax.legend(loc="lower right")
     fig.tight_layout()
@@ -247,7 +255,15 @@ def _differences(options):
         flat.append(f)
     keys = sorted({k for f in flat for k in f})
     differ = [k for k in keys if len({json.dumps(f.get(k), sort_keys=True) for f in flat}) > 1]
-    return [", ".join(f"{k}={json.dumps(f.get(k), sort_keys=True)}" for k in differ) or "-" for f in flat]
+    return [", ".join(f"{k}={_shown(k, f.get(k))}" for k in differ) or "-" for f in flat]
+
+
+def _shown(key, value, limit=60):
+    """An option's value as a table shows it: a URDF robot by its file and digest, long values cut."""
+    if key == "set robot" and isinstance(value, dict) and "urdf" in value:
+        return f"{value.get('file', 'robot.urdf')} (sha256 {str(value.get('sha256', ''))[:12]})"
+    text = json.dumps(value, sort_keys=True)
+    return text if len(text) <= limit else text[:limit - 3] + "..."
 
 
 def study_table(loaded, thresholds=None):

@@ -169,6 +169,13 @@ def test_an_experiment_on_another_arm_records_that_arm(tmp_path, as_text):
     assert not any("lbr_iiwa" in e for e in entities)
     assert "/robot-cartesian-exact/joint_transforms" in entities
 
+    from approxik.analysis import _differences, load, report_table
+
+    summary, cols = load(str(out))
+    assert report_table(summary, cols).startswith("**obstacle on xarm6")
+    shown = _differences([summary["options"], dict(summary["options"], overrides={})])
+    assert len(shown[0]) < 400 and ("sha256" in shown[0]) == as_text  # a URDF by its file and digest, not its text
+
 
 def test_a_urdf_spec_travels_in_a_lease():
     import protocol
