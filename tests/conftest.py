@@ -11,20 +11,30 @@ import pytest
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
-def fresh_venv(tmp, sources):
-    """A new virtual environment with the wheels built from ``sources`` (project folders) and nothing else
-    installed; the dependencies come from this environment's site-packages, added after the new environment's own
-    (so the wheels' modules win over an editable install of this project). Returns ``{"bin", "python", "env",
-    "cwd", "wheels"}`` (``cwd``: an empty folder outside the source tree).
+def build_wheel(source, dist):
+    """The wheel of a project folder ``source``, built into ``dist`` (a path)."""
+    before = set(dist.glob("*.whl")) if dist.exists() else set()
+    subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(dist), str(source)],
+                   check=True, cwd=str(dist.parent))
+    (wheel,) = set(dist.glob("*.whl")) - before
+    return wheel
+
+
+@pytest.fixture(scope="session")
+def project_wheel(tmp_path_factory):
+    """This project's wheel, built once per test session."""
+    return build_wheel(ROOT, tmp_path_factory.mktemp("wheel") / "dist")
+
+
+def fresh_venv(tmp, wheels):
+    """A new virtual environment with ``wheels`` and nothing else installed; the dependencies come from this
+    environment's site-packages, added after the new environment's own (so the wheels' modules win over an
+    editable install of this project). Returns ``{"bin", "python", "env", "cwd"}`` (``cwd``: an empty folder
+    outside the source tree).
     """
     import sysconfig
     import venv
 
-    dist = tmp / "dist"
-    for source in sources:
-        subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(dist), str(source)],
-                       check=True, cwd=str(tmp))
-    wheels = sorted(dist.glob("*.whl"))
     env_dir = tmp / "venv"
     venv.EnvBuilder(with_pip=False).create(env_dir)
     python = env_dir / "bin" / "python"
@@ -38,8 +48,7 @@ def fresh_venv(tmp, sources):
         f.write(f"import site; site.addsitedir({sysconfig.get_paths()['purelib']!r})\n")
     work = tmp / "elsewhere"
     work.mkdir()
-    return {"wheels": wheels, "bin": env_dir / "bin", "python": python, "env": dict(clean, OPENBLAS_NUM_THREADS="1"),
-            "cwd": work}
+    return {"bin": env_dir / "bin", "python": python, "env": dict(clean, OPENBLAS_NUM_THREADS="1"), "cwd": work}
 
 
 def free_port():

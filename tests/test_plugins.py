@@ -140,11 +140,12 @@ def test_the_core_stops_on_an_unsupported_result_of_the_lease_holder_only():
 
 # -- the example plug-in as users install it -----------------------------------------------------------------------
 @pytest.fixture(scope="module")
-def plugin_env(tmp_path_factory):
+def plugin_env(tmp_path_factory, project_wheel):
     """A fresh virtual environment with the wheels of approxik and of the example plug-in."""
-    from conftest import fresh_venv
+    from conftest import build_wheel, fresh_venv
 
-    return fresh_venv(tmp_path_factory.mktemp("plugin"), [ROOT, EXAMPLE])
+    tmp = tmp_path_factory.mktemp("plugin")
+    return fresh_venv(tmp, [project_wheel, build_wheel(EXAMPLE, tmp / "dist")])
 
 
 @pytest.mark.slow

@@ -11,10 +11,8 @@ pytestmark = pytest.mark.slow
 
 
 @pytest.fixture(scope="module")
-def installed(tmp_path_factory):
-    env = fresh_venv(tmp_path_factory.mktemp("wheel"), [ROOT])
-    (wheel,) = env["wheels"]
-    return dict(env, wheel=wheel)
+def installed(tmp_path_factory, project_wheel):
+    return dict(fresh_venv(tmp_path_factory.mktemp("installed"), [project_wheel]), wheel=project_wheel)
 
 
 def test_wheel_contains_every_subpackage_and_the_data(installed):
