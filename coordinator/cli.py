@@ -73,6 +73,14 @@ def _compare_ik_options(cik):
     cik.add_argument("--out", default=None, help="figure path (default: out/compare-ik-<trajectory>.png)")
 
 
+def _robot_options(p):
+    p.add_argument("robot", metavar="ROBOT",
+                   help="a shipped robot (iiwa14, panda, xarm6) or FILE.urdf:BASE_LINK:TIP_LINK")
+    p.add_argument("--problem", action="append", dest="problems", metavar="NAME",
+                   help="a problem to move to the robot's reach and check (repeatable; default: every problem "
+                        "that moves)")
+
+
 def _coordinator_options(p):
     from .main import add_arguments
 
@@ -128,6 +136,12 @@ def _commands():
                            surface_main, (ExitCode.OK, ExitCode.USAGE, ExitCode.INTERRUPTED)),
         "compare-ik": Command("approximate vs exact IK along a built-in trajectory (a figure)", _compare_ik_options,
                               compare_ik_main, (ExitCode.OK, ExitCode.USAGE)),
+        "robot": Command("check a robot: its chain, its reach, and the paper's tasks moved to it (--fit-task)",
+                         _robot_options, robot_main, (ExitCode.OK, ExitCode.USAGE),
+                         "Read a robot (a shipped one or a URDF chain), print its joints, limits, shoulder and "
+                         "reach, and for each task that moves to another robot whether the moved start and goal are "
+                         "reached and what the search's first episode returns in every policy space. Exit 2 when "
+                         "the robot cannot be read or a moved start or goal is out of reach."),
         "coordinator": Command("the coordinator alone (same as approxik-coordinator)", _coordinator_options,
                                _coordinator_main, tuple(ExitCode), "Run an experiment whose rollouts are done by "
                                "approxik-worker processes connected to a router.", usage),
@@ -275,6 +289,60 @@ def surface_main(args, parser):
               f"{r.max():.4g}, mean |second difference| {rough:.3g}")
     print(f"wrote {os.path.join(out, 'surface.npz')}, {png}, {svg}, {os.path.join(out, 'surface.rrd')}")
     return ExitCode.OK
+
+
+def robot_main(args, parser):
+    """``approxik robot``: a robot's chain and reach, and the paper's tasks moved to it."""
+    import numpy as np
+
+    from approxik import SPACES
+    from approxik.problems import PROBLEMS, definition, for_robot, make_problem, shoulder_and_reach
+    from approxik.robot import iiwa14, robot_from_section
+
+    from .options import robot_option
+
+    try:
+        section = robot_option(args.robot, "ROBOT")
+        robot = robot_from_section(section)
+        names = args.problems or [n for n in PROBLEMS if _moves(definition, n)]
+        for name in names:
+            if not _moves(definition, name):
+                raise ValueError(f"Problem {name!r} does not define how its task moves to another robot")
+    except ValueError as exc:
+        return fail(parser, exc)
+    shoulder, reach = shoulder_and_reach(robot)
+    _, reach_iiwa = shoulder_and_reach(iiwa14())
+    print(f"{args.robot}: {robot.n_joints} revolute joints, {robot.base_link} -> {robot.tip_link}; shoulder at "
+          f"{np.round(shoulder, 3).tolist()} m, reach {reach:.3f} m ({reach / reach_iiwa:.3f} x the iiwa 14's)")
+    print("\n| joint | lower [rad] | upper [rad] |\n|---|---|---|")
+    for joint, lo, hi in zip(robot.joint_names, robot.lower, robot.upper):
+        print(f"| {joint} | {lo:.3f} | {hi:.3f} |")
+    print("\n| problem | start reached (error m) | goal reached (error m) | "
+          + " | ".join(f"first episode, {s}" for s in SPACES) + " |")
+    print("|---|---|---|" + "---|" * len(SPACES))
+    unreached = False
+    for name in names:
+        overrides = for_robot(name, section)
+        cells = []
+        for space in SPACES:
+            p = make_problem(name, space, **overrides)
+            cells.append(f"{p.evaluate(p.initial_weights):.4g}")
+        start = p.start
+        errors = [float(np.linalg.norm(robot.forward(q)[:3] - x[:3]))
+                  for q, x in ((start.joint_start, start.x0), (start.joint_goal, start.goal))]
+        unreached |= max(errors) > 1e-3
+        print(f"| {name} | " + " | ".join(f"{'yes' if e <= 1e-3 else 'NO'} ({e:.1e})" for e in errors) + " | "
+              + " | ".join(cells) + " |")
+    if unreached:
+        return fail(parser, "a moved start or goal is out of the robot's reach (the exact IK did not reach it)")
+    return ExitCode.OK
+
+
+def _moves(definition, name):
+    try:
+        return definition(name).rescale is not None
+    except ValueError:
+        return False
 
 
 def compare_ik_main(args, parser):

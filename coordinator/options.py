@@ -153,21 +153,22 @@ def _viewer_url(text):
     return text
 
 
-def robot_option(text):
-    """The ``robot`` section of a ``--robot`` value: a shipped robot's name or ``FILE.urdf:BASE_LINK:TIP_LINK``
-    (the file is read here; its text travels in the spec). Raises ValueError naming what is wrong.
+def robot_option(text, what="--robot"):
+    """The ``robot`` section of a ``--robot`` value (``what`` names the option in errors): a shipped robot's name or
+    ``FILE.urdf:BASE_LINK:TIP_LINK`` (the file is read here; its text travels in the spec). Raises ValueError
+    naming what is wrong.
     """
     if text in ROBOTS:
         return text
     path, sep, links = text.partition(":")
     base, sep2, tip = links.partition(":")
     if not (sep and sep2 and path and base and tip) or ":" in tip:
-        raise ValueError(f"Expected --robot as one of {', '.join(ROBOTS)} or FILE.urdf:BASE_LINK:TIP_LINK, got "
+        raise ValueError(f"Expected {what} as one of {', '.join(ROBOTS)} or FILE.urdf:BASE_LINK:TIP_LINK, got "
                          f"{text!r}")
     try:
         return urdf_section(path, base, tip)
     except (OSError, UnicodeDecodeError) as exc:
-        raise ValueError(f"--robot: cannot read the URDF {path}: {exc}") from None
+        raise ValueError(f"{what}: cannot read the URDF {path}: {exc}") from None
 
 
 def experiment_config(args):

@@ -259,3 +259,32 @@ def test_the_science_commands_load_no_service_module(tmp_path):
                          timeout=300)
     assert res.returncode == 0, res.stderr
     assert res.stdout.strip() == "[]", res.stdout
+
+
+def test_robot_prints_the_chain_and_the_moved_tasks(capsys):
+    assert cli.main(["robot", "xarm6"]) == ExitCode.OK
+    out = capsys.readouterr().out
+    assert "xarm6: 6 revolute joints, link_base -> link6" in out and "0.848 x the iiwa 14's" in out
+    assert "| joint6 |" in out
+    for problem in ("viapoint", "obstacle"):
+        assert f"| {problem} | yes (" in out
+
+
+def test_robot_refuses_what_it_cannot_read_or_reach(tmp_path, capsys):
+    assert cli.main(["robot", "ur5"]) == ExitCode.USAGE
+    assert "approxik robot: error: Expected ROBOT as one of iiwa14, panda, xarm6" in capsys.readouterr().err
+    assert cli.main(["robot", str(tmp_path / "arm.urdf") + ":base:tip"]) == ExitCode.USAGE
+    assert "cannot read the URDF" in capsys.readouterr().err
+    # a two-link arm 0.5 m long cannot reach the tasks moved to it: named, exit 2
+    arm = tmp_path / "arm.urdf"
+    arm.write_text("""<robot name="arm"><link name="base"/><link name="l1"/><link name="l2"/><link name="tip"/>
+      <joint name="j1" type="revolute"><parent link="base"/><child link="l1"/><axis xyz="0 0 1"/>
+        <limit lower="-3" upper="3" effort="1" velocity="1"/></joint>
+      <joint name="j2" type="revolute"><parent link="l1"/><child link="l2"/><origin xyz="0 0 0.1"/>
+        <axis xyz="0 1 0"/><limit lower="-3" upper="3" effort="1" velocity="1"/></joint>
+      <joint name="j3" type="revolute"><parent link="l2"/><child link="tip"/><origin xyz="0 0 0.25"/>
+        <axis xyz="0 1 0"/><limit lower="-3" upper="3" effort="1" velocity="1"/></joint></robot>""")
+    assert cli.main(["robot", f"{arm}:base:tip", "--problem", "viapoint"]) == ExitCode.USAGE
+    captured = capsys.readouterr()
+    assert "3 revolute joints" in captured.out and "| viapoint | NO (" in captured.out
+    assert "out of the robot's reach" in captured.err

@@ -322,9 +322,9 @@ def spec_n_weights(spec: dict) -> int:
     return space.n_weights(d.robot(spec).n_joints, nf)
 
 
-def _shoulder_and_reach(robot):
-    """The second joint's origin at q = 0 (the shoulder) [m] and the largest flange distance from it over 100,000
-    fixed pseudo-random joint vectors within the limits [m].
+def shoulder_and_reach(robot) -> tuple:
+    """The second joint's origin at q = 0 (the shoulder), array (3,) [m], and the largest flange distance from it
+    over 100,000 fixed pseudo-random joint vectors within the limits [m] (what :func:`for_robot` scales by).
     """
     fixed = robot.chain[0]
     shoulder = (fixed[0] @ fixed[1])[:3, 3] if robot.n_joints > 1 else fixed[0][:3, 3]
@@ -351,7 +351,7 @@ def for_robot(name: str, robot: str | dict) -> dict:
         raise ValueError(f"Problem {name!r} does not define how its task moves to another robot")
     section = check_robot_section(robot)
     target, reference = robot_from_section(section), iiwa14()
-    (s0, r0), (s1, r1) = _shoulder_and_reach(reference), _shoulder_and_reach(target)
+    (s0, r0), (s1, r1) = shoulder_and_reach(reference), shoulder_and_reach(target)
     scale = r1 / r0
 
     def move(points):
