@@ -7,7 +7,7 @@ import pytest
 
 import approxik
 from approxik import make_problem, problem_from_spec
-from approxik.problems import _kinematic, obstacle, pendulum, viapoint
+from approxik.problems import _kinematic, check_problem, obstacle, pendulum, viapoint
 
 FIXTURE = os.path.join(os.path.dirname(__file__), "fixtures", "reference_first_generation.json")
 SPACE_OF = {"joint": "joint", "exactik": "cartesian-exact", "approxik": "cartesian-approx"}
@@ -304,3 +304,13 @@ def test_a_problem_is_one_module(tmp_path, monkeypatch):
     for e in ("/scene/target", "/scene/start", "/scene/reached/joint", "/scene/reached/cartesian-approx",
               "/scene/paths/joint", "/learning/cartesian-approx/mean"):
         assert e in entities, e
+
+
+@pytest.mark.parametrize("times, match", [([1.2], r"via-point times in \[0, execution_time = 1\] s, got \[1.2\]"),
+                                          ([-0.1], r"got \[-0.1\]")])
+def test_via_point_times_lie_within_the_episode(times, match):
+    with pytest.raises(ValueError, match=match):
+        check_problem("viapoint", "joint", viapoints=[[t, 0.0, -0.5, 0.8] for t in times])
+    # the last step is a valid time
+    p = make_problem("viapoint", "joint", viapoints=[[1.0, 0.0, -0.5, 0.8]])
+    assert np.isfinite(p.evaluate(p.initial_weights))

@@ -54,7 +54,19 @@ def rescale(spec, move, scale):
             "viapoints": np.column_stack([via[:, 0], move(via[:, 1:])]).tolist()}
 
 
+def check(spec):
+    """Cross-field checks: non-zero quaternions, via-point times within the episode [0, execution_time]."""
+    check_reaching(spec)
+    times = [row[0] for row in spec["viapoints"]]
+    if not times:
+        raise ValueError("Expected at least one via point")
+    bad = [t for t in times if not 0.0 <= t <= spec["execution_time"]]
+    if bad:
+        raise ValueError(f"Expected via-point times in [0, execution_time = {spec['execution_time']:g}] s, got "
+                         f"{bad[:5]}")
+
+
 DEFINITION = ProblemDefinition(
     name="viapoint", fields=FIELDS, initial_sigma=REACHING_SIGMA, budget=2000, thresholds=(-50.0, -20.0, -10.0),
     axes=("symlog", (-100, -5)), start=start_from_poses, rollout=kinematic_rollout(viapoint_reward), scene=scene,
-    check=check_reaching, rank=0, widen_ylim=False, rescale=rescale)
+    check=check, rank=0, widen_ylim=False, rescale=rescale)
