@@ -37,6 +37,7 @@ import numpy as np
 __all__ = [
     "MAX_MESSAGE_BYTES",
     "PROTOCOL_VERSION",
+    "RESERVED_WORKERS",
     "STATUS_ERROR",
     "STATUS_OK",
     "STATUS_UNSUPPORTED",
@@ -269,6 +270,40 @@ class Text(_Field):
             raise MalformedMessage(f"{where}: field {name!r} is longer than {self.limit} characters")
         return value
 
+
+#: Worker names the coordinator gives its own evaluations: no message may carry them.
+RESERVED_WORKERS = frozenset({"in-process", "coordinator"})
+_WORKER_NAME = re.compile(r"[A-Za-z0-9_.\-]{1,%d}" % MAX_WORKER)
+
+
+class WorkerName(Text):
+    """A worker's name: 1 to :data:`MAX_WORKER` letters, digits, ``_ . -`` (what a key chunk may hold, so that it
+    never carries a line break or a key separator into logs and keys), and none of :data:`RESERVED_WORKERS`.
+    """
+
+    def __init__(self):
+        super().__init__(MAX_WORKER)
+
+    def fast_take(self, name):
+        def take(d):
+            value = d.get(name)
+            if type(value) is str and _WORKER_NAME.fullmatch(value) and value not in RESERVED_WORKERS:
+                return value
+            raise _NotFast
+        return take
+
+    def check(self, value, name, where):
+        value = super().check(value, name, where)
+        _check_worker_name(value, f"{where}: field {name!r}")
+        return value
+
+
+def _check_worker_name(value, where):
+    if not _WORKER_NAME.fullmatch(value):
+        raise MalformedMessage(f"{where} must be a worker name of 1 to {MAX_WORKER} letters, digits, '_', '.' or "
+                               f"'-', got {value[:40]!r}")
+    if value in RESERVED_WORKERS:
+        raise MalformedMessage(f"{where}: the worker name {value!r} is reserved for the coordinator")
 
 class Count(_Field):
     """An integer in [lo, hi]."""
@@ -708,6 +743,8 @@ class ResultColumns(_Field):
         k = Count(self.limit).take(rows, "n", at)
         tables = {t: _names(rows, t, MAX_WORKER if t == "workers" else MAX_NAME, k, at)
                   for t in ("experiments", "spaces", "workers")}
+        for worker in tables["workers"]:
+            _check_worker_name(worker, f"{at}: table 'workers'")
         refs = {col: _column(rows, col, "<i4", k, at, 0, max(0, len(tables[table]) - 1)).tolist()
                 for col, table in (("experiment", "experiments"), ("space", "spaces"), ("worker", "workers"))}
         if k and any(not tables[t] for t in tables):
@@ -900,7 +937,7 @@ class Wait:
 class WorkRequest:
     """A free worker asks for work. ``seconds_per_task`` is its recent average (0 when unknown)."""
 
-    worker: str = wire(Text(MAX_WORKER))
+    worker: str = wire(WorkerName())
     max_tasks: int = wire(Count(MAX_TASKS, lo=1), default=64)
     seconds_per_task: float = wire(Number(0.0, 3600.0), default=0.0)
 
@@ -916,7 +953,7 @@ class Result(_Attempt):
     status: Status = wire(Choice(Status))
     reward: float = wire(Number())
     error: str = wire(Text())
-    worker: str = wire(Text(MAX_WORKER))
+    worker: str = wire(WorkerName())
     eval_seconds: float = wire(Number(0.0, 1e7))
     trajectory: dict = wire(Arrays(), default_factory=dict)
 
@@ -925,7 +962,7 @@ class Result(_Attempt):
 class ResultBatch:
     """The results of one lease, authenticated by the lease's ``token``."""
 
-    worker: str = wire(Text(MAX_WORKER))
+    worker: str = wire(WorkerName())
     lease_id: int = wire(Count(MAX_INT63))
     results: list = wire(ResultColumns())
     token: str = wire(Token(), default="")

@@ -514,3 +514,23 @@ def _coordinator_handlers_answer_everything(coordinator, base, field, value, cut
 test_fuzz_coordinator_handlers_quick = _fuzz(QUICK_FUZZ_EXAMPLES)(_coordinator_handlers_answer_everything)
 test_fuzz_coordinator_handlers_answer_everything = pytest.mark.slow(_fuzz(FUZZ_EXAMPLES)(
     _coordinator_handlers_answer_everything))
+
+
+@pytest.mark.parametrize("name, why", [("coordinator", "reserved for the coordinator"),
+                                       ("in-process", "reserved for the coordinator"),
+                                       ("w1\nERROR forged log line", "must be a worker name"),
+                                       ("", "must be a worker name"), ("a/b", "must be a worker name")])
+def test_worker_names_are_labels_of_a_plain_charset_and_never_the_coordinators(name, why):
+    def raw(message):
+        return msgpack.unpackb(encode(message), raw=False)
+
+    request = raw(protocol.WorkRequest("w1", 4, 0.0))
+    batch = raw(ResultBatch("w1", 1, [_result()], TOKEN))
+    for message in (dict(request, worker=name), dict(batch, worker=name)):
+        with pytest.raises(MalformedMessage, match=why):
+            decode(msgpack.packb(message, use_bin_type=True))
+    inner = dict(batch)
+    inner["results"] = dict(batch["results"], workers=[name])
+    with pytest.raises(MalformedMessage, match=why):
+        decode(msgpack.packb(inner, use_bin_type=True))
+    assert protocol.messages.RESERVED_WORKERS == {"coordinator", "in-process"}
