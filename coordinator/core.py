@@ -15,9 +15,11 @@ instruction that answers it carries the same object back.
 """
 from __future__ import annotations
 
+import hashlib
+import hmac
 import logging
 import math
-import random
+import secrets
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -233,7 +235,8 @@ class Core:
         Share of episodes evaluated a second time by another worker before their reward counts (rollouts are
         bit-deterministic). On a mismatch the coordinator evaluates the episode itself (an :class:`Evaluate`); a
         worker that delivered a wrong reward is no longer trusted: its results of the current generations are
-        dropped and evaluated again, its leases are taken back and its later results rejected.
+        dropped and evaluated again, its leases are taken back and its later results rejected. Which episodes are
+        checked follows from ``verify_secret`` (:meth:`checked`).
     trajectories : bool
         Tasks ask for the trajectory of their episode (for a recording).
     hold_s : float
@@ -242,6 +245,9 @@ class Core:
         The translator's longest interval between two events [s] (it sends :class:`Tick` when nothing arrives).
     namespace : str
         Named in notices.
+    verify_secret : bytes, optional
+        The job's key for choosing the checked episodes (kept in its journal, never sent; default: a new random
+        one).
 
     Attributes
     ----------
@@ -267,7 +273,7 @@ class Core:
     NOTICE_S = 5.0
 
     def __init__(self, job, scheduler=None, verify=0.0, trajectories=False, hold_s=1.0, poll_s=0.05,
-                 namespace=""):
+                 namespace="", verify_secret=None):
         if not 0.0 <= float(verify) <= 1.0:
             raise ValueError(f"Expected --verify in [0, 1], got {verify!r}")
         self.job = job
@@ -288,7 +294,9 @@ class Core:
         self.episodes_at_start = self.episodes_done
         self.closing = False
         self._warned = {}
-        self._verify_rng = random.Random(job.id)  # which episodes are checked: reproducible
+        # which episodes are checked: a keyed hash of the episode, so the same ones in every process of the job
+        # (resume, any arrival order) and unpredictable to a worker, which never sees the key
+        self._verify_key = secrets.token_bytes(32) if verify_secret is None else bytes(verify_secret)
         self._second = {}  # key -> (first result, its task): waiting for a second opinion
         self._local = {}  # key -> (first result or None, second result or None, task): an Evaluate in flight
         self._held = []  # (arrival time, query, request): lease requests waiting for work
@@ -508,7 +516,7 @@ class Core:
             if outcome.key in self._second:
                 first, task = self._second.pop(outcome.key)
                 self._settle(outcome.key, first, task, r)
-            elif self.verify and r.worker != IN_PROCESS and self._verify_rng.random() < self.verify:
+            elif self.verify and r.worker != IN_PROCESS and self.checked(outcome.key):
                 self._second[outcome.key] = (r, outcome.task)
                 self._queue([outcome.task], exclude={r.worker}, front=True)  # a second opinion, elsewhere
             else:
@@ -583,6 +591,13 @@ class Core:
         tasks = [t for t in self.job.unrecord_by(worker) if not self.scheduler.has(t.key)]
         self.episodes_done -= len(tasks)
         self._queue(tasks, front=True)
+
+    def checked(self, key):
+        """Whether the episode ``key`` gets a second opinion at the current ``verify`` share: HMAC-SHA256 of the
+        episode under the job's secret, as a number in [0, 1), below the share.
+        """
+        digest = hmac.new(self._verify_key, _path(key).encode(), hashlib.sha256).digest()
+        return int.from_bytes(digest[:8], "big") / 2.0**64 < self.verify
 
     def _verify_here(self, worker):
         """Evaluate here a second opinion that only ``worker`` could take (no other worker is there)."""

@@ -188,8 +188,9 @@ class Engine:
         ``notice(text)`` shows the core's notices; None: they are logged.
     """
 
-    def __init__(self, job, scheduler, journal=None, verify=0.0, trajectories=False, observers=()):
-        self.core = Core(job, scheduler, verify=verify, trajectories=trajectories)
+    def __init__(self, job, scheduler, journal=None, verify=0.0, trajectories=False, observers=(),
+                 verify_secret=None):
+        self.core = Core(job, scheduler, verify=verify, trajectories=trajectories, verify_secret=verify_secret)
         self.job = job
         self.journal = journal
         self.observers = list(observers)

@@ -13,6 +13,7 @@ import io
 import json
 import logging
 import os
+import secrets
 import socket
 import time
 import uuid
@@ -131,6 +132,8 @@ class OutputFolder:
         self.process_id = uuid.uuid4().hex[:12]
         self.progress = None
         self._last_process_record = time.monotonic()
+        # which episodes --verify checks: a secret of the experiment, kept in its journal, never sent
+        self.verify_secret = secrets.token_bytes(32)
         # what this process creates, removed again by abandon(): folders (outermost first), then files
         self._created_dirs = _missing_dirs(out_dir)
         os.makedirs(out_dir, exist_ok=True)
@@ -179,6 +182,9 @@ class OutputFolder:
         if not resume:
             raise OutputFolderError(f"{self.path} already holds this experiment; pass --resume to continue it "
                                     "or choose another --out")
+        secret = header.get("verify_secret")
+        if isinstance(secret, str) and len(secret) == 64:
+            self.verify_secret = bytes.fromhex(secret)
         return records[1:], valid_length
 
     def _previous(self, records):
@@ -207,7 +213,8 @@ class OutputFolder:
         if new:
             self._created.append(self.journal_path)
         if not self.records and self._valid_length == 0:
-            self.journal.append({"header": True, "experiment": self.job_id, "config": self.config.to_dict()})
+            self.journal.append({"header": True, "experiment": self.job_id, "config": self.config.to_dict(),
+                                 "verify_secret": self.verify_secret.hex()})
         return self.journal
 
     def created(self, path):

@@ -74,7 +74,8 @@ class Coordinator:
                                         "it is; start the experiment again with another --out") from None
             self.folder.open_journal()
             self.engine = Engine(self.experiment, scheduler or Scheduler(max_attempts=config.max_attempts),
-                                 journal=self.folder, verify=verify, trajectories=recording)
+                                 journal=self.folder, verify=verify, trajectories=recording,
+                                 verify_secret=self.folder.verify_secret)
             if progress:
                 self.engine.observers.append(ProgressBar(config.problem, config.spaces))
             if recording:

@@ -259,3 +259,36 @@ def test_held_requests_wait_for_the_successors_of_a_completed_generation():
     successors = tuple(protocol.Task("job", "joint", 0, 1, i, 0, {}, "k", [0.0]) for i in range(3))
     (reply,) = core.handle(TasksReady(successors), 0.1)
     assert isinstance(reply, ReplyLease) and reply.query == "b" and len(reply.lease.tasks) == 3
+
+
+def test_the_checked_episodes_follow_from_the_jobs_secret_alone():
+    keys = [protocol.EpisodeKey("joint", run, gen, i) for run in range(10) for gen in range(50) for i in range(21)]
+    a = Core(Job(), Scheduler(), verify=0.1, verify_secret=b"k" * 32)
+    b = Core(Job(), Scheduler(), verify=0.1, verify_secret=b"k" * 32)
+    other = Core(Job(), Scheduler(), verify=0.1, verify_secret=b"x" * 32)
+    chosen = [k for k in keys if a.checked(k)]
+    # the same episodes in any order and in any process of the job (a resume reads the secret from the journal)
+    assert chosen == [k for k in reversed(keys) if b.checked(k)][::-1]
+    assert 0.08 * len(keys) < len(chosen) < 0.12 * len(keys)
+    # another secret, other episodes: nothing a worker sees (episode, job id) predicts the choice
+    assert len(set(chosen) & {k for k in keys if other.checked(k)}) < 0.2 * len(chosen)
+    a.verify = 1.0
+    assert all(a.checked(k) for k in keys[:100])
+
+
+def test_the_journal_keeps_the_verification_secret_and_a_resume_reads_it(tmp_path):
+    from coordinator.experiment import ExperimentConfig
+    from coordinator.folder import OutputFolder
+
+    cfg = ExperimentConfig(problem="viapoint", spaces=["joint"], runs=1, episodes=21)
+    first = OutputFolder(str(tmp_path), "job-1", cfg)
+    first.open_journal()
+    secret = first.verify_secret
+    first.journal.close()
+    first.release()
+    again = OutputFolder(str(tmp_path), "job-1", cfg, resume=True)
+    assert again.verify_secret == secret and len(secret) == 32
+    again.release()
+    fresh = OutputFolder(str(tmp_path / "other"), "job-1", cfg)
+    assert fresh.verify_secret != secret  # drawn per experiment, not derived from anything a worker knows
+    fresh.abandon()
