@@ -384,15 +384,18 @@ CHOLESKY_SIGMA_MIN = 1e-2
 
 @njit(cache=True)
 def truncated_pinv_solve(J, v, eps, W, V, out):
-    """``out = J^+ v`` with the singular values of J (m x n, m <= n) below ``eps`` treated as zero.
+    """``out = J^+ v`` with the singular values of J (m x n) below ``eps`` treated as zero.
 
     When J is well conditioned the answer is the minimum-norm solution ``J^T (J J^T)^{-1} v``, computed with a
     Cholesky factor L of J J^T. ``1 / |L^{-1}|_F^2`` is a lower bound of lambda_min(J J^T); when it proves
     sigma_min(J) >= CHOLESKY_SIGMA_MIN (>= eps) no singular value is truncated and this path is exact up to
     rounding of a matrix with condition number below 4e4. Otherwise (near singularities) a one-sided Jacobi SVD
-    is used. ``W`` (n, m) and ``V`` (m, m) are scratch.
+    is used, and always when m > n (fewer joints than rows). ``W`` (n, m) and ``V`` (m, m) are scratch.
     """
     m, n = J.shape
+    if m > n:  # fewer joints than twist components: J J^T is singular, only the SVD gives J^+
+        _jacobi_pinv_solve(J, v, eps, W, V, out)
+        return
     L = V  # reuse the m x m scratch for the factor
     ok = True
     for i in range(m):

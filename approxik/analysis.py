@@ -6,6 +6,7 @@ Pure: it reads an output folder (``episodes.parquet``, ``summary.json``) or arra
 """
 from __future__ import annotations
 
+import io
 import json
 import os
 
@@ -26,9 +27,11 @@ __all__ = [
     "plot_surface",
     "report",
     "report_table",
+    "save_figure",
     "sem",
     "study_report",
     "study_table",
+    "write_file",
 ]
 
 SPACE_COLORS = {"joint": "#1f77b4", "cartesian-approx": "#2ca02c", "cartesian-exact": "#d62728"}
@@ -80,14 +83,37 @@ def _plt():
     return plt
 
 
-def _save(plt, fig, path):
-    """Save ``fig`` as PNG and SVG next to each other (``path`` without or with any extension)."""
-    fig.tight_layout()
+def write_file(path, data):
+    """Write ``data`` (bytes or str) to ``path`` with mode 0644 whatever the umask, never through a symbolic link
+    (one planted at ``path`` is an OSError, nothing is written elsewhere).
+    """
+    if isinstance(data, str):
+        data = data.encode()
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_NOFOLLOW, 0o644)
+    with os.fdopen(fd, "wb") as f:
+        os.fchmod(f.fileno(), 0o644)
+        f.write(data)
+
+
+def save_figure(fig, path):
+    """Write ``fig`` as PNG and SVG next to each other (``path`` without or with any extension, see
+    :func:`write_file`); returns both paths.
+    """
     base = os.path.splitext(path)[0]
-    fig.savefig(base + ".png")
-    fig.savefig(base + ".svg")
-    plt.close(fig)
+    for ext in ("png", "svg"):
+        buf = io.BytesIO()
+        fig.savefig(buf, format=ext)
+        write_file(f"{base}.{ext}", buf.getvalue())
     return base + ".png", base + ".svg"
+
+
+def _save(plt, fig, path):
+    """Save a pyplot ``fig`` as PNG and SVG next to each other (:func:`save_figure`) and close it."""
+    fig.tight_layout()
+    try:
+        return save_figure(fig, path)
+    finally:
+        plt.close(fig)
 
 
 def load(out_dir):
@@ -224,11 +250,7 @@ def plot_learning_curves(summary, cols, path):
     """:func:`learning_curves_figure` saved as PNG and SVG (``path`` without or with any extension); returns
     both paths.
     """
-    fig = learning_curves_figure(summary, cols)
-    base = os.path.splitext(path)[0]
-    fig.savefig(base + ".png")
-    fig.savefig(base + ".svg")
-    return base + ".png", base + ".svg"
+    return save_figure(learning_curves_figure(summary, cols), path)
 
 
 def report(out_dir, fig_path=None, thresholds=None):
@@ -241,8 +263,7 @@ def report(out_dir, fig_path=None, thresholds=None):
     text = report_table(summary, cols, thresholds)
     md = os.path.join(out_dir, "report.md")
     link = os.path.relpath(png, os.path.dirname(os.path.abspath(md)))
-    with open(md, "w") as f:
-        f.write(f"# Report\n\n![learning curves]({link})\n\n{text}")
+    write_file(md, f"# Report\n\n![learning curves]({link})\n\n{text}")
     return png, svg, md, text
 
 
@@ -349,8 +370,7 @@ def study_report(out_dirs, fig_path=None, thresholds=None):
     png, svg = plot_study(loaded, fig_path or os.path.join(parent, "study_learning_curves.png"))
     md = os.path.join(os.path.dirname(os.path.abspath(png)) if fig_path else parent, "study.md")
     link = os.path.relpath(png, os.path.dirname(md))
-    with open(md, "w") as f:
-        f.write(f"# Study\n\n![learning curves]({link})\n\n{text}")
+    write_file(md, f"# Study\n\n![learning curves]({link})\n\n{text}")
     return png, svg, md, text
 
 

@@ -236,13 +236,11 @@ class Results:
         """The learning curves (mean +- s.e.m. per space) as a matplotlib Figure; with ``path`` also saved there
         (PNG and SVG).
         """
-        from approxik.analysis import learning_curves_figure
+        from approxik.analysis import learning_curves_figure, save_figure
 
         fig = learning_curves_figure(self.summary, self._cols)
         if path is not None:
-            base = os.path.splitext(path)[0]
-            fig.savefig(base + ".png")
-            fig.savefig(base + ".svg")
+            save_figure(fig, path)
         return fig
 
     @property

@@ -20,7 +20,15 @@ import uuid
 
 import numpy as np
 
-from .journal import Journal, JournalDamaged, JournalUnrepairable, atomic_write, read_journal, repair_journal
+from .journal import (
+    FOLDER_MODE,
+    Journal,
+    JournalDamaged,
+    JournalUnrepairable,
+    atomic_write,
+    read_journal,
+    repair_journal,
+)
 from .outputs import summary, write_episodes, write_summary
 
 __all__ = [
@@ -137,6 +145,8 @@ class OutputFolder:
         # what this process creates, removed again by abandon(): folders (outermost first), then files
         self._created_dirs = _missing_dirs(out_dir)
         os.makedirs(out_dir, exist_ok=True)
+        for folder in self._created_dirs:  # listable by everyone, whatever the umask
+            os.chmod(folder, FOLDER_MODE)
         self._created = [] if os.path.exists(os.path.join(out_dir, LOCK)) else [os.path.join(out_dir, LOCK)]
         try:
             self._lock = lock_folder(out_dir)  # one coordinator per folder, for the lifetime of this object

@@ -55,18 +55,19 @@ _MAGIC = b"AXJ1"
 _HEADER = struct.Struct("<4sII")
 
 
-def _file_mode():
-    """The mode ``open()`` gives new files under the current umask (0644 with the usual 022)."""
-    umask = os.umask(0)
-    os.umask(umask)
-    return 0o666 & ~umask
+#: Modes of what the coordinator writes, whatever the umask: results readable by everyone (also from outside a
+#: container), folders listable, the journal (it holds the experiment's verification secret) its owner's only.
+FILE_MODE = 0o644
+FOLDER_MODE = 0o755
+PRIVATE_MODE = 0o600
 
 
-def atomic_write(path, data):
+def atomic_write(path, data, mode=FILE_MODE):
     """Write ``data`` (bytes or str) to ``path`` atomically: a temporary file in the same folder, fsync, rename.
 
-    The file gets the mode of any new file (0644 with the usual umask), not the temporary file's private 0600, so
-    that results written in a container are readable from the host.
+    The file gets ``mode`` (default 0644, whatever the umask), not the temporary file's private 0600, so that
+    results written in a container are readable from the host. A symbolic link at ``path`` is replaced, never
+    followed.
     """
     if isinstance(data, str):
         data = data.encode()
@@ -76,7 +77,7 @@ def atomic_write(path, data):
     except OSError as exc:
         raise DiskError(exc.errno, f"cannot write {path}: {exc.strerror or exc}") from exc
     try:
-        os.fchmod(fd, _FILE_MODE)
+        os.fchmod(fd, mode)
         with os.fdopen(fd, "wb") as f:
             f.write(data)
             f.flush()
@@ -88,9 +89,6 @@ def atomic_write(path, data):
         if isinstance(exc, OSError) and not isinstance(exc, DiskError):
             raise DiskError(exc.errno, f"cannot write {path}: {exc.strerror or exc}") from exc
         raise
-
-
-_FILE_MODE = _file_mode()
 
 
 def _frame_at(data, pos):
@@ -198,7 +196,10 @@ class Journal:
         if valid_length is not None and os.path.exists(path) and os.path.getsize(path) > valid_length:
             with open(path, "r+b") as f:  # drop a torn last record before appending
                 f.truncate(valid_length)
-        self._f = open(path, "ab")
+        # the journal holds the verification secret: its owner's only (also a journal of an earlier version)
+        fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT | os.O_NOFOLLOW, PRIVATE_MODE)
+        os.fchmod(fd, PRIVATE_MODE)
+        self._f = os.fdopen(fd, "ab")
 
     def append(self, record):
         """Append one record (flushed at once); raises :class:`DiskError` naming the file when writing fails."""

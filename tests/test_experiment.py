@@ -189,12 +189,36 @@ def test_cli_out_that_is_a_file_exits_with_2(tmp_path):
     assert proc.returncode == 2 and "is a file" in proc.stderr and "Traceback" not in proc.stderr
 
 
-def test_outputs_are_readable_by_others(tmp_path):
-    run_in_process(small(runs=1, episodes=21, spaces=["joint"]), tmp_path)
-    umask = os.umask(0)
-    os.umask(umask)
-    for name in ("episodes.parquet", "summary.json", "best.npz"):
-        assert os.stat(tmp_path / name).st_mode & 0o777 == 0o666 & ~umask, name
+@pytest.mark.parametrize("umask", [0o000, 0o022, 0o077])
+def test_output_modes_do_not_depend_on_the_umask(tmp_path, umask):
+    from approxik.analysis import report
+
+    old = os.umask(umask)
+    try:
+        out = tmp_path / "new" / "o"
+        run_in_process(small(runs=1, episodes=21, spaces=["joint"]), out)
+        report(str(out))
+    finally:
+        os.umask(old)
+    for name in ("episodes.parquet", "summary.json", "best.npz", "report.md", "learning_curves.png",
+                 "learning_curves.svg"):
+        assert os.stat(out / name).st_mode & 0o777 == 0o644, name  # readable by everyone, writable by the owner
+    for folder in (tmp_path / "new", out):
+        assert os.stat(folder).st_mode & 0o777 == 0o755, folder
+    assert os.stat(out / "checkpoint.journal").st_mode & 0o777 == 0o600  # it holds the verification secret
+
+
+def test_report_never_writes_through_a_planted_symlink(tmp_path):
+    from approxik.analysis import report
+
+    out = tmp_path / "o"
+    run_in_process(small(runs=1, episodes=21, spaces=["joint"]), out)
+    victim = tmp_path / "victim.txt"
+    victim.write_text("keep me")
+    (out / "report.md").symlink_to(victim)
+    with pytest.raises(OSError):
+        report(str(out))
+    assert victim.read_text() == "keep me"
 
 
 @pytest.mark.slow

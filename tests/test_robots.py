@@ -192,3 +192,36 @@ def test_a_urdf_spec_travels_in_a_lease():
         1, 30.0, [protocol.Task("e", "cartesian-exact", 0, 0, 0, 0, forged, "k", np.zeros(300))],
         protocol.new_token())))
     assert "robot.sha256 does not match the URDF text" in str(bad[0]) and not bad[0].unsupported
+
+
+_FOUR_JOINTS = """<robot name="planar"><link name="base"/><link name="l1"/><link name="l2"/><link name="l3"/>
+  <link name="tip"/>
+  <joint name="j1" type="revolute"><parent link="base"/><child link="l1"/><axis xyz="0 0 1"/>
+    <limit lower="-3" upper="3" effort="1" velocity="1"/></joint>
+  <joint name="j2" type="revolute"><parent link="l1"/><child link="l2"/><origin xyz="0 0 0.3"/><axis xyz="0 1 0"/>
+    <limit lower="-3" upper="3" effort="1" velocity="1"/></joint>
+  <joint name="j3" type="revolute"><parent link="l2"/><child link="l3"/><origin xyz="0 0 0.45"/><axis xyz="0 1 0"/>
+    <limit lower="-3" upper="3" effort="1" velocity="1"/></joint>
+  <joint name="j4" type="revolute"><parent link="l3"/><child link="tip"/><origin xyz="0 0 0.45"/><axis xyz="0 1 0"/>
+    <limit lower="-3" upper="3" effort="1" velocity="1"/></joint></robot>"""
+
+
+@pytest.mark.kernels  # also without the JIT (make test-nojit), where an index past an array's end raises
+def test_an_arm_with_fewer_joints_than_pose_dimensions_runs_in_every_space_and_ik():
+    # 4 joints cannot follow a 6-D pose: the exact IK's pseudo-inverse takes the SVD (J J^T is singular), the
+    # approximate IK returns the closest pose; every IK method gives the same kind of episode
+    section = {"urdf": _FOUR_JOINTS, "sha256": hashlib.sha256(_FOUR_JOINTS.encode()).hexdigest(),
+               "file": "planar.urdf", "base_link": "base", "tip_link": "tip"}
+    overrides = for_robot("viapoint", section)
+    rewards = {}
+    for method in ("lbfgsb", "lm", "oracle"):
+        for space in approxik.SPACES:
+            p = make_problem("viapoint", space, approx_method=method, **overrides)
+            assert p.robot.n_joints == 4 and p.n_weights == (200 if space == "joint" else 300)
+            r = p.rollout(p.initial_weights + np.linspace(-50, 50, p.n_weights))
+            assert r.joints.shape == (101, 4) and np.all(np.isfinite(r.joints)) and np.isfinite(r.reward)
+            rewards[method, space] = r.reward
+    # the IK method changes nothing outside cartesian-approx, and there only a little
+    for space in ("joint", "cartesian-exact"):
+        assert rewards["lbfgsb", space] == rewards["lm", space] == rewards["oracle", space]
+    assert rewards["lm", "cartesian-approx"] == pytest.approx(rewards["oracle", "cartesian-approx"], rel=0.05)
