@@ -21,27 +21,33 @@ from benchmarks._table import print_table
 
 
 def measure(problem_name, robot, space, samples, seed=0):
-    """(dropped step share, mean IK position error [mm], episodes with a drop, near-limit share, mean reward) of
-    ``samples`` episodes from the first generation's distribution.
-    """
+    """The :func:`statistics` of ``samples`` episodes from the first generation's distribution."""
     p = make_problem(problem_name, space, **for_robot(problem_name, robot))
     rng = np.random.RandomState(seed)
-    return _statistics(p, [p.initial_weights + p.initial_sigma * rng.randn(p.n_weights) for _ in range(samples)])
+    return statistics(p, [p.initial_weights + p.initial_sigma * rng.randn(p.n_weights) for _ in range(samples)])
 
 
-def _statistics(p, weights):
-    dropped, errors, any_drop, near, rewards = [], [], [], [], []
+def statistics(p, weights):
+    """What the IK did in the episodes of ``weights``: the cells of one table row (see :data:`HEADERS`)."""
+    dropped, early, errors, any_drop, stuck, near, rewards = [], [], [], [], [], [], []
+    at_limit = np.zeros(p.robot.n_joints, dtype=int)
     span = p.robot.upper - p.robot.lower
     for w in weights:
         r = p.rollout(w)
         dropped.append(r.ik_failed.mean())
+        early.append(r.ik_failed[:10].mean())
         any_drop.append(bool(r.ik_failed.any()))
+        stuck.append(r.ik_failed.mean() > 0.5)
         errors.append(r.ik_position_error[~r.ik_failed].mean() if (~r.ik_failed).any() else 0.0)
         margin = np.minimum(r.joints - p.robot.lower, p.robot.upper - r.joints) / span
         near.append((margin < 0.05).mean())
+        if r.ik_failed.any():  # which joints sit at a limit (within 2 % of the range) while commands are dropped
+            at_limit += (margin[r.ik_failed] < 0.02).any(axis=0)
         rewards.append(r.reward)
-    return (float(np.mean(dropped)), 1e3 * float(np.mean(errors)), float(np.mean(any_drop)), float(np.mean(near)),
-            float(np.mean(rewards)))
+    limits = ", ".join(f"{j + 1} ({k})" for j, k in enumerate(at_limit) if k) or "-"
+    return [f"{100 * np.mean(dropped):.1f} %", f"{100 * np.mean(early):.0f} %", f"{1e3 * np.mean(errors):.1f}",
+            f"{100 * np.mean(any_drop):.0f} %", f"{int(np.sum(stuck))} of {len(stuck)}", limits,
+            f"{100 * np.mean(near):.1f} %", f"{np.mean(rewards):.4g}"]
 
 
 def best_policies(folder):
@@ -51,19 +57,21 @@ def best_policies(folder):
     results = Results(folder)
     options = results.summary["options"]
     robot = (options.get("overrides") or {}).get("robot", "iiwa14")
+    label = robot if isinstance(robot, str) else robot.get("name") or robot.get("file")
     rows = []
     for space in results.spaces:
         p = make_problem(options["problem"], space, **(options.get("overrides") or {}))
         weights = [w for (s, _), w in results.best_weights.items() if s == space]
-        drop, err, any_drop, near, reward = _statistics(p, weights)
-        label = robot if isinstance(robot, str) else robot.get("name") or robot.get("file")
-        rows.append([label, space, f"{100 * drop:.1f} %", f"{err:.1f}", f"{100 * any_drop:.0f} %",
-                     f"{100 * near:.1f} %", f"{reward:.4g}"])
+        rows.append([label, space, *statistics(p, weights)])
     return options["problem"], len(weights), rows
 
 
-HEADERS = ["robot", "space", "steps dropped", "IK position error [mm]", "episodes with a drop", "joints near a limit",
-           "mean reward"]
+#: The columns: dropped commands (all steps, the first 10), the IK's position error where it was followed, the
+#: episodes with a dropped command and those with more than half dropped (stuck), the joints at a limit while
+#: commands were dropped (joint number and in how many episodes), joint values within 5 % of a limit.
+HEADERS = ["robot", "space", "steps dropped", "first 10 steps dropped", "IK position error [mm]",
+           "episodes with a drop", "episodes stuck (> 50 % dropped)", "joints at a limit while dropping (episodes)",
+           "joints near a limit", "mean reward"]
 
 
 def main(argv=None):
@@ -85,9 +93,7 @@ def main(argv=None):
         rows = []
         for robot in args.robots:
             for space in SPACES:
-                drop, err, any_drop, near, reward = measure(name, robot, space, args.samples)
-                rows.append([robot, space, f"{100 * drop:.1f} %", f"{err:.1f}", f"{100 * any_drop:.0f} %",
-                             f"{100 * near:.1f} %", f"{reward:.4g}"])
+                rows.append([robot, space, *measure(name, robot, space, args.samples)])
         print_table(HEADERS, rows,
                     title=f"{name}: the first generation's distribution, {args.samples} episodes per row")
     return 0
