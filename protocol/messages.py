@@ -69,6 +69,10 @@ PROTOCOL_VERSION = 3
 
 #: Largest message accepted for decoding [bytes]; larger payloads are refused before they are parsed.
 MAX_MESSAGE_BYTES = 16 * 1024 * 1024
+#: Most array elements and map entries of one message, counted while it is decoded (a result batch carries
+#: about 12 per trajectory, at most 2,000 trajectories fit in MAX_MESSAGE_BYTES; a lease holds a few thousand), so
+#: that no message costs more than milliseconds to decode. Arrays and maps hold at most MAX_TASKS entries each.
+MAX_ELEMENTS = 1 << 17
 #: Deepest nesting of maps and lists accepted (a problem spec needs 4).
 MAX_DEPTH = 16
 #: Most tasks in a lease and results in a batch.
@@ -230,6 +234,8 @@ class _Field:
     late = False
     #: The Python types the wire value may have (checked by ``take`` before ``check``).
     types: tuple = ()
+    #: Other keys of the message's map the field writes and reads besides its own name.
+    extra_keys: tuple = ()
 
     def fast_take(self, name):
         return None
@@ -447,6 +453,7 @@ class Weights(_Field):
     """A float64 vector: its length in ``n_weights`` (at most ``limit``), then its raw little-endian bytes."""
 
     types = (bytes,)
+    extra_keys = ("n_weights",)
 
     def __init__(self, limit=1 << 20):
         self.length = Count(hi=limit)
@@ -576,6 +583,7 @@ class TaskBlocks(_Field):
 
     def __init__(self, specs, limit=MAX_TASKS):
         self.specs, self.limit = specs, limit
+        self.extra_keys = (specs,)
 
     def put(self, out, name, value):
         """Write the tasks ``value`` (a list of :class:`Task`) as blocks, grouped by experiment, space and spec."""
@@ -814,6 +822,8 @@ def message(kind):
         cls._wire_plan = tuple((name, kind, kind.fast_take(name),
                                 kind.to_wire if type(kind).put is _Field.put else None)
                                for name, kind in cls._wire_fields)
+        cls._known_keys = frozenset([name for name, _ in cls._wire_fields] + ["v", "kind"]
+                                    + [k for _, kind in cls._wire_fields for k in kind.extra_keys])
         cls._kind = Kind(kind)
         _CLASSES[cls._kind] = cls
         return cls
@@ -833,6 +843,10 @@ def _put_fields(msg, out):
 def _take_fields(cls, d, where, errors=None):
     if not isinstance(d, dict):
         raise MalformedMessage(f"{where}: expected a map, got {type(d).__name__}")
+    known = cls._known_keys
+    if len(d) > len(known) or not known.issuperset(d):
+        unknown = sorted(_short(k) for k in d if k not in known)[:5]
+        raise MalformedMessage(f"{where}: unknown field(s) {unknown}")
     values = {}
     for name, kind, fast, _ in cls._wire_plan:
         if fast is not None:
@@ -1001,16 +1015,30 @@ def _check_depth(obj, where="message"):
                 stack.append((v, depth + 1))
 
 
+class _OverBudget(Exception):
+    """A message with more elements than :data:`MAX_ELEMENTS`."""
+
+
 def _unpack(data):
     """msgpack-decode a payload within the size, length and depth limits."""
     if not isinstance(data, (bytes, bytearray, memoryview)):
         raise MalformedMessage(f"Expected message bytes, got {type(data).__name__}")
     if len(data) > MAX_MESSAGE_BYTES:
         raise MalformedMessage(f"Message of {len(data)} bytes is larger than the limit of {MAX_MESSAGE_BYTES}")
+    budget = [MAX_ELEMENTS]
+
+    def counted(container):  # called for every array and map as it is decoded: the work stays bounded
+        budget[0] -= len(container) + 1
+        if budget[0] < 0:
+            raise _OverBudget
+        return container
+
     try:
         d = msgpack.unpackb(bytes(data), raw=False, strict_map_key=False, max_str_len=MAX_MESSAGE_BYTES,
-                            max_bin_len=MAX_MESSAGE_BYTES, max_array_len=1 << 20, max_map_len=1 << 16,
-                            max_ext_len=0)
+                            max_bin_len=MAX_MESSAGE_BYTES, max_array_len=MAX_TASKS, max_map_len=MAX_TASKS,
+                            max_ext_len=0, list_hook=counted, object_hook=counted)
+    except _OverBudget:
+        raise MalformedMessage(f"Message of more than {MAX_ELEMENTS} array elements and map entries") from None
     except Exception as exc:  # msgpack raises several unrelated exception types
         raise MalformedMessage(f"Not a msgpack message ({type(exc).__name__})") from None
     if not isinstance(d, dict):

@@ -534,3 +534,24 @@ def test_worker_names_are_labels_of_a_plain_charset_and_never_the_coordinators(n
     with pytest.raises(MalformedMessage, match=why):
         decode(msgpack.packb(inner, use_bin_type=True))
     assert protocol.messages.RESERVED_WORKERS == {"coordinator", "in-process"}
+
+
+def test_decoding_is_bounded_in_work_not_only_in_bytes():
+    from protocol.messages import MAX_ELEMENTS
+
+    request = msgpack.unpackb(encode(protocol.WorkRequest("w1", 4, 0.0)), raw=False)
+    # 15 lists of 2^20 empty lists in a key nobody reads (15 MiB): refused at the first long array header
+    wide = msgpack.packb(dict(request, junk=[[[]] * (1 << 20)] * 15), use_bin_type=True)
+    assert len(wide) > 15 * (1 << 20)
+    with pytest.raises(MalformedMessage, match="Not a msgpack message"):
+        decode(wide)
+    # the same bytes as many arrays of the longest accepted length: refused once the element budget is spent
+    many = msgpack.packb(dict(request, junk=[[[]] * 4096] * 3800), use_bin_type=True)
+    with pytest.raises(MalformedMessage, match=f"more than {MAX_ELEMENTS} array elements"):
+        decode(many)
+    # and a small unknown field is refused by name
+    with pytest.raises(MalformedMessage, match=r"request message: unknown field\(s\) \['junk'\]"):
+        decode(msgpack.packb(dict(request, junk=1), use_bin_type=True))
+    # what the service sends stays well inside the budget: a lease of 4096 tasks
+    lease = Lease(1, 30.0, [_task(index=i) for i in range(4096)], TOKEN)
+    assert len(decode(encode(lease)).tasks) == 4096
