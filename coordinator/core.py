@@ -423,7 +423,7 @@ class Core:
 
     def _on_malformed(self, event, now):
         self.counters["malformed"] += 1
-        log.warning("malformed %s: %s", event.what, event.error)
+        self.warn_once("malformed", "malformed %s: %s", event.what, event.error)  # a flood logs once per 1000
         self._emit(ReplyError(event.query, f"malformed {event.what}: {event.error}"))
 
     def _on_appeared(self, event, now):

@@ -175,7 +175,21 @@ def setup_logging(parser: argparse.ArgumentParser, level: str) -> None:
     if level not in LOG_LEVELS:
         parser.error(f"invalid --log-level {level!r}; expected one of {', '.join(LOG_LEVELS)}")
     logging.raiseExceptions = False
-    logging.basicConfig(level=level, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    handler = logging.StreamHandler()
+    handler.setFormatter(OneLineFormatter("%(asctime)s %(name)s %(levelname)s %(message)s"))
+    logging.basicConfig(level=level, handlers=[handler])
+
+
+class OneLineFormatter(logging.Formatter):
+    """A formatter whose records are one line each: control characters in the message (which may quote what a
+    message from the network held) are written as escapes, so that no peer can forge a log line. Tracebacks keep
+    their lines.
+    """
+
+    _CONTROL = {i: f"\\x{i:02x}" for i in (*range(0x20), 0x7f)}
+
+    def formatMessage(self, record: logging.LogRecord) -> str:
+        return super().formatMessage(record).translate(self._CONTROL)
 
 
 def check_zenoh_arguments(parser: argparse.ArgumentParser, args: argparse.Namespace, mode: str) -> None:

@@ -288,3 +288,15 @@ def test_robot_refuses_what_it_cannot_read_or_reach(tmp_path, capsys):
     captured = capsys.readouterr()
     assert "3 revolute joints" in captured.out and "| viapoint | NO (" in captured.out
     assert "out of the robot's reach" in captured.err
+
+
+def test_log_lines_cannot_be_forged_through_what_peers_send():
+    import logging
+
+    from protocol.cli import OneLineFormatter
+
+    record = logging.LogRecord("approxik.coordinator", logging.WARNING, __file__, 1, "malformed %s: %s",
+                               ("lease request", "bad\n2026-12-17 00:00:00 approxik ERROR forged\r\x1b[2J"), None)
+    line = OneLineFormatter("%(levelname)s %(message)s").format(record)
+    assert "\n" not in line and "\r" not in line and "\x1b" not in line
+    assert line == "WARNING malformed lease request: bad\\x0a2026-12-17 00:00:00 approxik ERROR forged\\x0d\\x1b[2J"

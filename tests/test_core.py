@@ -292,3 +292,13 @@ def test_the_journal_keeps_the_verification_secret_and_a_resume_reads_it(tmp_pat
     fresh = OutputFolder(str(tmp_path / "other"), "job-1", cfg)
     assert fresh.verify_secret != secret  # drawn per experiment, not derived from anything a worker knows
     fresh.abandon()
+
+
+def test_a_flood_of_malformed_messages_is_logged_once_per_thousand(caplog):
+    core = Core(Job(), Scheduler())
+    with caplog.at_level("WARNING", logger="approxik.coordinator"):
+        for i in range(2500):
+            out = core.handle(MessageMalformed(f"q{i}", "lease request", "bad key"), 0.0)
+            assert out == [ReplyError(f"q{i}", "malformed lease request: bad key")]  # every one is answered
+    assert core.counters["malformed"] == 2500
+    assert len([r for r in caplog.records if "malformed" in r.getMessage()]) == 3
