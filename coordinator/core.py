@@ -254,7 +254,8 @@ class Core:
     counters : dict
         Event counts for ``summary.json`` (with the scheduler's own: :meth:`summary_counters`).
     live_workers : set
-        The workers seen alive (liveliness tokens and lease requests).
+        The workers alive: those whose liveliness tokens are declared (:class:`WorkerAppeared`,
+        :class:`WorkerGone`).
     untrusted : set
         Workers whose results are rejected.
     best : dict
@@ -382,8 +383,8 @@ class Core:
         if self.closing:
             self._emit(ReplyWait(event.query, Wait(1.0)))
             return
-        if event.request.worker != IN_PROCESS:  # this process's own loop is not a worker of the namespace
-            self.live_workers.add(event.request.worker)
+        # who is alive comes from liveliness tokens alone: a name in a request is a label anyone can choose, and a
+        # made-up one must not become a worker that second opinions wait for
         self._held.append((now, event.query, event.request))
 
     def _serve_held(self, now):

@@ -230,7 +230,7 @@ def test_server_leases_tasks_that_ask_for_trajectories_and_applies_results():
     server = Server(engine)
     q = Query(protocol.WorkRequest("w0", 64, 0.0))
     serve(server, "lease", q)
-    assert engine.core.held == [] and "w0" in engine.live_workers
+    assert engine.core.held == [] and engine.live_workers == set()  # a request is no liveliness token
     (lease,) = q.replies
     assert isinstance(lease, protocol.Lease) and all(t.trajectory for t in lease.tasks)
     results = [evaluate_locally(exp.problems["joint"], t, "w0") for t in lease.tasks]

@@ -93,7 +93,7 @@ def test_a_lease_and_its_results_give_records_journal_tell_and_ack_in_order():
     (granted,) = core.handle(LeaseRequested("q1", request("w")), 0.0)
     assert isinstance(granted, ReplyLease) and granted.query == "q1"
     lease = granted.lease
-    assert [t.index for t in lease.tasks] == [0, 1, 2] and core.live_workers == {"w"}
+    assert [t.index for t in lease.tasks] == [0, 1, 2] and core.live_workers == set()  # tokens alone say so
     batch = protocol.ResultBatch("w", lease.lease_id, [result(t, "w") for t in lease.tasks], lease.token)
     out = core.handle(ResultsArrived("q2", batch), 0.1)
     assert kinds(out) == ["EpisodeRecorded"] * 3 + ["AppendJournal", "Tell", "GenerationCompleted", "ReplyAck"]
@@ -302,3 +302,20 @@ def test_a_flood_of_malformed_messages_is_logged_once_per_thousand(caplog):
             assert out == [ReplyError(f"q{i}", "malformed lease request: bad key")]  # every one is answered
     assert core.counters["malformed"] == 2500
     assert len([r for r in caplog.records if "malformed" in r.getMessage()]) == 3
+
+
+def test_a_made_up_name_in_a_lease_request_is_no_live_worker():
+    # with one real worker and --verify, a request under a made-up name must not become the worker that second
+    # opinions wait for: the coordinator gives them itself
+    job = Job()
+    core = Core(job, Scheduler(batch_size=3), verify=1.0, verify_secret=b"s" * 32)
+    core.handle(WorkerAppeared("w1"), 0.0)
+    (granted,) = [i for i in core.handle(LeaseRequested("q", request("w1")), 0.0) if isinstance(i, ReplyLease)]
+    lease = granted.lease
+    assert core.handle(LeaseRequested("ghost", request("made-up-name")), 0.1) == []  # held: no work now
+    assert core.handle(Tick(), 1.2) == [ReplyWait("ghost", protocol.Wait(0.0))]  # and it never asks again
+    assert core.live_workers == {"w1"}
+    batch = protocol.ResultBatch("w1", lease.lease_id, [result(t, "w1") for t in lease.tasks], lease.token)
+    core.handle(ResultsArrived("r", batch), 1.3)
+    out = core.handle(LeaseRequested("q2", request("w1")), 1.4)
+    assert any(isinstance(i, Evaluate) for i in out)  # nobody else alive: the coordinator checks them itself
