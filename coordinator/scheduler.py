@@ -167,6 +167,12 @@ class Scheduler:
     #: A worker asks for copies at most this often [s] (each attempt scans the lease table).
     SPECULATE_EVERY_S = 0.1
 
+    #: Leases one worker name may hold at once.
+    MAX_LEASES_PER_WORKER = 3
+    #: Seconds per task below which a claimed speed counts as this (a joint-space episode takes 0.26 ms): a worker
+    #: that claims to be faster does not get a larger share of the queue.
+    FASTEST_TASK_S = 1e-4
+
     def __init__(self, max_attempts=3, lease_timeout=60.0, target_lease_seconds=0.3, batch_size=None,
                  max_losses=100, min_lease_seconds=0.02, speculate=True, min_delivered=20):
         self.max_attempts = int(max_attempts)
@@ -283,14 +289,14 @@ class Scheduler:
         if self.batch_size is not None:
             return max(1, min(self.batch_size, max_tasks, fit))
         if seconds_per_task > 0:
-            n = int(min(self.target_lease_seconds / seconds_per_task, 1 << 20))
+            n = int(self.target_lease_seconds / max(seconds_per_task, self.FASTEST_TASK_S))
         else:
             n = 1  # unknown speed: start small, the worker reports its speed with the next request
         # leave work for the others (workers prefetch one lease ahead): at most half an even share of the queue,
         # unless that share is less than min_lease_seconds of work
         share = math.ceil(len(self._queue) / (2 * max(1, n_workers)))
-        if seconds_per_task > 0:
-            share = max(share, int(min(self.min_lease_seconds / seconds_per_task, 1 << 20)))
+        if seconds_per_task > 0:  # (a claimed speed above the fastest real episode's buys no larger share)
+            share = max(share, int(self.min_lease_seconds / max(seconds_per_task, self.FASTEST_TASK_S)))
         return max(1, min(n, max_tasks, share, fit))
 
     def _speed(self, seconds_per_task):
@@ -311,6 +317,8 @@ class Scheduler:
         held = self._by_worker.get(worker, {})
         if any(self._leases[lid].kind == LeaseKind.ISOLATED for lid in held):
             return None  # its death must name one task
+        if len(held) >= self.MAX_LEASES_PER_WORKER:
+            return None  # the one it computes, the one it prefetched, one whose results are on their way
         if self._suspects:
             if not held:
                 key = self._pick_suspect(worker, now)

@@ -347,3 +347,17 @@ def test_suspects_wait_for_an_experienced_worker():
     s.complete(R(held.key), True, old_lid, old_tok)
     lid, _, _, _ = s.lease("old", 1, 0.0, 1, now)  # and then the suspect, alone
     assert s.leases[lid].kind == "isolated" and s.suspects == 0
+
+
+def test_a_worker_claiming_to_be_very_fast_cannot_hoard_the_queue():
+    s = Scheduler(min_delivered=1)
+    s.add(tasks(4096))
+    held = 0
+    for _ in range(10):  # it asks again and again, never delivering
+        granted = s.lease("hoarder", 4096, 1e-9, 2, now=0.0)
+        if granted is not None:
+            held += len(granted[2])
+    # at most 3 leases, each at most half an even share of what is queued (the share of an honest worker that fast):
+    # never the whole queue, and the others always find work
+    assert held <= 1024 + 768 + 576 < 4096 and len(s.lease("honest", 256, 0.001, 2, now=0.0)[2]) > 0
+    assert s.lease("hoarder", 4096, 1e-9, 2, now=0.0) is None
