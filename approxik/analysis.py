@@ -146,8 +146,16 @@ def load(out_dir):
         raise FileNotFoundError(f"No summary.json in {out_dir}: is it an approxik output folder?") from None
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise ValueError(f"{summary_path} is not valid JSON ({exc})") from None
-    if not isinstance(summary, dict) or "options" not in summary:
+    if not isinstance(summary, dict) or not isinstance(summary.get("options"), dict):
         raise ValueError(f"{summary_path} is not an approxik summary (no 'options')")
+    options = summary["options"]
+    spaces = options.get("spaces")
+    if not isinstance(options.get("problem"), str) or not (isinstance(spaces, list) and spaces
+                                                          and all(isinstance(x, str) for x in spaces)):
+        raise ValueError(f"{summary_path}: expected options with a problem name and a list of policy spaces")
+    overrides = options.get("overrides", {})
+    if not isinstance(overrides, dict):
+        raise ValueError(f"{summary_path}: expected the options' overrides as a map")
     return summary, cols
 
 

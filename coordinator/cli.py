@@ -197,8 +197,9 @@ def report_main(args, parser):
             png, svg, md, text = report(args.output_dir[0], args.out, args.thresholds)
         else:
             png, svg, md, text = study_report(args.output_dir, args.out, args.thresholds)
-    except (OSError, ValueError, KeyError) as exc:
-        return fail(parser, exc)
+    except (OSError, ValueError, KeyError, TypeError, IndexError) as exc:  # whatever a damaged folder holds
+        return fail(parser, f"cannot report {', '.join(args.output_dir)}: {type(exc).__name__}: {exc}"
+                    if not isinstance(exc, (OSError, ValueError)) else exc)
     print(text)
     print(f"wrote {png}, {svg}, {md}")
     return ExitCode.OK

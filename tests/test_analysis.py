@@ -1,5 +1,6 @@
 """Recordings, reports, reward surfaces and IK comparisons on tiny experiments."""
 import glob
+import json
 import os
 import subprocess
 import sys
@@ -247,6 +248,8 @@ def test_a_study_report_compares_experiments_of_one_problem(tmp_path):
     ("empty table", "holds no episodes"),
     ("summary garbage", "summary.json is not valid JSON"),
     ("no summary", "No summary.json in"),
+    ("summary of wrong types", "expected options with a problem name and a list of policy spaces"),
+    ("overrides not a map", "expected the options' overrides as a map"),
 ])
 def test_report_of_a_damaged_folder_names_the_file(experiment, tmp_path, damage, message):
     import shutil
@@ -265,10 +268,20 @@ def test_report_of_a_damaged_folder_names_the_file(experiment, tmp_path, damage,
         pq.write_table(table.slice(0, 0), str(bad / "episodes.parquet"))
     elif damage == "summary garbage":
         (bad / "summary.json").write_text("{bad")
+    elif damage in ("summary of wrong types", "overrides not a map"):
+        summary = json.loads((bad / "summary.json").read_text())
+        if damage == "summary of wrong types":
+            summary["options"].update(problem=5, spaces="joint")
+        else:
+            summary["options"]["overrides"] = [1, 2]
+        (bad / "summary.json").write_text(json.dumps(summary))
     else:
         (bad / "summary.json").unlink()
     with pytest.raises((ValueError, FileNotFoundError), match=message):
         report(str(bad))
+    from coordinator.cli import main as approxik_main
+
+    assert approxik_main(["report", str(bad)]) == 2  # one line, no traceback
 
 
 def test_symlog_reward_axes_have_enough_labelled_ticks():
