@@ -1,5 +1,6 @@
 """The pouring scene (PyBullet): determinism and the reward's cases."""
 import multiprocessing as mp
+import os
 
 import numpy as np
 import pytest
@@ -120,7 +121,6 @@ def test_recording_shows_the_pouring_scene(tmp_path):
 
 
 def test_scene_files_are_private_to_the_process():
-    import os
     import stat
 
     from approxik.problems.pouring import _bottle_urdf
@@ -130,3 +130,26 @@ def test_scene_files_are_private_to_the_process():
     folder = os.path.dirname(path)
     assert stat.S_IMODE(os.stat(folder).st_mode) == 0o700 and os.stat(folder).st_uid == os.getuid()
     assert os.path.basename(folder).startswith("approxik-") and folder != os.path.dirname(folder)
+
+
+def test_a_killed_process_s_bottle_folder_is_removed_by_the_next_one(tmp_path, monkeypatch):
+    import subprocess
+    import sys
+    import tempfile
+
+    from approxik.problems import pouring
+
+    gone = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    dead_pid = int(gone.stdout)
+    orphan = tmp_path / f"approxik-pouring-{dead_pid}-abc123"
+    orphan.mkdir()
+    (orphan / "bottle.urdf").write_text("<robot/>")
+    alive = tmp_path / f"approxik-pouring-{os.getpid()}-def456"  # a live process's folder stays
+    alive.mkdir()
+    other = tmp_path / "approxik-something-else"
+    other.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+    monkeypatch.setattr(pouring, "_PRIVATE", None)
+    mine = pouring._private_dir()
+    assert not orphan.exists() and alive.exists() and other.exists()
+    assert os.path.basename(mine).startswith(f"approxik-pouring-{os.getpid()}-")

@@ -182,11 +182,38 @@ _PRIVATE = None
 
 
 def _private_dir():
+    """The private folder (0700) of this process for the bottle URDFs, removed at exit; the folders that
+    processes killed before their exit left behind (named by their process ids) are removed when the next is made.
+    """
     global _PRIVATE
     if _PRIVATE is None or not os.path.isdir(_PRIVATE):
-        _PRIVATE = tempfile.mkdtemp(prefix="approxik-")
+        _remove_orphans(tempfile.gettempdir())
+        _PRIVATE = tempfile.mkdtemp(prefix=f"approxik-pouring-{os.getpid()}-")
         atexit.register(shutil.rmtree, _PRIVATE, True)
     return _PRIVATE
+
+
+def _remove_orphans(folder):
+    """Remove this user's ``approxik-pouring-<pid>-*`` folders in ``folder`` whose process is gone (a SIGKILL
+    skips atexit).
+    """
+    try:
+        names = os.listdir(folder)
+    except OSError:
+        return
+    for name in names:
+        parts = name.split("-")
+        if len(parts) < 4 or parts[:2] != ["approxik", "pouring"] or not parts[2].isdigit():
+            continue
+        path = os.path.join(folder, name)
+        try:
+            if os.lstat(path).st_uid != os.getuid() or not os.path.isdir(path) or os.path.islink(path):
+                continue
+            os.kill(int(parts[2]), 0)
+        except ProcessLookupError:
+            shutil.rmtree(path, ignore_errors=True)
+        except (OSError, ValueError, OverflowError):  # alive under another user, or no longer there
+            continue
 
 
 def _import_pybullet():
