@@ -314,3 +314,22 @@ def test_via_point_times_lie_within_the_episode(times, match):
     # the last step is a valid time
     p = make_problem("viapoint", "joint", viapoints=[[1.0, 0.0, -0.5, 0.8]])
     assert np.isfinite(p.evaluate(p.initial_weights))
+
+
+@pytest.mark.parametrize("name, space, overrides, match", [
+    ("viapoint", "cartesian-approx", {"execution_time": 50.0, "dt": 0.01},
+     r"lbfgsb_max_iter x steps <= 101000000 .* got 100000 x 5001"),
+    ("viapoint", "cartesian-approx", {"approx_method": "lm", "execution_time": 50.0, "dt": 0.01, "ik_max_iter": 10000},
+     r"ik_max_iter x steps <= 10100000"),
+    ("obstacle", "cartesian-exact", {"execution_time": 50.0, "dt": 0.01, "exact_max_iter": 1000},
+     r"exact_max_iter x steps <= 1010000"),
+    ("pouring", "joint", {"execution_time": 1e-12, "dt": 1e-12, "sim_dt": 1e-14},
+     r"at most 100000 physics steps x solver iterations"),
+])
+def test_no_valid_spec_costs_much_more_than_the_reference_episode(name, space, overrides, match):
+    with pytest.raises(ValueError, match=match):
+        check_problem(name, space, **overrides)
+    # the reference's own settings, and longer episodes with lower caps, stay valid
+    check_problem(name, space)
+    if name != "pouring":
+        check_problem(name, space, execution_time=50.0, dt=0.01, lbfgsb_max_iter=10000, exact_max_iter=150)

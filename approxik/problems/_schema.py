@@ -10,8 +10,8 @@ from typing import Callable
 
 import numpy as np
 
-__all__ = ["COMMON", "MAX_MAGNITUDE", "MAX_STEPS", "MAX_SUBSTEPS", "Field", "ProblemDefinition", "RobotSection",
-           "Start", "default_robot", "default_trajectory", "no_final_scene", "validate"]
+__all__ = ["COMMON", "MAX_IK_WORK", "MAX_MAGNITUDE", "MAX_STEPS", "MAX_SUBSTEPS", "Field", "ProblemDefinition",
+           "RobotSection", "Start", "check_work", "default_robot", "default_trajectory", "no_final_scene", "validate"]
 
 #: Largest coordinate or penalty magnitude accepted [m or reward units].
 MAX_MAGNITUDE = 1e6
@@ -179,6 +179,7 @@ def validate(spec, fields, name):
                          f"{out['execution_time'] / out['dt'] + 1:.0f}")
     if out["position_weight"] == 0 and out["rotation_weight"] == 0:
         raise ValueError("Expected position_weight or rotation_weight > 0")
+    check_work(out)
     per_joint = [key for key, f in fields.items() if f.per_joint]
     if per_joint:
         from ..robot import robot_from_section
@@ -189,6 +190,32 @@ def validate(spec, fields, name):
                 raise ValueError(f"Expected {key} with {n} values (one per joint of the robot), got "
                                  f"{len(out[key])}")
     return out
+
+
+#: The most IK iterations one episode may be allowed in all (steps x the cap per solve): ten times the reference
+#: episode's (101 steps x 100,000 L-BFGS-B iterations, its cap; its stopping rules end a solve after tens) and ten
+#: times the same product of the LM's, the exact IK's and the oracle's largest caps and defaults. Episodes of more
+#: than ten times the reference's steps need lower caps, so that no valid spec can be made much more expensive
+#: than the reference's own worst case.
+MAX_IK_WORK = {"lbfgsb": 10 * 101 * 100000, "lm": 10 * 101 * 10000, "oracle": 10 * 101 * 100,
+               "exact": 10 * 101 * 1000}
+
+
+def check_work(spec):
+    """Raise ValueError when a normalised spec allows the IK of its policy space more iterations per episode than
+    :data:`MAX_IK_WORK` (joint space solves no IK per step).
+    """
+    steps = int(round(spec["execution_time"] / spec["dt"])) + 1
+    if spec["space"] == "cartesian-approx":
+        method = spec["approx_method"]
+        key, what = ("lbfgsb_max_iter" if method == "lbfgsb" else "ik_max_iter"), f"approx_method={method!r}"
+    elif spec["space"] == "cartesian-exact":
+        method, key, what = "exact", "exact_max_iter", "the exact IK"
+    else:
+        return
+    if spec[key] * steps > MAX_IK_WORK[method]:
+        raise ValueError(f"Expected {key} x steps <= {MAX_IK_WORK[method]} for {what} (ten times the reference "
+                         f"episode's), got {spec[key]} x {steps}: lower {key} or the number of steps")
 
 
 @dataclass(frozen=True)

@@ -528,10 +528,21 @@ class PouringTask:
         return tr, info
 
 
+#: The most physics work one pouring episode may take: physics steps x solver iterations (the default spec has
+#: (2 + 0.6) / 0.005 x 20 = 10,400; this allows about ten times that, a few seconds).
+MAX_PHYSICS_WORK = 100_000
+
+
 def check(spec):
-    """Cross-field checks: the robot (the scene is built around the iiwa 14's flange, its PyBullet model and
-    torque limits), physics steps per policy step, increasing keyframe times.
+    """Cross-field checks: the physics work of an episode (:data:`MAX_PHYSICS_WORK`), the robot (the scene is
+    built around the iiwa 14's flange, its PyBullet model and torque limits), physics steps per policy step,
+    increasing keyframe times.
     """
+    steps = (spec["execution_time"] + spec["settle_time"]) / spec["sim_dt"]
+    if steps * spec["solver_iterations"] > MAX_PHYSICS_WORK:
+        raise ValueError(f"Expected at most {MAX_PHYSICS_WORK} physics steps x solver iterations per episode "
+                         f"((execution_time + settle_time) / sim_dt x solver_iterations), got "
+                         f"{steps * spec['solver_iterations']:.3g}")
     if spec["robot"] != "iiwa14":
         raise ValueError("Expected robot 'iiwa14' for pouring: its PyBullet scene, bottle mount and joint forces "
                          "are built for the iiwa 14")
