@@ -193,9 +193,9 @@ def _mean_sem(curves):
 
 def _title(options):
     """The problem, and its robot when it is not the iiwa 14 (e.g. "viapoint on panda")."""
-    robot = (options.get("overrides") or {}).get("robot", "iiwa14")
-    if isinstance(robot, dict):
-        robot = robot.get("name") or robot.get("file", "a URDF")
+    from .robot import robot_label
+
+    robot = robot_label((options.get("overrides") or {}).get("robot", "iiwa14"))
     return options["problem"] if robot == "iiwa14" else f"{options['problem']} on {robot}"
 
 

@@ -19,8 +19,8 @@ from numpy.typing import ArrayLike
 from . import _kinematics
 from ._validation import ProblemNotInstalled, check_pose, check_vector
 
-__all__ = ["IIWA14_URDF", "ROBOTS", "Robot", "check_robot_section", "iiwa14", "robot_from_section", "shipped_robot",
-           "urdf_section"]
+__all__ = ["IIWA14_URDF", "ROBOTS", "Robot", "check_robot_section", "iiwa14", "robot_from_section", "robot_label",
+           "shipped_robot", "urdf_section"]
 
 #: Path of the shipped KUKA LBR iiwa 14 R820 URDF (chain ``link_0`` -> ``link_7``).
 IIWA14_URDF = str(resources.files("approxik") / "data" / "iiwa14.urdf")
@@ -207,7 +207,8 @@ class Robot:
             names.append(model.names[jid])
         fixed[n] = _se3_to_matrix(tip.placement)
         if tool is not None:
-            fixed[n] = fixed[n] @ _pose_to_matrix(check_pose(tool, "tool"))
+            tool = check_pose(tool, "tool")
+            fixed[n] = fixed[n] @ _pose_to_matrix(tool)
         if lower is not None:
             lo = check_vector(lower, n, "lower")
         if upper is not None:
@@ -215,8 +216,7 @@ class Robot:
         if np.any(lo > hi) or not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
             raise ValueError(f"Expected finite joint limits of {urdf_path} with lower <= upper, got lower={lo}, "
                              f"upper={hi}")
-        return cls(urdf_path, base_link, tip_link, tuple(names), fixed, axes, kinds, lo, hi, urdf_text,
-                   None if tool is None else check_pose(tool, "tool"))
+        return cls(urdf_path, base_link, tip_link, tuple(names), fixed, axes, kinds, lo, hi, urdf_text, tool)
 
     # -- kinematics ------------------------------------------------------------------------------------------
     def _check_q(self, q):
@@ -324,6 +324,13 @@ MAX_URDF_CHARS = 2_000_000
 MAX_JOINTS = 32
 _SECTION_KEYS = {"name", "urdf", "sha256", "file", "base_link", "tip_link", "lower", "upper", "tool"}
 _MAX_LABEL = 255
+
+
+def robot_label(section) -> str:
+    """A short name of a spec's ``robot`` section (not checked): the shipped robot's name, else its URDF file's."""
+    if isinstance(section, dict):
+        return section.get("name") or section.get("file", "a URDF")
+    return str(section)
 
 
 def shipped_robot(name: str) -> Robot:

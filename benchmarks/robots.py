@@ -17,6 +17,7 @@ import numpy as np
 
 from approxik import SPACES
 from approxik.problems import for_robot, make_problem
+from approxik.robot import robot_label
 from benchmarks._table import print_table
 
 
@@ -57,7 +58,7 @@ def best_policies(folder):
     results = Results(folder)
     options = results.summary["options"]
     robot = (options.get("overrides") or {}).get("robot", "iiwa14")
-    label = robot if isinstance(robot, str) else robot.get("name") or robot.get("file")
+    label = robot_label(robot)
     rows = []
     for space in results.spaces:
         p = make_problem(options["problem"], space, **(options.get("overrides") or {}))

@@ -14,6 +14,7 @@ where it stopped.
 """
 from __future__ import annotations
 
+import functools
 import os
 import signal
 import threading
@@ -23,9 +24,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from approxik import SPACES
-from approxik.problems import definition, for_robot, warm_up
+from approxik.problems import definition, warm_up
 
-from .experiment import ExperimentConfig
+from .experiment import ExperimentConfig, problem_overrides
 from .folder import BEST, JOURNAL
 from .observers import ProgressBar
 from .scheduler import Scheduler
@@ -78,14 +79,7 @@ class Experiment:
         """The :class:`coordinator.experiment.ExperimentConfig` (validated: ValueError naming the first bad
         option).
         """
-        overrides = dict(self.settings)
-        if self.robot is not None and "robot" in overrides:
-            raise ValueError("Expected the robot once: robot=... or settings={'robot': ...}, not both")
-        robot = self.robot if self.robot is not None else overrides.get("robot", "iiwa14")
-        if self.fit_task:
-            overrides = {**for_robot(self.problem, robot), **overrides}
-        elif self.robot is not None:
-            overrides["robot"] = robot
+        overrides = problem_overrides(self.problem, self.settings, self.robot, self.fit_task)
         episodes = self.episodes if self.episodes is not None else definition(self.problem).budget
         cfg = ExperimentConfig(problem=self.problem, spaces=list(self.spaces), runs=self.runs, episodes=episodes,
                                popsize=self.popsize, overrides=overrides, failure_reward=self.failure_reward,
@@ -155,10 +149,7 @@ class Experiment:
             with _stopped_by_interrupt(coord.stop_requested):
                 status = run_embedded(coord, workers)
         except ProblemUnsupported:
-            if coord.engine.episodes_this_process == 0:
-                coord.abandon()
-            else:
-                coord.release()
+            coord.give_up()
             raise
         except BaseException:
             coord.release()
@@ -243,16 +234,17 @@ class Results:
             save_figure(fig, path)
         return fig
 
-    @property
+    @functools.cached_property
     def best_weights(self) -> dict:
         """(space, run) -> the best weights of that run, array (n_weights,)."""
-        return {key: value[0] for key, value in self._best().items()}
+        return {key: value[0] for key, value in self._best.items()}
 
-    @property
+    @functools.cached_property
     def best_rewards(self) -> dict:
         """(space, run) -> (best reward, the episode it came from)."""
-        return {key: (value[1], value[2]) for key, value in self._best().items()}
+        return {key: (value[1], value[2]) for key, value in self._best.items()}
 
+    @functools.cached_property
     def _best(self):
         out = {}
         with np.load(os.path.join(self.out, BEST)) as data:

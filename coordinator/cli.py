@@ -297,7 +297,7 @@ def robot_main(args, parser):
     import numpy as np
 
     from approxik import SPACES
-    from approxik.problems import PROBLEMS, definition, for_robot, make_problem, shoulder_and_reach
+    from approxik.problems import PROBLEMS, for_robot, make_problem, shoulder_and_reach
     from approxik.robot import iiwa14, robot_from_section
 
     from .options import robot_option
@@ -305,9 +305,9 @@ def robot_main(args, parser):
     try:
         section = robot_option(args.robot, "ROBOT")
         robot = robot_from_section(section)
-        names = args.problems or [n for n in PROBLEMS if _moves(definition, n)]
+        names = args.problems or [n for n in PROBLEMS if _moves(n)]
         for name in names:
-            if not _moves(definition, name):
+            if not _moves(name):
                 raise ValueError(f"Problem {name!r} does not define how its task moves to another robot")
     except ValueError as exc:
         return fail(parser, exc)
@@ -339,7 +339,10 @@ def robot_main(args, parser):
     return ExitCode.OK
 
 
-def _moves(definition, name):
+def _moves(name):
+    """Whether problem ``name`` loads here and declares how its task moves to another robot."""
+    from approxik.problems import definition
+
     try:
         return definition(name).rescale is not None
     except ValueError:

@@ -22,13 +22,13 @@ from dataclasses import asdict, dataclass, field, fields
 import numpy as np
 
 import approxik
-from approxik.problems import check_problem
+from approxik.problems import check_problem, for_robot
 from protocol import Task
 
 from . import cmaes
 from .strategies import Strategies, candidates_digest, make_pool
 
-__all__ = ["ExperimentConfig", "ExperimentJob", "RunState"]
+__all__ = ["ExperimentConfig", "ExperimentJob", "RunState", "problem_overrides"]
 
 
 @dataclass
@@ -117,6 +117,24 @@ class ExperimentConfig:
         """A digest of the options that determine the results."""
         text = json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"))
         return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def problem_overrides(problem, settings, robot=None, fit_task=False, parse=None,
+                      names=("robot=...", "settings={'robot': ...}")):
+    """The problem-spec overrides of an experiment: ``settings`` with ``robot`` (a robot section, or what
+    ``parse`` turns into one) and, with ``fit_task``, the task moved to the robot (:func:`approxik.problems.for_robot`;
+    ``settings`` win). ``names`` are how the caller's user gives the robot, for the error when both are given.
+    """
+    overrides = dict(settings)
+    if robot is not None and "robot" in overrides:
+        raise ValueError(f"Expected the robot once: {names[0]} or {names[1]}, not both")
+    if robot is not None and parse is not None:
+        robot = parse(robot)
+    if fit_task:
+        return {**for_robot(problem, overrides.get("robot", "iiwa14") if robot is None else robot), **overrides}
+    if robot is not None:
+        overrides["robot"] = robot
+    return overrides
 
 
 def spec_key(spec):

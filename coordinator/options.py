@@ -14,12 +14,12 @@ import os
 import sys
 
 from approxik import SPACES
-from approxik.problems import PROBLEMS, definition, for_robot, warm_up
+from approxik.problems import PROBLEMS, definition, warm_up
 from approxik.robot import ROBOTS, urdf_section
 from protocol.cli import ExitCode, add_log_argument, fail, finite_float, setup_logging
 
 from .cmaes import PRESETS
-from .experiment import ExperimentConfig
+from .experiment import ExperimentConfig, problem_overrides
 from .folder import JOURNAL, OutputFolderError
 from .journal import DiskError
 from .observers import silence
@@ -179,15 +179,8 @@ def experiment_config(args):
     if args.out is not None and os.path.exists(args.out) and not os.path.isdir(args.out):
         raise ValueError(f"--out {args.out} is a file; expected a folder (it is created when missing)")
     episodes = args.episodes if args.episodes is not None else definition(args.problem).budget
-    overrides = dict(args.set)
-    robot = args.robot
-    if robot is not None and "robot" in overrides:
-        raise ValueError("Expected the robot once: --robot or --set robot=..., not both")
-    robot = robot_option(robot) if robot is not None else overrides.get("robot", "iiwa14")
-    if args.fit_task:
-        overrides = {**for_robot(args.problem, robot), **overrides}
-    elif args.robot is not None:
-        overrides["robot"] = robot
+    overrides = problem_overrides(args.problem, dict(args.set), args.robot, args.fit_task, parse=robot_option,
+                                  names=("--robot", "--set robot=..."))
     cfg = ExperimentConfig(problem=args.problem, spaces=args.spaces or list(SPACES),
                            runs=args.runs, episodes=episodes, popsize=args.popsize, overrides=overrides,
                            failure_reward=args.failure_reward, max_attempts=args.max_attempts, cma=args.cma)
@@ -275,10 +268,8 @@ def serve_and_finish(parser, coord, serve):
         coord.abandon()
         return fail(parser, exc)
     except ProblemUnsupported as exc:
-        if coord.engine.episodes_this_process == 0:
-            coord.abandon()
+        if coord.give_up():
             return fail(parser, f"{exc}; {coord.out_dir} is as it was")
-        coord.release()
         return fail(parser, f"{exc}, then run the same command with --resume (every completed generation is in "
                             f"{coord.journal_path})")
     except DiskError as exc:

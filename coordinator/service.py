@@ -172,6 +172,17 @@ class Coordinator:
         self._close_job()
         self.folder.release()
 
+    def give_up(self):
+        """End a start that cannot finish: leave the output folder as it was when this process evaluated nothing
+        (:meth:`abandon`), else keep what it did for a resume (:meth:`release`). Returns whether the folder is as it
+        was.
+        """
+        if self.engine.episodes_this_process == 0:
+            self.abandon()
+            return True
+        self.release()
+        return False
+
     def abandon(self):
         """Undo a start that evaluated nothing (refused, or stopped before the first episode): close the progress
         bar and the recording, end the engine processes and leave the output folder as it was

@@ -9,11 +9,13 @@
 """
 import re
 
-__all__ = ["DEFAULT_NAMESPACE", "Keys", "check_namespace"]
+__all__ = ["DEFAULT_NAMESPACE", "KEY_CHUNK", "Keys", "check_namespace"]
 
 DEFAULT_NAMESPACE = "default"
 ROOT = "approxik"
-_NAME = re.compile(r"^[A-Za-z0-9_.\-]+$")
+#: The characters of one key chunk (a namespace, a worker's name): letters, digits, ``_ . -``.
+KEY_CHUNK = r"[A-Za-z0-9_.\-]"
+_NAME = re.compile(rf"^{KEY_CHUNK}+$")
 
 
 def check_namespace(namespace: object) -> str:

@@ -34,6 +34,8 @@ from typing import NamedTuple, dataclass_transform
 import msgpack
 import numpy as np
 
+from .keys import KEY_CHUNK
+
 __all__ = [
     "MAX_MESSAGE_BYTES",
     "PROTOCOL_VERSION",
@@ -279,7 +281,7 @@ class Text(_Field):
 
 #: Worker names the coordinator gives its own evaluations: no message may carry them.
 RESERVED_WORKERS = frozenset({"in-process", "coordinator"})
-_WORKER_NAME = re.compile(r"[A-Za-z0-9_.\-]{1,%d}" % MAX_WORKER)
+_WORKER_NAME = re.compile(rf"{KEY_CHUNK}{{1,{MAX_WORKER}}}")
 
 
 class WorkerName(Text):

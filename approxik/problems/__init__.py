@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import functools
 import importlib
 import importlib.metadata
 import json
@@ -322,12 +323,15 @@ def spec_n_weights(spec: dict) -> int:
     return space.n_weights(d.robot(spec).n_joints, nf)
 
 
+@functools.lru_cache(maxsize=32)
 def shoulder_and_reach(robot) -> tuple:
-    """The second joint's origin at q = 0 (the shoulder), array (3,) [m], and the largest flange distance from it
-    over 100,000 fixed pseudo-random joint vectors within the limits [m] (what :func:`for_robot` scales by).
+    """The second joint's origin at q = 0 (the shoulder), read-only array (3,) [m], and the largest flange distance
+    from it over 100,000 fixed pseudo-random joint vectors within the limits [m] (what :func:`for_robot` scales
+    by). Computed once per robot (robots are immutable and built once per section).
     """
     fixed = robot.chain[0]
-    shoulder = (fixed[0] @ fixed[1])[:3, 3] if robot.n_joints > 1 else fixed[0][:3, 3]
+    shoulder = (fixed[0] @ fixed[1])[:3, 3] if robot.n_joints > 1 else fixed[0][:3, 3].copy()
+    shoulder.setflags(write=False)
     Q = np.random.RandomState(0).uniform(robot.lower, robot.upper, size=(100_000, robot.n_joints))
     return shoulder, float(np.linalg.norm(robot.forward_batch(Q)[:, :3] - shoulder, axis=1).max())
 
