@@ -81,6 +81,16 @@ def _robot_options(p):
                         "that moves)")
 
 
+def _credential_options(p):
+    p.add_argument("--cluster-key", metavar="FILE", required=True,
+                   help="the cluster key file (with --new: written, readable by its owner only)")
+    p.add_argument("--new", action="store_true", help="write a new cluster key to the --cluster-key file")
+    p.add_argument("identities", nargs="*", metavar="IDENTITY",
+                   help="worker identities to issue credentials for (letters, digits, '_', '.', '-')")
+    p.add_argument("--out", metavar="DIR", default=None,
+                   help="write each credential to DIR/IDENTITY.credential (mode 0600) instead of printing it")
+
+
 def _coordinator_options(p):
     from .main import add_arguments
 
@@ -142,6 +152,13 @@ def _commands():
                          "reach, and for each task that moves to another robot whether the moved start and goal are "
                          "reached and what the search's first episode returns in every policy space. Exit 2 when "
                          "the robot cannot be read or a moved start or goal is out of reach."),
+        "credential": Command("a cluster key (--new) and worker credentials of it", _credential_options,
+                              credential_main, (ExitCode.OK, ExitCode.USAGE),
+                              "Write a new cluster key (--new) and issue worker credentials of it. The coordinator "
+                              "gets the key (approxik-coordinator --cluster-key FILE), each worker its own "
+                              "credential (approxik-worker --credential FILE): the worker's identity then cannot be "
+                              "made up and its replies cannot be forged. A credential is printed as "
+                              "IDENTITY:KEY, one per line, unless --out is given."),
         "coordinator": Command("the coordinator alone (same as approxik-coordinator)", _coordinator_options,
                                _coordinator_main, tuple(ExitCode), "Run an experiment whose rollouts are done by "
                                "approxik-worker processes connected to a router.", usage),
@@ -185,6 +202,38 @@ def run_main(args, parser):
     _, coord = prepare(parser, args)
     install_stop_handlers(coord.stop_requested)
     return serve_and_finish(parser, coord, lambda: run_embedded(coord, args.workers, args.log_level))
+
+
+def credential_main(args, parser):
+    """``approxik credential``: a cluster key and worker credentials."""
+    from protocol.auth import Credential, read_cluster_key, write_cluster_key
+
+    try:
+        if args.new:
+            try:
+                key = write_cluster_key(args.cluster_key)
+            except FileExistsError:
+                raise ValueError(f"{args.cluster_key} exists: a new cluster key goes to a new file") from None
+            print(f"wrote a new cluster key to {args.cluster_key}", file=sys.stderr)
+        else:
+            key = read_cluster_key(args.cluster_key)
+        credentials = [Credential.issue(key, identity) for identity in args.identities]
+        if args.out is not None:
+            os.makedirs(args.out, mode=0o700, exist_ok=True)
+    except (OSError, ValueError) as exc:
+        return fail(parser, exc)
+    for c in credentials:
+        if args.out is None:
+            print(c.text())
+            continue
+        path = os.path.join(args.out, f"{c.identity}.credential")
+        tmp = f"{path}.tmp-{os.getpid()}"
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_NOFOLLOW, 0o600)
+        with os.fdopen(fd, "w") as f:
+            f.write(c.text() + "\n")
+        os.replace(tmp, path)
+        print(f"wrote {path}", file=sys.stderr)
+    return ExitCode.OK
 
 
 def report_main(args, parser):

@@ -20,11 +20,12 @@ import hmac
 import logging
 import math
 import secrets
+from collections import OrderedDict
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from protocol import STATUS_OK, STATUS_UNSUPPORTED, Ack, Lease, Result, ResultBatch, Wait, WorkRequest
+from protocol import STATUS_OK, STATUS_RELEASED, STATUS_UNSUPPORTED, Ack, Lease, Result, ResultBatch, Wait, WorkRequest
 
 from .scheduler import OutcomeStatus, Scheduler
 
@@ -64,18 +65,26 @@ COORDINATOR = "coordinator"
 # -- events ---------------------------------------------------------------------------------------------------------
 @dataclass(frozen=True, slots=True)
 class LeaseRequested:
-    """A worker asks for work (a decoded :class:`protocol.WorkRequest`); answered by a lease or a wait."""
+    """A worker asks for work (a decoded :class:`protocol.WorkRequest`); answered by a lease or a wait.
+
+    ``identity`` is who asks: the identity its sealed request proved (:mod:`protocol.auth`), or ``""`` for an
+    unsealed request, whose identity is the name it gives.
+    """
 
     query: object
     request: WorkRequest
+    identity: str = ""
 
 
 @dataclass(frozen=True, slots=True)
 class ResultsArrived:
-    """A worker delivers results (a decoded :class:`protocol.ResultBatch`); answered by an ack."""
+    """A worker delivers results (a decoded :class:`protocol.ResultBatch`); answered by an ack. ``identity`` as
+    for :class:`LeaseRequested`: every result of the batch is that identity's, whatever names they carry.
+    """
 
     query: object
     batch: ResultBatch
+    identity: str = ""
 
 
 @dataclass(frozen=True, slots=True)
@@ -89,14 +98,16 @@ class MessageMalformed:
 
 @dataclass(frozen=True, slots=True)
 class WorkerAppeared:
-    """A worker's liveliness token appeared."""
+    """A worker's liveliness token appeared (``worker``: the last chunk of its key)."""
 
     worker: str
 
 
 @dataclass(frozen=True, slots=True)
 class WorkerGone:
-    """A worker's liveliness token disappeared (the worker ended, died or lost its link)."""
+    """A worker's liveliness token disappeared (the worker ended, died or lost its link). Counts only for the
+    identity whose requests named that token (:attr:`protocol.WorkRequest.alive`).
+    """
 
     worker: str
 
@@ -254,10 +265,10 @@ class Core:
     counters : dict
         Event counts for ``summary.json`` (with the scheduler's own: :meth:`summary_counters`).
     live_workers : set
-        The workers alive: those whose liveliness tokens are declared (:class:`WorkerAppeared`,
-        :class:`WorkerGone`).
+        The worker identities alive: those whose liveliness token (the one their requests name) is declared
+        (:class:`WorkerAppeared`, :class:`WorkerGone`).
     untrusted : set
-        Workers whose results are rejected.
+        Worker identities whose results are rejected.
     best : dict
         (space, run) -> best reward so far.
     episodes_done : int
@@ -272,6 +283,11 @@ class Core:
     AFTER_FREEZE_S = 15.0
     #: Seconds without any worker before (and between) the "waiting for workers" notices.
     NOTICE_S = 5.0
+    #: A worker identity can give a second opinion while it asked for work this recently [s] (or holds a lease):
+    #: one that keeps a token but never asks must not make the others' second opinions wait for it.
+    ACTIVE_S = 30.0
+    #: Most liveliness tokens and worker identities remembered (the oldest that hold nothing go first).
+    MAX_TOKENS = 100_000
 
     def __init__(self, job, scheduler=None, verify=0.0, trajectories=False, hold_s=1.0, poll_s=0.05,
                  namespace="", verify_secret=None):
@@ -287,8 +303,14 @@ class Core:
         self.counters = {"accepted": 0, "duplicates": 0, "retries": 0, "failed": 0, "malformed": 0,
                          "lost_leases": 0, "stale": 0, "rejected": 0, "requeued_lost": 0, "handler_errors": 0,
                          "verified": 0, "mismatches": 0, "untrusted_results": 0, "isolated": 0, "freezes": 0,
-                         "unsupported": 0}
+                         "unsupported": 0, "released": 0, "evaluated_here": 0}
+        # the coordinator's own evaluations: their failures count without a second identity
+        self.scheduler.trusted = frozenset({IN_PROCESS, COORDINATOR})
         self.live_workers = set()
+        self._tokens = OrderedDict()  # last chunks of the declared worker tokens (as an ordered set)
+        self._chunk_of = OrderedDict()  # identity -> the chunk of the token its requests name
+        self._owner = {}  # chunk -> the identity that named it first
+        self._asked = {}  # identity -> when it last asked for work
         self.untrusted = set()
         self.best = {key: (max(st.history) if st.history else -np.inf) for key, st in job.runs.items()}
         self.episodes_done = job.episodes_done()
@@ -300,6 +322,7 @@ class Core:
         self._verify_key = secrets.token_bytes(32) if verify_secret is None else bytes(verify_secret)
         self._second = {}  # key -> (first result, its task): waiting for a second opinion
         self._local = {}  # key -> (first result or None, second result or None, task): an Evaluate in flight
+        self._confirm = {}  # key -> (lease id, token): a failure evaluated here (leased to COORDINATOR)
         self._held = []  # (arrival time, query, request): lease requests waiting for work
         self._last = None  # time of the previous event
         self._blameless_until = -math.inf  # losses before this time are the infrastructure's
@@ -322,7 +345,7 @@ class Core:
 
     @property
     def held(self):
-        """Lease requests waiting for work, as (arrival time, query, request)."""
+        """Lease requests waiting for work, as (arrival time, query, request, identity)."""
         return list(self._held)
 
     def summary_counters(self):
@@ -383,35 +406,67 @@ class Core:
         if self.closing:
             self._emit(ReplyWait(event.query, Wait(1.0)))
             return
-        # who is alive comes from liveliness tokens alone: a name in a request is a label anyone can choose, and a
-        # made-up one must not become a worker that second opinions wait for
-        self._held.append((now, event.query, event.request))
+        # who asks is the request's identity; it is alive while the token its request names is declared (a name
+        # alone, or a token no request named, is no worker that second opinions could wait for)
+        who = event.identity or event.request.worker
+        self._register(who, event.request.alive or event.request.worker, now)
+        self._held.append((now, event.query, event.request, who))
+
+    def _register(self, who, chunk, now):
+        """``who`` asked for work naming its token ``chunk``."""
+        self._asked[who] = now
+        if self._chunk_of.get(who) == chunk:
+            self._chunk_of.move_to_end(who)
+            return
+        if self._owner.get(chunk, who) != who:
+            return  # another identity named this token first: it stays that identity's
+        old = self._chunk_of.pop(who, None)
+        if old is not None:
+            self._owner.pop(old, None)
+            self.live_workers.discard(who)
+        self._chunk_of[who] = chunk
+        self._owner[chunk] = who
+        if chunk in self._tokens:
+            self.live_workers.add(who)
+        while len(self._chunk_of) > self.MAX_TOKENS:  # forget the oldest identity that is not alive
+            stale = next((i for i in self._chunk_of if i not in self.live_workers), None)
+            if stale is None:
+                break
+            self._owner.pop(self._chunk_of.pop(stale), None)
+            self._asked.pop(stale, None)
+
+    def _others(self, who, now):
+        """Trusted identities other than ``who`` that can take work now (alive, and asking or holding a lease)."""
+        holding = self.scheduler.workers_with_leases()
+        return [i for i in self.live_workers - self.untrusted - {who}
+                if now - self._asked.get(i, -math.inf) < self.ACTIVE_S or i in holding]
 
     def _serve_held(self, now):
         remaining = []
-        for arrived, query, req in self._held:
-            if req.worker in self.untrusted:
+        for arrived, query, req, who in self._held:
+            if who in self.untrusted:
                 self._emit(ReplyError(query, "this worker is not trusted by the coordinator"))
                 continue
-            if self.scheduler.queued and not self.scheduler.eligible(req.worker):
-                if not self.live_workers - self.untrusted - {req.worker}:
-                    self._verify_here(req.worker)  # nobody else can give the second opinion
-            granted = None if self.done else self.scheduler.lease(req.worker, req.max_tasks, req.seconds_per_task,
+            if self.scheduler.queued and not self.scheduler.eligible(who) and not self._others(who, now):
+                self._verify_here(who, now)  # nobody else can give the second opinion, or try what failed on it
+            granted = None if self.done else self.scheduler.lease(who, req.max_tasks, req.seconds_per_task,
                                                                   max(1, len(self.live_workers)), now)
             if granted is not None:
                 self._emit(ReplyLease(query, Lease(*granted)))
             elif now - arrived >= self.hold_s or self.done:
                 self._emit(ReplyWait(query, Wait(0.0)))
             else:
-                remaining.append((arrived, query, req))
+                remaining.append((arrived, query, req, who))
         self._held = remaining
 
     def _on_results(self, event, now):
         batch = event.batch
+        who = event.identity or batch.worker
         statuses = []
         for result in batch.results:
+            result.worker = who  # the sender's identity: a name in a result is a label anyone can choose
             try:
-                status = self._result(result, batch.lease_id, batch.token)
+                status = self._result(result, batch.lease_id, batch.token, who, now)
             except (KeyError, ValueError) as exc:  # a result naming a run or candidate that does not exist
                 self.counters["malformed"] += 1
                 self.warn_once("bad-result", "result %s rejected: %s", result.key, exc)
@@ -428,16 +483,25 @@ class Core:
         self._emit(ReplyError(event.query, f"malformed {event.what}: {event.error}"))
 
     def _on_appeared(self, event, now):
-        self.live_workers.add(event.worker)
+        chunk = event.worker
+        self._tokens[chunk] = None
+        while len(self._tokens) > self.MAX_TOKENS:
+            self._tokens.popitem(last=False)
+        owner = self._owner.get(chunk)
+        if owner is not None:
+            self.live_workers.add(owner)
 
     def _on_gone(self, event, now):
-        worker = event.worker
+        self._tokens.pop(event.worker, None)
+        worker = self._owner.get(event.worker)
+        if worker is None:
+            return  # a token no request named: nothing was leased for it
         self.live_workers.discard(worker)
         # its waiting requests died with it: a lease granted to one would be lost (and, for a task it would have
         # evaluated alone, charged to that task when the lease expires)
-        for _, query, _ in [h for h in self._held if h[2].worker == worker]:
+        for _, query, _, _ in [h for h in self._held if h[3] == worker]:
             self._emit(ReplyWait(query, Wait(0.0)))
-        self._held = [h for h in self._held if h[2].worker != worker]
+        self._held = [h for h in self._held if h[3] != worker]
         lost = self.scheduler.worker_gone(worker, now, infrastructure=now < self._blameless_until)
         if lost:
             log.warning("worker %s disappeared; %d leased tasks re-queued", worker, len(lost))
@@ -449,6 +513,11 @@ class Core:
     def _on_evaluated(self, event, now):
         result = event.result
         key = result.key
+        if key in self._confirm:  # a task that failed on the only worker there, tried here
+            lease_id, token = self._confirm.pop(key)
+            self._apply(self.scheduler.complete(result, result.status == STATUS_OK, lease_id, token, COORDINATOR,
+                                                now))
+            return
         first, second, task = self._local.pop(key)
         if second is None:  # a second opinion of ours
             self._settle(key, first, task, result)
@@ -457,7 +526,7 @@ class Core:
 
     def _on_closing(self, event, now):
         self.closing = True
-        for _, query, _ in self._held:
+        for _, query, _, _ in self._held:
             self._emit(ReplyWait(query, Wait(1.0)))  # release workers waiting for work
         self._held = []
 
@@ -467,21 +536,28 @@ class Core:
             task.trajectory = self.trajectories
         self.scheduler.add(tasks, **kw)
 
-    def _result(self, result, lease_id, token):
+    def _result(self, result, lease_id, token, who, now):
         if result.experiment != self.job.id:
             self.counters["stale"] += 1
             return OutcomeStatus.STALE
-        if result.worker in self.untrusted:
+        if who in self.untrusted:
             self.counters["untrusted_results"] += 1
             return OutcomeStatus.REJECTED
         if result.status == STATUS_UNSUPPORTED:
-            if not self.scheduler.holds(result.key, lease_id, token):
+            if not self.scheduler.holds(result.key, lease_id, token, who):
                 self.counters["rejected"] += 1
                 return OutcomeStatus.REJECTED
             self.counters["unsupported"] += 1
             self._emit(Unsupported(result.worker, result.error))
             return OutcomeStatus.REQUEUED
-        outcome = self.scheduler.complete(result, result.status == STATUS_OK, lease_id, token)
+        if result.status == STATUS_RELEASED:  # handed back unevaluated by a worker that was stopped
+            outcome = self.scheduler.release(result.key, lease_id, token, who)
+            if outcome.status == OutcomeStatus.REQUEUED:
+                self.counters["released"] += 1
+            else:
+                self._apply(outcome)
+            return outcome.status
+        outcome = self.scheduler.complete(result, result.status == STATUS_OK, lease_id, token, who, now)
         if outcome.status == OutcomeStatus.RETRY and result.status != STATUS_OK:
             log.warning("worker %s: %s", result.worker, result.error)
         self._apply(outcome)
@@ -517,7 +593,7 @@ class Core:
             if outcome.key in self._second:
                 first, task = self._second.pop(outcome.key)
                 self._settle(outcome.key, first, task, r)
-            elif self.verify and r.worker != IN_PROCESS and self.checked(outcome.key):
+            elif self.verify and r.worker not in (IN_PROCESS, COORDINATOR) and self.checked(outcome.key):
                 self._second[outcome.key] = (r, outcome.task)
                 self._queue([outcome.task], exclude={r.worker}, front=True)  # a second opinion, elsewhere
             else:
@@ -600,14 +676,19 @@ class Core:
         digest = hmac.new(self._verify_key, _path(key).encode(), hashlib.sha256).digest()
         return int.from_bytes(digest[:8], "big") / 2.0**64 < self.verify
 
-    def _verify_here(self, worker):
-        """Evaluate here a second opinion that only ``worker`` could take (no other worker is there)."""
-        task = self.scheduler.take_excluded(worker)
-        if task is None:
+    def _verify_here(self, worker, now):
+        """Evaluate here a task only ``worker`` could take (no other worker is there): a second opinion on its own
+        result, or a task that failed on it (its failure counts only once confirmed elsewhere).
+        """
+        task = self.scheduler.take_excluded(worker, self._second)
+        if task is not None:
+            first, _ = self._second.pop(task.key)
+            self._local[task.key] = (first, None, task)
+            self._emit(Evaluate(task))
             return
-        held = self._second.pop(task.key, None)
-        if held is None:  # its first result's worker lost our trust meanwhile: an ordinary task again
-            self._queue([task], front=True)
-            return
-        self._local[task.key] = (held[0], None, task)
-        self._emit(Evaluate(task))
+        granted = self.scheduler.lease_excluded(worker, COORDINATOR, now)
+        if granted is not None:
+            lease_id, _, (task,), token = granted
+            self.counters["evaluated_here"] += 1
+            self._confirm[task.key] = (lease_id, token)
+            self._emit(Evaluate(task))

@@ -4,6 +4,7 @@ processes, started for one job and shut down after it.
 from __future__ import annotations
 
 import ctypes
+import os
 import signal
 import socket
 import subprocess
@@ -13,6 +14,7 @@ import time
 import uuid
 
 from protocol import Keys, check_namespace
+from protocol.auth import Keyring, new_cluster_key
 from protocol.session import zenoh_config
 
 __all__ = ["free_port", "run_embedded", "start_router", "start_workers", "stop"]
@@ -55,13 +57,20 @@ def start_router(port, timeout=20.0, peers=()):
     return proc
 
 
-def start_workers(n, endpoint, namespace, log_level):
-    """``n`` ``approxik-worker`` processes connected to ``endpoint``, serving ``namespace``."""
+def start_workers(n, endpoint, namespace, log_level, keyring=None):
+    """``n`` ``approxik-worker`` processes connected to ``endpoint``, serving ``namespace``; with a ``keyring``
+    (a :class:`protocol.auth.Keyring`), each with its own credential of its cluster key (in its environment).
+    """
     procs = []
     for i in range(n):
+        name = f"{namespace}-w{i}"
         cmd = [sys.executable, "-m", "worker", "--connect", endpoint, "--namespace", namespace,
-               "--id", f"{namespace}-w{i}", "--log-level", log_level]
-        procs.append(subprocess.Popen(cmd, start_new_session=True, preexec_fn=_die_with_parent))
+               "--id", name, "--log-level", log_level]
+        env = dict(os.environ)
+        env.pop("APPROXIK_CREDENTIAL", None)
+        if keyring is not None:
+            env["APPROXIK_CREDENTIAL"] = keyring.credential(name).text()
+        procs.append(subprocess.Popen(cmd, start_new_session=True, preexec_fn=_die_with_parent, env=env))
     return procs
 
 
@@ -100,9 +109,12 @@ def run_embedded(coord, workers, log_level="WARNING"):
                 if attempt == 2:
                     raise
         endpoint = f"tcp/127.0.0.1:{port}"
-        procs = start_workers(workers, endpoint, namespace, log_level)
+        # a cluster key of this run alone: its workers' identities and its replies are authenticated, so that no
+        # other process that reaches the loopback port can pose as a worker or as the coordinator
+        keyring = Keyring(new_cluster_key())
+        procs = start_workers(workers, endpoint, namespace, log_level, keyring)
         with zenoh.open(zenoh_config("client", [endpoint])) as session:
-            return coord.serve(session, Keys(namespace))
+            return coord.serve(session, Keys(namespace), keyring=keyring)
     finally:
         stop(procs)
         if router is not None:

@@ -3,9 +3,11 @@ to a router (exit codes: :class:`protocol.cli.ExitCode`).
 """
 from __future__ import annotations
 
+import os
 import sys
 
 from protocol import Keys
+from protocol.auth import Keyring, read_cluster_key
 from protocol.cli import (
     CommandParser,
     ExitCode,
@@ -43,6 +45,10 @@ def build_parser():
 def add_arguments(parser):
     """The options of ``approxik-coordinator`` (also those of ``approxik coordinator``)."""
     add_zenoh_arguments(parser, "client", "tcp/127.0.0.1:7447")
+    parser.add_argument("--cluster-key", metavar="FILE", default=None,
+                        help="serve only workers with a credential of this cluster key (approxik credential): "
+                             "identities that cannot be made up, replies workers can authenticate (default: "
+                             "$APPROXIK_CLUSTER_KEY_FILE, else any client that reaches the router)")
     add_experiment_arguments(parser)
 
 
@@ -58,6 +64,8 @@ def run(args, parser):
     """Run the experiment of the parsed ``args`` of ``parser``; returns the exit code."""
     try:
         keys = Keys(args.namespace)
+        key_file = args.cluster_key or os.environ.get("APPROXIK_CLUSTER_KEY_FILE") or None
+        keyring = Keyring(read_cluster_key(key_file)) if key_file else None
     except ValueError as exc:
         parser.error(str(exc))
     check_zenoh_arguments(parser, args, "client")  # before anything is written
@@ -75,12 +83,15 @@ def run(args, parser):
         return fail(parser, exc)
     endpoint = (session_endpoints(args) or ["ROUTER"])[0]
     hint = f"start them with: approxik-worker --connect {endpoint} --namespace {keys.namespace}"
-    return serve_and_finish(parser, coord, lambda: _serve_session(coord, session, keys, parser.prog, hint))
+    if keyring is not None:
+        hint += f" --credential FILE (approxik credential --cluster-key {key_file} NAME > FILE)"
+    return serve_and_finish(parser, coord, lambda: _serve_session(coord, session, keys, parser.prog, hint, keyring))
 
 
-def _serve_session(coord, session, keys, prog, hint):
+def _serve_session(coord, session, keys, prog, hint, keyring=None):
     with session:
-        return coord.serve(session, keys, notice=lambda text: say(f"{prog}: {text} ({hint})", sys.stderr))
+        return coord.serve(session, keys, notice=lambda text: say(f"{prog}: {text} ({hint})", sys.stderr),
+                           keyring=keyring)
 
 
 if __name__ == "__main__":

@@ -13,7 +13,7 @@ Pure bookkeeping without I/O or clocks of its own (every call gets ``now``), so 
 
 What counts as an attempt (an evaluation failure):
 
-1. An error result from the lease holder.
+1. An error result from the lease holder. The task is not leased to that identity again.
 2. The death of a worker while it evaluated the task *alone*. A worker that dies holding ordinary leases (several
    tasks, perhaps a prefetched lease, perhaps results still in flight) says nothing about which task killed it, so
    its tasks are charged nothing: they become *suspects*, each handed out later in a lease of its own (an
@@ -21,6 +21,12 @@ What counts as an attempt (an evaluation failure):
    killed young, as in a crash-looping deployment, would otherwise take the blame; such an experienced worker is
    held back from new work until it holds nothing); after :attr:`Scheduler.YOUNG_WAIT_S` any worker may take it.
    Only a death, or a deadline passed, while a worker holds nothing but one isolated task charges that task.
+Failures are charged only once they are confirmed: when two identities (workers holding different credentials,
+or with different names where there are no credentials) failed the task, or one of the ``trusted`` identities (the
+coordinator's own evaluations) did; then each failure so far counts. A single identity cannot fail a task by
+itself, however often it reports an error or disappears. (When no other worker is there, the coordinator evaluates
+a task that failed on the only one: :meth:`Scheduler.lease_excluded`.)
+
 3. Nothing else. Deaths of different workers within :attr:`Scheduler.DEATH_WINDOW_S` of each other are one event
    of the infrastructure (a router restart, a partition, a pre-empted host, a frozen coordinator), unless the later
    one died evaluating alone a suspect it took after the earlier death: they isolate nothing, and strikes charged
@@ -88,6 +94,7 @@ class LeaseRecord:
     issued: float = 0.0
     expected_end: float = 0.0
     lost_keys: frozenset = frozenset()
+    size: int = 0
 
 
 @dataclass(slots=True)
@@ -95,7 +102,7 @@ class _TaskState:
     task: object
     exclude: frozenset = frozenset()  # workers that may not get this task (a verification must go elsewhere)
     handouts: int = 0
-    failures: int = 0  # error results
+    failed_by: list = field(default_factory=list)  # the identities of its error results
     losses: int = 0  # leases lost without blame
     leases: set = field(default_factory=set)  # ids of the active leases holding it (two while speculated)
     errors: list = field(default_factory=list)
@@ -169,13 +176,17 @@ class Scheduler:
 
     #: Leases one worker name may hold at once.
     MAX_LEASES_PER_WORKER = 3
+    #: Largest lease for a worker whose speed was not measured yet (it claims one, the coordinator measures it
+    #: from its first lease's answer: a claim to be much faster than measured buys nothing).
+    UNMEASURED_TASKS = 16
     #: Seconds per task below which a claimed speed counts as this (a joint-space episode takes 0.26 ms): a worker
     #: that claims to be faster does not get a larger share of the queue.
     FASTEST_TASK_S = 1e-4
 
     def __init__(self, max_attempts=3, lease_timeout=60.0, target_lease_seconds=0.3, batch_size=None,
-                 max_losses=100, min_lease_seconds=0.02, speculate=True, min_delivered=20):
+                 max_losses=100, min_lease_seconds=0.02, speculate=True, min_delivered=20, trusted=()):
         self.max_attempts = int(max_attempts)
+        self.trusted = frozenset(trusted)
         self.lease_timeout = float(lease_timeout)
         if not (math.isfinite(self.lease_timeout) and self.lease_timeout > 0):
             raise ValueError(f"Expected a finite lease_timeout > 0, got {lease_timeout!r}")
@@ -198,6 +209,7 @@ class Scheduler:
         self._strikes = deque()  # (time, worker, key) of recent charges for deaths
         self._delivered = {}  # worker -> results accepted from its leases (bounded like the retired leases)
         self._speculated_at = {}  # worker -> when it last looked for a straggler's tasks
+        self._measured = {}  # worker -> seconds per task measured from its leases' answers (moving average)
         # lease ids start at a random point of their 63-bit range, so that results for the leases of another
         # coordinator (the one before a resume) are told apart from forged ones: they name ids never issued here
         self._first_lease = self._next_lease = 1 + secrets.randbelow(2**40) * 2**20
@@ -240,15 +252,46 @@ class Scheduler:
         self._condemned.pop(key, None)
         return st
 
-    def take_excluded(self, worker):
-        """Remove and return a queued task that ``worker`` may not get (for the caller to evaluate itself when no
-        other worker is there), or None.
+    def take_excluded(self, worker, among):
+        """Remove and return a queued task of ``among`` (a container of keys) that ``worker`` may not get (for the
+        caller to evaluate itself when no other worker is there), or None.
         """
         for key in list(self._queue) + list(self._suspects):
             st = self._tasks[key]
-            if worker in st.exclude:
+            if worker in st.exclude and key in among:
                 return self._forget(key).task
         return None
+
+    def lease_excluded(self, worker, holder, now):
+        """Lease to ``holder`` (a trusted identity: the coordinator itself) one queued task that ``worker`` may
+        not get because it failed there, when no other worker is there to take it; returns (lease_id,
+        deadline_s, tasks, token) or None.
+        """
+        for key in list(self._queue) + list(self._suspects):
+            st = self._tasks[key]
+            if worker in st.exclude and (st.failed_by or st.killers):
+                (self._suspects if st.suspect else self._queue).remove(key)
+                return self._grant(holder, [key], LeaseKind.NORMAL, 0.0, now)
+        return None
+
+    def _exclude(self, st, worker):
+        if not st.exclude:
+            self._excluding += 1
+        st.exclude = st.exclude | {worker}
+
+    def charged(self, key):
+        """The failures charged to the outstanding task ``key`` (see the module docstring)."""
+        return self._charged(self._tasks[key])
+
+    def _charged(self, st):
+        by = st.failed_by + st.killers
+        if by and (len(set(by)) >= 2 or not self.trusted.isdisjoint(by)):
+            return len(by)
+        return 0
+
+    def measured_speed(self, worker):
+        """Seconds per task measured from ``worker``'s answers (None until its first lease is answered)."""
+        return self._measured.get(worker)
 
     def eligible(self, worker):
         """Whether any queued task may be leased to ``worker`` (exclusions only; see :meth:`lease`)."""
@@ -315,6 +358,12 @@ class Scheduler:
         ``attempt`` is set to its hand-out count (1 for the first).
         """
         held = self._by_worker.get(worker, {})
+        measured = self._measured.get(worker)
+        if measured is None:
+            if self.batch_size is None and worker not in self.trusted:  # (a fixed --batch is the operator's)
+                max_tasks = min(max_tasks, self.UNMEASURED_TASKS)
+        else:  # a worker gets no larger share than twice its measured speed allows, whatever it claims
+            seconds_per_task = max(self._speed(seconds_per_task), 0.5 * measured)
         if any(self._leases[lid].kind == LeaseKind.ISOLATED for lid in held):
             return None  # its death must name one task
         if len(held) >= self.MAX_LEASES_PER_WORKER:
@@ -385,7 +434,8 @@ class Scheduler:
         start = self._busy_until(worker, now)
         token = new_token()
         self._leases[lease_id] = LeaseRecord(lease_id, worker, dict.fromkeys(keys), now + self.lease_timeout, token,
-                                             kind, now, start + len(keys) * self._speed(seconds_per_task))
+                                             kind, now, start + len(keys) * self._speed(seconds_per_task),
+                                             size=len(keys))
         self._by_worker.setdefault(worker, {})[lease_id] = None
         return lease_id, self.lease_timeout, tasks, token
 
@@ -456,13 +506,14 @@ class Scheduler:
             return rec
         return None
 
-    def holds(self, key, lease_id, token):
-        """Whether ``(lease_id, token)`` is a lease that contains task ``key``: one of its active leases, or a lost
-        earlier lease of it (whose holder may still deliver).
+    def holds(self, key, lease_id, token, worker=None):
+        """Whether ``(lease_id, token)`` is a lease (of ``worker``, if given) that contains task ``key``: one of
+        its active leases, or a lost earlier lease of it (whose holder may still deliver).
         """
-        return self._holding(key, lease_id, token) is not None
+        rec = self._holding(key, lease_id, token)
+        return rec is not None and (worker is None or rec.worker == worker)
 
-    def complete(self, result, ok, lease_id=None, token=None):
+    def complete(self, result, ok, lease_id=None, token=None, worker=None, now=None):
         """Record a worker's result for ``result.key``.
 
         Parameters
@@ -472,6 +523,10 @@ class Scheduler:
             The worker evaluated the task (status ok); False for an error result.
         lease_id, token : int, str
             The lease the result claims to answer; it must contain the task and carry this token.
+        worker : str, optional
+            The identity that delivered it; it must hold that lease.
+        now : float, optional
+            When it arrived (monotonic seconds): the last result of a lease measures its holder's speed.
 
         Returns
         -------
@@ -490,10 +545,14 @@ class Scheduler:
             self.stale += 1
             return Outcome(key, OutcomeStatus.STALE, result, attempts=st.handouts)
         rec = self._holding(key, lease_id, token)
-        if rec is None:
+        if rec is None or (worker is not None and rec.worker != worker):
             self.rejected += 1
             return Outcome(key, OutcomeStatus.REJECTED, result, attempts=st.handouts)
         if ok:
+            if now is not None and len(rec.keys) == 1 and key in rec.keys and rec.size:
+                per_task = max(0.0, now - rec.issued) / rec.size
+                m = self._measured.get(rec.worker)
+                self._remember(self._measured, rec.worker, per_task if m is None else 0.7 * m + 0.3 * per_task)
             leased = bool(st.leases)
             self._release(key)
             # a late answer from a lost lease is still the first result: the task leaves the queue
@@ -501,10 +560,12 @@ class Scheduler:
             self._remember(self._delivered, rec.worker, self._delivered.get(rec.worker, 0) + 1)
             return Outcome(key, OutcomeStatus.ACCEPTED, result, attempts=st.handouts, task=st.task)
         st.errors.append(result.error)
-        st.failures += 1
+        st.failed_by.append(rec.worker)
+        if rec.worker not in self.trusted:
+            self._exclude(st, rec.worker)  # another identity tries it: an error alone proves nothing
         self._drop_claim(key, lease_id)
         if st.leases:  # a copy is still being evaluated elsewhere: its result may yet count
-            if st.failures + len(st.killers) < self.max_attempts:
+            if self._charged(st) < self.max_attempts:
                 return Outcome(key, OutcomeStatus.RETRY, None, list(st.errors), st.handouts)
             self._release(key)
         return self._retry_or_fail(key)
@@ -512,7 +573,7 @@ class Scheduler:
     def _retry_or_fail(self, key):
         """Queue ``key`` (held by no active lease) again at the front of the ordinary queue, or fail it."""
         st = self._tasks[key]
-        if st.failures + len(st.killers) >= self.max_attempts or st.losses >= self.max_losses:
+        if self._charged(st) >= self.max_attempts or st.losses >= self.max_losses:
             self._forget(key)
             return Outcome(key, OutcomeStatus.FAILED, None, list(st.errors), st.handouts)
         self._enqueue_front([key], False, None)
@@ -585,10 +646,19 @@ class Scheduler:
     def _strike(self, key, rec, now, reason):
         """Charge ``key`` with the loss of the isolated lease ``rec``."""
         st = self._tasks[key]
+        if rec.worker in st.killers and rec.worker not in self.trusted:
+            # the same identity again: one identity cannot fail a task by itself (a loss, capped by max_losses)
+            st.losses += 1
+            if st.losses >= self.max_losses:
+                st.errors.append(f"lost {st.losses} times ({reason})")
+                self._forget(key)
+                return Outcome(key, OutcomeStatus.FAILED, None, list(st.errors), st.handouts)
+            self._enqueue_front([key], True, now, (rec.worker, now))
+            return Outcome(key, OutcomeStatus.ISOLATED, None, list(st.errors), st.handouts)
         st.killers.append(rec.worker)
         st.errors.append(f"{reason} while evaluating it alone")
         self._strikes.append((now, rec.worker, key))
-        if st.failures + len(st.killers) >= self.max_attempts:
+        if self._charged(st) >= self.max_attempts:
             # failed when the lease would have expired (a hang: one lease timeout later), unless its holder was only
             # frozen or cut off and still delivers
             self._condemned[key] = rec.deadline if rec.deadline > now else now + self.lease_timeout
@@ -642,6 +712,20 @@ class Scheduler:
         plain = infrastructure or bool(earlier)
         outcomes += self._lose(lids, "plain" if plain else "death", now, f"worker {worker} disappeared")
         return outcomes
+
+    def release(self, key, lease_id, token, worker=None):
+        """The holder of lease ``(lease_id, token)`` hands task ``key`` back unevaluated (it was stopped): queued
+        again at the front, charged nothing. Returns the outcome ("requeued", "rejected" or "duplicate").
+        """
+        st = self._tasks.get(key)
+        rec = self._holding(key, lease_id, token) if st is not None else None
+        if st is None or rec is None or (worker is not None and rec.worker != worker) or lease_id not in st.leases:
+            status = OutcomeStatus.DUPLICATE if st is None else OutcomeStatus.REJECTED
+            return Outcome(key, status, None, attempts=st.handouts if st else 0)
+        self._drop_claim(key, lease_id)
+        if not st.leases:
+            self._enqueue_front([key], st.suspect, None, st.cause)
+        return Outcome(key, OutcomeStatus.REQUEUED, None, list(st.errors), st.handouts)
 
     def revoke(self, worker, now=0.0):
         """Take back every lease of ``worker`` (no longer trusted) without counting attempts."""

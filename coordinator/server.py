@@ -7,16 +7,22 @@ gives it to the core and carries out the journal, strategy and observer instruct
 the core says. The server holds no state of the job: held lease requests, workers alive, leases and counters are
 the core's. Evaluations the core asks of the coordinator itself (a referee, a second opinion no worker can give)
 run on a thread of their own, so the loop keeps answering meanwhile.
+
+With a :class:`protocol.auth.Keyring` (a cluster key), every request must be sealed by a worker credential: the
+event carries the identity the seal proves, and the reply is sealed for that worker and request. Another
+coordinator's token stops this one from starting only if that coordinator proves it holds the same cluster key.
 """
 from __future__ import annotations
 
 import logging
 import queue
+import secrets
 import time
 from concurrent.futures import ThreadPoolExecutor
 
 import protocol
-from protocol import Keys, ProtocolError, ResultBatch, WorkRequest
+from protocol import Keys, MalformedMessage, ProtocolError, ResultBatch, Sealed, WorkRequest
+from protocol.auth import hello_proof
 
 from .core import (
     Closing,
@@ -51,16 +57,29 @@ class NamespaceBusy(RuntimeError):
     """Another coordinator is alive in the namespace."""
 
 
+class _Sealed:
+    """A query whose request was sealed: what its reply must be sealed with."""
+
+    __slots__ = ("query", "identity", "nonce")
+
+    def __init__(self, query, identity, nonce):
+        self.query, self.identity, self.nonce = query, identity, nonce
+
+
 class Server:
     """Serves an engine's tasks to the workers of a namespace.
 
     Parameters
     ----------
     engine : coordinator.engine.Engine
+    keyring : protocol.auth.Keyring, optional
+        The cluster key: accept only requests sealed by a worker credential of it (default: plain requests, whose
+        identity is the name they give).
     """
 
-    def __init__(self, engine):
+    def __init__(self, engine, keyring=None):
         self.engine = engine
+        self.keyring = keyring
 
     def serve(self, session, keys: Keys, stop, hold_s=1.0, poll_s=0.05, notice=None):
         """Serve leases and collect results over ``session`` until the job is done or ``stop`` (an Event) is set.
@@ -70,7 +89,7 @@ class Server:
         :class:`NamespaceBusy` when another coordinator serves ``keys``.
         """
         engine, core = self.engine, self.engine.core
-        others = self.live_coordinators(session, keys)
+        others = self.live_coordinators(session, keys, self.keyring)
         if others:
             raise NamespaceBusy(f"another coordinator (Zenoh id {others[0]}) is serving namespace "
                                 f"{keys.namespace!r}; choose another --namespace or wait for it to end")
@@ -91,7 +110,12 @@ class Server:
         result_q = session.declare_queryable(keys.results, lambda q: inbox.put(("results", q)))
         alive_sub = session.liveliness().declare_subscriber(keys.workers_alive, lambda s: inbox.put(("alive", s)),
                                                             history=True)
-        token = session.liveliness().declare_token(keys.coordinator_alive(session.zid()))
+        zid = str(session.zid())
+        hello_q = None
+        if self.keyring is not None:
+            key = self.keyring.cluster_key
+            hello_q = session.declare_queryable(keys.hello, lambda q: self._hello(q, key, zid))
+        token = session.liveliness().declare_token(keys.coordinator_alive(zid))
         engine.job.set_notify(lambda: inbox.put(("engine", None)))  # wake the loop when new tasks are ready
         try:
             with few_collections():  # the serve loop allocates a few short-lived objects per episode
@@ -121,15 +145,31 @@ class Server:
             aside.shutdown(wait=False, cancel_futures=True)
             engine.job.set_notify(None)
             engine.reply = engine.notice = engine.evaluate = None
-            for entity in (lease_q, result_q, alive_sub, token):
+            for entity in (lease_q, result_q, alive_sub, token, hello_q):
+                if entity is None:
+                    continue
                 try:
                     entity.undeclare()
                 except Exception:  # already gone with the session
                     pass
 
     @staticmethod
-    def live_coordinators(session, keys, timeout=2.0):
-        """Zenoh ids of the other coordinators alive in the namespace (from their liveliness tokens)."""
+    def _hello(query, key, zid):
+        try:
+            nonce = query.payload.to_bytes() if query.payload is not None else b""
+            if 8 <= len(nonce) <= 64:
+                query.reply(str(query.key_expr), hello_proof(key, nonce, zid))
+        except Exception as exc:  # a querier that has gone
+            log.debug("hello reply failed: %s", exc)
+        finally:
+            Server._drop(query)
+
+    @staticmethod
+    def live_coordinators(session, keys, keyring=None, timeout=2.0):
+        """Zenoh ids of the other coordinators alive in the namespace: those with a liveliness token, and, given a
+        ``keyring``, only those that prove they hold its cluster key (an impostor's token is named and ignored).
+        """
+        own = str(session.zid())
         found = []
         try:
             for reply in session.liveliness().get(keys.coordinators_alive, timeout=timeout):
@@ -137,16 +177,36 @@ class Server:
                     found.append(str(reply.ok.key_expr).rsplit("/", 1)[-1])
         except Exception as exc:  # pragma: no cover - a session without a router answers nothing
             log.debug("liveliness query failed: %s", exc)
-        return [z for z in found if z != str(session.zid())]
+        found = [z for z in found if z != own]
+        if keyring is None or not found:
+            return found
+        import zenoh
+
+        nonce = secrets.token_bytes(16)
+        proven = set()
+        try:
+            for reply in session.get(keys.hello, payload=nonce, timeout=timeout, target=zenoh.QueryTarget.ALL,
+                                     consolidation=zenoh.ConsolidationMode.NONE):
+                if reply.ok is None or reply.replier_id is None:
+                    continue
+                source = str(reply.replier_id.zid)
+                if reply.ok.payload.to_bytes() == hello_proof(keyring.cluster_key, nonce, source):
+                    proven.add(source)
+        except Exception as exc:  # pragma: no cover
+            log.debug("hello query failed: %s", exc)
+        ignored = [z for z in found if z not in proven]
+        if ignored:
+            log.warning("ignoring coordinator token(s) of %s in namespace %s: they do not prove this cluster's key",
+                        ", ".join(ignored[:5]), keys.namespace)
+        return [z for z in found if z in proven]
 
     # -- translation ----------------------------------------------------------------------------------------------
-    @staticmethod
-    def _event(kind, item):
+    def _event(self, kind, item):
         """The core's event for an inbox item."""
         if kind == "lease":
-            return Server._decoded(item, WorkRequest, "lease request", LeaseRequested)
+            return self._decoded(item, WorkRequest, "lease request", LeaseRequested)
         if kind == "results":
-            return Server._decoded(item, ResultBatch, "result batch", ResultsArrived)
+            return self._decoded(item, ResultBatch, "result batch", ResultsArrived)
         if kind == "alive":
             import zenoh  # here, not at the top: commands that never serve (report, compare-ik) start faster
 
@@ -156,11 +216,20 @@ class Server:
             return Evaluated(item)
         return Tick()
 
-    @staticmethod
-    def _decoded(query, expect, what, event):
+    def _decoded(self, query, expect, what, event):
         try:
             payload = query.payload.to_bytes() if query.payload is not None else b""
-            return event(query, protocol.decode(payload, expect=expect))
+            message = protocol.decode(payload, expect=(expect, Sealed))
+            if type(message) is not Sealed:
+                if self.keyring is not None:
+                    raise MalformedMessage("this coordinator takes only sealed requests: start the worker with a "
+                                           "credential of its cluster key (approxik-worker --credential)")
+                return event(query, message)
+            if self.keyring is None:
+                raise MalformedMessage("a sealed request, but this coordinator has no cluster key "
+                                       "(approxik-coordinator --cluster-key)")
+            identity, body = self.keyring.open_request(message)
+            return event(_Sealed(query, identity, message.nonce), protocol.decode(body, expect=expect), identity)
         except ProtocolError as exc:
             return MessageMalformed(query, what, str(exc))
 
@@ -169,11 +238,17 @@ class Server:
         query, kind = instruction.query, type(instruction)
         if query is None:
             return
+        sealed = None
+        if type(query) is _Sealed:
+            sealed, query = query, query.query
         try:
             if kind is ReplyError:
                 query.reply_err(instruction.text.encode())
             else:
-                query.reply(str(query.key_expr), protocol.encode(getattr(instruction, _MESSAGE[kind])))
+                message = getattr(instruction, _MESSAGE[kind])
+                data = (protocol.encode(message) if sealed is None
+                        else self.keyring.seal_reply(sealed.identity, sealed.nonce, message))
+                query.reply(str(query.key_expr), data)
         except Exception as exc:  # a querier that has gone never stops the loop
             log.debug("reply failed: %s", exc)
         finally:

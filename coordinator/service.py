@@ -144,10 +144,12 @@ class Coordinator:
         """Evaluate every task in this process (no Zenoh); returns "done" or "interrupted"."""
         return self.engine.run_in_process(self.stop_requested, self.handle_result)
 
-    def serve(self, session, keys, hold_s=1.0, poll_s=0.05, notice=None):
+    def serve(self, session, keys, hold_s=1.0, poll_s=0.05, notice=None, keyring=None):
         """Serve the job to the workers of ``keys``' namespace over ``session`` (see :class:`Server`; ``notice``
-        is told while no worker is there).
+        is told while no worker is there; with a ``keyring``, a :class:`protocol.auth.Keyring`, only to workers
+        with a credential of its cluster key).
         """
+        self.server.keyring = keyring
         return self.server.serve(session, keys, self.stop_requested, hold_s, poll_s, notice)
 
     def finish(self, status):

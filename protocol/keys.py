@@ -5,7 +5,10 @@
 * ``approxik/<ns>/alive/worker/<worker id>``: a worker's liveliness token (its disappearance re-queues its leases).
 * ``approxik/<ns>/alive/coordinator/<zenoh id>``: the coordinator's liveliness token. Workers follow the
   coordinator it names and ignore replies from any other session; a second coordinator refuses to start while one
-  is alive.
+  is alive. (With a cluster key, workers accept only replies sealed for them, and a token counts only for a
+  coordinator that answers the challenge on ``hello``.)
+* ``approxik/<ns>/hello``: the coordinator's queryable proving that it holds the cluster key
+  (:func:`protocol.auth.hello_proof` of the query's nonce).
 """
 import re
 
@@ -35,6 +38,7 @@ class Keys:
         self.results = f"{base}/results"
         self.workers_alive = f"{base}/alive/worker/*"
         self.coordinators_alive = f"{base}/alive/coordinator/*"
+        self.hello = f"{base}/hello"
 
     def coordinator_alive(self, zid: object) -> str:
         """The liveliness key of the coordinator whose Zenoh session id is ``zid``."""

@@ -42,6 +42,7 @@ __all__ = [
     "RESERVED_WORKERS",
     "STATUS_ERROR",
     "STATUS_OK",
+    "STATUS_RELEASED",
     "STATUS_UNSUPPORTED",
     "Ack",
     "EpisodeKey",
@@ -53,6 +54,7 @@ __all__ = [
     "Result",
     "ResultBatch",
     "ResultColumns",
+    "Sealed",
     "Status",
     "Task",
     "TaskBlocks",
@@ -67,7 +69,7 @@ __all__ = [
     "new_token",
 ]
 
-PROTOCOL_VERSION = 3
+PROTOCOL_VERSION = 4
 
 #: Largest message accepted for decoding [bytes]; larger payloads are refused before they are parsed.
 MAX_MESSAGE_BYTES = 16 * 1024 * 1024
@@ -94,6 +96,9 @@ MAX_NAME = 64
 MAX_WORKER = 128
 #: Length of a lease token (hex characters).
 TOKEN_HEX = 32
+#: Bytes of a sealed message's nonce and of its message authentication code.
+NONCE_BYTES = 16
+MAC_BYTES = 32
 #: Most arrays in a result's trajectory, most dimensions and values of one array, longest array name.
 MAX_TRAJECTORY_ARRAYS = 16
 MAX_TRAJECTORY_NDIM = 4
@@ -111,22 +116,27 @@ class Kind(enum.StrEnum):
     RESULT = "result"
     RESULTS = "results"
     ACK = "ack"
+    SEALED = "sealed"
 
 
 class Status(enum.StrEnum):
-    """The status of a :class:`Result`: the episode was evaluated, the worker failed to evaluate it, or the worker
+    """The status of a :class:`Result`: the episode was evaluated, the worker failed to evaluate it, the worker
     cannot run the task's problem at all (``unsupported``: a plug-in or robot it does not have installed; retrying
-    elsewhere in the same cluster does not help, so the coordinator stops).
+    elsewhere in the same cluster does not help, so the coordinator stops), or the worker hands the task back
+    unevaluated (``released``: it was stopped in the middle of it).
     """
 
     OK = "ok"
     ERROR = "error"
     UNSUPPORTED = "unsupported"
+    RELEASED = "released"
 
 
 STATUS_OK = Status.OK
 STATUS_ERROR = Status.ERROR
 STATUS_UNSUPPORTED = Status.UNSUPPORTED
+#: A task the worker hands back unevaluated (it was stopped while evaluating it): queued again, charged nothing.
+STATUS_RELEASED = Status.RELEASED
 
 
 class EpisodeKey(NamedTuple):
@@ -289,20 +299,25 @@ class WorkerName(Text):
     never carries a line break or a key separator into logs and keys), and none of :data:`RESERVED_WORKERS`.
     """
 
-    def __init__(self):
+    def __init__(self, optional=False):
         super().__init__(MAX_WORKER)
+        self.optional = optional  # "" allowed (a field that defaults to another one)
 
     def fast_take(self, name):
+        optional = self.optional
+
         def take(d):
             value = d.get(name)
-            if type(value) is str and _WORKER_NAME.fullmatch(value) and value not in RESERVED_WORKERS:
+            if type(value) is str and (_WORKER_NAME.fullmatch(value) and value not in RESERVED_WORKERS
+                                       or optional and not value):
                 return value
             raise _NotFast
         return take
 
     def check(self, value, name, where):
         value = super().check(value, name, where)
-        _check_worker_name(value, f"{where}: field {name!r}")
+        if value or not self.optional:
+            _check_worker_name(value, f"{where}: field {name!r}")
         return value
 
 
@@ -416,6 +431,21 @@ class Token(_Field):
     def check(self, value, name, where):
         if len(value) != TOKEN_HEX or not _HEX.fullmatch(value):
             raise MalformedMessage(f"{where}: field {name!r} must be {TOKEN_HEX} lowercase hex characters")
+        return value
+
+
+class Blob(_Field):
+    """Bytes, ``lo`` to ``hi`` of them."""
+
+    types = (bytes,)
+
+    def __init__(self, lo=0, hi=MAX_MESSAGE_BYTES):
+        self.lo, self.hi = lo, hi
+
+    def check(self, value, name, where):
+        if not self.lo <= len(value) <= self.hi:
+            size = f"{self.lo}" if self.lo == self.hi else f"{self.lo} to {self.hi}"
+            raise MalformedMessage(f"{where}: field {name!r} must be {size} bytes, got {len(value)}")
         return value
 
 
@@ -710,14 +740,14 @@ def _block_identity(block):
 class ResultColumns(_Field):
     """The results of a batch as columns: ``n`` rows; experiment, space and worker as indices (little-endian
     int32) into the string tables ``experiments``, ``spaces`` and ``workers``; ``run``, ``generation``,
-    ``index``, ``attempt`` int32; ``status`` uint8 (0 ok, 1 error, 2 unsupported); ``reward`` and
+    ``index``, ``attempt`` int32; ``status`` uint8 (0 ok, 1 error, 2 unsupported, 3 released); ``reward`` and
     ``eval_seconds`` float64; only for the rows that have them, the error texts (``error_rows``, int32, and the
     list ``errors``) and the trajectories (``trajectory_rows`` and the list ``trajectories`` of :class:`Arrays`
     maps). Decoded into :class:`Result` objects.
     """
 
     types = (dict,)
-    _STATUSES = (Status.OK, Status.ERROR, Status.UNSUPPORTED)
+    _STATUSES = (Status.OK, Status.ERROR, Status.UNSUPPORTED, Status.RELEASED)
 
     def __init__(self, limit=MAX_TASKS):
         self.limit = limit
@@ -951,11 +981,14 @@ class Wait:
 
 @message(Kind.REQUEST)
 class WorkRequest:
-    """A free worker asks for work. ``seconds_per_task`` is its recent average (0 when unknown)."""
+    """A free worker asks for work. ``seconds_per_task`` is its recent average (0 when unknown); ``alive`` the last
+    chunk of its liveliness token (``""``: its name), by which the coordinator notices that it is gone.
+    """
 
     worker: str = wire(WorkerName())
     max_tasks: int = wire(Count(MAX_TASKS, lo=1), default=64)
     seconds_per_task: float = wire(Number(0.0, 3600.0), default=0.0)
+    alive: str = wire(WorkerName(optional=True), default="")
 
 
 @message(Kind.RESULT)
@@ -993,6 +1026,21 @@ class Ack:
     accepted: int = wire(Count(MAX_INT63))
     duplicates: int = wire(Count(MAX_INT63))
     rejected: int = wire(Count(MAX_INT63), default=0)
+
+
+@message(Kind.SEALED)
+class Sealed:
+    """Another message (``body``, its encoded bytes) authenticated by a key only its sender and receiver know: a
+    worker's credential (see :mod:`protocol.auth`). ``identity`` is the worker's (the sender of a request, the
+    addressee of a reply), ``nonce`` the request's random number (a reply repeats it), ``time`` the sender's clock
+    (Unix seconds) and ``mac`` the HMAC-SHA256 over all of them.
+    """
+
+    identity: str = wire(WorkerName())
+    nonce: bytes = wire(Blob(NONCE_BYTES, NONCE_BYTES))
+    time: float = wire(Number(0.0, 1e11))
+    body: bytes = wire(Blob())
+    mac: bytes = wire(Blob(MAC_BYTES, MAC_BYTES))
 
 
 # --- encoding and decoding -------------------------------------------------------------------------------------------

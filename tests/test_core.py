@@ -126,9 +126,10 @@ def test_a_gone_worker_releases_its_held_request_and_its_tasks_go_to_another():
     core.handle(WorkerAppeared("w1"), 0.0)
     core.handle(WorkerAppeared("w2"), 0.0)
     (first,) = core.handle(LeaseRequested("a", request("w1")), 0.0)
+    assert core.live_workers == {"w1"}  # w2 has a token but has not asked yet
     core.handle(LeaseRequested("b", request("w1")), 0.0)  # its prefetch request, held
     out = core.handle(WorkerGone("w1"), 0.5)
-    assert out == [ReplyWait("b", protocol.Wait(0.0))] and core.live_workers == {"w2"}
+    assert out == [ReplyWait("b", protocol.Wait(0.0))] and core.live_workers == set()
     assert core.counters["lost_leases"] == 1 and core.counters["isolated"] == 3  # it held several: suspects
     # suspects are evaluated alone, one per lease, once the death settled
     (lease,) = core.handle(LeaseRequested("c", request("w2")), 0.5 + Scheduler.SETTLE_S)
@@ -176,7 +177,8 @@ def test_a_notice_when_no_worker_is_there():
     assert core.handle(Tick(), Core.NOTICE_S) == [Notice("waiting for workers in namespace lab")]
     assert core.handle(Tick(), Core.NOTICE_S + 1.0) == []
     core.handle(WorkerAppeared("w"), Core.NOTICE_S + 2.0)
-    assert core.handle(Tick(), 3 * Core.NOTICE_S) == []
+    core.handle(LeaseRequested("q", request("w")), Core.NOTICE_S + 2.0)  # a worker is one that asks
+    assert not [i for i in core.handle(Tick(), 3 * Core.NOTICE_S) if isinstance(i, Notice)]
 
 
 def test_a_mismatch_asks_for_a_referee_and_the_liar_loses_trust():
@@ -220,16 +222,45 @@ def test_a_second_opinion_nobody_else_can_give_is_evaluated_here():
     assert core.done and core.counters["verified"] == 3 and core.counters["mismatches"] == 0
 
 
-def test_error_results_are_retried_then_failed_with_the_failure_reward():
+def _fail(core, query, worker, now):
+    """``worker`` asks for a lease and answers its task with an error; returns the instructions."""
+    core.handle(WorkerAppeared(worker), now)
+    (lease,) = [i for i in core.handle(LeaseRequested(query, request(worker)), now) if isinstance(i, ReplyLease)]
+    bad = result(lease.lease.tasks[0], worker, reward=0.0, status="error")
+    return core.handle(ResultsArrived("r", protocol.ResultBatch(worker, lease.lease.lease_id, [bad],
+                                                                lease.lease.token)), now + 0.5)
+
+
+def test_error_results_count_once_a_second_identity_failed_too_then_fail_with_the_failure_reward():
     job = Job(n=1)
     core = Core(job, Scheduler(batch_size=1, max_attempts=2))
-    for attempt in range(2):
-        (lease,) = core.handle(LeaseRequested(f"q{attempt}", request("w")), float(attempt))
-        bad = result(lease.lease.tasks[0], "w", reward=0.0, status="error")
-        out = core.handle(ResultsArrived("r", protocol.ResultBatch("w", lease.lease.lease_id, [bad],
-                                                                   lease.lease.token)), attempt + 0.5)
+    core.handle(WorkerAppeared("w2"), 0.0)
+    (lease,) = core.handle(LeaseRequested("q-w1", request("w1")), 0.0)
+    assert core.handle(LeaseRequested("q-w2", request("w2")), 0.0) == []
+    assert core.handle(LeaseRequested("again", request("w1")), 0.1) == []
+    bad = result(lease.lease.tasks[0], "w1", reward=0.0, status="error")
+    out = core.handle(ResultsArrived("r", protocol.ResultBatch("w1", lease.lease.lease_id, [bad],
+                                                               lease.lease.token)), 0.5)
+    assert core.counters["retries"] == 1 and core.scheduler.charged(job.tasks[0].key) == 0  # one identity
+    (again,) = [i for i in out if isinstance(i, ReplyLease)]  # never back to the one that failed
+    assert again.query == "q-w2"
+    bad = result(again.lease.tasks[0], "w2", reward=0.0, status="error")
+    out = core.handle(ResultsArrived("r", protocol.ResultBatch("w2", again.lease.lease_id, [bad],
+                                                               again.lease.token)), 0.6)
+    # confirmed by a second identity: both count
     assert kinds(out) == ["EpisodeRecorded", "AppendJournal", "Tell", "GenerationCompleted", "ReplyAck"]
     assert out[0].reward == -1e6 and core.counters["retries"] == 1 and core.counters["failed"] == 1
+
+
+def test_an_error_on_the_only_worker_is_tried_in_the_coordinator():
+    for status, recorded in (("ok", -0.0), ("error", -1e6)):
+        job = Job(n=1)
+        core = Core(job, Scheduler(batch_size=1, max_attempts=2))
+        _fail(core, "q0", "only", 0.0)
+        (evaluate,) = [i for i in core.handle(LeaseRequested("q1", request("only")), 1.0) if isinstance(i, Evaluate)]
+        out = core.handle(Evaluated(result(evaluate.task, "coordinator", status=status)), 1.5)
+        assert kinds(out)[0] == "EpisodeRecorded" and out[0].reward == recorded
+        assert core.counters["evaluated_here"] == 1 and job.rewards[0][1] == ("coordinator" if status == "ok" else "")
 
 
 @pytest.mark.parametrize("verify", [-0.1, 1.5])

@@ -114,8 +114,9 @@ def test_strict_validation():
         decode(msgpack.packb([1, 2, 3]))
     with pytest.raises(VersionMismatch, match="version 99"):
         decode(_tamper(t, v=99))
-    with pytest.raises(VersionMismatch, match="Protocol version 2, expected 3"):  # the per-task maps of version 2
-        decode(_tamper(Lease(1, 5.0, [t], TOKEN), v=2))
+    for old in (2, 3):  # the per-task maps of version 2; version 3 without seals
+        with pytest.raises(VersionMismatch, match=f"Protocol version {old}, expected 4"):
+            decode(_tamper(Lease(1, 5.0, [t], TOKEN), v=old))
     with pytest.raises(MalformedMessage, match="missing field 'run'"):
         decode(_tamper(t, run=KeyError))
     with pytest.raises(MalformedMessage, match="'run' must be int, got str"):
@@ -194,7 +195,7 @@ def test_columns_are_checked_whole():
     for field, value, match in [("reward", np.array([0.0, np.inf, 1.0]).tobytes(), "'reward' must be finite"),
                                 ("reward", b"\x00" * 8, "must hold 3 values"),
                                 ("eval_seconds", np.array([0.0, -1.0, 1.0]).tobytes(), "eval_seconds"),
-                                ("status", bytes([0, 3, 0]), r"'status' must be in \[0, 2\]"),
+                                ("status", bytes([0, 4, 0]), r"'status' must be in \[0, 3\]"),
                                 ("run", np.array([0, -1, 0], "<i4").tobytes(), "'run' must be in"),
                                 ("space", np.array([0, 1, 0], "<i4").tobytes(), "'space' must be in"),
                                 ("n", 5000, "'n' must be in"),
@@ -217,7 +218,8 @@ def test_status_and_kind_are_enums_that_travel_as_strings():
     assert back.status is Status.ERROR and back.status == "error" and protocol.STATUS_OK is Status.OK
     assert msgpack.unpackb(encode(_result(status=Status.OK)), raw=False)["status"] == "ok"
     assert msgpack.unpackb(encode(Wait(1.0)), raw=False)["kind"] == protocol.Kind.WAIT == "wait"
-    with pytest.raises(MalformedMessage, match="field 'status' must be 'ok' or 'error' or 'unsupported', got 'maybe'"):
+    with pytest.raises(MalformedMessage,
+                       match="field 'status' must be 'ok' or 'error' or 'unsupported' or 'released', got 'maybe'"):
         decode(encode(_result(status="maybe")))
 
 
@@ -239,7 +241,7 @@ with open(os.path.join(os.path.dirname(__file__), "fixtures", "protocol_golden.j
     GOLDEN = json.load(_f)
 
 _CLASSES = {"task": Task, "lease": Lease, "wait": Wait, "request": WorkRequest, "result": Result,
-            "results": ResultBatch, "ack": Ack}
+            "results": ResultBatch, "ack": Ack, "sealed": protocol.Sealed}
 
 
 def _build(kind, example):
@@ -250,6 +252,9 @@ def _build(kind, example):
         return Lease(**dict(example, tasks=[_build("task", t) for t in example["tasks"]]))
     if kind == "results":
         return ResultBatch(**dict(example, results=[_build("result", r) for r in example["results"]]))
+    if kind == "sealed":  # its bytes fields as hex
+        return protocol.Sealed(**{k: bytes.fromhex(v) if k in ("nonce", "body", "mac") else v
+                                  for k, v in example.items()})
     return _CLASSES[kind](**example)
 
 
@@ -265,6 +270,8 @@ def _plain(message):
             value = [_plain(v) for v in value]
         elif isinstance(value, Status):
             value = value.value
+        elif isinstance(value, bytes):
+            value = value.hex()
         out[name] = value
     return out
 

@@ -201,8 +201,9 @@ def test_deaths_in_one_infrastructure_event_charge_nothing():
     s.worker_gone("w0", 0.0)
     s.lease("w1", 10, 0.0, 1, 1.0)  # the suspect, alone
     s.lease("w2", 10, 0.0, 1, 1.0)  # the other suspect, alone
-    assert s.worker_gone("w1", 20.0)[0].status == "retry"  # alone: charged (condemned: max_attempts=1)
-    assert [o.status for o in s.worker_gone("w2", 20.5)] == ["requeued", "requeued"]  # the same event: refunded
+    assert s.worker_gone("w1", 20.0)[0].status == "retry"  # alone: a strike (of one identity: not charged yet)
+    assert s.charged(tasks(3)[1].key) == 0 or s.charged(tasks(3)[2].key) == 0
+    assert [o.status for o in s.worker_gone("w2", 20.5)] == ["requeued"]  # the same event: its strike refunded
     assert s.refunded == 1 and s.queued == 3 and s.suspects == 0 and s.expire(100.0) == []
     # the caller knows better (the coordinator was frozen): nothing is charged or isolated
     s = Scheduler(min_delivered=1, batch_size=2, max_attempts=1)

@@ -34,12 +34,12 @@ def test_results_too_large_for_one_message_go_in_several(monkeypatch):
     worker = Worker(None, Keys("t"), "w0")
     results = [worker.evaluate(_task(i, True)[0]) for i in range(4)]
     one = len(protocol.encode(protocol.ResultBatch("w0", 1, results[:1], protocol.new_token())))
-    monkeypatch.setattr(protocol, "MAX_MESSAGE_BYTES", 2 * one + 100)
+    monkeypatch.setattr(protocol, "MAX_MESSAGE_BYTES", 2 * one + 100 + 4096)  # (4096: room for a seal)
     sent = []
 
-    def get(ns, key, payload, timeout):
-        sent.append(protocol.decode(payload))
-        return protocol.encode(protocol.Ack(len(sent[-1].results), 0)), None
+    def get(ns, key, message, timeout):
+        sent.append(message)
+        return protocol.encode(protocol.Ack(len(message.results), 0)), None
 
     monkeypatch.setattr(worker, "_get", get)
     assert worker._send_results(worker.namespaces[0], (1, protocol.new_token()), results)

@@ -8,8 +8,13 @@ one experiment after another. Given several namespaces (``--namespace a,b,c``: t
 coordinator each) it serves them all, asking them for work in turn; a namespace that has no work for it is asked
 again only after the others. A malformed or invalid task is answered with an error result and the worker keeps
 serving. SIGINT/SIGTERM/SIGHUP finish the work the worker holds (the lease it evaluates and the one it prefetched,
-up to :attr:`Worker.DRAIN_S` seconds of it), deliver the results and close the session, so that leaving costs no
-episode an attempt.
+up to :attr:`Worker.DRAIN_S` seconds of it; a task still running then is stopped and handed back), deliver the
+results and close the session, so that leaving costs no episode an attempt.
+
+With a credential of the cluster key (``--credential FILE``, or the text in ``$APPROXIK_CREDENTIAL``; see
+:mod:`protocol.auth`) every request is sealed with it, the worker's identity is the credential's, and the worker
+accepts only replies sealed for it: it follows whichever coordinator holds the cluster key, never a token alone.
+Each task runs under a CPU budget (``--task-cpu-seconds``): past it, the task is stopped and answered with an error.
 """
 from __future__ import annotations
 
@@ -19,6 +24,8 @@ import logging
 import os
 import queue
 import re
+import secrets
+import signal
 import socket
 import sys
 import threading
@@ -32,6 +39,7 @@ import protocol
 from protocol import (
     STATUS_ERROR,
     STATUS_OK,
+    STATUS_RELEASED,
     STATUS_UNSUPPORTED,
     Keys,
     Lease,
@@ -41,6 +49,7 @@ from protocol import (
     Wait,
     WorkRequest,
 )
+from protocol.auth import Credential, open_reply, read_credential, seal_request
 from protocol.cli import (
     CommandParser,
     ExitCode,
@@ -77,6 +86,13 @@ def served_namespaces(keys, coordinator=None):
     return keys
 
 
+class TaskStopped(BaseException):
+    """Raised inside a task's evaluation: it ran past its CPU budget, or the worker was stopped during it.
+
+    A BaseException, so that the problem code's own ``except Exception`` does not swallow it.
+    """
+
+
 class _Namespace:
     """What a worker knows of one namespace: its keys, the live coordinators (in the order they appeared) and until
     when it is skipped (monotonic seconds; it had no work the last time).
@@ -103,16 +119,30 @@ class Worker:
         Built problems kept (by spec digest).
     coordinator : str, optional
         Serve only the coordinator with this Zenoh session id (one namespace only).
+    credential : protocol.auth.Credential, optional
+        Seal requests with it and accept only replies sealed for it.
+    task_cpu_seconds : float, optional
+        CPU budget of one task [s] (None: none).
     """
 
     #: Seconds a namespace without work for this worker is skipped while another one is served.
     IDLE_S = 2.0
-    #: Seconds of work a stopped worker still does: the rest of its leases (the one it evaluates, the one it
-    #: prefetched), so that it leaves holding nothing and no episode is charged with its leaving.
-    DRAIN_S = 10.0
+    #: Seconds of work a stopped worker still does (of the lease it evaluates and the one it prefetched); a task
+    #: running then is stopped, and it and the rest are handed back (released, charged nothing), so that the
+    #: worker leaves within a second holding nothing.
+    DRAIN_S = 0.5
 
-    def __init__(self, session, keys, worker_id, max_tasks=256, cache_size=16, coordinator=None):
+    def __init__(self, session, keys, worker_id, max_tasks=256, cache_size=16, coordinator=None, credential=None,
+                 task_cpu_seconds=None):
         self.session = session
+        self.credential = credential
+        self.task_cpu_seconds = None if task_cpu_seconds is None else float(task_cpu_seconds)
+        # the last chunk of the liveliness token: with a credential a random one, named only in sealed requests
+        self.alive = worker_id if credential is None else f"{worker_id[:100]}-{secrets.token_hex(8)}"
+        self._running = False  # a task is being evaluated (the stop timer and the CPU budget interrupt only then)
+        self._drained = threading.Event()  # stopped, and DRAIN_S has passed: hand every task back
+        self._timer_lock = threading.Lock()  # the stop timer is set only while run() is serving
+        self._serving = False
         self.namespaces = [_Namespace(k) for k in served_namespaces(keys, coordinator)]
         self._turn = 0  # the namespace asked first for the next lease
         self.worker_id = protocol.check_namespace(worker_id)
@@ -128,6 +158,7 @@ class Worker:
         self.rollout_cpu = 0.0  # CPU seconds of the evaluating thread inside evaluate()
         self.pinned = coordinator
         self.foreign_replies = 0
+        self._signals = False
 
     # -- the coordinator this worker follows ----------------------------------------------------------------------
     def _on_coordinator(self, ns, sample):
@@ -150,7 +181,7 @@ class Worker:
         if self.pinned is not None:
             return self.pinned if self.pinned in ns.coordinators else None
         live = tuple(ns.coordinators)  # one step: a liveliness callback may change the dict from another thread
-        return live[0] if live else None
+        return live[0] if live else None  # (with a credential: any, the seal of its replies decides)
 
     # -- evaluation -----------------------------------------------------------------------------------------------
     def _digest(self, spec):
@@ -173,10 +204,55 @@ class Worker:
             self._problems.move_to_end(key)
         return p
 
+    def _interrupt(self, signum, frame):
+        """SIGVTALRM (the task's CPU budget) or SIGALRM (drained): stop the running task."""
+        if signum == signal.SIGALRM:
+            self._drained.set()
+        if self._running:
+            self._running = False
+            raise TaskStopped("cpu" if signum == signal.SIGVTALRM else "stopped")
+
     def evaluate(self, task):
-        """Run one task; never raises (errors become error results)."""
+        """Run one task; never raises (errors become error results; a task past its CPU budget, or running when
+        the worker was stopped and drained, is stopped: an error, or handed back with status ``released``).
+        """
+        if self._drained.is_set():
+            return self._result(task, STATUS_RELEASED, 0.0, "the worker was stopped", 0.0)
         t0 = time.perf_counter()
         c0 = time.thread_time()
+        try:
+            try:
+                self._running = True
+                if self.task_cpu_seconds and self._signals:
+                    signal.setitimer(signal.ITIMER_VIRTUAL, self.task_cpu_seconds)
+                status, reward, error, trajectory = self._rollout(task)
+            finally:
+                self._running = False
+                if self.task_cpu_seconds and self._signals:
+                    signal.setitimer(signal.ITIMER_VIRTUAL, 0.0)
+        except TaskStopped as exc:  # (also one that arrived just as the task ended)
+            self._problems.pop(self._digest(task.spec), None)  # stopped in the middle: build it afresh next time
+            if exc.args[0] == "cpu":
+                status, reward, trajectory = STATUS_ERROR, 0.0, {}
+                error = (f"TaskCPUBudget: the task used more than {self.task_cpu_seconds:g} s of CPU (the worker's "
+                         "--task-cpu-seconds)")
+                log.warning("task %s stopped: %s", task.key, error)
+            else:
+                status, reward, error, trajectory = STATUS_RELEASED, 0.0, "the worker was stopped", {}
+        dt = time.perf_counter() - t0
+        self.rollout_cpu += time.thread_time() - c0
+        if status != STATUS_RELEASED:
+            self.evaluated += 1
+            # running average of the evaluation time, for the coordinator's batch sizes
+            self.seconds_per_task = dt if self.seconds_per_task == 0 else 0.8 * self.seconds_per_task + 0.2 * dt
+        return self._result(task, status, reward, error, dt, trajectory)
+
+    def _result(self, task, status, reward, error, seconds, trajectory=None):
+        return Result(task.experiment, task.space, task.run, task.generation, task.index, task.attempt, status,
+                      reward, error, self.worker_id, seconds, trajectory or {})
+
+    def _rollout(self, task):
+        """(status, reward, error, trajectory) of one task."""
         trajectory = {}
         try:
             problem = self._problem(task)
@@ -196,13 +272,7 @@ class Worker:
             else:
                 status = STATUS_ERROR
                 log.warning("task %s failed: %s", task.key, error)
-        dt = time.perf_counter() - t0
-        self.rollout_cpu += time.thread_time() - c0
-        self.evaluated += 1
-        # running average of the evaluation time, for the coordinator's batch sizes
-        self.seconds_per_task = dt if self.seconds_per_task == 0 else 0.8 * self.seconds_per_task + 0.2 * dt
-        return Result(task.experiment, task.space, task.run, task.generation, task.index, task.attempt, status,
-                      reward, error, self.worker_id, dt, trajectory)
+        return status, reward, error, trajectory
 
     def warn_unsupported(self, text):
         """Say once per reason that this worker cannot run a problem it was given (a plug-in it lacks)."""
@@ -221,30 +291,49 @@ class Worker:
                       f"{type(exc).__name__}: {exc}", self.worker_id, 0.0)
 
     # -- messaging ------------------------------------------------------------------------------------------------
-    def _get(self, ns, key, payload, timeout):
-        """The reply of namespace ``ns``'s followed coordinator to a query: (payload, None), (None, error text) or
-        (None, "no coordinator"). Replies of every other session are ignored and counted.
+    def _get(self, ns, key, message, timeout):
+        """The reply of namespace ``ns``'s coordinator to ``message`` (sealed with the credential, if any): (its
+        bytes, None), (None, error text) or (None, "no coordinator"). Without a credential the followed
+        coordinator's session answers; with one, a reply counts only if it opens (sealed for this very request).
+        Every other reply is ignored and counted.
         """
         zid = self.followed(ns)
         if zid is None:
             return None, "no coordinator"
+        nonce = None
+        if self.credential is None:
+            payload = protocol.encode(message)
+        else:
+            payload, nonce = seal_request(self.credential, message)
         replies = self.session.get(key, payload=payload, timeout=timeout, target=zenoh.QueryTarget.ALL,
                                    consolidation=zenoh.ConsolidationMode.NONE)
+        error = None
         for reply in replies:
             try:
                 source = str(reply.replier_id.zid) if reply.replier_id is not None else None
             except AttributeError:  # pragma: no cover - other zenoh versions
                 source = None
-            if source != zid:
-                self.foreign_replies += 1
-                if self.foreign_replies in (1, 10, 100, 1000):
-                    log.warning("ignored %d replies from sessions other than coordinator %s (latest from %s)",
-                                self.foreign_replies, zid, source)
+            if nonce is None and source != zid:
+                self._foreign(f"sessions other than coordinator {zid}", source)
                 continue
-            if reply.ok is not None:
-                return reply.ok.payload.to_bytes(), None
-            return None, reply.err.payload.to_bytes().decode(errors="replace")[:500]
-        return None, "no coordinator"
+            if reply.ok is None:  # an error text proves nothing about its sender: kept only if nothing opens
+                error = reply.err.payload.to_bytes().decode(errors="replace")[:500]
+                if nonce is None:
+                    return None, error
+                continue
+            data = reply.ok.payload.to_bytes()
+            if nonce is None:
+                return data, None
+            try:
+                return open_reply(self.credential, nonce, data), None
+            except ProtocolError:  # an impostor's, or a reply to another request
+                self._foreign("sessions that do not hold the cluster key", source)
+        return None, error or "no coordinator"
+
+    def _foreign(self, what, source):
+        self.foreign_replies += 1
+        if self.foreign_replies in (1, 10, 100, 1000):
+            log.warning("ignored %d replies from %s (latest from %s)", self.foreign_replies, what, source)
 
     def _sleep(self, seconds):
         """Wait ``seconds``, or less: until a stop, or until a coordinator appears (its first work goes to whoever
@@ -260,13 +349,14 @@ class Worker:
 
     def _send_results(self, ns, lease, results):
         lease_id, token = lease
-        payload = protocol.encode(ResultBatch(self.worker_id, lease_id, results, token))
-        if len(payload) > protocol.MAX_MESSAGE_BYTES and len(results) > 1:
+        batch = ResultBatch(self.worker_id, lease_id, results, token)
+        # (a sealed message wraps the batch's bytes: leave room for the seal)
+        if len(protocol.encode(batch)) > protocol.MAX_MESSAGE_BYTES - 4096 and len(results) > 1:
             # trajectories make results large: a big lease's results go in several batches the coordinator accepts
             half = len(results) // 2
             return self._send_results(ns, lease, results[:half]) & self._send_results(ns, lease, results[half:])
         for attempt in range(5):
-            data, err = self._get(ns, ns.keys.results, payload, timeout=10.0)
+            data, err = self._get(ns, ns.keys.results, batch, timeout=10.0)
             if data is not None:
                 try:
                     protocol.decode(data, expect=protocol.Ack)
@@ -299,7 +389,8 @@ class Worker:
         ns = self._next_namespace()
         if ns is None:
             return ("none", None)
-        request = protocol.encode(WorkRequest(self.worker_id, self.max_tasks, self.seconds_per_task))
+        request = WorkRequest(self.worker_id, self.max_tasks, self.seconds_per_task,
+                              "" if self.alive == self.worker_id else self.alive)
         data, err = self._get(ns, ns.keys.lease, request, timeout=5.0)
         if data is None:
             if err != "no coordinator":
@@ -321,6 +412,16 @@ class Worker:
         ns.idle_until = 0.0
         return ("lease", message, bad, ns)
 
+    def _watch_stop(self):
+        """Once stopped: after :attr:`DRAIN_S`, stop the running task and hand the rest back."""
+        self.stop.wait()
+        with self._timer_lock:
+            if self._serving and self._signals:
+                signal.setitimer(signal.ITIMER_REAL, self.DRAIN_S)  # SIGALRM: _interrupt, in the main thread
+                return
+        if not self._drained.wait(self.DRAIN_S):
+            self._drained.set()
+
     def _send_loop(self, outbox):
         while True:
             item = outbox.get()
@@ -337,9 +438,18 @@ class Worker:
         import approxik  # noqa: F401 - loaded now, not inside the first lease: the statistics below count serving
 
         cpu0 = time.process_time()
+        # the budget and the stop interrupt a task through signals, which only the main thread receives
+        self._signals = threading.current_thread() is threading.main_thread()
+        previous = {}
+        if self._signals:
+            for signum in (signal.SIGALRM, signal.SIGVTALRM):
+                previous[signum] = signal.signal(signum, self._interrupt)
+        self._serving = True
+        watcher = threading.Thread(target=self._watch_stop, name="stop", daemon=True)
+        watcher.start()
         liveliness = self.session.liveliness()
         # a token in every namespace: each coordinator re-queues this worker's leases at once if it dies
-        tokens = [liveliness.declare_token(ns.keys.worker_alive(self.worker_id)) for ns in self.namespaces]
+        tokens = [liveliness.declare_token(ns.keys.worker_alive(self.alive)) for ns in self.namespaces]
         watches = [liveliness.declare_subscriber(ns.keys.coordinators_alive,
                                                  lambda sample, ns=ns: self._on_coordinator(ns, sample), history=True)
                    for ns in self.namespaces]
@@ -348,7 +458,6 @@ class Worker:
         sender.start()
         fetcher = ThreadPoolExecutor(max_workers=1, thread_name_prefix="lease")
         backoff = 0.05
-        drain_until = None  # once stopped: the time until which held work is still done
         try:
             pending = fetcher.submit(self._request_lease)
             while pending is not None:
@@ -371,12 +480,7 @@ class Worker:
                 results = [r for r in map(self._error_result, bad) if r is not None]
                 for exc in bad:
                     log.warning("invalid task %s: %s", exc.key, exc)
-                for task in lease.tasks:
-                    if self.stop.is_set():
-                        if drain_until is None:
-                            drain_until = time.monotonic() + self.DRAIN_S
-                        if time.monotonic() > drain_until:
-                            break  # too much held work: the rest is re-queued when the token goes
+                for task in lease.tasks:  # (once drained, each task is handed back unevaluated)
                     results.append(self.evaluate(task))
                 if results:
                     outbox.put((ns, (lease.lease_id, lease.token), results))
@@ -386,12 +490,22 @@ class Worker:
             fetcher.shutdown(wait=True, cancel_futures=True)
             for entity in tokens + watches:
                 entity.undeclare()
+            with self._timer_lock:
+                self._serving = False
+                if self._signals:
+                    signal.setitimer(signal.ITIMER_REAL, 0.0)
+                    for signum, handler in previous.items():
+                        signal.signal(signum, handler)
             cpu = time.process_time() - cpu0
             # what the messaging costs this worker: its CPU time outside the rollouts
             log.info("worker %s: %d tasks, %.2f s CPU in rollouts of %.2f s CPU (%.1f %% outside rollouts)",
                      self.worker_id, self.evaluated, self.rollout_cpu, cpu,
                      100.0 * max(0.0, cpu - self.rollout_cpu) / cpu if cpu > 0 else 0.0)
 
+
+#: A task's CPU budget unless ``--task-cpu-seconds`` says otherwise [s]: far above any valid episode (the specs'
+#: work bounds keep those to seconds), so only a runaway task meets it.
+DEFAULT_TASK_CPU_S = 300.0
 
 #: What the worker's exit codes mean.
 EXIT_CODES = {ExitCode.OK: "stopped by a signal after serving (a clean shutdown)",
@@ -412,6 +526,13 @@ def build_parser():
     parser.add_argument("--coordinator", metavar="ZENOH_ID", default=None,
                         help="serve only this coordinator (its Zenoh session id; default: the first one that "
                              "announces itself in the namespace)")
+    parser.add_argument("--credential", metavar="FILE", default=None,
+                        help="this worker's credential of the coordinator's cluster key (approxik credential): seal "
+                             "every request with it and follow only a coordinator that holds the key (default: "
+                             "the text in $APPROXIK_CREDENTIAL, else none)")
+    parser.add_argument("--task-cpu-seconds", type=float, default=DEFAULT_TASK_CPU_S, metavar="SECONDS",
+                        help=f"CPU budget of one task: past it the task is stopped and answered with an error "
+                             f"(default: {DEFAULT_TASK_CPU_S:g}; 0: none)")
     add_log_argument(parser)
     return parser
 
@@ -437,6 +558,15 @@ def main(argv=None):
             raise ValueError(f"Expected --max-tasks in [1, {protocol.messages.MAX_TASKS}], got {args.max_tasks}")
         if args.coordinator is not None:
             protocol.check_namespace(args.coordinator)
+        if not (args.task_cpu_seconds >= 0 and args.task_cpu_seconds < float("inf")):
+            raise ValueError(f"Expected --task-cpu-seconds >= 0, got {args.task_cpu_seconds}")
+        credential = None
+        if args.credential is not None:
+            credential = read_credential(args.credential)
+        elif os.environ.get("APPROXIK_CREDENTIAL"):
+            credential = Credential.parse(os.environ["APPROXIK_CREDENTIAL"], "$APPROXIK_CREDENTIAL")
+        if credential is not None and args.id is None:
+            worker_id = credential.identity
     except ValueError as exc:
         parser.error(str(exc))
     check_zenoh_arguments(parser, args, "client")
@@ -452,7 +582,8 @@ def main(argv=None):
     except SessionRefused as exc:
         return fail(parser, exc)
     with session:
-        worker = Worker(session, keys, worker_id, max_tasks=args.max_tasks, coordinator=args.coordinator)
+        worker = Worker(session, keys, worker_id, max_tasks=args.max_tasks, coordinator=args.coordinator,
+                        credential=credential, task_cpu_seconds=args.task_cpu_seconds or None)
         worker.stop = stop
         log.info("worker %s serving namespace %s", worker_id, ", ".join(k.namespace for k in keys))
         worker.run()
