@@ -551,12 +551,10 @@ class Core:
             self._emit(Unsupported(result.worker, result.error))
             return OutcomeStatus.REQUEUED
         if result.status == STATUS_RELEASED:  # handed back unevaluated by a worker that was stopped
-            outcome = self.scheduler.release(result.key, lease_id, token, who)
-            if outcome.status == OutcomeStatus.REQUEUED:
-                self.counters["released"] += 1
-            else:
-                self._apply(outcome)
-            return outcome.status
+            status = self.scheduler.release(result.key, lease_id, token, who).status
+            self.counters["released" if status == OutcomeStatus.REQUEUED else
+                          "rejected" if status == OutcomeStatus.REJECTED else "duplicates"] += 1
+            return status
         outcome = self.scheduler.complete(result, result.status == STATUS_OK, lease_id, token, who, now)
         if outcome.status == OutcomeStatus.RETRY and result.status != STATUS_OK:
             log.warning("worker %s: %s", result.worker, result.error)

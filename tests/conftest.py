@@ -63,9 +63,9 @@ def _env():
     return env
 
 
-def spawn(args, **kw):
+def spawn(args, env=None, **kw):
     """Start ``python -m ...`` from the project root as a fresh process (its own session for signals)."""
-    return subprocess.Popen([sys.executable, *args], cwd=ROOT, env=_env(), start_new_session=True, **kw)
+    return subprocess.Popen([sys.executable, *args], cwd=ROOT, env=env or _env(), start_new_session=True, **kw)
 
 
 def stop(procs, timeout=10.0):
@@ -103,13 +103,18 @@ def processes():
     stop(procs)
 
 
-def start_worker(endpoint, namespace, worker_id, procs, fault=()):
-    """An ``approxik-worker`` process; with ``fault`` (options of ``tests/fault_worker.py``) one with that fault."""
-    args = ["--connect", endpoint, "--namespace", namespace, "--id", worker_id]
+def start_worker(endpoint, namespace, worker_id, procs, fault=(), credential=None, extra=()):
+    """An ``approxik-worker`` process; with ``fault`` (options of ``tests/fault_worker.py``) one with that fault;
+    with ``credential`` (a :class:`protocol.auth.Credential`) one that seals its requests with it.
+    """
+    args = ["--connect", endpoint, "--namespace", namespace, "--id", worker_id, *extra]
+    env = _env()
+    if credential is not None:
+        env["APPROXIK_CREDENTIAL"] = credential.text()
     if fault:
-        p = spawn([os.path.join(ROOT, "tests", "fault_worker.py"), *fault, "--", *args])
+        p = spawn([os.path.join(ROOT, "tests", "fault_worker.py"), *fault, "--", *args], env=env)
     else:
-        p = spawn(["-m", "worker", *args])
+        p = spawn(["-m", "worker", *args], env=env)
     procs.append(p)
     return p
 

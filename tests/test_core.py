@@ -350,3 +350,167 @@ def test_a_made_up_name_in_a_lease_request_is_no_live_worker():
     core.handle(ResultsArrived("r", batch), 1.3)
     out = core.handle(LeaseRequested("q2", request("w1")), 1.4)
     assert any(isinstance(i, Evaluate) for i in out)  # nobody else alive: the coordinator checks them itself
+
+
+# -- identities: what a client can choose (names, tokens, claimed speeds) decides nothing ----------------------------
+def _leased(out):
+    return [i for i in out if isinstance(i, ReplyLease)]
+
+
+def _answer(core, lease, identity, now, label=None, reward=None, status="ok"):
+    """``identity`` answers ``lease`` (each result under ``label``, default: its own name)."""
+    results = [result(t, label or identity, reward=reward, status=status) for t in lease.tasks]
+    batch = protocol.ResultBatch(label or identity, lease.lease_id, results, lease.token)
+    return core.handle(ResultsArrived("r", batch, identity), now)
+
+
+def test_a_liar_under_many_names_is_one_identity_checked_by_another_and_distrusted_as_a_whole():
+    job = Job(n=3)
+    core = Core(job, Scheduler(batch_size=3), verify=1.0)
+    core.handle(WorkerAppeared("liar-token"), 0.0)
+    core.handle(WorkerAppeared("honest-token"), 0.0)
+    (first,) = _leased(core.handle(LeaseRequested("a", protocol.WorkRequest("name-1", 8, 0.0, "liar-token"),
+                                                  "liar"), 0.0))
+    assert core.handle(LeaseRequested("c", protocol.WorkRequest("h", 8, 0.0, "honest-token"), "honest"), 0.0) == []
+    # the liar's results (under another name) and its next request (under a third): the second opinions go to the
+    # other identity, never back to the liar, whatever name it asks under
+    (second,) = _leased(_answer(core, first.lease, "liar", 0.1, label="label-x", reward=5.0))
+    assert second.query == "c"
+    assert core.handle(LeaseRequested("b", protocol.WorkRequest("name-2", 8, 0.0, "liar-token"), "liar"),
+                       0.2) == []
+    out = _answer(core, second.lease, "honest", 0.4)
+    assert kinds(out).count("Evaluate") == 3
+    for instruction in [i for i in out if isinstance(i, Evaluate)]:
+        core.handle(Evaluated(result(instruction.task, "coordinator")), 0.5)
+    assert core.untrusted == {"liar"} and core.done
+    assert {w for _, w in job.rewards.values()} == {"coordinator"} and all(r == -i for i, (r, _) in
+                                                                          job.rewards.items())
+    # distrust covers the identity, not a name: any name it asks under is refused
+    assert core.handle(LeaseRequested("d", protocol.WorkRequest("brand-new-name", 8, 0.0), "liar"), 0.6) == [
+        ReplyError("d", "this worker is not trusted by the coordinator")]
+
+
+def test_a_result_under_another_identity_is_rejected_even_with_the_lease_token():
+    job = Job(n=1)
+    core = Core(job, Scheduler(batch_size=1))
+    (lease,) = _leased(core.handle(LeaseRequested("a", request("w1"), "w1"), 0.0))
+    out = _answer(core, lease.lease, "thief", 0.1, label="w1")  # the token leaked; the sender is not w1
+    assert out[-1].ack == protocol.Ack(0, 0, 1) and not job.rewards
+    assert kinds(_answer(core, lease.lease, "w1", 0.2))[0] == "EpisodeRecorded"
+
+
+def test_token_churn_and_error_floods_of_one_identity_fail_no_episode():
+    # --max-attempts 1: a single identity that reports errors and drops its token on every lease
+    job = Job(n=3)
+    core = Core(job, Scheduler(batch_size=1, max_attempts=1, min_delivered=0))
+    core.handle(WorkerAppeared("w-token"), 0.0)
+    now = 0.0
+    evaluations = []
+    for step in range(30):
+        now += Scheduler.SETTLE_S + Scheduler.DEATH_WINDOW_S + 1.0
+        core.handle(WorkerAppeared(f"churn-{step}"), now)
+        out = core.handle(LeaseRequested(f"q{step}", protocol.WorkRequest("evil", 8, 0.0, f"churn-{step}"),
+                                         "attacker"), now)
+        evaluations += [i.task for i in out if isinstance(i, Evaluate)]
+        for granted in _leased(out):
+            if step % 2:
+                out = _answer(core, granted.lease, "attacker", now + 0.1, status="error")
+            else:
+                out = core.handle(WorkerGone(f"churn-{step}"), now + 0.1)  # dies holding the lease
+            evaluations += [i.task for i in out if isinstance(i, Evaluate)]
+    assert core.counters["failed"] == 0 and core.scheduler.charged(job.tasks[0].key) == 0
+    # what failed on the attacker alone, the coordinator tried itself (nobody else was there): it counts
+    for task in evaluations:
+        core.handle(Evaluated(result(task, "coordinator")), now + 1.0)
+    # an honest identity does the rest; nothing was charged
+    while not core.done:
+        now += 1.0
+        out = core.handle(LeaseRequested("h", protocol.WorkRequest("w", 8, 0.0, "w-token"), "honest"), now)
+        out += core.handle(Tick(), now + 0.5)  # (a held request is served by a later event)
+        for granted in _leased(out):
+            _answer(core, granted.lease, "honest", now + 0.6)
+    assert core.counters["failed"] == 0 and all(r == -i for i, (r, _) in job.rewards.items())
+    assert core.counters["evaluated_here"] >= 1
+
+
+def test_a_token_no_request_named_is_no_worker_and_stalls_no_second_opinion():
+    job = Job(n=3)
+    core = Core(job, Scheduler(batch_size=3), verify=1.0)
+    for i in range(50):  # ghosts: tokens that never ask for work
+        core.handle(WorkerAppeared(f"ghost-{i}"), 0.0)
+    core.handle(WorkerAppeared("w1"), 0.0)
+    (lease,) = _leased(core.handle(LeaseRequested("q", request("w1")), 0.0))
+    assert core.live_workers == {"w1"}
+    _answer(core, lease.lease, "w1", 0.1)
+    out = core.handle(LeaseRequested("q2", request("w1")), 0.2)
+    assert any(isinstance(i, Evaluate) for i in out)  # nobody else: the coordinator checks them itself
+    core.handle(WorkerGone("ghost-3"), 0.3)  # a ghost's disappearance re-queues nothing
+    assert core.counters["lost_leases"] == 0
+
+
+def test_a_hoarder_claiming_any_speed_gets_small_leases_until_its_answers_are_measured():
+    job = Job(n=200)
+    core = Core(job, Scheduler(lease_timeout=10.0))
+    core.handle(WorkerAppeared("hoarder"), 0.0)
+    held = []
+    for i in range(10):
+        held += _leased(core.handle(LeaseRequested(f"h{i}", protocol.WorkRequest("hoarder", 4096, 1e-9)), 0.1 * i))
+    assert len(held) == Scheduler.MAX_LEASES_PER_WORKER
+    assert max(len(g.lease.tasks) for g in held) <= Scheduler.UNMEASURED_TASKS
+    assert core.scheduler.queued >= 200 - Scheduler.MAX_LEASES_PER_WORKER * Scheduler.UNMEASURED_TASKS
+    # an honest worker measured at 10 ms per task gets what that speed allows, whatever it claims
+    core.handle(WorkerAppeared("w"), 1.0)
+    (first,) = _leased(core.handle(LeaseRequested("w0", protocol.WorkRequest("w", 4096, 0.01)), 1.0))
+    _answer(core, first.lease, "w", 1.0 + 0.01 * len(first.lease.tasks))
+    assert core.scheduler.measured_speed("w") == pytest.approx(0.01)
+    (second,) = _leased(core.handle(LeaseRequested("w1", protocol.WorkRequest("w", 4096, 1e-9)), 2.0))
+    assert len(second.lease.tasks) <= int(Scheduler().target_lease_seconds / (0.5 * 0.01)) + 1
+
+
+def test_only_the_holder_can_hand_a_task_back_and_that_charges_nothing():
+    job = Job(n=2)
+    core = Core(job, Scheduler(batch_size=2, max_attempts=1))
+    (lease,) = _leased(core.handle(LeaseRequested("a", request("w1")), 0.0))
+    assert _answer(core, lease.lease, "other", 0.1, status="released")[-1].ack.rejected == 2
+    _answer(core, lease.lease, "w1", 0.2, status="released")
+    assert core.counters["released"] == 2 and core.scheduler.queued == 2 and core.counters["retries"] == 0
+    (again,) = _leased(core.handle(LeaseRequested("b", request("w1")), 0.3))  # back in the queue, for anyone
+    assert len(again.lease.tasks) == 2
+
+
+def test_a_liar_replaying_the_old_verification_draws_is_caught_and_keeps_no_lie():
+    # the choice of checked episodes once followed random.Random(job.id), which a worker can replay; now it is a
+    # keyed hash under a secret the worker never sees, so lying where the replay says "unchecked" is caught
+    import random
+
+    job = Job(n=100)
+    core = Core(job, Scheduler(batch_size=10), verify=0.1, verify_secret=b"k" * 32)
+    replay = random.Random(job.id)
+    predicted_checked = {t.key for t in job.tasks if replay.random() < 0.1}
+    for chunk in ("liar", "honest"):
+        core.handle(WorkerAppeared(chunk), 0.0)
+    lies = 0
+    pending = []  # instructions not carried out yet
+
+    def carry_out(out, now):
+        nonlocal lies
+        for instruction in out:
+            if isinstance(instruction, ReplyLease):
+                who, lease = instruction.query.split("@")[0], instruction.lease
+                lie = who == "liar"
+                results = [result(t, who, reward=99.0 if lie and t.key not in predicted_checked else None)
+                           for t in lease.tasks]
+                lies += sum(r.reward == 99.0 for r in results)
+                pending.append(ResultsArrived("r", protocol.ResultBatch(who, lease.lease_id, results, lease.token)))
+            elif isinstance(instruction, Evaluate):  # the referee, or a second opinion only we can give
+                pending.append(Evaluated(result(instruction.task, "coordinator")))
+
+    now = 0.0
+    while not core.done and now < 100.0:
+        now += 0.1
+        for who in ("liar", "honest"):
+            carry_out(core.handle(LeaseRequested(f"{who}@{now}", request(who)), now), now)
+        while pending:
+            carry_out(core.handle(pending.pop(0), now), now)
+    assert core.done and lies > 0 and core.untrusted == {"liar"} and core.counters["mismatches"] >= 1
+    assert all(r == -i for i, (r, _) in job.rewards.items())  # every lie of the generation was evaluated again

@@ -36,22 +36,23 @@ def table(out):
 class Served:
     """A coordinator serving in a background thread."""
 
-    def __init__(self, cfg, out, endpoint, namespace, engines=0, **sched):
-        self.coord = Coordinator(cfg, str(out), progress=False, engines=engines,
+    def __init__(self, cfg, out, endpoint, namespace, engines=0, keyring=None, verify=0.0, **sched):
+        self.coord = Coordinator(cfg, str(out), progress=False, engines=engines, verify=verify,
                                  scheduler=Scheduler(max_attempts=cfg.max_attempts, **sched))
         self.session = client_session(endpoint)
         self.keys = Keys(namespace)
+        self.keyring = keyring
         self.status = None
         self.thread = threading.Thread(target=self._serve, daemon=True)
         self.thread.start()
 
     def _serve(self):
-        self.status = self.coord.serve(self.session, self.keys)
+        self.status = self.coord.serve(self.session, self.keys, keyring=self.keyring)
 
     def wait_serving(self, endpoint, timeout=60):
         """Block until the coordinator's liveliness token is visible (its queryables are declared just before)."""
         with client_session(endpoint) as probe:
-            assert wait_for(lambda: bool(Server.live_coordinators(probe, self.keys, timeout=1.0)),
+            assert wait_for(lambda: bool(Server.live_coordinators(probe, self.keys, self.keyring, timeout=1.0)),
                             timeout=timeout)
 
     def wait(self, timeout=240):

@@ -70,3 +70,51 @@ def test_namespaces_must_be_distinct_and_a_pinned_worker_serves_one():
         with pytest.raises(SystemExit) as exc:
             worker_main(argv)
         assert exc.value.code == 2
+
+
+class _Spinning:
+    """A problem whose episode never ends (a runaway spec, a hung simulation)."""
+
+    def evaluate(self, weights):
+        while True:
+            pass
+
+
+@pytest.fixture
+def interrupts():
+    """What ``Worker.run`` sets up in the main thread for a worker: its signal handlers (restored afterwards)."""
+    import signal
+
+    saved = {}
+
+    def install(worker):
+        worker._problem = lambda task: _Spinning()
+        worker._signals = True
+        for signum in (signal.SIGALRM, signal.SIGVTALRM):
+            saved[signum] = signal.signal(signum, worker._interrupt)
+
+    yield install
+    signal.setitimer(signal.ITIMER_REAL, 0.0)
+    signal.setitimer(signal.ITIMER_VIRTUAL, 0.0)
+    for signum, previous in saved.items():
+        signal.signal(signum, previous)
+
+
+def test_a_task_past_its_cpu_budget_is_stopped_with_an_error(interrupts):
+    worker = Worker(None, Keys("t"), "w0", task_cpu_seconds=0.05)
+    interrupts(worker)
+    result = worker.evaluate(_task(0, False)[0])
+    assert result.status == "error" and result.error.startswith("TaskCPUBudget: the task used more than 0.05 s")
+    assert worker.evaluated == 1 and not worker._running
+
+
+def test_a_task_running_when_the_worker_is_stopped_is_handed_back(interrupts):
+    import signal
+
+    worker = Worker(None, Keys("t"), "w0")  # no CPU budget: only the stop ends the episode
+    interrupts(worker)
+    signal.setitimer(signal.ITIMER_REAL, 0.2)  # what the stop watcher sets DRAIN_S after SIGTERM
+    result = worker.evaluate(_task(0, False)[0])
+    later = worker.evaluate(_task(1, False)[0])  # drained: handed back without running
+    assert result.status == "released" and later.status == "released" and worker._drained.is_set()
+    assert worker.evaluated == 0  # nothing was evaluated, nothing counts for its speed
