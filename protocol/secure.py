@@ -8,8 +8,13 @@ password from the router's dictionary) and then allows each role only what it ne
   token under ``alive/worker/``, watch the coordinators' tokens and receive replies. It can neither serve leases nor
   announce itself as a coordinator, so valid worker credentials do not make an impostor.
 
+The router authenticates roles; which *worker* sent a request is the business of the cluster key
+(:mod:`protocol.auth`): every worker gets its own credential, so that a compromised worker is one identity the
+coordinator stops trusting, not every worker of the role. :func:`write_configs` writes the key and the credentials
+too (``workers=[...]``).
+
 Write the files with :func:`write_configs` (or copy the dictionaries into your own JSON5 files) and start the
-processes with ``--zenoh-config FILE``.
+processes with ``--zenoh-config FILE`` (and ``--cluster-key`` / ``--credential``).
 """
 from __future__ import annotations
 
@@ -92,8 +97,9 @@ def client_config(connect, ca, certificate, private_key, user, password):
     }
 
 
-def write_configs(folder, endpoint, certs, passwords):
-    """Write ``router.json5``, ``coordinator.json5``, ``worker.json5`` and ``users.txt`` into ``folder``.
+def write_configs(folder, endpoint, certs, passwords, workers=()):
+    """Write ``router.json5``, ``coordinator.json5``, ``worker.json5`` and ``users.txt`` into ``folder``; with
+    ``workers`` (identities), also a new ``cluster.key`` and ``credentials/<identity>.credential`` for each.
 
     Parameters
     ----------
@@ -107,11 +113,14 @@ def write_configs(folder, endpoint, certs, passwords):
         address clients connect to).
     passwords : dict
         ``{"coordinator": ..., "worker": ...}``.
+    workers : sequence of str, optional
+        Worker identities to issue credentials for.
 
     Returns
     -------
     dict
-        Paths of the written files by role (and ``"users"``).
+        Paths of the written files by role (and ``"users"``; with ``workers``: ``"cluster_key"`` and
+        ``"credentials"``, identity -> path).
     """
     os.makedirs(folder, exist_ok=True)
     users = os.path.join(folder, "users.txt")
@@ -133,4 +142,17 @@ def write_configs(folder, endpoint, certs, passwords):
         with os.fdopen(fd, "w") as f:
             json.dump(cfg, f, indent=2)
         files[name] = path
+    if workers:
+        from .auth import Credential, write_cluster_key
+
+        files["cluster_key"] = os.path.join(folder, "cluster.key")
+        key = write_cluster_key(files["cluster_key"])
+        os.makedirs(os.path.join(folder, "credentials"), mode=0o700, exist_ok=True)
+        files["credentials"] = {}
+        for identity in workers:
+            path = os.path.join(folder, "credentials", f"{identity}.credential")
+            fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+            with os.fdopen(fd, "w") as f:
+                f.write(Credential.issue(key, identity).text() + "\n")
+            files["credentials"][identity] = path
     return files

@@ -49,7 +49,8 @@ def cluster(tmp_path_factory):
     folder = str(tmp_path_factory.mktemp("secure"))
     certs = _certificates(folder)
     endpoint = f"tls/127.0.0.1:{free_port()}"
-    files = write_configs(os.path.join(folder, "cfg"), endpoint, certs, {"coordinator": "c-pw", "worker": "w-pw"})
+    files = write_configs(os.path.join(folder, "cfg"), endpoint, certs, {"coordinator": "c-pw", "worker": "w-pw"},
+                          workers=["secure-w0"])
     router = _start(["-m", "coordinator.router", "--zenoh-config", files["router"]], stdout=subprocess.PIPE)
     line = []
     reader = threading.Thread(target=lambda: line.append(router.stdout.readline()), daemon=True)
@@ -80,14 +81,20 @@ def _variant(cluster, name, **changes):
 
 def test_experiment_through_the_secured_router(cluster, tmp_path):
     files = cluster["files"]
-    worker = _start(["-m", "worker", "--zenoh-config", files["worker"], "--id", "secure-w0"])
+    # the router authenticates the roles, the cluster key the worker's identity
+    worker = _start(["-m", "worker", "--zenoh-config", files["worker"], "--credential",
+                     files["credentials"]["secure-w0"]])
     try:
         res = subprocess.run([sys.executable, "-m", "coordinator", "coordinator", "--zenoh-config",
-                              files["coordinator"], "--problem", "viapoint", "--space", "joint", "--runs", "1",
+                              files["coordinator"], "--cluster-key", files["cluster_key"],
+                              "--problem", "viapoint", "--space", "joint", "--runs", "1",
                               "--episodes", "42", "--no-progress", "--no-recording", "--out", str(tmp_path / "o")],
                              cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=600)
         assert res.returncode == 0, res.stderr
         assert (tmp_path / "o" / "episodes.parquet").exists()
+        import pyarrow.parquet as pq
+
+        assert set(pq.read_table(tmp_path / "o" / "episodes.parquet")["worker"].to_pylist()) == {"secure-w0"}
     finally:
         worker.terminate()
         worker.wait(30)
