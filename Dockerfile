@@ -3,7 +3,7 @@ FROM python:3.11-slim
 
 ENV PYTHONUNBUFFERED=1 \
     OPENBLAS_NUM_THREADS=1 \
-    NUMBA_CACHE_DIR=/tmp/numba-cache
+    NUMBA_CACHE_DIR=/opt/numba-cache
 
 WORKDIR /opt/approxik
 # the exact versions of the lock file first (a layer that stays cached while only the code changes)
@@ -16,15 +16,16 @@ COPY approxik ./approxik
 COPY protocol ./protocol
 COPY coordinator ./coordinator
 COPY worker ./worker
-COPY docker/run-as-owner /usr/local/bin/run-as-owner
+COPY docker/run-as-owner docker/own-numba-cache /usr/local/bin/
 # install from the wheel, then check (and compile the numba kernels once, so containers start fast) from outside the
 # source tree, which is removed: the image runs what the wheel installed
 RUN pip install --no-cache-dir --no-deps . \
     && cd / && rm -rf /opt/approxik \
     && python -c "import approxik, approxik.problems, coordinator.cli, worker.main; [approxik.make_problem('viapoint', s).evaluate([0.0] * (350 if s == 'joint' else 300)) for s in approxik.SPACES]" \
     && approxik --help > /dev/null && approxik-worker --help > /dev/null \
-    # containers may run as any user (compose maps the host's): the kernel cache stays usable
-    && chmod -R a+rwX /tmp/numba-cache
+    # the compiled kernels: root's, read-only; each user of a container works on its own copy (own-numba-cache)
+    && chmod -R u=rwX,go=rX /opt/numba-cache
 
 WORKDIR /work
+ENTRYPOINT ["own-numba-cache"]
 CMD ["approxik", "--help"]

@@ -10,8 +10,8 @@ very request. So:
 
 * identities cannot be made up: a name in a message is a label, the identity is the credential's;
 * a worker follows only coordinators that hold the cluster key (an impostor's replies do not open);
-* a sealed request is taken once (the coordinator remembers its nonce for :attr:`Keyring.window_s`, and refuses
-  requests whose clock is further off than that).
+* a sealed request is taken once (the coordinator remembers its nonce while its clock is within
+  :attr:`Keyring.window_s` of the coordinator's, and refuses requests whose clock is further off than that).
 
 Files: :func:`write_cluster_key` writes a key file (64 hex digits, mode 0600), :func:`read_cluster_key` reads one;
 a credential travels as the text ``identity:hexkey`` (:meth:`Credential.text`, :func:`read_credential`), e.g. in
@@ -25,6 +25,7 @@ import os
 import secrets
 import struct
 import time as _time
+from collections import deque
 from dataclasses import dataclass
 
 from .messages import NONCE_BYTES, MalformedMessage, ProtocolError, Sealed, _check_worker_name, decode, encode
@@ -171,14 +172,15 @@ class Keyring:
         remembered this long, so a request is taken once.
     """
 
-    def __init__(self, cluster_key, window_s=300.0):
+    def __init__(self, cluster_key, window_s=120.0):
         if len(cluster_key) != KEY_BYTES:
             raise ValueError(f"Expected a cluster key of {KEY_BYTES} bytes, got {len(cluster_key)}")
         self.cluster_key = bytes(cluster_key)
         self.window_s = float(window_s)
         self._keys = {}  # identity -> its key (derived once)
-        self._seen = {}  # nonce -> time it expires
-        self._prune_at = 0.0
+        # the nonces of requests that could still be taken (their clock within the window), oldest first
+        self._seen = set()
+        self._expiry = deque()  # (time its request stops being acceptable, nonce), in arrival order
 
     def __repr__(self):
         return "Keyring(...)"
@@ -211,12 +213,13 @@ class Keyring:
         if abs(now - sealed.time) > self.window_s:
             raise AuthenticationError(f"a request of {sealed.identity!r} whose clock is {now - sealed.time:+.0f} s "
                                       f"off this coordinator's (at most {self.window_s:g} s; is the clock synced?)")
-        if now >= self._prune_at:
-            self._seen = {n: t for n, t in self._seen.items() if t > now}
-            self._prune_at = now + 10.0
-        if self._seen.get(sealed.nonce, 0.0) > now:
+        expiry = self._expiry
+        while expiry and expiry[0][0] < now:  # (arrival order is nearly clock order: a few linger a little longer)
+            self._seen.discard(expiry.popleft()[1])
+        if sealed.nonce in self._seen:
             raise AuthenticationError(f"a replayed request of {sealed.identity!r}")
-        self._seen[sealed.nonce] = now + 2 * self.window_s
+        self._seen.add(sealed.nonce)
+        expiry.append((sealed.time + self.window_s, sealed.nonce))
         return sealed.identity, sealed.body
 
     def seal_reply(self, identity, nonce, message, now=None):

@@ -7,6 +7,7 @@ process (no lie kept, no healthy episode failed) and that the attack was met the
 import signal
 import threading
 
+import attack_cluster as attacks
 import numpy as np
 import pytest
 from conftest import client_session, start_worker, wait_for
@@ -14,50 +15,14 @@ from test_service import Served, rewards_in_process, table
 
 import protocol
 from coordinator.experiment import ExperimentConfig
+from coordinator.scheduler import Scheduler
 from coordinator.server import Server
 from protocol import Keys
-from protocol.auth import Credential, Keyring, new_cluster_key, open_reply, seal_request
+from protocol.auth import Credential, Keyring, new_cluster_key
 
 pytestmark = pytest.mark.slow
 
-
-def _ask(session, key, credential, message):
-    """A sealed query: the reply's message if one opens for ``credential`` (else None)."""
-    data, nonce = seal_request(credential, message)
-    for reply in session.get(key, payload=data, timeout=5.0):
-        if reply.ok is not None:
-            try:
-                return protocol.decode(open_reply(credential, nonce, reply.ok.payload.to_bytes()))
-            except protocol.ProtocolError:
-                continue
-    return None
-
-
-def _hostile(endpoint, keys, credential, stop, answer, seen):
-    """A client with a valid credential that takes leases under a new name each time and answers with
-    ``answer(lease, step, session)`` (results to send, or None); ``seen`` collects the tasks it got.
-    """
-    with client_session(endpoint) as s:
-        step = 0
-        while not stop.is_set():
-            step += 1
-            alive = f"hostile-token-{step}"
-            token = s.liveliness().declare_token(keys.worker_alive(alive))
-            msg = _ask(s, keys.lease, credential, protocol.WorkRequest(f"name-{step}", 8, 0.001, alive))
-            if isinstance(msg, protocol.Lease):
-                seen.extend(msg.tasks)
-                results = answer(msg, step, s)
-                if results is not None:
-                    batch = protocol.ResultBatch(f"other-name-{step}", msg.lease_id, results, msg.token)
-                    _ask(s, keys.results, credential, batch)
-            else:
-                stop.wait(0.05)
-            token.undeclare()  # a new token (and a new name) for every lease
-
-
-def _result(task, status, reward, name):
-    return protocol.Result(task.experiment, task.space, task.run, task.generation, task.index, task.attempt,
-                           status, reward, "boom" if status == "error" else "", name, 0.001)
+EPISODES = 63
 
 
 def _cluster():
@@ -65,49 +30,42 @@ def _cluster():
     return Keyring(key), {name: Credential.issue(key, name) for name in ("honest", "hostile")}
 
 
-def _run_with_hostile(tmp_path, router, processes, namespace, answer, episodes=63, verify=0.0, max_attempts=3):
-    cfg = ExperimentConfig(problem="viapoint", spaces=["joint"], runs=1, episodes=episodes,
-                           max_attempts=max_attempts)
-    expected = rewards_in_process(cfg, tmp_path / "local")
-    keyring, creds = _cluster()
-    keys = Keys(namespace)
-    served = Served(cfg, tmp_path / "dist", router, namespace, keyring=keyring, verify=verify)
-    served.wait_serving(router)
-    stop, seen = threading.Event(), []
-    hostile = threading.Thread(target=_hostile, args=(router, keys, creds["hostile"], stop, answer, seen),
-                               daemon=True)
-    hostile.start()
-    assert wait_for(lambda: len(seen) > 0, timeout=120)  # it took work before any honest worker was there
-    start_worker(router, namespace, "honest", processes, credential=creds["honest"])
-    try:
-        data = served.wait()
-    finally:
-        stop.set()
-        hostile.join(30)
-    assert data["status"] == "done" and not data["failed_episodes"]
-    assert table(tmp_path / "dist")["reward"] == expected["reward"]
-    return served, data
+
+@pytest.fixture(scope="module")
+def expected(tmp_path_factory):
+    return attacks.expected_rewards(tmp_path_factory.mktemp("expected"), EPISODES)
 
 
-def test_a_liar_under_a_new_name_every_lease_keeps_no_lie(tmp_path, router, processes):
-    # --verify 1.0: every result of the liar's identity is checked by another identity, whatever names it uses
-    def lie(lease, step, session):
-        return [_result(t, "ok", -0.001, f"label-{step}") for t in lease.tasks]
-
-    served, data = _run_with_hostile(tmp_path, router, processes, "atk1", lie, verify=1.0)
-    assert served.coord.untrusted == {"hostile"} and data["counters"]["mismatches"] >= 1
-    assert set(table(tmp_path / "dist")["worker"]) <= {"honest", "coordinator"}
+def _attack(name, tmp_path, expected):
+    got = attacks.run_attack(name, tmp_path / "out", expected, keyed=True, episodes=EPISODES)
+    assert got["status"] == "done" and got["episodes"] == EPISODES, got
+    assert got["kept"] == 0 and got["failed"] == 0, got  # no lie kept, no healthy episode failed
+    return got
 
 
-def test_errors_and_token_churn_of_one_identity_fail_no_episode(tmp_path, router, processes):
-    # --max-attempts 1: the attacker answers every other lease with errors and drops its token holding the others
-    def fail(lease, step, session):
-        if step % 2:
-            return [_result(t, "error", 0.0, "x") for t in lease.tasks]
-        return None  # the token goes (and with it, for the coordinator, the lease's holder)
+@pytest.mark.parametrize("name", ["liar, a new name every lease, --verify 1.0",
+                                  "liar replaying the verification draws, --verify 0.1"])
+def test_a_liar_keeps_no_lie(tmp_path, expected, name):
+    got = _attack(name, tmp_path, expected)
+    if "1.0" in name:  # every answer of its identity is checked by another identity, whatever names it uses
+        assert got["lies"] > 0 and got["untrusted"] == {"compromised"} and got["counters"]["mismatches"] >= 1
 
-    served, data = _run_with_hostile(tmp_path, router, processes, "atk2", fail, max_attempts=1)
-    assert data["counters"]["retries"] >= 1 and data["counters"]["failed"] == 0
+
+@pytest.mark.parametrize("name", ["errors for every task, --max-attempts 1",
+                                  "token dropped holding every lease, --max-attempts 1"])
+def test_one_identity_fails_no_episode(tmp_path, expected, name):
+    got = _attack(name, tmp_path, expected)
+    assert got["counters"]["lost_leases" if "token" in name else "retries"] >= 1  # the attack was met
+
+
+def test_a_hoarder_holds_small_leases_and_stalls_nothing(tmp_path, expected):
+    got = _attack("hoarder claiming 1 ns per task", tmp_path, expected)
+    assert 0 < got["largest"] <= Scheduler.UNMEASURED_TASKS
+
+
+def test_ghost_tokens_stall_no_second_opinion(tmp_path, expected):
+    got = _attack("50 ghost tokens, --verify 1.0, one worker", tmp_path, expected)
+    assert got["counters"]["verified"] == EPISODES  # each checked, by the coordinator: nobody else was there
 
 
 def test_a_fake_coordinator_before_during_and_after_the_real_one_is_ignored(tmp_path, router, processes):

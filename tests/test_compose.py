@@ -133,6 +133,24 @@ def _restarts(container):
                               text=True, check=True).stdout.strip() or 0)
 
 
+#: Run in a worker container: whether the worker process's numba cache is its user's alone (and the image's copy
+#: writable by root alone).
+_OWN_CACHE = """
+import os, stat
+pid = next(p for p in os.listdir('/proc') if p.isdigit() and b'approxik-worker' in open(f'/proc/{p}/cmdline', 'rb').read())
+env = dict(kv.split('=', 1) for kv in open(f'/proc/{pid}/environ').read().split('\\0') if '=' in kv)
+cache, uid = env['NUMBA_CACHE_DIR'], os.stat(f'/proc/{pid}').st_uid
+st = os.stat(cache)
+assert st.st_uid == uid and stat.S_IMODE(st.st_mode) & 0o077 == 0, (cache, st)
+assert any(name.endswith('.nbi') for _, _, files in os.walk(cache) for name in files), 'no compiled kernels'
+for root, dirs, files in os.walk('/opt/numba-cache'):
+    for name in dirs + files:
+        mode = os.stat(os.path.join(root, name)).st_mode
+        assert not mode & (stat.S_IWGRP | stat.S_IWOTH), (root, name)
+print('own cache')
+"""
+
+
 def test_a_killed_worker_is_restarted_and_changes_nothing(docker, tmp_path):
     compose = docker["compose"]
     project = docker["project"] + "-kill"
@@ -148,6 +166,10 @@ def test_a_killed_worker_is_restarted_and_changes_nothing(docker, tmp_path):
 
         assert wait_for(lambda: journal.exists() and len(read_journal(str(journal))[0]) >= 4, timeout=600)
         victim = _container_ids(project, "worker")[0]
+        # its kernel cache is its own (numba unpickles it): a copy of the image's, writable by nobody else
+        check = subprocess.run(["docker", "exec", victim, "python", "-c", _OWN_CACHE], capture_output=True, text=True,
+                               timeout=60)
+        assert check.stdout.strip() == "own cache", (check.stdout, check.stderr)
         # the worker process dies (as on an OOM kill): the container exits non-zero and its policy restarts it
         # (`docker kill` would not do: Docker never restarts a container it was told to stop)
         subprocess.run(["docker", "exec", victim, "python", "-c",
