@@ -233,6 +233,11 @@ def _path(key):
     return "/".join(map(str, key))
 
 
+def _session(request):
+    """The last chunk of the liveliness token a lease request names (its sender's session)."""
+    return request.alive or request.worker
+
+
 class Core:
     """A job's coordination as a state machine: :meth:`handle` an event at ``now``, get the instructions.
 
@@ -308,8 +313,8 @@ class Core:
         self.scheduler.trusted = frozenset({IN_PROCESS, COORDINATOR})
         self.live_workers = set()
         self._tokens = OrderedDict()  # last chunks of the declared worker tokens (as an ordered set)
-        self._chunk_of = OrderedDict()  # identity -> the chunk of the token its requests name
-        self._owner = {}  # chunk -> the identity that named it first
+        self._chunk_of = OrderedDict()  # identity -> the chunk of the token its latest requests name
+        self._owner = OrderedDict()  # chunk -> the identity that named it first (also its earlier sessions')
         self._asked = {}  # identity -> when it last asked for work
         self.untrusted = set()
         self.best = {key: (max(st.history) if st.history else -np.inf) for key, st in job.runs.items()}
@@ -409,7 +414,7 @@ class Core:
         # who asks is the request's identity; it is alive while the token its request names is declared (a name
         # alone, or a token no request named, is no worker that second opinions could wait for)
         who = event.identity or event.request.worker
-        self._register(who, event.request.alive or event.request.worker, now)
+        self._register(who, _session(event.request), now)
         self._held.append((now, event.query, event.request, who))
 
     def _register(self, who, chunk, now):
@@ -420,20 +425,19 @@ class Core:
             return
         if self._owner.get(chunk, who) != who:
             return  # another identity named this token first: it stays that identity's
-        old = self._chunk_of.pop(who, None)
-        if old is not None:
-            self._owner.pop(old, None)
+        # (an earlier session's token stays the identity's: its disappearance takes back that session's leases)
+        if self._chunk_of.pop(who, None) is not None:
             self.live_workers.discard(who)
         self._chunk_of[who] = chunk
         self._owner[chunk] = who
         if chunk in self._tokens:
             self.live_workers.add(who)
-        while len(self._chunk_of) > self.MAX_TOKENS:  # forget the oldest identity that is not alive
-            stale = next((i for i in self._chunk_of if i not in self.live_workers), None)
-            if stale is None:
-                break
-            self._owner.pop(self._chunk_of.pop(stale), None)
-            self._asked.pop(stale, None)
+        while len(self._owner) > self.MAX_TOKENS:  # forget the oldest session
+            old, identity = self._owner.popitem(last=False)
+            if self._chunk_of.get(identity) == old:
+                del self._chunk_of[identity]
+                self._asked.pop(identity, None)
+                self.live_workers.discard(identity)
 
     def _others(self, who, now):
         """Trusted identities other than ``who`` that can take work now (alive, and asking or holding a lease)."""
@@ -450,7 +454,7 @@ class Core:
             if self.scheduler.queued and not self.scheduler.eligible(who) and not self._others(who, now):
                 self._verify_here(who, now)  # nobody else can give the second opinion, or try what failed on it
             granted = None if self.done else self.scheduler.lease(who, req.max_tasks, req.seconds_per_task,
-                                                                  max(1, len(self.live_workers)), now)
+                                                                  max(1, len(self.live_workers)), now, _session(req))
             if granted is not None:
                 self._emit(ReplyLease(query, Lease(*granted)))
             elif now - arrived >= self.hold_s or self.done:
@@ -492,17 +496,22 @@ class Core:
             self.live_workers.add(owner)
 
     def _on_gone(self, event, now):
-        self._tokens.pop(event.worker, None)
-        worker = self._owner.get(event.worker)
+        chunk = event.worker
+        self._tokens.pop(chunk, None)
+        worker = self._owner.get(chunk)
         if worker is None:
             return  # a token no request named: nothing was leased for it
-        self.live_workers.discard(worker)
+        if self._chunk_of.get(worker) == chunk:
+            self.live_workers.discard(worker)
+        else:  # an earlier session of the identity: forget it once its leases are taken back
+            del self._owner[chunk]
         # its waiting requests died with it: a lease granted to one would be lost (and, for a task it would have
         # evaluated alone, charged to that task when the lease expires)
-        for _, query, _, _ in [h for h in self._held if h[3] == worker]:
+        gone = [h for h in self._held if h[3] == worker and _session(h[2]) == chunk]
+        for _, query, _, _ in gone:
             self._emit(ReplyWait(query, Wait(0.0)))
-        self._held = [h for h in self._held if h[3] != worker]
-        lost = self.scheduler.worker_gone(worker, now, infrastructure=now < self._blameless_until)
+        self._held = [h for h in self._held if h not in gone]
+        lost = self.scheduler.worker_gone(worker, now, infrastructure=now < self._blameless_until, session=chunk)
         if lost:
             log.warning("worker %s disappeared; %d leased tasks re-queued", worker, len(lost))
         self._lost(lost)

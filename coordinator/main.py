@@ -82,10 +82,18 @@ def run(args, parser):
         coord.abandon()
         return fail(parser, exc)
     endpoint = (session_endpoints(args) or ["ROUTER"])[0]
+    if keyring is None and not _loopback(endpoint):
+        say(f"{parser.prog}: serving without a cluster key: whoever reaches {endpoint} can pose as any number of "
+            "workers (see 'Trust' in the README; --cluster-key)", sys.stderr)
     hint = f"start them with: approxik-worker --connect {endpoint} --namespace {keys.namespace}"
     if keyring is not None:
         hint += f" --credential FILE (approxik credential --cluster-key {key_file} NAME > FILE)"
     return serve_and_finish(parser, coord, lambda: _serve_session(coord, session, keys, parser.prog, hint, keyring))
+
+
+def _loopback(endpoint):
+    host = endpoint.split("/", 1)[-1].rsplit(":", 1)[0].strip("[]")
+    return host in ("127.0.0.1", "localhost", "::1")
 
 
 def _serve_session(coord, session, keys, prog, hint, keyring=None):

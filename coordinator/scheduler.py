@@ -95,6 +95,7 @@ class LeaseRecord:
     expected_end: float = 0.0
     lost_keys: frozenset = frozenset()
     size: int = 0
+    session: str | None = None  # the holder's session (its liveliness token), when it named one
 
 
 @dataclass(slots=True)
@@ -349,13 +350,14 @@ class Scheduler:
         return min(seconds_per_task, self.lease_timeout)  # inf: as slow as a lease allows
 
     # -- leases -------------------------------------------------------------------------------------------------
-    def lease(self, worker, max_tasks, seconds_per_task, n_workers, now):
+    def lease(self, worker, max_tasks, seconds_per_task, n_workers, now, session=None):
         """Lease tasks to ``worker``; returns (lease_id, deadline_s, tasks, token) or None when there is nothing
         for it now.
 
         In this order: one suspect (only to a worker holding no lease; a worker holding an isolated lease gets
         nothing else until it answers), ordinary queued tasks, copies of a straggler's tasks. Every task's
-        ``attempt`` is set to its hand-out count (1 for the first).
+        ``attempt`` is set to its hand-out count (1 for the first). ``session`` names the holder's session (see
+        :meth:`worker_gone`).
         """
         held = self._by_worker.get(worker, {})
         measured = self._measured.get(worker)
@@ -372,17 +374,17 @@ class Scheduler:
             if not held:
                 key = self._pick_suspect(worker, now)
                 if key is not None:
-                    return self._grant(worker, [key], LeaseKind.ISOLATED, seconds_per_task, now)
+                    return self._grant(worker, [key], LeaseKind.ISOLATED, seconds_per_task, now, session=session)
             elif self._experienced(worker) and self._pick_suspect(worker, now, take=False) is not None:
                 return None  # an experienced worker finishes what it holds, then takes the suspect alone
         if self._queue and self.eligible(worker):
             keys = self._take_queued(worker, self.batch_for(max_tasks, seconds_per_task, n_workers))
             if keys:
-                return self._grant(worker, keys, LeaseKind.NORMAL, seconds_per_task, now)
+                return self._grant(worker, keys, LeaseKind.NORMAL, seconds_per_task, now, session=session)
         if self.speculate and not self._queue and not held:  # only an idle worker: not while it prefetches
             if now - self._speculated_at.get(worker, -math.inf) >= self.SPECULATE_EVERY_S:
                 self._remember(self._speculated_at, worker, now)
-                return self._speculate(worker, max_tasks, seconds_per_task, now)
+                return self._speculate(worker, max_tasks, seconds_per_task, now, session)
         return None
 
     def _experienced(self, worker):
@@ -419,7 +421,7 @@ class Scheduler:
         """When ``worker`` should be done with the leases it holds, by its reported speed (monotonic seconds)."""
         return max([now] + [self._leases[lid].expected_end for lid in self._by_worker.get(worker, ())])
 
-    def _grant(self, worker, keys, kind, seconds_per_task, now, count=True):
+    def _grant(self, worker, keys, kind, seconds_per_task, now, count=True, session=None):
         lease_id = self._next_lease
         self._next_lease += 1
         tasks = []
@@ -435,11 +437,11 @@ class Scheduler:
         token = new_token()
         self._leases[lease_id] = LeaseRecord(lease_id, worker, dict.fromkeys(keys), now + self.lease_timeout, token,
                                              kind, now, start + len(keys) * self._speed(seconds_per_task),
-                                             size=len(keys))
+                                             size=len(keys), session=session)
         self._by_worker.setdefault(worker, {})[lease_id] = None
         return lease_id, self.lease_timeout, tasks, token
 
-    def _speculate(self, worker, max_tasks, seconds_per_task, now):
+    def _speculate(self, worker, max_tasks, seconds_per_task, now, session=None):
         """A lease of copies of the last tasks of another worker's lease that this worker would finish first."""
         speed = self._speed(seconds_per_task)
         if speed <= 0:
@@ -464,7 +466,8 @@ class Scheduler:
             if keys:
                 keys.reverse()
                 self.speculated += len(keys)
-                return self._grant(worker, keys, LeaseKind.SPECULATIVE, seconds_per_task, now, count=False)
+                return self._grant(worker, keys, LeaseKind.SPECULATIVE, seconds_per_task, now, count=False,
+                                   session=session)
         return None
 
     # -- results ------------------------------------------------------------------------------------------------
@@ -692,15 +695,18 @@ class Scheduler:
             self._enqueue_front(cleared, False, now)
         return outcomes
 
-    def worker_gone(self, worker, now, infrastructure=False):
-        """The worker's liveliness token disappeared at ``now``: take its leases back at once.
+    def worker_gone(self, worker, now, infrastructure=False, session=None):
+        """The worker's liveliness token disappeared at ``now``: take its leases back at once (given a
+        ``session``, only the leases granted to that session: another session of the same identity, e.g. the
+        worker restarted, keeps its own).
 
         A death while it held an isolated lease charges that task, its other tasks become suspects, unless other
         workers died within :attr:`DEATH_WINDOW_S` before (then those deaths and this one charge and isolate
         nothing: an infrastructure event), which does not hold for a worker that took its suspect after them.
         """
         self._prune(now)
-        lids = list(self._by_worker.get(worker, ()))
+        lids = [lid for lid in self._by_worker.get(worker, ())
+                if session is None or self._leases[lid].session in (None, session)]
         alone = [self._leases[lid].issued for lid in lids if self._leases[lid].kind == LeaseKind.ISOLATED]
         # another death shortly before is the same event, unless this worker took a suspect alone after it (a poison
         # that goes on killing)

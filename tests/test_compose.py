@@ -137,7 +137,10 @@ def _restarts(container):
 #: writable by root alone).
 _OWN_CACHE = """
 import os, stat
-pid = next(p for p in os.listdir('/proc') if p.isdigit() and b'approxik-worker' in open(f'/proc/{p}/cmdline', 'rb').read())
+def cmdline(p):
+    return open(f'/proc/{p}/cmdline', 'rb').read()
+# the worker, not the init process that started it (its command line names the worker too)
+pid = next(p for p in os.listdir('/proc') if p.isdigit() and p != '1' and b'approxik-worker' in cmdline(p))
 env = dict(kv.split('=', 1) for kv in open(f'/proc/{pid}/environ').read().split('\\0') if '=' in kv)
 cache, uid = env['NUMBA_CACHE_DIR'], os.stat(f'/proc/{pid}').st_uid
 st = os.stat(cache)
