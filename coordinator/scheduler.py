@@ -41,7 +41,9 @@ up to the separate cap ``max_losses``.
 When the queue is empty, an idle worker (holding no lease) that asks for work gets copies of the last tasks of
 another worker's lease that is overdue (more than twice its predicted time and more than
 :attr:`Scheduler.OVERDUE_S` past its predicted end) or that it would finish well before that holder's predicted
-end (a *speculative* lease): the first result wins, the other is a duplicate, and the results do not change.
+end (a *speculative* lease): the first result wins, the other is a duplicate, and the results do not change. An
+idle worker whose speed is still unknown takes one copy at a time, and only of an overdue lease whose holder claimed
+a speed (a hoarder that claims to be fast and never answers).
 """
 from __future__ import annotations
 
@@ -444,18 +446,17 @@ class Scheduler:
     def _speculate(self, worker, max_tasks, seconds_per_task, now, session=None):
         """A lease of copies of the last tasks of another worker's lease that this worker would finish first."""
         speed = self._speed(seconds_per_task)
-        if speed <= 0:
-            return None  # a worker of unknown speed may be slower than the holder
         start = self._busy_until(worker, now)
-        n_max = max(1, min(int(max_tasks), int(min(self.target_lease_seconds / speed, 1 << 20))))
+        # a worker of unknown speed may be slower than the holder: it takes one copy of an overdue lease
+        n_max = 1 if speed <= 0 else max(1, min(int(max_tasks), int(min(self.target_lease_seconds / speed, 1 << 20))))
         for rec in self._leases.values():
             if rec.worker == worker or rec.kind != LeaseKind.NORMAL:
                 continue
             n = min(len(rec.keys), n_max)
             overdue = now > rec.expected_end + max(self.OVERDUE_S, rec.expected_end - rec.issued)
-            sooner = start + 2.0 * n * speed + self.SPECULATE_SLACK_S < rec.expected_end
-            if not (overdue or sooner):
-                continue
+            sooner = speed > 0 and start + 2.0 * n * speed + self.SPECULATE_SLACK_S < rec.expected_end
+            if not (overdue or sooner) or (speed <= 0 and rec.expected_end <= rec.issued):
+                continue  # (an unknown worker copies only from a holder that promised a time and broke it)
             keys = []
             for k in reversed(rec.keys):  # the holder reaches its last tasks last
                 st = self._tasks[k]
