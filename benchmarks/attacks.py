@@ -9,8 +9,11 @@ lease (``--max-attempts 1``: any charge fails a healthy episode), a hoarder clai
 answers, 50 liveliness tokens of no worker (``--verify 1.0`` with one honest worker), a fake coordinator token before
 the coordinator starts.
 
-The table: scenario, cluster key, lies delivered, lies kept, healthy episodes failed, the coordinator's outcome,
-wall time (coordinator start to end) and its ratio to the clean run of the same mode.
+The table: scenario, cluster key, lies delivered, rewards changed (episodes whose recorded reward differs from the
+in-process run's: a lie kept, or an episode of a search that a kept lie or a failed episode sent elsewhere),
+healthy episodes failed, the coordinator's outcome (distrusted identities, episodes it evaluated itself, result
+batches the workers sent an impostor, the hoarder's largest lease), wall time (coordinator start to end) and its
+ratio to the clean run of the same mode.
 
 Run: ``python -m benchmarks.attacks [--only SUBSTRING ...] [--no-unkeyed]``.
 """
@@ -49,6 +52,8 @@ def main(argv=None):
                 outcome = got["status"]
                 if got.get("untrusted"):
                     outcome += f", distrusted {len(got['untrusted'])}"
+                if got.get("counters", {}).get("evaluated_here"):
+                    outcome += f", {got['counters']['evaluated_here']} evaluated by the coordinator"
                 if got.get("impostor_taken"):
                     outcome += f", {got['impostor_taken']} batches for the impostor"
                 if name.startswith("hoarder") and got.get("largest"):
@@ -56,8 +61,8 @@ def main(argv=None):
                 rows.append([name, "yes" if keyed else "no", got["lies"], got["kept"], got["failed"], outcome,
                              f"{got['wall']:.1f}", f"{got['wall'] / clean[keyed]:.2f}" if keyed in clean else ""])
                 print(f"{name} ({'keyed' if keyed else 'no key'}): {got['wall']:.1f} s", file=sys.stderr, flush=True)
-    print_table(["scenario", "cluster key", "lies delivered", "lies kept", "healthy failed", "outcome", "wall s",
-                 "vs clean"], rows)
+    print_table(["scenario", "cluster key", "lies delivered", "rewards changed", "healthy failed", "outcome",
+                 "wall s", "vs clean"], rows)
 
 
 if __name__ == "__main__":

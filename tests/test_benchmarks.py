@@ -18,7 +18,7 @@ def _benchmark(name, *args, timeout=900, cwd=ROOT):
 
 
 @pytest.mark.parametrize("name", ["ik", "ik_fidelity", "rollout", "pouring_sigma", "service", "faults", "multihost",
-                                  "api", "robots"])
+                                  "api", "robots", "attacks"])
 def test_every_benchmark_runs_quick_and_prints_its_tables(name):
     done = _benchmark(name, "--quick")
     assert done.returncode == 0, done.stderr[-3000:]
