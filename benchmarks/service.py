@@ -17,10 +17,11 @@ instant, deterministic reward instead of a rollout: ``-|w|^2 / n``) answer every
 are the coordinator's limit. Tables: the strategy pool alone (CMA-ES of every run in 0..N engine processes, fed
 rewards directly: what sharding gives when nothing else needs the cores); 0..N engine processes with a fixed
 number of synthetic workers, and where the CPU goes per episode; 1..100
-synthetic workers with the default engines; 1 and 2 real workers on ``cartesian-approx`` (viapoint) with the
+synthetic workers with the default engines; 1 and 2 real workers on ``cartesian-approx`` and on ``joint``
+(viapoint), and on ``joint`` again with a cluster key (every message sealed, as ``approxik run`` does), with the
 workers' messaging share (CPU time outside rollouts / CPU time). ``--json`` prints the figures as JSON instead
 (``{"capacity": {"<engines>": episodes_per_s}, "scaling": {"<workers>": episodes_per_s}, "engine_tier": {...},
-"real": {...}}``).
+"real": {...}, "real_joint": {...}, "real_joint_keyed": {...}}``).
 """
 import argparse
 import json
@@ -44,6 +45,7 @@ from coordinator.launcher import free_port, start_router
 from coordinator.service import Coordinator
 from coordinator.strategies import default_engines
 from protocol import Keys
+from protocol.auth import Keyring, new_cluster_key
 from protocol.session import zenoh_config
 from worker.main import Worker
 
@@ -55,7 +57,7 @@ def cpu_seconds(pid):
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def timed_serve(cfg, session, namespace, pids=(), engines=0, engine_cpu=None):
+def timed_serve(cfg, session, namespace, pids=(), engines=0, engine_cpu=None, keyring=None):
     """Episodes per second and the CPU seconds of this process and of ``pids`` during the serve loop (with
     ``engine_cpu`` a list: the engine processes' CPU seconds are appended to it)."""
     with tempfile.TemporaryDirectory() as out:
@@ -66,7 +68,7 @@ def timed_serve(cfg, session, namespace, pids=(), engines=0, engine_cpu=None):
         engines_before = [cpu_seconds(p) for p in engine_pids]
         c0 = time.process_time()
         t0 = time.perf_counter()
-        status = coord.serve(session, Keys(namespace))
+        status = coord.serve(session, Keys(namespace), keyring=keyring)
         dt = time.perf_counter() - t0
         own = time.process_time() - c0
         others = [cpu_seconds(p) - b for p, b in zip(pids, before)]
@@ -225,22 +227,28 @@ def engine_tier(max_engines, runs, generations=60, repeats=3):
     return out
 
 
-def real_workers(args, session, endpoint, env, space, engines):
-    """1 vs 2 real workers on viapoint in ``space``: {"1": {"episodes_per_s", "messaging_share"}, "2": {...}}."""
+def real_workers(args, session, endpoint, env, space, engines, keyring=None):
+    """1 vs 2 real workers on viapoint in ``space``: {"1": {"episodes_per_s", "messaging_share"}, "2": {...}}; with
+    a ``keyring``, workers with credentials of its cluster key (every message sealed).
+    """
     real = ExperimentConfig(problem="viapoint", spaces=[space], runs=args.real_runs, episodes=args.real_episodes)
     warm_real = ExperimentConfig(problem="viapoint", spaces=[space], runs=2, episodes=42)
     out = {}
     for n in (1, 2):
         ns = f"cap-real-{space}-{n}"
+        if keyring is not None:
+            ns += "-keyed"
         workers = [subprocess.Popen([sys.executable, "-m", "worker", "--connect", endpoint, "--namespace", ns,
-                                     "--id", f"r{i}", "--log-level", "INFO"], env=env,
+                                     "--id", f"r{i}", "--log-level", "INFO"],
+                                    env=env if keyring is None else
+                                    dict(env, APPROXIK_CREDENTIAL=keyring.credential(f"r{i}").text()),
                                     stderr=subprocess.PIPE, text=True) for i in range(n)]
         try:
-            timed_serve(warm_real, session, ns, engines=engines)
+            timed_serve(warm_real, session, ns, engines=engines, keyring=keyring)
             with tempfile.TemporaryDirectory() as folder:
                 coord = Coordinator(real, folder, progress=False, engines=engines)
                 t0 = time.perf_counter()
-                status = coord.serve(session, Keys(ns))
+                status = coord.serve(session, Keys(ns), keyring=keyring)
                 dt = time.perf_counter() - t0
                 coord.finish(status)
             out[str(n)] = {"episodes_per_s": real.runs * real.episodes / dt}
@@ -306,6 +314,9 @@ def capacity(args):
             # 1 vs 2 real workers, cartesian-approx and joint, in the same run
             for space, key in (("cartesian-approx", "real"), ("joint", "real_joint")):
                 out[key] = real_workers(args, session, endpoint, env, space, engines)
+            # and joint again with a cluster key (what approxik run does): the cost of sealing every message
+            out["real_joint_keyed"] = real_workers(args, session, endpoint, env, "joint", engines,
+                                                   Keyring(new_cluster_key()))
     finally:
         router.terminate()
         router.wait(10)
@@ -346,7 +357,8 @@ def print_capacity(out):
     print_table(["synthetic workers", "episodes / s", "vs 1 worker"],
                 [[n, f"{v:.0f}", f"{v / first:.2f} x"] for n, v in scal.items()],
                 title=f"Scaling with synthetic workers ({out['setup']['default_engines']} engine(s))")
-    for key, space in (("real", "cartesian-approx"), ("real_joint", "joint")):
+    for key, space in (("real", "cartesian-approx"), ("real_joint", "joint"),
+                       ("real_joint_keyed", "joint, cluster key")):
         rows = out.get(key)
         if rows:
             print_table([f"real workers ({space})", "episodes / s", "vs 1 worker", "worker messaging share"],
