@@ -213,6 +213,7 @@ class Scheduler:
         self._delivered = {}  # worker -> results accepted from its leases (bounded like the retired leases)
         self._speculated_at = {}  # worker -> when it last looked for a straggler's tasks
         self._measured = {}  # worker -> seconds per task measured from its leases' answers (moving average)
+        self._answered = {}  # worker -> when its last lease was answered in full
         # lease ids start at a random point of their 63-bit range, so that results for the leases of another
         # coordinator (the one before a resume) are told apart from forged ones: they name ids never issued here
         self._first_lease = self._next_lease = 1 + secrets.randbelow(2**40) * 2**20
@@ -366,8 +367,9 @@ class Scheduler:
         if measured is None:
             if self.batch_size is None and worker not in self.trusted:  # (a fixed --batch is the operator's)
                 max_tasks = min(max_tasks, self.UNMEASURED_TASKS)
-        else:  # a worker gets no larger share than twice its measured speed allows, whatever it claims
-            seconds_per_task = max(self._speed(seconds_per_task), 0.5 * measured)
+        else:  # a worker gets no larger share than 4x its measured speed allows, whatever it claims (measured
+            # from the answers, a time that includes the messages: only a claim far off the answers counts)
+            seconds_per_task = max(self._speed(seconds_per_task), 0.25 * measured)
         if any(self._leases[lid].kind == LeaseKind.ISOLATED for lid in held):
             return None  # its death must name one task
         if len(held) >= self.MAX_LEASES_PER_WORKER:
@@ -554,9 +556,12 @@ class Scheduler:
             return Outcome(key, OutcomeStatus.REJECTED, result, attempts=st.handouts)
         if ok:
             if now is not None and len(rec.keys) == 1 and key in rec.keys and rec.size:
-                per_task = max(0.0, now - rec.issued) / rec.size
+                # the lease's time from when its holder could start it: not before it finished the one before
+                start = max(rec.issued, self._answered.get(rec.worker, -math.inf))
+                per_task = max(0.0, now - start) / rec.size
                 m = self._measured.get(rec.worker)
                 self._remember(self._measured, rec.worker, per_task if m is None else 0.7 * m + 0.3 * per_task)
+                self._remember(self._answered, rec.worker, now)
             leased = bool(st.leases)
             self._release(key)
             # a late answer from a lost lease is still the first result: the task leaves the queue
