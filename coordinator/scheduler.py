@@ -556,9 +556,12 @@ class Scheduler:
             return Outcome(key, OutcomeStatus.REJECTED, result, attempts=st.handouts)
         if ok:
             if now is not None and len(rec.keys) == 1 and key in rec.keys and rec.size:
-                # the lease's time from when its holder could start it: not before it finished the one before
+                # the lease's time from when its holder could start it: not before it finished the one before;
+                # an answer within OVERDUE_S says nothing against the claim (messages take that long when the
+                # coordinator is busy), a later one measures the holder's pace
                 start = max(rec.issued, self._answered.get(rec.worker, -math.inf))
-                per_task = max(0.0, now - start) / rec.size
+                elapsed = max(0.0, now - start)
+                per_task = elapsed / rec.size if elapsed > self.OVERDUE_S else 0.0
                 m = self._measured.get(rec.worker)
                 self._remember(self._measured, rec.worker, per_task if m is None else 0.7 * m + 0.3 * per_task)
                 self._remember(self._answered, rec.worker, now)

@@ -458,13 +458,19 @@ def test_a_hoarder_claiming_any_speed_gets_small_leases_until_its_answers_are_me
     assert len(held) == Scheduler.MAX_LEASES_PER_WORKER
     assert max(len(g.lease.tasks) for g in held) <= Scheduler.UNMEASURED_TASKS
     assert core.scheduler.queued >= 200 - Scheduler.MAX_LEASES_PER_WORKER * Scheduler.UNMEASURED_TASKS
-    # a worker measured at 10 ms per task gets no more than 4x that speed allows, whatever it claims
+    # a worker that answers at 1 s per task gets no more than 4x that speed allows, whatever it claims
     core.handle(WorkerAppeared("w"), 1.0)
-    (first,) = _leased(core.handle(LeaseRequested("w0", protocol.WorkRequest("w", 4096, 0.01)), 1.0))
-    _answer(core, first.lease, "w", 1.0 + 0.01 * len(first.lease.tasks))
-    assert core.scheduler.measured_speed("w") == pytest.approx(0.01)
-    (second,) = _leased(core.handle(LeaseRequested("w1", protocol.WorkRequest("w", 4096, 1e-9)), 2.0))
-    assert len(second.lease.tasks) <= int(Scheduler().target_lease_seconds / (0.25 * 0.01)) + 1
+    (first,) = _leased(core.handle(LeaseRequested("w0", protocol.WorkRequest("w", 4096, 0.1)), 1.0))
+    _answer(core, first.lease, "w", 1.0 + 1.0 * len(first.lease.tasks))
+    assert core.scheduler.measured_speed("w") == pytest.approx(1.0)
+    (second,) = _leased(core.handle(LeaseRequested("w1", protocol.WorkRequest("w", 4096, 1e-9)), 9.0))
+    assert len(second.lease.tasks) == 1  # 0.3 s of work at 0.25 s per task
+    now = 9.0
+    # an answer within a second says nothing against a claim (the messages may take that long): the claim counts
+    core.handle(WorkerAppeared("fast"), now)
+    (quick,) = _leased(core.handle(LeaseRequested("f0", protocol.WorkRequest("fast", 4096, 1e-3)), now))
+    _answer(core, quick.lease, "fast", now + 0.5)
+    assert core.scheduler.measured_speed("fast") == 0.0
 
 
 def test_only_the_holder_can_hand_a_task_back_and_that_charges_nothing():
