@@ -252,7 +252,8 @@ class Core:
         bit-deterministic). On a mismatch the coordinator evaluates the episode itself (an :class:`Evaluate`); a
         worker that delivered a wrong reward is no longer trusted: its results of the current generations are
         dropped and evaluated again, its leases are taken back and its later results rejected. Which episodes are
-        checked follows from ``verify_secret`` (:meth:`checked`).
+        checked follows from ``verify_secret`` (:meth:`checked`); the first :attr:`PROBATION` results of every
+        identity are all checked.
     trajectories : bool
         Tasks ask for the trajectory of their episode (for a recording).
     hold_s : float
@@ -293,6 +294,8 @@ class Core:
     ACTIVE_S = 30.0
     #: Most liveliness tokens and worker identities remembered (the oldest that hold nothing go first).
     MAX_TOKENS = 100_000
+    #: With ``verify``, the first results of every identity all get a second opinion.
+    PROBATION = 20
 
     def __init__(self, job, scheduler=None, verify=0.0, trajectories=False, hold_s=1.0, poll_s=0.05,
                  namespace="", verify_secret=None):
@@ -316,6 +319,7 @@ class Core:
         self._chunk_of = OrderedDict()  # identity -> the chunk of the token its latest requests name
         self._owner = OrderedDict()  # chunk -> the identity that named it first (also its earlier sessions')
         self._asked = {}  # identity -> when it last asked for work
+        self._results_of = {}  # identity -> its accepted first results (for the probation of verify)
         self.untrusted = set()
         self.best = {key: (max(st.history) if st.history else -np.inf) for key, st in job.runs.items()}
         self.episodes_done = job.episodes_done()
@@ -600,7 +604,8 @@ class Core:
             if outcome.key in self._second:
                 first, task = self._second.pop(outcome.key)
                 self._settle(outcome.key, first, task, r)
-            elif self.verify and r.worker not in (IN_PROCESS, COORDINATOR) and self.checked(outcome.key):
+            elif self.verify and r.worker not in (IN_PROCESS, COORDINATOR) and (self._on_probation(r.worker)
+                                                                              or self.checked(outcome.key)):
                 self._second[outcome.key] = (r, outcome.task)
                 self._queue([outcome.task], exclude={r.worker}, front=True)  # a second opinion, elsewhere
             else:
@@ -675,6 +680,17 @@ class Core:
         tasks = [t for t in self.job.unrecord_by(worker) if not self.scheduler.has(t.key)]
         self.episodes_done -= len(tasks)
         self._queue(tasks, front=True)
+
+    def _on_probation(self, worker):
+        """Whether ``worker``'s result is among its first :attr:`PROBATION` (each checked, whatever the share):
+        trust is earned, so a liar is caught before any of its answers counts, and a new name for every lease buys
+        nothing but checks.
+        """
+        n = self._results_of.get(worker, 0)
+        self._results_of[worker] = n + 1
+        if len(self._results_of) > self.MAX_TOKENS:
+            self._results_of.pop(next(iter(self._results_of)))
+        return n < self.PROBATION
 
     def checked(self, key):
         """Whether the episode ``key`` gets a second opinion at the current ``verify`` share: HMAC-SHA256 of the
