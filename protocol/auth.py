@@ -180,7 +180,7 @@ class Keyring:
         self._keys = {}  # identity -> its key (derived once)
         # the nonces of requests that could still be taken (their clock within the window), oldest first
         self._seen = set()
-        self._expiry = deque()  # (time its request stops being acceptable, nonce), in arrival order
+        self._expiry: deque = deque()  # (time its request stops being acceptable, nonce), in arrival order
 
     def __repr__(self):
         return "Keyring(...)"

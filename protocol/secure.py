@@ -130,7 +130,7 @@ def write_configs(folder, endpoint, certs, passwords, workers=()):
     proto, address = endpoint.split("/", 1)
     host, port = address.rsplit(":", 1)
     listen = endpoint if host in ("127.0.0.1", "localhost") else f"{proto}/0.0.0.0:{port}"
-    files = {"users": users}
+    files: dict = {"users": users}  # role -> path, and "credentials": identity -> path
     cert, key = certs["router"]
     configs = {"router": router_config([listen], certs["ca"], cert, key, users)}
     for role in ROLES:
@@ -148,11 +148,12 @@ def write_configs(folder, endpoint, certs, passwords, workers=()):
         files["cluster_key"] = os.path.join(folder, "cluster.key")
         key = write_cluster_key(files["cluster_key"])
         os.makedirs(os.path.join(folder, "credentials"), mode=0o700, exist_ok=True)
-        files["credentials"] = {}
+        credentials = {}
         for identity in workers:
             path = os.path.join(folder, "credentials", f"{identity}.credential")
             fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
             with os.fdopen(fd, "w") as f:
                 f.write(Credential.issue(key, identity).text() + "\n")
-            files["credentials"][identity] = path
+            credentials[identity] = path
+        files["credentials"] = credentials
     return files
