@@ -457,8 +457,11 @@ class Core:
                 continue
             if self.scheduler.queued and not self.scheduler.eligible(who) and not self._others(who, now):
                 self._verify_here(who, now)  # nobody else can give the second opinion, or try what failed on it
+            # (the share of the queue counts every token: one that has not asked yet is most likely a worker
+            # that is about to; a flood of tokens cannot shrink a lease below min_lease_seconds of work)
+            n_workers = max(1, len(self.live_workers), len(self._tokens))
             granted = None if self.done else self.scheduler.lease(who, req.max_tasks, req.seconds_per_task,
-                                                                  max(1, len(self.live_workers)), now, _session(req))
+                                                                  n_workers, now, _session(req))
             if granted is not None:
                 self._emit(ReplyLease(query, Lease(*granted)))
             elif now - arrived >= self.hold_s or self.done:
