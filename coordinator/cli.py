@@ -206,7 +206,7 @@ def run_main(args, parser):
 
 def credential_main(args, parser):
     """``approxik credential``: a cluster key and worker credentials."""
-    from protocol.auth import Credential, read_cluster_key, write_cluster_key
+    from protocol.auth import Credential, read_cluster_key, write_cluster_key, write_credential
 
     try:
         if args.new:
@@ -227,11 +227,7 @@ def credential_main(args, parser):
             print(c.text())
             continue
         path = os.path.join(args.out, f"{c.identity}.credential")
-        tmp = f"{path}.tmp-{os.getpid()}"
-        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_NOFOLLOW, 0o600)
-        with os.fdopen(fd, "w") as f:
-            f.write(c.text() + "\n")
-        os.replace(tmp, path)
+        write_credential(path, c)
         print(f"wrote {path}", file=sys.stderr)
     return ExitCode.OK
 

@@ -31,7 +31,8 @@ from dataclasses import dataclass
 from .messages import NONCE_BYTES, MalformedMessage, ProtocolError, Sealed, _check_worker_name, decode, encode
 
 __all__ = ["AuthenticationError", "Credential", "Keyring", "hello_proof", "new_cluster_key", "open_reply",
-           "read_cluster_key", "read_credential", "seal_request", "write_cluster_key"]
+           "read_cluster_key", "read_credential", "seal_request", "write_cluster_key", "write_credential",
+           "write_private"]
 
 KEY_BYTES = 32
 
@@ -114,6 +115,20 @@ class Credential:
     def text(self):
         """``identity:hexkey``."""
         return f"{self.identity}:{self.key.hex()}"
+
+
+def write_private(path, text):
+    """Write ``text`` to ``path`` readable by its owner only (0600), atomically, never through a symlink."""
+    tmp = f"{path}.tmp-{os.getpid()}"
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | getattr(os, "O_NOFOLLOW", 0), 0o600)
+    with os.fdopen(fd, "w") as f:
+        f.write(text)
+    os.replace(tmp, path)
+
+
+def write_credential(path, credential):
+    """Write ``credential`` to the file ``path`` (its text, mode 0600; see :func:`read_credential`)."""
+    write_private(path, credential.text() + "\n")
 
 
 def read_credential(path):

@@ -21,6 +21,8 @@ from __future__ import annotations
 import json
 import os
 
+from .auth import Credential, write_cluster_key, write_credential, write_private
+
 __all__ = ["ROLES", "access_control", "client_config", "router_config", "write_configs"]
 
 #: The two client roles and what the router allows them (see the module docstring).
@@ -124,9 +126,7 @@ def write_configs(folder, endpoint, certs, passwords, workers=()):
     """
     os.makedirs(folder, exist_ok=True)
     users = os.path.join(folder, "users.txt")
-    fd = os.open(users, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-    with os.fdopen(fd, "w") as f:
-        f.write("".join(f"{role}:{passwords[role]}\n" for role in ROLES))
+    write_private(users, "".join(f"{role}:{passwords[role]}\n" for role in ROLES))
     proto, address = endpoint.split("/", 1)
     host, port = address.rsplit(":", 1)
     listen = endpoint if host in ("127.0.0.1", "localhost") else f"{proto}/0.0.0.0:{port}"
@@ -138,22 +138,16 @@ def write_configs(folder, endpoint, certs, passwords, workers=()):
         configs[role] = client_config([endpoint], certs["ca"], cert, key, role, passwords[role])
     for name, cfg in configs.items():
         path = os.path.join(folder, f"{name}.json5")
-        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)  # they name keys and passwords
-        with os.fdopen(fd, "w") as f:
-            json.dump(cfg, f, indent=2)
+        write_private(path, json.dumps(cfg, indent=2))  # they name keys and passwords
         files[name] = path
     if workers:
-        from .auth import Credential, write_cluster_key
-
         files["cluster_key"] = os.path.join(folder, "cluster.key")
         key = write_cluster_key(files["cluster_key"])
         os.makedirs(os.path.join(folder, "credentials"), mode=0o700, exist_ok=True)
         credentials = {}
         for identity in workers:
             path = os.path.join(folder, "credentials", f"{identity}.credential")
-            fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-            with os.fdopen(fd, "w") as f:
-                f.write(Credential.issue(key, identity).text() + "\n")
+            write_credential(path, Credential.issue(key, identity))
             credentials[identity] = path
         files["credentials"] = credentials
     return files

@@ -27,6 +27,7 @@ from coordinator.service import Coordinator  # noqa: E402
 from protocol import Keys  # noqa: E402
 from protocol.auth import Keyring, new_cluster_key, open_reply, seal_request  # noqa: E402
 from protocol.session import zenoh_config  # noqa: E402
+from tests import fault_cluster as faults  # noqa: E402
 
 #: name -> (hostile behaviour, --verify, --max-attempts, honest workers)
 SCENARIOS = {
@@ -51,15 +52,11 @@ def config(max_attempts=1, episodes=EPISODES):
 
 def expected_rewards(folder, episodes=EPISODES):
     """The rewards of the scenarios' experiment evaluated in this process, by episode."""
-    coord = Coordinator(config(episodes=episodes), str(folder), progress=False)
-    coord.finish(coord.run_in_process())
-    return _rewards(folder)
+    return _by_episode(faults.expected_rewards(config(episodes=episodes), folder))
 
 
-def _rewards(folder):
-    import pyarrow.parquet as pq
-
-    t = pq.read_table(os.path.join(folder, "episodes.parquet")).to_pydict()
+def _by_episode(t):
+    """An episodes table (dict of columns) as {(space, run, generation, candidate): (reward, status)}."""
     return {(s, r, g, c): (w, st) for s, r, g, c, w, st in zip(t["space"], t["run"], t["generation"],
                                                                t["candidate"], t["reward"], t["status"])}
 
@@ -249,7 +246,7 @@ def run_attack(name, folder, expected, keyed=True, timeout=600.0, episodes=EPISO
         if impostor is not None:
             impostor.close()
         stop([router])
-    got = _rewards(folder)
+    got = _by_episode(faults.results(str(folder))[0])
     kept = sum(1 for k, (w, st) in got.items() if st == "ok" and k in expected and w != expected[k][0])
     failed = sum(1 for _, st in got.values() if st != "ok")
     return {"status": summary["status"], "wall": wall, "lies": hostile.lies if hostile else 0, "kept": kept,

@@ -108,3 +108,24 @@ def test_the_hello_proof_binds_key_nonce_and_session():
     assert proof == hello_proof(key, b"n" * 16, "zid1")
     assert proof not in (hello_proof(key, b"m" * 16, "zid1"), hello_proof(key, b"n" * 16, "zid2"),
                          hello_proof(new_cluster_key(), b"n" * 16, "zid1"))
+
+
+def test_the_credential_command_issues_and_refuses_what_it_should(tmp_path, capsys):
+    from coordinator.cli import main
+
+    key = tmp_path / "cluster.key"
+    assert main(["credential", "--cluster-key", str(key), "--new", "w1", "--out", str(tmp_path / "creds")]) == 0
+    cred = read_credential(tmp_path / "creds" / "w1.credential")
+    assert cred == Credential.issue(read_cluster_key(key), "w1")
+    assert stat.S_IMODE(os.stat(tmp_path / "creds" / "w1.credential").st_mode) == 0o600
+    capsys.readouterr()
+    assert main(["credential", "--cluster-key", str(key), "w2"]) == 0  # printed
+    assert Credential.parse(capsys.readouterr().out) == Credential.issue(read_cluster_key(key), "w2")
+    # a new key never overwrites one; identities must be key chunks; the key file must be one
+    assert main(["credential", "--cluster-key", str(key), "--new"]) == 2
+    assert "exists: a new cluster key goes to a new file" in capsys.readouterr().err
+    assert main(["credential", "--cluster-key", str(key), "a/b"]) == 2
+    assert "worker name" in capsys.readouterr().err
+    (tmp_path / "bad.key").write_text("zz\n")
+    assert main(["credential", "--cluster-key", str(tmp_path / "bad.key"), "w3"]) == 2
+    assert "expected 64 hex digits" in capsys.readouterr().err
