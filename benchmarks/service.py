@@ -332,15 +332,16 @@ def print_capacity(out):
                 + [[k, f"{v:.0f} us"] for k, v in out["costs"]["protocol_us"].items()],
                 title="CMA-ES tell + ask of one generation of 21 (mean), and messages (median; one process)")
     tier = out["engine_tier"]
-    print_table(["engines (0: in this process)", "episodes / s", "vs 1 engine", "engines CPU us / episode",
+    base = "1" if "1" in tier else next(iter(tier))  # --max-engines 0 measures no engine process
+    print_table(["engines (0: in this process)", "episodes / s", f"vs {base} engine(s)", "engines CPU us / episode",
                  "driver CPU us / episode"],
-                [[e, f"{t['episodes_per_s']:.0f}", f"{t['episodes_per_s'] / tier['1']['episodes_per_s']:.2f} x",
+                [[e, f"{t['episodes_per_s']:.0f}", f"{t['episodes_per_s'] / tier[base]['episodes_per_s']:.2f} x",
                   f"{t['engines_cpu_us_per_episode']:.0f}", f"{t['driver_cpu_us_per_episode']:.0f}"]
                  for e, t in tier.items()],
                 title="Strategy pool alone (CMA-ES of all runs, no Zenoh, no workers)")
-    one = cap.get("1")
-    print_table(["engines (0: in the serve loop's process)", "episodes / s", "vs 1 engine"],
-                [[e, f"{v:.0f}", f"{v / one:.2f} x"] for e, v in cap.items()],
+    base = "1" if "1" in cap else next(iter(cap))
+    print_table(["engines (0: in the serve loop's process)", "episodes / s", f"vs {base} engine(s)"],
+                [[e, f"{v:.0f}", f"{v / cap[base]:.2f} x"] for e, v in cap.items()],
                 title=f"Coordinator capacity ({out['setup']['capacity_workers']} synthetic workers, "
                       f"{out['setup']['cores']} cores)")
     cpu = out.get("cpu_us_per_episode", {})
