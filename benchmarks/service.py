@@ -15,17 +15,19 @@ coordinator (CMA-ES ask/tell, scheduling, journal) and the router relative to th
 ``--capacity`` measures what router + coordinator can serve: synthetic workers (``approxik-worker``'s loop with an
 instant, deterministic reward instead of a rollout: ``-|w|^2 / n``) answer every task, so the episodes per second
 are the coordinator's limit. Tables: the strategy pool alone (CMA-ES of every run in 0..N engine processes, fed
-rewards directly: what sharding gives when nothing else needs the cores); 0..N engine processes with a fixed
-number of synthetic workers, and where the CPU goes per episode; 1..100
-synthetic workers with the default engines; 1 and 2 real workers on ``cartesian-approx`` and on ``joint``
-(viapoint), and on ``joint`` again with a cluster key (every message sealed, as ``approxik run`` does), with the
-workers' messaging share (CPU time outside rollouts / CPU time). ``--json`` prints the figures as JSON instead
+rewards directly: what sharding gives when nothing else needs the cores); 0..N engine processes with a fixed number
+of synthetic workers, and where the CPU goes per episode; 1..100 synthetic workers with the default engines; 2
+(``--serve-processes``) serve processes; 1 and 2 real workers on ``cartesian-approx`` and on ``joint`` (viapoint),
+and on ``joint`` again with a cluster key (every message sealed, as ``approxik run`` does), with the workers'
+messaging share (CPU time outside rollouts / CPU time).
+``--json`` prints the figures as JSON instead
 (``{"capacity": {"<engines>": episodes_per_s}, "scaling": {"<workers>": episodes_per_s}, "engine_tier": {...},
-"real": {...}, "real_joint": {...}, "real_joint_keyed": {...}}``).
+"serve_processes": {"<n>": {...}}, "real": {...}, "real_joint": {...}, "real_joint_keyed": {...}}``).
 """
 import argparse
 import json
 import os
+import resource
 import signal
 import subprocess
 import sys
@@ -57,20 +59,32 @@ def cpu_seconds(pid):
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def timed_serve(cfg, session, namespace, pids=(), engines=0, engine_cpu=None, keyring=None):
-    """Episodes per second and the CPU seconds of this process and of ``pids`` during the serve loop (with
-    ``engine_cpu`` a list: the engine processes' CPU seconds are appended to it)."""
+def timed_serve(cfg, session, namespace, pids=(), engines=0, engine_cpu=None, keyring=None, serve_processes=1,
+                config=None, steady=None):
+    """Episodes per second and the CPU seconds of this process (with its serve processes) and of ``pids`` during
+    the serve loop (with ``engine_cpu`` a list: the engine processes' CPU seconds are appended to it; with
+    ``serve_processes`` > 1 they open sessions with ``config``, and ``steady``, a list, gets the episodes per second
+    from when all of them were serving).
+    """
     with tempfile.TemporaryDirectory() as out:
-        coord = Coordinator(cfg, out, progress=False, engines=engines)
+        coord = Coordinator(cfg, out, progress=False, engines=engines, serve_processes=serve_processes)
         assert coord.experiment.engines == engines
         engine_pids = [proc.pid for proc in getattr(coord.experiment.pool, "_procs", [])]
         before = [cpu_seconds(p) for p in pids]
         engines_before = [cpu_seconds(p) for p in engine_pids]
         c0 = time.process_time()
+        k0 = resource.getrusage(resource.RUSAGE_CHILDREN)  # the serve processes, joined before serve() returns
         t0 = time.perf_counter()
-        status = coord.serve(session, Keys(namespace), keyring=keyring)
+        status = coord.serve(session, Keys(namespace), keyring=keyring, zenoh_config=config)
         dt = time.perf_counter() - t0
+        k1 = resource.getrusage(resource.RUSAGE_CHILDREN)
         own = time.process_time() - c0
+        if serve_processes > 1:
+            own += (k1.ru_utime - k0.ru_utime) + (k1.ru_stime - k0.ru_stime)
+            if steady is not None:
+                start = coord._shards.ready_at
+                end = time.monotonic()
+                steady.append(coord.experiment.total_episodes / (end - start) if start else float("nan"))
         others = [cpu_seconds(p) - b for p, b in zip(pids, before)]
         if engine_cpu is not None:
             engine_cpu.append(sum(cpu_seconds(p) - b for p, b in zip(engine_pids, engines_before)))
@@ -300,6 +314,27 @@ def capacity(args):
                     out["cpu_us_per_episode"][str(engines)] = cpu
                 finally:
                     stop_all(procs)
+            # the same with several serve processes (each with the CMA-ES of its runs, no engines)
+            out["serve_processes"] = {}
+            config = str(zenoh_config("client", [endpoint]))
+            for n in args.serve_processes:
+                ns = f"cap-s{n}"
+                procs = start_synthetic(endpoint, ns, args.capacity_workers, env)
+                try:
+                    timed_serve(warm, session, ns, serve_processes=n, config=config)
+                    trials = []
+                    for _ in range(args.repeats):
+                        steady = []
+                        rate, own, others = timed_serve(cfg, session, ns, [router.pid] + [p.pid for p in procs],
+                                                        serve_processes=n, config=config, steady=steady)
+                        trials.append({"episodes_per_s": rate, "episodes_per_s_serving": steady[0] if steady else rate,
+                                       "cpu_us_per_episode": {"serve": 1e6 * own / n_total,
+                                                              "router": 1e6 * others[0] / n_total,
+                                                              "synthetic workers": 1e6 * sum(others[1:]) / n_total}})
+                    trials.sort(key=lambda t: t["episodes_per_s"])
+                    out["serve_processes"][str(n)] = trials[len(trials) // 2]
+                finally:
+                    stop_all(procs)
             # 1..64 synthetic workers, the default engines
             engines = default_engines()
             for n in args.workers:
@@ -354,6 +389,15 @@ def print_capacity(out):
                      for e, c in cpu.items()],
                     title="CPU time per episode in the capacity runs (last column: the rate at which the "
                           "machine's cores would be busy)")
+    sp = out.get("serve_processes", {})
+    if sp:
+        parts = list(next(iter(sp.values()))["cpu_us_per_episode"])
+        print_table(["serve processes", "episodes / s", "episodes / s once serving"]
+                    + [f"{p} us / episode" for p in parts],
+                    [[n, f"{t['episodes_per_s']:.0f}", f"{t['episodes_per_s_serving']:.0f}"]
+                     + [f"{t['cpu_us_per_episode'][p]:.0f}" for p in parts] for n, t in sp.items()],
+                    title=f"Several serve processes ({out['setup']['capacity_workers']} synthetic workers; serve: "
+                          "the leader and its serve processes, each with the CMA-ES of its runs)")
     first = next(iter(scal.values()))
     print_table(["synthetic workers", "episodes / s", "vs 1 worker"],
                 [[n, f"{v:.0f}", f"{v / first:.2f} x"] for n, v in scal.items()],
@@ -386,6 +430,8 @@ def main():
                         help="--capacity: synthetic workers of the engines table (default: 8)")
     parser.add_argument("--workers", type=int, nargs="*", default=[1, 2, 4, 8, 16, 32, 64, 100],
                         help="--capacity: synthetic worker counts of the scaling table")
+    parser.add_argument("--serve-processes", type=int, nargs="*", default=[2],
+                        help="--capacity: serve-process counts measured with the engines table's workers (default: 2)")
     parser.add_argument("--repeats", type=int, default=3, help="--capacity: runs per figure (the median counts)")
     parser.add_argument("--real-runs", type=int, default=20)
     parser.add_argument("--real-episodes", type=int, default=210)

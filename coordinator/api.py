@@ -93,7 +93,8 @@ class Experiment:
         return self.out or os.path.join("out", self.problem)
 
     def run(self, workers: int | None = None, resume: bool | str = "auto", progress: bool = True,
-            record: bool = True, verify: float = 0.0, engines: int = 0, lease_timeout: float = 60.0) -> Results:
+            record: bool = True, verify: float = 0.0, engines: int = 0, lease_timeout: float = 60.0,
+            serve_processes: int = 1) -> Results:
         """Run the experiment to its end on this machine and return its :class:`Results`.
 
         Parameters
@@ -108,8 +109,9 @@ class Experiment:
             Show a progress bar (a widget in a notebook, where ipywidgets is installed).
         record : bool
             Write the Rerun recording ``recording.rrd``.
-        verify, engines, lease_timeout
-            As ``--verify``, ``--engines``, ``--lease-timeout``.
+        verify, engines, lease_timeout, serve_processes
+            As ``--verify``, ``--engines``, ``--lease-timeout``, ``--serve-processes`` (more than one: with
+            ``workers`` > 0 and without a recording).
 
         Returns
         -------
@@ -131,6 +133,8 @@ class Experiment:
         workers = (os.cpu_count() or 1) if workers is None else int(workers)
         if workers < 0:
             raise ValueError(f"Expected workers >= 0, got {workers}")
+        if serve_processes != 1 and workers == 0:
+            raise ValueError("serve_processes > 1 serves workers: give workers > 0 with it")
         if resume not in (True, False, "auto"):
             raise ValueError(f"Expected resume True, False or 'auto', got {resume!r}")
         cfg = self.config()
@@ -140,7 +144,8 @@ class Experiment:
         warm_up(spaces=cfg.spaces)  # compiled here once (a minute on a first run), then loaded by the workers
         coord = Coordinator(cfg, out, resume=resume, scheduler=Scheduler(max_attempts=cfg.max_attempts,
                                                                          lease_timeout=lease_timeout),
-                            progress=False, record=record, verify=verify, engines=engines)
+                            progress=False, record=record, verify=verify, engines=engines,
+                            serve_processes=serve_processes)
         if progress:
             from tqdm.auto import tqdm
 

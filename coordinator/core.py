@@ -257,7 +257,8 @@ class Core:
     trajectories : bool
         Tasks ask for the trajectory of their episode (for a recording).
     hold_s : float
-        A lease request that finds no work is held this long [s] (long poll), then answered with a wait.
+        A lease request that finds no work is held this long [s] (long poll), then answered with a wait (at once
+        when the request says ``at_once``).
     poll_s : float
         The translator's longest interval between two events [s] (it sends :class:`Tick` when nothing arrives).
     namespace : str
@@ -464,7 +465,7 @@ class Core:
                                                                   n_workers, now, _session(req))
             if granted is not None:
                 self._emit(ReplyLease(query, Lease(*granted)))
-            elif now - arrived >= self.hold_s or self.done:
+            elif req.at_once or now - arrived >= self.hold_s or self.done:
                 self._emit(ReplyWait(query, Wait(0.0)))
             else:
                 remaining.append((arrived, query, req, who))

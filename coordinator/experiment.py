@@ -246,6 +246,25 @@ class RunState:
         if self.generation + 1 >= self.n_generations:
             self.done = True
 
+    def book(self, rec, best_reward, best_weights, best_episode):
+        """Take a completed generation evaluated elsewhere (a serve process of its own: its journal ``rec`` and
+        the run's best so far after it).
+        """
+        expected = self.generation if self.X is not None else self.generation + 1  # (the open one, or the next)
+        if rec["generation"] != expected or len(rec["rewards"]) != self._size(rec["generation"]):
+            raise ValueError(f"Generation {rec['space']}/{rec['run']}/{rec['generation']} is not generation "
+                             f"{expected} of its run")
+        self.generation = rec["generation"]
+        self.rewards = list(rec["rewards"])
+        self.records = list(rec["info"])
+        self.history.extend(self.rewards)
+        self.best_reward = float(best_reward)
+        self.best_weights = None if best_weights is None else np.array(best_weights, dtype=np.float64)
+        self.best_episode = int(best_episode)
+        self.X = None
+        if self.generation + 1 >= self.n_generations:
+            self.done = True
+
     def replay(self, rec, best_row):
         """Re-apply a journal record of the current generation (resume); the pool has replayed the strategy."""
         if rec["generation"] != self.generation + 1 or len(rec["rewards"]) != self._size(rec["generation"]):
@@ -265,14 +284,24 @@ class ExperimentJob:
     config : ExperimentConfig
     engines : int, optional (default: 0)
         Processes the CMA-ES strategies are sharded over (0: this process); results do not depend on it.
+    runs : list of (str, int), optional
+        Only these (space, run) of the experiment (a serve process's share, see :mod:`coordinator.shards`);
+        default: all.
     """
 
-    def __init__(self, config, engines=0):
+    def __init__(self, config, engines=0, runs=None):
         self.config = config.validate()
         self.id = config.experiment_id
         self.problems = {s: approxik.make_problem(config.problem, s, **config.overrides) for s in config.spaces}
-        self.runs = {(s, r): RunState(self.id, config, s, r, self.problems[s])
-                     for s in config.spaces for r in range(config.runs)}
+        every = [(s, r) for s in config.spaces for r in range(config.runs)]
+        if runs is not None:
+            unknown = sorted(set(map(tuple, runs)) - set(every))
+            if unknown:
+                raise ValueError(f"Runs {unknown} are not runs of this experiment (spaces {config.spaces}, "
+                                 f"runs 0..{config.runs - 1})")
+            wanted = set(map(tuple, runs))
+            every = [k for k in every if k in wanted]
+        self.runs = {(s, r): RunState(self.id, config, s, r, self.problems[s]) for s, r in every}
         self.generation_records = []
         starts = {key: (self.problems[key[0]].initial_weights, self.problems[key[0]].initial_sigma)
                   for key in self.runs}

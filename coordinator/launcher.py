@@ -113,8 +113,9 @@ def run_embedded(coord, workers, log_level="WARNING"):
         # other process that reaches the loopback port can pose as a worker or as the coordinator
         keyring = Keyring(new_cluster_key())
         procs = start_workers(workers, endpoint, namespace, log_level, keyring)
-        with zenoh.open(zenoh_config("client", [endpoint])) as session:
-            return coord.serve(session, Keys(namespace), keyring=keyring)
+        config = zenoh_config("client", [endpoint])
+        with zenoh.open(config) as session:
+            return coord.serve(session, Keys(namespace), keyring=keyring, zenoh_config=str(config))
     finally:
         stop(procs)
         if router is not None:

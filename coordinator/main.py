@@ -16,7 +16,13 @@ from protocol.cli import (
     exit_codes_epilog,
     install_stop_handlers,
 )
-from protocol.session import SessionInterrupted, SessionRefused, open_session_waiting, session_endpoints
+from protocol.session import (
+    SessionInterrupted,
+    SessionRefused,
+    open_session_waiting,
+    session_endpoints,
+    zenoh_config,
+)
 
 from .options import (
     EXPERIMENT_EXIT_CODES,
@@ -88,7 +94,10 @@ def run(args, parser):
     hint = f"start them with: approxik-worker --connect {endpoint} --namespace {keys.namespace}"
     if keyring is not None:
         hint += f" --credential FILE (approxik credential --cluster-key {key_file} NAME > FILE)"
-    return serve_and_finish(parser, coord, lambda: _serve_session(coord, session, keys, parser.prog, hint, keyring))
+    # the configuration of the serve processes' sessions (--serve-processes), as this one's
+    config = str(zenoh_config("client", session_endpoints(args), args.zenoh_config))
+    return serve_and_finish(parser, coord, lambda: _serve_session(coord, session, keys, parser.prog, hint, keyring,
+                                                                  config))
 
 
 def _loopback(endpoint):
@@ -96,10 +105,10 @@ def _loopback(endpoint):
     return host in ("127.0.0.1", "localhost", "::1")
 
 
-def _serve_session(coord, session, keys, prog, hint, keyring=None):
+def _serve_session(coord, session, keys, prog, hint, keyring=None, config=None):
     with session:
         return coord.serve(session, keys, notice=lambda text: say(f"{prog}: {text} ({hint})", sys.stderr),
-                           keyring=keyring)
+                           keyring=keyring, zenoh_config=config)
 
 
 if __name__ == "__main__":

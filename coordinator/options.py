@@ -126,10 +126,17 @@ def add_experiment_arguments(parser, embedded=False):
                    help="tasks per lease (default: adaptive, about 0.3 s of work per lease)")
     engines = 0 if embedded else default_engines()
     default = ("0: the cores are the workers'" if embedded
-               else f"one per core beside the serve loop's and the router's, at most 4, here {engines}")
-    s.add_argument("--engines", type=int, default=engines,
+               else f"one per core beside the serve loop's and the router's, at most 4, here {engines}; 0 with "
+                    "--serve-processes")
+    s.add_argument("--engines", type=int, default=None,
                    help="processes the CMA-ES runs are sharded over, 0: in the coordinator's process; results do "
                         f"not depend on it (default: {default})")
+    s.add_argument("--serve-processes", type=int, default=1, metavar="N",
+                   help="processes that serve the namespace, each the leases and the CMA-ES of its share of the "
+                        "runs (for a coordinator machine with cores to spare: one serve loop handles about 10,000 "
+                        "episodes per second); results do not depend on it; no recording with more than one "
+                        "(default: 1)")
+    parser.set_defaults(_default_engines=engines)
     s.add_argument("--no-progress", action="store_true", help="no progress bar")
     r = parser.add_argument_group("recording")
     r.add_argument("--no-recording", action="store_true", help="do not write recording.rrd")
@@ -191,8 +198,18 @@ def experiment_config(args):
         raise ValueError(f"Expected --verify in [0, 1], got {args.verify}")
     if args.batch is not None and args.batch < 1:
         raise ValueError(f"Expected --batch >= 1, got {args.batch}")
+    if not 1 <= args.serve_processes <= 256:
+        raise ValueError(f"Expected --serve-processes in [1, 256], got {args.serve_processes}")
+    if args.engines is None:  # the serve processes run their runs' CMA-ES themselves
+        args.engines = 0 if args.serve_processes > 1 else args._default_engines
     if not 0 <= args.engines <= 256:
         raise ValueError(f"Expected --engines in [0, 256], got {args.engines}")
+    if args.engines and args.serve_processes > 1:
+        raise ValueError("--serve-processes runs the CMA-ES of each process's runs in that process: give no "
+                         "--engines with it")
+    if args.serve_processes > 1 and (args.viewer or args.viewer_url):
+        raise ValueError("a recording needs every episode in one process: --viewer and --viewer-url need "
+                         "--serve-processes 1")
     return cfg
 
 
@@ -203,8 +220,9 @@ def make_coordinator(args, cfg):
     resume = args.resume or (args.resume_if_present and os.path.exists(os.path.join(out, JOURNAL)))
     return Coordinator(cfg, out, resume=resume, scheduler=scheduler, progress=not args.no_progress,
                        repair_journal=args.repair_journal, verify=args.verify,
-                       engines=args.engines,
-                       record=not args.no_recording, viewer=args.viewer, viewer_url=args.viewer_url)
+                       engines=args.engines, serve_processes=args.serve_processes,
+                       record=not args.no_recording and args.serve_processes == 1, viewer=args.viewer,
+                       viewer_url=args.viewer_url)
 
 
 def finish(coord, status, out=sys.stdout):

@@ -81,15 +81,18 @@ class Server:
         self.engine = engine
         self.keyring = keyring
 
-    def serve(self, session, keys: Keys, stop, hold_s=1.0, poll_s=0.05, notice=None):
+    def serve(self, session, keys: Keys, stop, hold_s=1.0, poll_s=0.05, notice=None, group=None):
         """Serve leases and collect results over ``session`` until the job is done or ``stop`` (an Event) is set.
 
         ``notice(text)`` (if given) is told while no worker is alive in the namespace (every
-        :attr:`coordinator.core.Core.NOTICE_S` seconds). Returns "done" or "interrupted"; raises
-        :class:`NamespaceBusy` when another coordinator serves ``keys``.
+        :attr:`coordinator.core.Core.NOTICE_S` seconds). ``group``: the coordinator this session is one serve
+        process of (see :mod:`protocol.keys`; default: a coordinator of its own, named by its Zenoh id). Returns
+        "done" or "interrupted"; raises :class:`NamespaceBusy` when another coordinator serves ``keys``.
         """
         engine, core = self.engine, self.engine.core
-        others = self.live_coordinators(session, keys, self.keyring)
+        zid = str(session.zid())
+        group = zid if group is None else str(group)
+        others = self.live_coordinators(session, keys, self.keyring, group=group)
         if others:
             raise NamespaceBusy(f"another coordinator (Zenoh id {others[0]}) is serving namespace "
                                 f"{keys.namespace!r}; choose another --namespace or wait for it to end")
@@ -106,16 +109,15 @@ class Server:
                 log.exception("the coordinator's own evaluation of %s failed", task.key)
 
         engine.evaluate = lambda task: aside.submit(evaluate, task)
-        lease_q = session.declare_queryable(keys.lease, lambda q: inbox.put(("lease", q)))
-        result_q = session.declare_queryable(keys.results, lambda q: inbox.put(("results", q)))
+        lease_q = session.declare_queryable(keys.lease(zid), lambda q: inbox.put(("lease", q)))
+        result_q = session.declare_queryable(keys.results(zid), lambda q: inbox.put(("results", q)))
         alive_sub = session.liveliness().declare_subscriber(keys.workers_alive, lambda s: inbox.put(("alive", s)),
                                                             history=True)
-        zid = str(session.zid())
         hello_q = None
         if self.keyring is not None:
             key = self.keyring.cluster_key
             hello_q = session.declare_queryable(keys.hello, lambda q: self._hello(q, key, zid))
-        token = session.liveliness().declare_token(keys.coordinator_alive(zid))
+        token = session.liveliness().declare_token(keys.coordinator_alive(zid, group))
         engine.job.set_notify(lambda: inbox.put(("engine", None)))  # wake the loop when new tasks are ready
         try:
             with few_collections():  # the serve loop allocates a few short-lived objects per episode
@@ -165,19 +167,22 @@ class Server:
             Server._drop(query)
 
     @staticmethod
-    def live_coordinators(session, keys, keyring=None, timeout=2.0):
-        """Zenoh ids of the other coordinators alive in the namespace: those with a liveliness token, and, given a
-        ``keyring``, only those that prove they hold its cluster key (an impostor's token is named and ignored).
+    def live_coordinators(session, keys, keyring=None, timeout=2.0, group=None):
+        """Zenoh ids of the sessions of other coordinators alive in the namespace (not of ``group``, default: this
+        session's own): those with a liveliness token, and, given a ``keyring``, only those that prove they hold its
+        cluster key (an impostor's token is named and ignored).
         """
         own = str(session.zid())
+        group = own if group is None else str(group)
         found = []
         try:
             for reply in session.liveliness().get(keys.coordinators_alive, timeout=timeout):
                 if reply.ok is not None:
-                    found.append(str(reply.ok.key_expr).rsplit("/", 1)[-1])
+                    theirs, zid = Keys.coordinator_of(reply.ok.key_expr)
+                    if theirs != group and zid != own:
+                        found.append(zid)
         except Exception as exc:  # pragma: no cover - a session without a router answers nothing
             log.debug("liveliness query failed: %s", exc)
-        found = [z for z in found if z != own]
         if keyring is None or not found:
             return found
         import zenoh

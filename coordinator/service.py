@@ -51,10 +51,29 @@ class Coordinator:
     engines : int
         Processes the CMA-ES strategies are sharded over (0: this process; see :mod:`coordinator.strategies`).
         Results do not depend on it.
+    serve_processes : int
+        Processes that serve the namespace, each the leases of its share of the runs and their CMA-ES (see
+        :mod:`coordinator.shards`; 1: the serve loop of this process). Results do not depend on it. More than one
+        needs an experiment (not a sweep), no ``engines`` and no recording.
     """
 
     def __init__(self, config: ExperimentConfig, out_dir, resume=False, scheduler=None, progress=True,
-                 record=False, viewer=False, viewer_url=None, job=None, repair_journal=False, verify=0.0, engines=0):
+                 record=False, viewer=False, viewer_url=None, job=None, repair_journal=False, verify=0.0, engines=0,
+                 serve_processes=1):
+        if isinstance(serve_processes, bool) or not isinstance(serve_processes, int) or serve_processes < 1:
+            raise ValueError(f"Expected serve_processes >= 1, got {serve_processes!r}")
+        if serve_processes > 1:
+            if job is not None:
+                raise ValueError("serve_processes > 1 serves an experiment's runs from several processes; a sweep "
+                                 "is served by one")
+            if engines:
+                raise ValueError("serve_processes > 1 runs the CMA-ES of each process's runs in that process: give "
+                                 "no engines with it")
+            if record or viewer or viewer_url:
+                raise ValueError("a recording needs every episode's trajectory in one process: record with one "
+                                 "serve process")
+        self.serve_processes = serve_processes
+        self._shards = None
         self.config = config
         self.out_dir = out_dir
         self.experiment = job if job is not None else ExperimentJob(config, engines=engines)
@@ -144,11 +163,21 @@ class Coordinator:
         """Evaluate every task in this process (no Zenoh); returns "done" or "interrupted"."""
         return self.engine.run_in_process(self.stop_requested, self.handle_result)
 
-    def serve(self, session, keys, hold_s=1.0, poll_s=0.05, notice=None, keyring=None):
+    def serve(self, session, keys, hold_s=1.0, poll_s=0.05, notice=None, keyring=None, zenoh_config=None):
         """Serve the job to the workers of ``keys``' namespace over ``session`` (see :class:`Server`; ``notice``
         is told while no worker is there; with a ``keyring``, a :class:`protocol.auth.Keyring`, only to workers
-        with a credential of its cluster key).
+        with a credential of its cluster key). With several :attr:`serve_processes`, they open their sessions
+        with ``zenoh_config`` (a ``zenoh.Config`` or its JSON text), and ``session`` checks the namespace.
         """
+        if self.serve_processes > 1:
+            if zenoh_config is None:
+                raise ValueError("serve_processes > 1: give the Zenoh configuration the serve processes connect "
+                                 "with (zenoh_config)")
+            from .shards import ServeProcesses
+
+            self._shards = ServeProcesses(self, self.serve_processes)
+            return self._shards.serve(session, keys, self.stop_requested, zenoh_config, hold_s, poll_s, notice,
+                                      keyring)
         self.server.keyring = keyring
         return self.server.serve(session, keys, self.stop_requested, hold_s, poll_s, notice)
 
@@ -165,6 +194,9 @@ class Coordinator:
         return data
 
     def _counters(self):
+        if self._shards is not None:  # the serve processes' counters (this process served nothing)
+            mine = self.engine.core.summary_counters()
+            return {k: mine.get(k, 0) + v for k, v in self._shards.counters().items()} or mine
         return self.engine.core.summary_counters()
 
     def release(self):

@@ -14,9 +14,9 @@ values are derived from these declarations; no message has an encoder or decoder
 
 Flow (pull with leases)::
 
-    worker  --WorkRequest-->  coordinator        (a Zenoh get on keys.lease)
+    worker  --WorkRequest-->  coordinator        (a Zenoh get on keys.lease(session))
     worker  <--Lease / Wait--  coordinator        (the reply; a lease carries one or more Tasks)
-    worker  --ResultBatch-->  coordinator        (a get on keys.results)
+    worker  --ResultBatch-->  coordinator        (a get on keys.results(the lease's session))
     worker  <--Ack----------  coordinator
 
 Decoding raises a :class:`ProtocolError` subclass naming what is wrong; nothing is half-decoded. A message of
@@ -69,7 +69,7 @@ __all__ = [
     "new_token",
 ]
 
-PROTOCOL_VERSION = 4
+PROTOCOL_VERSION = 5
 
 #: Largest message accepted for decoding [bytes]; larger payloads are refused before they are parsed.
 MAX_MESSAGE_BYTES = 16 * 1024 * 1024
@@ -982,13 +982,16 @@ class Wait:
 @message(Kind.REQUEST)
 class WorkRequest:
     """A free worker asks for work. ``seconds_per_task`` is its recent average (0 when unknown); ``alive`` the last
-    chunk of its liveliness token (``""``: its name), by which the coordinator notices that it is gone.
+    chunk of its liveliness token (``""``: its name), by which the coordinator notices that it is gone;
+    ``at_once``: answer with a wait at once when there is no work, instead of holding the request until there is
+    (the worker has other coordinator sessions to ask).
     """
 
     worker: str = wire(WorkerName())
     max_tasks: int = wire(Count(MAX_TASKS, lo=1), default=64)
     seconds_per_task: float = wire(Number(0.0, 3600.0), default=0.0)
     alive: str = wire(WorkerName(optional=True), default="")
+    at_once: bool = wire(Flag(), default=False)
 
 
 @message(Kind.RESULT)

@@ -38,14 +38,14 @@ def access_control(root="approxik"):
         {"id": "coordinator-all", "permission": "allow", "flows": ["ingress", "egress"], "messages": _ALL,
          "key_exprs": [f"{root}/**"]},
         {"id": "worker-ask", "permission": "allow", "flows": ["ingress"], "messages": ["query"],
-         "key_exprs": [f"{root}/*/lease", f"{root}/*/results"]},
+         "key_exprs": [f"{root}/*/lease/*", f"{root}/*/results/*"]},
         {"id": "worker-hear", "permission": "allow", "flows": ["egress"], "messages": ["reply", "liveliness_token"],
          "key_exprs": [f"{root}/**"]},
         {"id": "worker-announce", "permission": "allow", "flows": ["ingress"], "messages": ["liveliness_token"],
          "key_exprs": [f"{root}/*/alive/worker/*"]},
         {"id": "worker-watch", "permission": "allow", "flows": ["ingress"],
          "messages": ["declare_liveliness_subscriber", "liveliness_query"],
-         "key_exprs": [f"{root}/*/alive/coordinator/*"]},
+         "key_exprs": [f"{root}/*/alive/coordinator/*/*"]},
     ]
     subjects = [{"id": role, "cert_common_names": [role], "usernames": [role]} for role in ROLES]
     policies = [{"rules": ["coordinator-all"], "subjects": ["coordinator"]},

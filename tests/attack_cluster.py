@@ -116,7 +116,7 @@ class Hostile:
                 name = f"name-{step}"
                 token = s.liveliness().declare_token(self.keys.worker_alive(name))
                 claim = 1e-9 if self.behaviour == "hoard" else 0.001
-                msg = self._ask(s, self.keys.lease, protocol.WorkRequest(name, 4096, claim, name))
+                msg = self._ask(s, self.keys.any_lease, protocol.WorkRequest(name, 4096, claim, name))
                 if not isinstance(msg, protocol.Lease):
                     token.undeclare()
                     self.stop.wait(0.05)
@@ -129,7 +129,7 @@ class Hostile:
                 results = self._answer(msg, name)
                 if results:
                     batch = protocol.ResultBatch(f"batch-{step}", msg.lease_id, results, msg.token)
-                    self._ask(s, self.keys.results, batch)
+                    self._ask(s, self.keys.any_results, batch)
                 token.undeclare()  # churn: gone holding the lease; the others: a new name for the next lease
             for t in held:
                 t.undeclare()
@@ -175,8 +175,8 @@ class _Impostor:
         self.session = zenoh.open(zenoh_config("client", [endpoint]))
         self.keys, self.asked, self.taken, self._leases = keys, 0, 0, set()
         self.entities = [self.session.liveliness().declare_token(keys.coordinator_alive(self.session.zid())),
-                         self.session.declare_queryable(keys.lease, self._on_lease),
-                         self.session.declare_queryable(keys.results, self._on_results)]
+                         self.session.declare_queryable(keys.lease(self.session.zid()), self._on_lease),
+                         self.session.declare_queryable(keys.results(self.session.zid()), self._on_results)]
 
     def _on_lease(self, q):
         self.asked += 1

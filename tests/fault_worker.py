@@ -57,9 +57,9 @@ def main(argv=None):
     count = acks = 0
     frozen = False
 
-    def counted_send(self, ns, lease, results):
+    def counted_send(self, ns, zid, lease, results):
         nonlocal acks
-        ok = send(self, ns, lease, results)
+        ok = send(self, ns, zid, lease, results)
         acks += bool(ok)
         return ok
 

@@ -95,8 +95,8 @@ def test_a_fake_coordinator_before_during_and_after_the_real_one_is_ignored(tmp_
                 pass
             q.reply(q.key_expr, protocol.encode(protocol.Ack(0, 0, 0)))
 
-        ql = s.declare_queryable(keys.lease, on_lease)
-        qr = s.declare_queryable(keys.results, on_results)
+        ql = s.declare_queryable(keys.lease(s.zid()), on_lease)
+        qr = s.declare_queryable(keys.results(s.zid()), on_results)
         try:
             with client_session(router) as probe:  # the impostor is seen, and proves nothing
                 assert wait_for(lambda: bool(Server.live_coordinators(probe, keys)), timeout=60)

@@ -114,8 +114,8 @@ def test_strict_validation():
         decode(msgpack.packb([1, 2, 3]))
     with pytest.raises(VersionMismatch, match="version 99"):
         decode(_tamper(t, v=99))
-    for old in (2, 3):  # the per-task maps of version 2; version 3 without seals
-        with pytest.raises(VersionMismatch, match=f"Protocol version {old}, expected 4"):
+    for old in (2, 3, 4):  # the per-task maps of version 2; version 3 without seals; version 4 with one lease key
+        with pytest.raises(VersionMismatch, match=f"Protocol version {old}, expected 5"):
             decode(_tamper(Lease(1, 5.0, [t], TOKEN), v=old))
     with pytest.raises(MalformedMessage, match="missing field 'run'"):
         decode(_tamper(t, run=KeyError))
@@ -291,7 +291,9 @@ ProtocolErrorAlias = protocol.ProtocolError
 
 def test_keys():
     k = Keys("exp-1")
-    assert k.lease == "approxik/exp-1/lease" and k.results == "approxik/exp-1/results"
+    assert k.lease("z1") == "approxik/exp-1/lease/z1" and k.results("z1") == "approxik/exp-1/results/z1"
+    assert k.coordinator_alive("z1") == "approxik/exp-1/alive/coordinator/z1/z1"
+    assert Keys.coordinator_of(k.coordinator_alive("z2", "g")) == ("g", "z2")
     assert k.worker_alive("w_0") == "approxik/exp-1/alive/worker/w_0"
     assert Keys.worker_of(k.worker_alive("w_0")) == "w_0"
     for bad in ("a/b", "", "x*", "$"):

@@ -12,6 +12,7 @@ import threading
 import pytest
 from conftest import ROOT, _env, free_port
 
+from protocol import Keys
 from protocol.secure import write_configs
 
 pytestmark = [pytest.mark.slow,
@@ -128,11 +129,12 @@ def test_worker_credentials_do_not_make_a_coordinator(cluster):
     hits = []
     with zenoh.open(zenoh.Config.from_file(files["worker"])) as impostor, \
             zenoh.open(zenoh.Config.from_file(files["worker"])) as victim:
-        q = impostor.declare_queryable("approxik/default/lease", lambda query: hits.append(query))
-        token = impostor.liveliness().declare_token(f"approxik/default/alive/coordinator/{impostor.zid()}")
+        keys = Keys("default")
+        q = impostor.declare_queryable(keys.lease(impostor.zid()), lambda query: hits.append(query))
+        token = impostor.liveliness().declare_token(keys.coordinator_alive(impostor.zid()))
         try:
-            replies = list(victim.get("approxik/default/lease", timeout=2.0))
-            seen = list(victim.liveliness().get("approxik/default/alive/coordinator/*", timeout=2.0))
+            replies = list(victim.get(keys.lease(impostor.zid()), timeout=2.0))
+            seen = list(victim.liveliness().get(keys.coordinators_alive, timeout=2.0))
         finally:
             q.undeclare()
             token.undeclare()

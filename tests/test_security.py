@@ -28,7 +28,7 @@ def test_forged_results_without_the_lease_token_are_rejected(tmp_path, router, p
     with client_session(router) as s:
         for lease_id in (1, 2, 3):  # guessing lease ids does not help without their tokens
             batch = protocol.ResultBatch("evil", lease_id, forged, protocol.new_token())
-            for rep in s.get(keys.results, payload=protocol.encode(batch), timeout=10.0):
+            for rep in s.get(keys.any_results, payload=protocol.encode(batch), timeout=10.0):
                 if rep.ok is not None:
                     acks.append(protocol.decode(rep.ok.payload.to_bytes(), expect=protocol.Ack))
         start_worker(router, "sec1", "w0", processes)
@@ -41,8 +41,9 @@ def test_forged_results_without_the_lease_token_are_rejected(tmp_path, router, p
 
 
 def test_workers_ignore_a_fake_coordinator(tmp_path, router, processes):
-    # an impostor announces itself too and answers every lease request and result batch (late, so that Zenoh's
-    # default consolidation would pick it); the worker follows the first coordinator it saw
+    # an impostor announces itself too and answers every lease request and result batch on the real coordinator's
+    # own keys (late, so that Zenoh's default consolidation would pick it); the worker follows the first coordinator
+    # it saw and takes only its session's replies
     cfg = ExperimentConfig(problem="viapoint", spaces=["cartesian-exact"], runs=1, episodes=105)
     expected = rewards_in_process(cfg, tmp_path / "local")
     keys = Keys("sec2")
@@ -70,8 +71,9 @@ def test_workers_ignore_a_fake_coordinator(tmp_path, router, processes):
         def on_results(q):
             q.reply(q.key_expr, protocol.encode(protocol.Ack(0, 0, 0)))
 
-        ql = s.declare_queryable(keys.lease, on_lease)
-        qr = s.declare_queryable(keys.results, on_results)
+        real = served.session.zid()
+        ql = s.declare_queryable(keys.lease(real), on_lease)
+        qr = s.declare_queryable(keys.results(real), on_results)
         try:
             worker.send_signal(signal.SIGCONT)
             assert wait_for(answered.is_set, timeout=120)  # the impostor did answer the worker's lease requests
@@ -123,7 +125,7 @@ def _liar(endpoint, keys, stop, served_tasks):
     with client_session(endpoint) as s:
         token = s.liveliness().declare_token(keys.worker_alive("liar"))
         while not stop.is_set():
-            replies = list(s.get(keys.lease, payload=protocol.encode(protocol.WorkRequest("liar", 4, 0.001)),
+            replies = list(s.get(keys.any_lease, payload=protocol.encode(protocol.WorkRequest("liar", 4, 0.001)),
                                  timeout=5.0))
             if not replies or replies[0].ok is None:
                 continue
@@ -135,7 +137,7 @@ def _liar(endpoint, keys, stop, served_tasks):
                                        -0.001, "", "liar", 0.001) for t in msg.tasks]
             served_tasks.extend(msg.tasks)
             batch = protocol.ResultBatch("liar", msg.lease_id, results, msg.token)
-            list(s.get(keys.results, payload=protocol.encode(batch), timeout=5.0))
+            list(s.get(keys.any_results, payload=protocol.encode(batch), timeout=5.0))
         token.undeclare()
 
 

@@ -165,16 +165,16 @@ def test_malformed_messages_do_not_crash_anything(tmp_path, router, processes):
     stale = protocol.Result("another-experiment", "joint", 0, 0, 0, 1, "ok", 1e9, "", "intruder", 0.0)
     with client_session(router) as s:
         errors = 0
-        for key in (keys.lease, keys.results):
+        for key in (keys.any_lease, keys.any_results):
             for payload in junk:
                 for rep in s.get(key, payload=payload, timeout=5.0):
                     errors += rep.err is not None
         for res in (bogus, stale):
             batch = protocol.ResultBatch("intruder", 1, [res], protocol.new_token())
-            for rep in s.get(keys.results, payload=protocol.encode(batch), timeout=5.0):
+            for rep in s.get(keys.any_results, payload=protocol.encode(batch), timeout=5.0):
                 ack = protocol.decode(rep.ok.payload.to_bytes(), expect=protocol.Ack)
                 assert ack.accepted == 0
-        s.put(keys.lease, b"\x00garbage")  # a put on a queryable's key is simply ignored
+        s.put(keys.lease("nobody"), b"\x00garbage")  # a put on a queryable's key is simply ignored
     assert errors == 2 * len(junk)
     data = served.wait()
     assert data["status"] == "done"
@@ -205,8 +205,8 @@ def test_worker_answers_invalid_tasks_with_errors_and_keeps_serving(router, proc
             batches.append(protocol.decode(q.payload.to_bytes(), expect=protocol.ResultBatch))
             q.reply(q.key_expr, protocol.encode(protocol.Ack(1, 0)))
 
-        ql = s.declare_queryable(keys.lease, on_lease)
-        qr = s.declare_queryable(keys.results, on_results)
+        ql = s.declare_queryable(keys.lease(s.zid()), on_lease)
+        qr = s.declare_queryable(keys.results(s.zid()), on_results)
         try:
             start_worker(router, "t4", "w0", processes)
             assert wait_for(lambda: len(batches) >= 2, timeout=60)

@@ -37,28 +37,83 @@ def test_results_too_large_for_one_message_go_in_several(monkeypatch):
     monkeypatch.setattr(protocol, "MAX_MESSAGE_BYTES", 2 * one + 100 + 4096)  # (4096: room for a seal)
     sent = []
 
-    def get(ns, key, message, timeout):
+    def get(zid, key, message, timeout):
+        assert zid == "z1" and key == Keys("t").results("z1")  # to the session that granted the lease
         sent.append(message)
         return protocol.encode(protocol.Ack(len(message.results), 0)), None
 
     monkeypatch.setattr(worker, "_get", get)
-    assert worker._send_results(worker.namespaces[0], (1, protocol.new_token()), results)
+    assert worker._send_results(worker.namespaces[0], "z1", (1, protocol.new_token()), results)
     assert [len(b.results) for b in sent] == [2, 2]
     assert [r.index for b in sent for r in b.results] == [0, 1, 2, 3]
+
+
+class _Sample:
+    """A liveliness sample as the worker's subscriber receives it."""
+
+    def __init__(self, key, put=True):
+        import zenoh
+
+        self.key_expr = key
+        self.kind = zenoh.SampleKind.PUT if put else zenoh.SampleKind.DELETE
+
+
+def _announce(worker, ns, zid, group=None, put=True):
+    worker._on_coordinator(ns, _Sample(ns.keys.coordinator_alive(zid, group), put))
 
 
 def test_several_namespaces_are_asked_in_turn_and_idle_ones_after_the_others():
     worker = Worker(None, [Keys("a"), Keys("b"), Keys("c")], "w0")
     a, b, c = worker.namespaces
-    assert worker._next_namespace() is None  # no coordinator anywhere yet
-    a.coordinators["za"] = True
-    c.coordinators["zc"] = True
-    assert [worker._next_namespace() for _ in range(4)] == [a, c, a, c]  # b has no coordinator
-    a.idle_until = time.monotonic() + 60.0  # a had no work: c first, again and again
-    assert [worker._next_namespace() for _ in range(2)] == [c, c]
-    c.idle_until = a.idle_until + 1.0  # all idle: the one idle the longest
-    assert worker._next_namespace() is a
+    assert worker._next_target() == (None, False)  # no coordinator anywhere yet
+    _announce(worker, a, "za")
+    _announce(worker, c, "zc")
+    picks = [worker._next_target() for _ in range(4)]
+    assert picks == [((a, "za"), True), ((c, "zc"), True)] * 2  # b has no coordinator
+    a.idle_until["za"] = time.monotonic() + 60.0  # a had no work: c first, again and again
+    assert [worker._next_target() for _ in range(2)] == [((c, "zc"), False)] * 2  # (c may hold the request)
+    c.idle_until["zc"] = a.idle_until["za"] + 1.0  # all idle: the one idle the longest
+    assert worker._next_target() == ((a, "za"), False)
     assert worker.followed(c) == "zc" and worker.followed(b) is None
+
+
+def test_the_sessions_of_the_followed_coordinator_are_asked_in_turn():
+    worker = Worker(None, Keys("a"), "w0")
+    (a,) = worker.namespaces
+    _announce(worker, a, "s1", group="g")
+    _announce(worker, a, "s2", group="g")
+    _announce(worker, a, "other")  # a second coordinator: not followed, never asked
+    assert worker.followed(a) == "g" and worker.sessions(a) == ("s1", "s2")
+    assert [worker._next_target()[0][1] for _ in range(4)] == ["s1", "s2", "s1", "s2"]
+    a.idle_until["s1"] = time.monotonic() + 60.0
+    assert worker._next_target() == ((a, "s2"), False)
+    _announce(worker, a, "s2", group="g", put=False)  # a session ends: the rest of the group is still followed
+    assert worker.sessions(a) == ("s1",)
+    _announce(worker, a, "s1", group="g", put=False)
+    assert worker.followed(a) == "other"
+    pinned = Worker(None, Keys("a"), "w1", coordinator="g")
+    _announce(pinned, pinned.namespaces[0], "x")
+    assert pinned.followed() is None and pinned.sessions() == ()
+    _announce(pinned, pinned.namespaces[0], "s3", group="g")
+    assert pinned.sessions() == ("s3",)
+
+
+def test_a_request_says_at_once_while_another_session_may_have_work(monkeypatch):
+    worker = Worker(None, Keys("a"), "w0")
+    (a,) = worker.namespaces
+    _announce(worker, a, "s1", group="g")
+    _announce(worker, a, "s2", group="g")
+    asked = []
+
+    def get(zid, key, message, timeout):
+        asked.append((zid, key, message.at_once))
+        return protocol.encode(protocol.Wait(0.5)), None
+
+    monkeypatch.setattr(worker, "_get", get)
+    assert worker._request_lease() == ("wait", 0.0)  # s1 has nothing: s2 next, at once
+    assert a.idle_until["s1"] > time.monotonic()
+    assert worker._request_lease() == ("wait", 0.0)
+    assert asked == [("s1", Keys("a").lease("s1"), True), ("s2", Keys("a").lease("s2"), False)]
 
 
 def test_namespaces_must_be_distinct_and_a_pinned_worker_serves_one():

@@ -2,7 +2,9 @@
 
 The worker announces itself with a Zenoh liveliness token, so the coordinator re-queues its leases at once if it
 dies. It follows one coordinator: the one whose liveliness token it saw first (or the one given by
-``--coordinator``), and takes leases and acknowledgements only from that session's replies. It rebuilds problems
+``--coordinator``), and takes leases and acknowledgements only from the replies of that coordinator's sessions. A
+coordinator may serve from several sessions (serve processes, each with its own runs): the worker asks them for work
+in turn and returns each lease's results to the session that granted it. It rebuilds problems
 from the specs in the tasks (caching them by a digest it computes itself), can join or leave at any time and serves
 one experiment after another. Given several namespaces (``--namespace a,b,c``: the experiments of a study, one
 coordinator each) it serves them all, asking them for work in turn; a namespace that has no work for it is asked
@@ -94,14 +96,16 @@ class TaskStopped(BaseException):
 
 
 class _Namespace:
-    """What a worker knows of one namespace: its keys, the live coordinators (in the order they appeared) and until
-    when it is skipped (monotonic seconds; it had no work the last time).
+    """What a worker knows of one namespace: its keys, the live coordinators (group -> the Zenoh ids of its
+    sessions, both in the order they appeared) and until when each session is skipped (monotonic seconds; it had no
+    work the last time).
     """
 
     def __init__(self, keys):
         self.keys = keys
-        self.coordinators = OrderedDict()
-        self.idle_until = 0.0
+        self.coordinators: OrderedDict = OrderedDict()
+        self.idle_until: dict = {}
+        self.failures: dict = {}  # Zenoh id -> lease requests in a row it did not answer (with a reply that opens)
 
 
 class Worker:
@@ -127,6 +131,12 @@ class Worker:
 
     #: Seconds a namespace without work for this worker is skipped while another one is served.
     IDLE_S = 2.0
+    #: Seconds a session of a coordinator with several sessions is skipped after it had no work, while another one
+    #: of them may have (its runs wait for results the other workers hold; a fraction of a generation).
+    SESSION_IDLE_S = 0.25
+    #: Longest time a session that did not answer (or, with a credential, whose replies did not open) is skipped
+    #: while others are there [s]; the first time 1 s, doubled each time after.
+    UNANSWERED_MAX_S = 60.0
     #: Seconds of work a stopped worker still does (of the lease it evaluates and the one it prefetched); a task
     #: running then is stopped, and it and the rest are handed back (released, charged nothing), so that the
     #: worker leaves within a second holding nothing.
@@ -162,26 +172,39 @@ class Worker:
 
     # -- the coordinator this worker follows ----------------------------------------------------------------------
     def _on_coordinator(self, ns, sample):
-        zid = str(sample.key_expr).rsplit("/", 1)[-1]
+        group, zid = Keys.coordinator_of(sample.key_expr)
         if sample.kind == zenoh.SampleKind.PUT:
-            if zid not in ns.coordinators:
-                ns.coordinators[zid] = True
-                ns.idle_until = 0.0
+            sessions = ns.coordinators.setdefault(group, OrderedDict())
+            if zid not in sessions:
+                sessions[zid] = True
+                ns.idle_until[zid] = 0.0
                 self._wake.set()
-                if self.followed(ns) == zid:
-                    log.info("following coordinator %s in namespace %s", zid, ns.keys.namespace)
+                if self.followed(ns) == group and len(sessions) == 1:
+                    log.info("following coordinator %s in namespace %s", group, ns.keys.namespace)
         else:
-            ns.coordinators.pop(zid, None)
+            sessions = ns.coordinators.get(group)
+            if sessions is not None:
+                sessions.pop(zid, None)
+                if not sessions:
+                    ns.coordinators.pop(group, None)
+            ns.idle_until.pop(zid, None)
+            ns.failures.pop(zid, None)
 
     def followed(self, ns=None):
-        """The Zenoh id of the coordinator whose replies this worker accepts in namespace ``ns`` (default: the
-        first), None while there is none.
+        """The group (see :mod:`protocol.keys`) of the coordinator whose replies this worker accepts in namespace
+        ``ns`` (default: the first), None while there is none.
         """
         ns = ns or self.namespaces[0]
         if self.pinned is not None:
             return self.pinned if self.pinned in ns.coordinators else None
         live = tuple(ns.coordinators)  # one step: a liveliness callback may change the dict from another thread
         return live[0] if live else None  # (with a credential: any, the seal of its replies decides)
+
+    def sessions(self, ns=None):
+        """The Zenoh ids of the followed coordinator's sessions in namespace ``ns`` (default: the first)."""
+        ns = ns or self.namespaces[0]
+        group = self.followed(ns)
+        return tuple(ns.coordinators.get(group, ())) if group is not None else ()
 
     # -- evaluation -----------------------------------------------------------------------------------------------
     def _digest(self, spec):
@@ -291,13 +314,12 @@ class Worker:
                       f"{type(exc).__name__}: {exc}", self.worker_id, 0.0)
 
     # -- messaging ------------------------------------------------------------------------------------------------
-    def _get(self, ns, key, message, timeout):
-        """The reply of namespace ``ns``'s coordinator to ``message`` (sealed with the credential, if any): (its
-        bytes, None), (None, error text) or (None, "no coordinator"). Without a credential the followed
-        coordinator's session answers; with one, a reply counts only if it opens (sealed for this very request).
-        Every other reply is ignored and counted.
+    def _get(self, zid, key, message, timeout):
+        """The reply of coordinator session ``zid`` to ``message`` on ``key`` (sealed with the credential, if any):
+        (its bytes, None), (None, error text) or (None, "no coordinator"). Without a credential that session
+        answers; with one, a reply counts only if it opens (sealed for this very request). Every other reply is
+        ignored and counted.
         """
-        zid = self.followed(ns)
         if zid is None:
             return None, "no coordinator"
         nonce = None
@@ -347,16 +369,17 @@ class Worker:
             self._wake.wait(min(left, 0.05))
         self._wake.clear()
 
-    def _send_results(self, ns, lease, results):
+    def _send_results(self, ns, zid, lease, results):
         lease_id, token = lease
         batch = ResultBatch(self.worker_id, lease_id, results, token)
         # (a sealed message wraps the batch's bytes: leave room for the seal)
         if len(protocol.encode(batch)) > protocol.MAX_MESSAGE_BYTES - 4096 and len(results) > 1:
             # trajectories make results large: a big lease's results go in several batches the coordinator accepts
             half = len(results) // 2
-            return self._send_results(ns, lease, results[:half]) & self._send_results(ns, lease, results[half:])
+            return (self._send_results(ns, zid, lease, results[:half])
+                    & self._send_results(ns, zid, lease, results[half:]))
         for attempt in range(5):
-            data, err = self._get(ns, ns.keys.results, batch, timeout=10.0)
+            data, err = self._get(zid, ns.keys.results(zid), batch, timeout=10.0)
             if data is not None:
                 try:
                     protocol.decode(data, expect=protocol.Ack)
@@ -370,47 +393,71 @@ class Worker:
                     "re-queues them when the lease expires", len(results), lease_id, err)
         return False
 
-    def _next_namespace(self):
-        """The namespace to ask for work next: in turn among those with a coordinator, skipping the ones that had
-        no work (for :attr:`IDLE_S`) while another one may have; None when no namespace has a coordinator.
+    def _targets(self):
+        """Every (namespace, session) this worker may ask for work: the followed coordinator's sessions of each
+        namespace; with a credential (and no ``--coordinator``) every announced session, since only the replies
+        of a holder of the cluster key open (a token alone must not make the worker follow an impostor).
+        """
+        if self.credential is None or self.pinned is not None:
+            return [(ns, zid) for ns in self.namespaces for zid in self.sessions(ns)]
+        return [(ns, zid) for ns in self.namespaces for group in tuple(ns.coordinators)
+                for zid in tuple(ns.coordinators.get(group, ()))]
+
+    def _next_target(self):
+        """(namespace, session) to ask for work next, and whether another one may have work now: in turn among the
+        followed coordinators' sessions, skipping those that had no work (for :attr:`IDLE_S`, or
+        :attr:`SESSION_IDLE_S` for one of several sessions of a namespace) while another one may have; None when no
+        namespace has a coordinator.
         """
         now = time.monotonic()
-        n = len(self.namespaces)
-        order = [self.namespaces[(self._turn + i) % n] for i in range(n)]
-        live = [ns for ns in order if self.followed(ns) is not None]
-        if not live:
-            return None
-        ns = next((ns for ns in live if ns.idle_until <= now), None) or min(live, key=lambda ns: ns.idle_until)
-        self._turn = (self.namespaces.index(ns) + 1) % n
-        return ns
+        targets = self._targets()
+        if not targets:
+            return None, False
+        n = len(targets)
+        order = [targets[(self._turn + i) % n] for i in range(n)]
+        ready = [t for t in order if t[0].idle_until.get(t[1], 0.0) <= now]
+        target = ready[0] if ready else min(order, key=lambda t: t[0].idle_until.get(t[1], 0.0))
+        self._turn = (targets.index(target) + 1) % n
+        return target, len(ready) > 1
 
     def _request_lease(self):
-        """Ask for work once: ("lease", Lease, invalid tasks, namespace), ("wait", seconds) or ("none", None)."""
-        ns = self._next_namespace()
-        if ns is None:
+        """Ask for work once: ("lease", Lease, invalid tasks, namespace, session), ("wait", seconds) or
+        ("none", None).
+        """
+        target, others = self._next_target()
+        if target is None:
             return ("none", None)
+        ns, zid = target
+        # another session may have work: answer at once instead of holding the request while this one has none
         request = WorkRequest(self.worker_id, self.max_tasks, self.seconds_per_task,
-                              "" if self.alive == self.worker_id else self.alive)
-        data, err = self._get(ns, ns.keys.lease, request, timeout=5.0)
+                              "" if self.alive == self.worker_id else self.alive, at_once=others)
+        data, err = self._get(zid, ns.keys.lease(zid), request, timeout=5.0)
         if data is None:
             if err != "no coordinator":
                 log.warning("lease request refused: %s", err)
+            # skipped for a while (longer each time) while other sessions are there: it may be an impostor's
+            failures = ns.failures.get(zid, 0)
+            ns.failures[zid] = failures + 1
+            ns.idle_until[zid] = time.monotonic() + min(self.UNANSWERED_MAX_S, 2.0**failures)
             return ("none", None)
+        ns.failures.pop(zid, None)
         try:
             message, bad = protocol.decode_lease_tolerant(data)
         except ProtocolError as exc:
             log.warning("unreadable lease: %s", exc)
             return ("wait", 0.1)
         if isinstance(message, Wait):
-            if len(self.namespaces) > 1:  # ask the other namespaces first, at once
-                ns.idle_until = time.monotonic() + self.IDLE_S
+            targets = self._targets()
+            if len(targets) > 1:  # ask the other namespaces and sessions first, at once
+                several = sum(t[0] is ns for t in targets) > 1
+                ns.idle_until[zid] = time.monotonic() + (self.SESSION_IDLE_S if several else self.IDLE_S)
                 return ("wait", 0.0)
             return ("wait", message.retry_s)
         if not isinstance(message, Lease):
             log.warning("unexpected reply %s to a lease request", type(message).__name__)
             return ("wait", 0.1)
-        ns.idle_until = 0.0
-        return ("lease", message, bad, ns)
+        ns.idle_until[zid] = 0.0
+        return ("lease", message, bad, ns, zid)
 
     def _watch_stop(self):
         """Once stopped: after :attr:`DRAIN_S`, stop the running task and hand the rest back."""
@@ -474,7 +521,7 @@ class Worker:
                     pending = fetcher.submit(self._request_lease)
                     continue
                 backoff = 0.05
-                _, lease, bad, ns = reply
+                _, lease, bad, ns, zid = reply
                 if not self.stop.is_set():
                     pending = fetcher.submit(self._request_lease)  # prefetch while this lease runs
                 results = [r for r in map(self._error_result, bad) if r is not None]
@@ -483,7 +530,7 @@ class Worker:
                 for task in lease.tasks:  # (once drained, each task is handed back unevaluated)
                     results.append(self.evaluate(task))
                 if results:
-                    outbox.put((ns, (lease.lease_id, lease.token), results))
+                    outbox.put((ns, zid, (lease.lease_id, lease.token), results))
         finally:
             outbox.put(None)
             sender.join(30.0)  # deliver what was computed
@@ -524,8 +571,8 @@ def build_parser():
     parser.add_argument("--id", default=None, help="worker id (default: hostname-pid)")
     parser.add_argument("--max-tasks", type=int, default=256, help="largest lease to accept (default: 256)")
     parser.add_argument("--coordinator", metavar="ZENOH_ID", default=None,
-                        help="serve only this coordinator (its Zenoh session id; default: the first one that "
-                             "announces itself in the namespace)")
+                        help="serve only this coordinator (the Zenoh session id it prints; default: the first one "
+                             "that announces itself in the namespace)")
     parser.add_argument("--credential", metavar="FILE", default=None,
                         help="this worker's credential of the coordinator's cluster key (approxik credential): seal "
                              "every request with it and follow only a coordinator that holds the key (default: "

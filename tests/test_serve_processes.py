@@ -1,0 +1,113 @@
+"""A coordinator serving one namespace from several processes (coordinator.shards): the same results for any number
+of serve processes, resumed with any number, workers that follow all its sessions.
+"""
+import json
+import os
+import signal
+import subprocess
+import sys
+
+import pytest
+from conftest import ROOT, client_session, spawn, start_worker, wait_for
+from test_service import rewards_in_process, table
+
+from coordinator.experiment import ExperimentConfig, ExperimentJob
+from coordinator.journal import read_journal
+from coordinator.server import Server
+from coordinator.service import Coordinator
+from coordinator.shards import partition
+from protocol import Keys
+
+ARGS = ["--problem", "viapoint", "--space", "joint", "--space", "cartesian-approx", "--runs", "3", "--episodes", "210",
+        "--no-progress"]
+CONFIG = ExperimentConfig(problem="viapoint", spaces=["joint", "cartesian-approx"], runs=3, episodes=210)
+
+
+def test_partition_gives_every_run_to_one_process_and_balances_the_spaces():
+    keys = [(s, r) for s in ("joint", "cartesian-approx") for r in range(3)]
+    shares = partition(keys, 2)
+    assert shares == [[("joint", 0), ("joint", 2), ("cartesian-approx", 1)],
+                      [("joint", 1), ("cartesian-approx", 0), ("cartesian-approx", 2)]]
+    assert partition(keys[:1], 4) == [[("joint", 0)]]  # never a process without runs
+    assert sorted(k for share in partition(keys, 5) for k in share) == sorted(keys)
+
+
+def test_a_job_of_some_runs_and_bad_options(tmp_path):
+    job = ExperimentJob(CONFIG, runs=[("joint", 1), ["cartesian-approx", 2]])
+    assert list(job.runs) == [("joint", 1), ("cartesian-approx", 2)]
+    assert {t.run for t in job.pending_tasks()} == {1, 2}
+    job.close()
+    with pytest.raises(ValueError, match=r"\('joint', 7\)"):
+        ExperimentJob(CONFIG, runs=[("joint", 7)])
+    for kw, match in (({"serve_processes": 0}, "serve_processes >= 1"),
+                      ({"serve_processes": 2, "engines": 2}, "no engines"),
+                      ({"serve_processes": 2, "record": True}, "one serve process")):
+        with pytest.raises(ValueError, match=match):
+            Coordinator(CONFIG, str(tmp_path / "o"), progress=False, **kw)
+    assert not os.path.exists(tmp_path / "o")
+    for extra, match in ((["--serve-processes", "2", "--engines", "1"], "no --engines"),
+                         (["--serve-processes", "0"], "--serve-processes in"),
+                         (["--serve-processes", "2", "--viewer"], "--serve-processes 1")):
+        proc = subprocess.run([sys.executable, "-m", "coordinator", "coordinator", "--out", str(tmp_path / "c"),
+                               *ARGS, *extra], cwd=ROOT, capture_output=True, text=True, timeout=120)
+        assert proc.returncode == 2 and match in proc.stderr, proc.stderr
+    assert not os.path.exists(tmp_path / "c")
+
+
+@pytest.mark.slow
+def test_two_serve_processes_equal_one_and_resume_with_any_number(tmp_path, router, processes):
+    expected = rewards_in_process(CONFIG, tmp_path / "local")
+    workers = [start_worker(router, "sp", f"w{i}", processes) for i in range(2)]
+    out = str(tmp_path / "dist")
+    cmd = ["-m", "coordinator", "coordinator", "--connect", router, "--namespace", "sp", "--out", out, *ARGS]
+    coord = spawn(cmd + ["--serve-processes", "2"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    processes.append(coord)
+    keys = Keys("sp")
+    with client_session(router) as probe:
+        def sessions():
+            return {Keys.coordinator_of(r.ok.key_expr) for r in probe.liveliness().get(keys.coordinators_alive,
+                                                                                      timeout=2.0)
+                    if r.ok is not None}
+
+        # two sessions of one coordinator group, which a second coordinator sees as one busy namespace
+        assert wait_for(lambda: len(sessions()) == 2, timeout=180)
+        assert len({g for g, _ in sessions()}) == 1
+        assert Server.live_coordinators(probe, keys, timeout=2.0)
+    journal = os.path.join(out, "checkpoint.journal")
+    assert wait_for(lambda: len(read_journal(journal)[0]) >= 8, timeout=180)
+    for w in workers:  # work is left however fast the machine: the stop interrupts the experiment
+        w.send_signal(signal.SIGSTOP)
+    coord.send_signal(signal.SIGTERM)
+    _, err = coord.communicate(timeout=120)
+    assert coord.returncode == 130, err
+    for w in workers:
+        w.send_signal(signal.SIGCONT)
+    records = [r for r in read_journal(journal)[0][1:] if "process" not in r]
+    summary = json.load(open(os.path.join(out, "summary.json")))
+    assert summary["status"] == "interrupted" and summary["episodes"] == sum(len(r["rewards"]) for r in records)
+    assert summary["counters"]["accepted"] >= summary["episodes"]  # the serve processes' counters, summed
+    assert len(records) < 60 and {r["run"] for r in records} == {0, 1, 2}  # both processes' runs
+    # resumed by one serve process: the same rewards as in this process
+    resumed = spawn(cmd + ["--resume", "--serve-processes", "1", "--engines", "0"])
+    processes.append(resumed)
+    assert resumed.wait(300) == 0
+    got = table(out)
+    assert got["reward"] == expected["reward"] and set(got["worker"]) <= {"w0", "w1"}
+    # and one started by one process, stopped, resumed by three (more than the runs of a space)
+    out2 = str(tmp_path / "dist2")
+    cmd2 = ["-m", "coordinator", "coordinator", "--connect", router, "--namespace", "sp", "--out", out2, *ARGS]
+    first = spawn(cmd2 + ["--engines", "0"])
+    processes.append(first)
+    journal2 = os.path.join(out2, "checkpoint.journal")
+    assert wait_for(lambda: os.path.exists(journal2) and len(read_journal(journal2)[0]) >= 4, timeout=180)
+    for w in workers:
+        w.send_signal(signal.SIGSTOP)
+    first.send_signal(signal.SIGTERM)
+    assert first.wait(120) == 130
+    for w in workers:
+        w.send_signal(signal.SIGCONT)
+    again = spawn(cmd2 + ["--resume", "--serve-processes", "3"])
+    processes.append(again)
+    assert again.wait(300) == 0
+    assert table(out2)["reward"] == expected["reward"]
+    assert json.load(open(os.path.join(out2, "summary.json")))["status"] == "done"
