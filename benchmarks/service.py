@@ -203,7 +203,7 @@ def engine_tier(max_engines, runs, generations=60, repeats=3):
     (the median of ``repeats`` by rate). Viapoint's sizes: ``runs`` runs of 350 weights (joint) and of 300
     (cartesian-approx).
     """
-    from coordinator.strategies import make_pool
+    from coordinator.strategies import make_pool, one_blas_thread
 
     config = {"cma": "reference", "cma_options": {}, "popsize": 21, "episodes": 21 * generations}
     starts = {(space, r): (np.zeros(n), 1.0) for space, n in (("joint", 350), ("cartesian-approx", 300))
@@ -219,16 +219,17 @@ def engine_tier(max_engines, runs, generations=60, repeats=3):
                 before = [cpu_seconds(p) for p in pids]
                 c0, t0 = time.process_time(), time.perf_counter()
                 episodes, running = 0, len(X)
-                for key, x in X.items():
-                    pool.tell(key, 0, [-float(v @ v) for v in x])
-                    episodes += len(x)
-                while running:
-                    for key, generation, x in pool.collect(timeout=1.0):
-                        if x is None:
-                            running -= 1
-                            continue
-                        pool.tell(key, generation, [-float(v @ v) for v in x])
+                with one_blas_thread():  # as the serve loop runs
+                    for key, x in X.items():
+                        pool.tell(key, 0, [-float(v @ v) for v in x])
                         episodes += len(x)
+                    while running:
+                        for key, generation, x in pool.collect(timeout=1.0):
+                            if x is None:
+                                running -= 1
+                                continue
+                            pool.tell(key, generation, [-float(v @ v) for v in x])
+                            episodes += len(x)
                 dt = time.perf_counter() - t0
                 driver = time.process_time() - c0
                 engines_cpu = sum(cpu_seconds(p) - b for p, b in zip(pids, before))

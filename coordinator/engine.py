@@ -38,6 +38,7 @@ from .core import (
     Tell,
     Unsupported,
 )
+from .strategies import one_blas_thread
 
 __all__ = ["Engine", "Job", "Observer", "evaluate_locally"]
 
@@ -310,7 +311,7 @@ class Engine:
         or "interrupted".
         """
         deliver = deliver or self.handle_result
-        with few_collections():
+        with few_collections(), one_blas_thread():
             while not self.done:
                 if stop.is_set():
                     return "interrupted"

@@ -39,6 +39,7 @@ from .core import (
     WorkerGone,
 )
 from .engine import few_collections
+from .strategies import one_blas_thread
 
 __all__ = ["NamespaceBusy", "ProblemUnsupported", "Server"]
 
@@ -120,7 +121,8 @@ class Server:
         token = session.liveliness().declare_token(keys.coordinator_alive(zid, group))
         engine.job.set_notify(lambda: inbox.put(("engine", None)))  # wake the loop when new tasks are ready
         try:
-            with few_collections():  # the serve loop allocates a few short-lived objects per episode
+            # the serve loop allocates a few short-lived objects per episode; CMA-ES in this process needs one thread
+            with few_collections(), one_blas_thread():
                 while not engine.done and not stop.is_set() and engine.unsupported is None:
                     try:
                         kind, item = inbox.get(timeout=poll_s)

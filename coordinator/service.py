@@ -23,6 +23,7 @@ from .observers import ProgressBar, Recording
 from .recording import Recorder, next_segment
 from .scheduler import Scheduler
 from .server import Server
+from .strategies import one_blas_thread
 
 __all__ = ["Coordinator", "OutputFolderError"]
 
@@ -86,7 +87,8 @@ class Coordinator:
         recording = bool(record or viewer or viewer_url)
         try:
             try:
-                self.experiment.replay(self.folder.records)
+                with one_blas_thread():  # (a resume replays every generation's CMA-ES)
+                    self.experiment.replay(self.folder.records)
             except ValueError as exc:  # records out of order, of other runs, or replaying other candidates
                 raise OutputFolderError(f"{self.folder.journal_path} is not a consistent journal of this experiment "
                                         f"({exc}): it was edited or mixed with another experiment's. It is left as "

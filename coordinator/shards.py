@@ -144,11 +144,13 @@ def _serve(spec, up, stop):
     from .experiment import ExperimentConfig, ExperimentJob
     from .scheduler import Scheduler
     from .server import NamespaceBusy, ProblemUnsupported, Server
+    from .strategies import one_blas_thread
 
     config = ExperimentConfig.from_dict(spec.config)
     job = ExperimentJob(config, runs=[tuple(k) for k in spec.runs])
     try:
-        job.replay(spec.records)
+        with one_blas_thread():
+            job.replay(spec.records)
         journal = _PipeJournal(up, job)
         engine = Engine(job, Scheduler(**spec.scheduler), journal=journal, verify=spec.verify,
                         verify_secret=spec.verify_secret)
@@ -208,7 +210,7 @@ class ServeProcesses:
         the group); ``zenoh_config`` the configuration the serve processes open their sessions with.
         """
         from .server import NamespaceBusy, ProblemUnsupported, Server
-        from .strategies import EngineFailed
+        from .strategies import EngineFailed, start_with_one_blas_thread
 
         coord = self.coord
         job, engine = coord.experiment, coord.engine
@@ -239,7 +241,7 @@ class ServeProcesses:
                 down_r, down_w = ctx.Pipe(duplex=False)
                 process = ctx.Process(target=serve_shard, args=(spec, up_w, down_r), daemon=True,
                                       name=f"approxik-serve-{index}")
-                process.start()
+                start_with_one_blas_thread(process)
                 up_w.close()
                 down_r.close()
                 links[up_r] = (index, process, down_w)

@@ -14,6 +14,7 @@ outputs do not change with N, so a folder written with one N resumes with any ot
 """
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import logging
 import multiprocessing
@@ -35,7 +36,9 @@ __all__ = [
     "candidates_digest",
     "default_engines",
     "make_pool",
+    "one_blas_thread",
     "single_threaded_blas",
+    "start_with_one_blas_thread",
 ]
 
 log = logging.getLogger("approxik.coordinator")
@@ -59,20 +62,74 @@ def default_engines(cpu_count=None):
 
 
 _BLAS = None
+_ONE_THREAD = 0  # depth of one_blas_thread() scopes in this process
+
+#: The environment variables that make BLAS start with one thread in a new process.
+BLAS_THREAD_VARIABLES = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+def _controller():
+    global _BLAS
+    if _BLAS is None:
+        # scipy ships a BLAS of its own beside numpy's (CMA-ES's covariance update calls it): loaded first, so that
+        # the controller, which sees only the libraries loaded when it scans, limits both
+        import scipy.linalg.blas  # noqa: F401
+        from threadpoolctl import ThreadpoolController  # scanning the loaded libraries is slow: once, when needed
+
+        _BLAS = ThreadpoolController()
+    return _BLAS
 
 
 def single_threaded_blas():
-    """Context in which BLAS/LAPACK use one thread.
+    """Context in which BLAS/LAPACK use one thread (nothing to do inside :func:`one_blas_thread`).
 
     CMA-ES's eigendecompositions give results that differ in the last bits with the number of BLAS threads, which
     would make runs depend on the environment (OPENBLAS_NUM_THREADS) of the process they run in.
     """
-    global _BLAS
-    if _BLAS is None:
-        from threadpoolctl import ThreadpoolController  # scanning the loaded libraries is slow: once, when needed
+    if _ONE_THREAD:
+        return contextlib.nullcontext()
+    return _controller().limit(limits=1, user_api="blas")
 
-        _BLAS = ThreadpoolController()
-    return _BLAS.limit(limits=1, user_api="blas")
+
+@contextlib.contextmanager
+def one_blas_thread():
+    """BLAS/LAPACK with one thread for as long as a job runs in this process, set once.
+
+    Switching the thread count around every CMA-ES call (:func:`single_threaded_blas` alone) cost more than the
+    calls where BLAS starts with several threads: OpenBLAS wakes or creates its threads again each time (measured
+    with the strategy pool alone on 2 cores: 120 instead of 61 us of CPU per episode in this process, 315 instead
+    of 65 in two engine processes, and 4 times fewer episodes per second). The earlier setting is restored after.
+    """
+    global _ONE_THREAD
+    if _ONE_THREAD:
+        _ONE_THREAD += 1
+        try:
+            yield
+        finally:
+            _ONE_THREAD -= 1
+        return
+    with _controller().limit(limits=1, user_api="blas"):
+        _ONE_THREAD += 1
+        try:
+            yield
+        finally:
+            _ONE_THREAD -= 1
+
+
+def start_with_one_blas_thread(process):
+    """``process.start()`` (a ``spawn`` process) with :data:`BLAS_THREAD_VARIABLES` set to 1 in its environment,
+    so that its BLAS never starts other threads.
+    """
+    saved = {k: os.environ.get(k) for k in BLAS_THREAD_VARIABLES}
+    os.environ.update({k: "1" for k in BLAS_THREAD_VARIABLES})
+    try:
+        process.start()
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
 
 
 def candidates_digest(X):
@@ -189,6 +246,16 @@ def _engine_main(conn, config, starts):
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     try:
         strategies = Strategies(config, starts)
+        _engine_loop(conn, strategies)
+    except Exception as exc:  # report, then end: the coordinator stops with this message
+        try:
+            conn.send(("error", f"{type(exc).__name__}: {exc}"))
+        except Exception:
+            pass
+
+
+def _engine_loop(conn, strategies):
+    with one_blas_thread():
         while True:
             try:
                 msg = conn.recv()
@@ -207,11 +274,6 @@ def _engine_main(conn, config, starts):
                 conn.send(("asked", key, generation + 1, strategies.tell(key, generation, rewards)))
             elif op == "close":
                 return
-    except Exception as exc:  # report, then end: the coordinator stops with this message
-        try:
-            conn.send(("error", f"{type(exc).__name__}: {exc}"))
-        except Exception:
-            pass
 
 
 class ProcessPool:
@@ -253,7 +315,7 @@ class ProcessPool:
                 shard = {key: starts[key] for key in keys if self.owner[key] == e}
                 proc = ctx.Process(target=_engine_main, args=(child, config, shard), name=f"approxik-engine-{e}",
                                    daemon=True)
-                proc.start()
+                start_with_one_blas_thread(proc)
                 child.close()
                 self._conns.append(parent)
                 self._procs.append(proc)
