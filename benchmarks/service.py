@@ -81,10 +81,11 @@ def timed_serve(cfg, session, namespace, pids=(), engines=0, engine_cpu=None, ke
         own = time.process_time() - c0
         if serve_processes > 1:
             own += (k1.ru_utime - k0.ru_utime) + (k1.ru_stime - k0.ru_stime)
-            if steady is not None:
+            if steady is not None:  # from when every serve process serves: (episodes / s, their CPU seconds)
                 start = coord._shards.ready_at
                 end = time.monotonic()
                 steady.append(coord.experiment.total_episodes / (end - start) if start else float("nan"))
+                steady.append(coord._shards.serving_cpu_s())
         others = [cpu_seconds(p) - b for p, b in zip(pids, before)]
         if engine_cpu is not None:
             engine_cpu.append(sum(cpu_seconds(p) - b for p, b in zip(engine_pids, engines_before)))
@@ -328,7 +329,8 @@ def capacity(args):
                         steady = []
                         rate, own, others = timed_serve(cfg, session, ns, [router.pid] + [p.pid for p in procs],
                                                         serve_processes=n, config=config, steady=steady)
-                        trials.append({"episodes_per_s": rate, "episodes_per_s_serving": steady[0] if steady else rate,
+                        trials.append({"episodes_per_s": rate, "episodes_per_s_serving": steady[0],
+                                       "serving_cpu_us_per_episode": 1e6 * steady[1] / n_total,
                                        "cpu_us_per_episode": {"serve": 1e6 * own / n_total,
                                                               "router": 1e6 * others[0] / n_total,
                                                               "synthetic workers": 1e6 * sum(others[1:]) / n_total}})
@@ -394,11 +396,13 @@ def print_capacity(out):
     if sp:
         parts = list(next(iter(sp.values()))["cpu_us_per_episode"])
         print_table(["serve processes", "episodes / s", "episodes / s once serving"]
-                    + [f"{p} us / episode" for p in parts],
+                    + [f"{p} us / episode" for p in parts] + ["serve processes once serving us / episode"],
                     [[n, f"{t['episodes_per_s']:.0f}", f"{t['episodes_per_s_serving']:.0f}"]
-                     + [f"{t['cpu_us_per_episode'][p]:.0f}" for p in parts] for n, t in sp.items()],
+                     + [f"{t['cpu_us_per_episode'][p]:.0f}" for p in parts]
+                     + [f"{t.get('serving_cpu_us_per_episode', float('nan')):.0f}"] for n, t in sp.items()],
                     title=f"Several serve processes ({out['setup']['capacity_workers']} synthetic workers; serve: "
-                          "the leader and its serve processes, each with the CMA-ES of its runs)")
+                          "the leader and its serve processes with their start-up, each with the CMA-ES of its "
+                          "runs)")
     first = next(iter(scal.values()))
     print_table(["synthetic workers", "episodes / s", "vs 1 worker"],
                 [[n, f"{v:.0f}", f"{v / first:.2f} x"] for n, v in scal.items()],

@@ -103,7 +103,7 @@ class _PipeJournal:
     def report(self):
         core = self.engine.core
         return {"counters": core.summary_counters(), "workers": sorted(core.live_workers)[:10_000],
-                "episodes": core.episodes_this_process}
+                "episodes": core.episodes_this_process, "cpu_s": time.process_time()}
 
 
 def serve_shard(spec, up, down):
@@ -157,7 +157,7 @@ def _serve(spec, up, stop):
         journal.engine = engine
         keyring = Keyring(spec.cluster_key) if spec.cluster_key is not None else None
         with zenoh.open(zenoh.Config.from_json5(spec.zenoh)) as session:
-            up.send(("ready", str(session.zid())))
+            up.send(("ready", str(session.zid()), time.process_time()))
             try:
                 status = Server(engine, keyring).serve(session, Keys(spec.namespace), stop, spec.hold_s, spec.poll_s,
                                                        group=spec.group)
@@ -194,6 +194,11 @@ class ServeProcesses:
         self.processes = []
         self.sessions = {}  # process index -> the Zenoh id of its session, once it serves
         self.ready_at = None  # time.monotonic() when every serve process had opened its session
+        self._ready_cpu = {}  # process index -> its CPU seconds when it started serving
+
+    def serving_cpu_s(self):
+        """CPU seconds the serve processes spent serving (after their start-up), by their latest reports."""
+        return sum(r["cpu_s"] - self._ready_cpu.get(i, r["cpu_s"]) for i, r in self.reports.items())
 
     def counters(self):
         """The counters of every serve process, summed (their latest reports)."""
@@ -273,6 +278,7 @@ class ServeProcesses:
                 kind = message[0]
                 if kind == "ready":
                     self.sessions[index] = message[1]
+                    self._ready_cpu[index] = message[2]
                     if len(self.sessions) == len(links):
                         self.ready_at = time.monotonic()
                 elif kind == "record":
@@ -303,6 +309,9 @@ class ServeProcesses:
                 alone_since = time.monotonic()
                 notice(f"waiting for workers in namespace {engine.core.namespace or ''}".rstrip())
         if failure is not None:
+            if isinstance(failure, NamespaceBusy) and engine.episodes_this_process:
+                # another coordinator started beside the first serve processes: keep what they did for a resume
+                raise EngineFailed(f"{failure}; the serve processes stopped") from None
             raise failure
         return "done" if all(s == "done" for s in statuses.values()) and self.coord.experiment.done else "interrupted"
 

@@ -111,3 +111,42 @@ def test_two_serve_processes_equal_one_and_resume_with_any_number(tmp_path, rout
     assert again.wait(300) == 0
     assert table(out2)["reward"] == expected["reward"]
     assert json.load(open(os.path.join(out2, "summary.json")))["status"] == "done"
+
+
+def _serve_children(pid):
+    """PIDs of the serve processes of the coordinator process ``pid`` (its spawn children, not the resource
+    tracker)."""
+    found = []
+    for task in os.listdir(f"/proc/{pid}/task"):
+        with open(f"/proc/{pid}/task/{task}/children") as f:
+            for child in f.read().split():
+                with open(f"/proc/{child}/cmdline", "rb") as c:
+                    if b"multiprocessing.spawn" in c.read():
+                        found.append(int(child))
+    return found
+
+
+@pytest.mark.slow
+def test_a_serve_process_that_dies_ends_the_run_for_a_resume(tmp_path, router, processes):
+    expected = rewards_in_process(CONFIG, tmp_path / "local")
+    workers = [start_worker(router, "sp2", f"w{i}", processes) for i in range(2)]
+    out = str(tmp_path / "dist")
+    cmd = ["-m", "coordinator", "coordinator", "--connect", router, "--namespace", "sp2", "--out", out, *ARGS]
+    coord = spawn(cmd + ["--serve-processes", "2"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    processes.append(coord)
+    journal = os.path.join(out, "checkpoint.journal")
+    assert wait_for(lambda: os.path.exists(journal) and len(read_journal(journal)[0]) >= 4, timeout=180)
+    for w in workers:
+        w.send_signal(signal.SIGSTOP)
+    children = _serve_children(coord.pid)
+    assert len(children) == 2
+    os.kill(children[0], signal.SIGKILL)
+    _, err = coord.communicate(timeout=120)
+    for w in workers:
+        w.send_signal(signal.SIGCONT)
+    assert coord.returncode == 1 and "serve process" in err and "--resume" in err, err
+    assert wait_for(lambda: not any(os.path.exists(f"/proc/{c}") for c in children), timeout=60)  # none left over
+    resumed = spawn(cmd + ["--resume", "--serve-processes", "2"])
+    processes.append(resumed)
+    assert resumed.wait(300) == 0
+    assert table(out)["reward"] == expected["reward"]
