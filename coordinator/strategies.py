@@ -52,10 +52,11 @@ def default_engines(cpu_count=None):
     """Engine processes of a coordinator on its own machine: one per core beside the serve loop's and the
     router's, at most 4.
 
-    Measured on 2 cores (``benchmarks/service.py --capacity``): there engines cannot add CPU; 2 engines serve about
-    as many episodes per second as none, one engine fewer (a round trip per generation and no core of its own).
-    One serve loop feeds about two engines' worth of episodes (about 70 us per episode against an engine's
-    120-130), so more than 4 engines per coordinator would only cost memory.
+    Measured on 2 cores (``benchmarks/service.py --capacity``, 8 synthetic workers): 2 engines serve about 12 %
+    more episodes per second than none, one engine 6 % fewer (a round trip per generation and no core of its own);
+    on such a machine the cores are better left to the workers. One serve loop feeds about one engine's worth of
+    episodes (50-58 us per episode against an engine's 60-68); beyond that, serve processes
+    (:mod:`coordinator.shards`) scale further, so more than 4 engines per coordinator would only cost memory.
     """
     n = cpu_count or os.cpu_count() or 1
     return min(4, max(0, n - 2))

@@ -150,3 +150,21 @@ def test_a_serve_process_that_dies_ends_the_run_for_a_resume(tmp_path, router, p
     processes.append(resumed)
     assert resumed.wait(300) == 0
     assert table(out)["reward"] == expected["reward"]
+
+
+@pytest.mark.slow
+def test_the_python_api_runs_with_serve_processes(tmp_path):
+    from coordinator import Experiment
+
+    def small(out):
+        return Experiment("obstacle", spaces=["joint", "cartesian-exact"], runs=2, episodes=24, popsize=6, out=str(out))
+
+    here = small(tmp_path / "here").run(workers=0, progress=False, record=False)
+    served = small(tmp_path / "served").run(workers=2, serve_processes=2, progress=False, record=False)
+    assert served.status == "done"
+    assert served.table().column("reward").to_pylist() == here.table().column("reward").to_pylist()
+    with pytest.raises(ValueError, match="workers > 0"):
+        small(tmp_path / "x").run(workers=0, serve_processes=2)
+    with pytest.raises(ValueError, match="one serve process"):
+        small(tmp_path / "y").run(workers=2, serve_processes=2, record=True)
+    assert not (tmp_path / "y").exists()

@@ -173,3 +173,35 @@ def test_a_task_running_when_the_worker_is_stopped_is_handed_back(interrupts):
     later = worker.evaluate(_task(1, False)[0])  # drained: handed back without running
     assert result.status == "released" and later.status == "released" and worker._drained.is_set()
     assert worker.evaluated == 0  # nothing was evaluated, nothing counts for its speed
+
+
+def test_a_session_that_does_not_answer_is_skipped_for_longer_each_time(monkeypatch):
+    worker = Worker(None, Keys("a"), "w0")
+    (a,) = worker.namespaces
+    _announce(worker, a, "real")
+    _announce(worker, a, "silent")
+    worker.credential = object()  # with a credential every announced session is asked (only the seal decides)
+    assert [t[1] for t in worker._targets()] == ["real", "silent"]
+    asked = []
+
+    def get(zid, key, message, timeout):
+        asked.append(zid)
+        if zid == "silent":
+            return None, "no coordinator"  # nothing that opens came back
+        return protocol.encode(protocol.Wait(0.5)), None
+
+    monkeypatch.setattr(worker, "_get", get)
+    waits = []
+    for _ in range(3):
+        worker._turn, a.idle_until["silent"] = 1, 0.0  # the silent one's turn, its wait over
+        assert worker._request_lease() == ("none", None)
+        waits.append(a.idle_until["silent"] - time.monotonic())
+    assert 0.5 < waits[0] <= 1.0 < waits[1] <= 2.0 < waits[2] <= 4.0  # 1 s, 2 s, 4 s
+    worker._turn = 0
+    assert worker._next_target() == ((a, "real"), False)  # the silent one is skipped meanwhile
+    a.failures["silent"] = 50
+    worker._turn, a.idle_until["silent"] = 1, 0.0
+    worker._request_lease()
+    assert a.idle_until["silent"] - time.monotonic() <= Worker.UNANSWERED_MAX_S
+    _announce(worker, a, "silent", put=False)
+    assert "silent" not in a.failures and "silent" not in a.idle_until
