@@ -57,7 +57,9 @@ def test_a_job_of_some_runs_and_bad_options(tmp_path):
 @pytest.mark.slow
 def test_two_serve_processes_equal_one_and_resume_with_any_number(tmp_path, router, processes):
     expected = rewards_in_process(CONFIG, tmp_path / "local")
-    workers = [start_worker(router, "sp", f"w{i}", processes) for i in range(2)]
+    # w1 dies holding a lease after its first acknowledged batch (whichever serve process granted it)
+    workers = [start_worker(router, "sp", "w0", processes),
+               start_worker(router, "sp", "w1", processes, fault=["--die-after-acks", "1"])]
     out = str(tmp_path / "dist")
     cmd = ["-m", "coordinator", "coordinator", "--connect", router, "--namespace", "sp", "--out", out, *ARGS]
     coord = spawn(cmd + ["--serve-processes", "2"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
