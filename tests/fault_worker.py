@@ -38,6 +38,9 @@ def _slowed(problem, seconds):
             time.sleep(seconds)
             return problem.rollout(weights)
 
+        def __getattr__(self, name):  # everything else (trajectory, spec, ...) is the problem's
+            return getattr(problem, name)
+
     return Slow()
 
 

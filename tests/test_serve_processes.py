@@ -20,6 +20,7 @@ from protocol import Keys
 
 ARGS = ["--problem", "viapoint", "--space", "joint", "--space", "cartesian-approx", "--runs", "3", "--episodes", "210",
         "--no-progress"]
+SLOW = ["--slow-after", "0", "--slow-s", "0.005"]  # (tests/fault_worker.py: the same rewards, later)
 CONFIG = ExperimentConfig(problem="viapoint", spaces=["joint", "cartesian-approx"], runs=3, episodes=210)
 
 
@@ -57,9 +58,10 @@ def test_a_job_of_some_runs_and_bad_options(tmp_path):
 @pytest.mark.slow
 def test_two_serve_processes_equal_one_and_resume_with_any_number(tmp_path, router, processes):
     expected = rewards_in_process(CONFIG, tmp_path / "local")
-    # w1 dies holding a lease after its first acknowledged batch (whichever serve process granted it)
-    workers = [start_worker(router, "sp", "w0", processes),
-               start_worker(router, "sp", "w1", processes, fault=["--die-after-acks", "1"])]
+    # w1 dies holding a lease after its first acknowledged batch (whichever serve process granted it); 5 ms more
+    # per episode leave the experiment running for seconds after the first generations on any machine
+    workers = [start_worker(router, "sp", "w0", processes, fault=SLOW),
+               start_worker(router, "sp", "w1", processes, fault=["--die-after-acks", "1", *SLOW])]
     out = str(tmp_path / "dist")
     cmd = ["-m", "coordinator", "coordinator", "--connect", router, "--namespace", "sp", "--out", out, *ARGS]
     coord = spawn(cmd + ["--serve-processes", "2"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -131,7 +133,7 @@ def _serve_children(pid):
 @pytest.mark.slow
 def test_a_serve_process_that_dies_ends_the_run_for_a_resume(tmp_path, router, processes):
     expected = rewards_in_process(CONFIG, tmp_path / "local")
-    workers = [start_worker(router, "sp2", f"w{i}", processes) for i in range(2)]
+    workers = [start_worker(router, "sp2", f"w{i}", processes, fault=SLOW) for i in range(2)]
     out = str(tmp_path / "dist")
     cmd = ["-m", "coordinator", "coordinator", "--connect", router, "--namespace", "sp2", "--out", out, *ARGS]
     coord = spawn(cmd + ["--serve-processes", "2"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
