@@ -1,13 +1,13 @@
 """Serve one namespace from several processes: the serve loop of a coordinator with cores to spare.
 
-One serve loop (a Python thread) handles about 10,000-15,000 episodes per second; a namespace whose workers deliver
-more waits for it. With ``serve_processes = S > 1`` the experiment's runs are split into S fixed shares (run i of the
-list of (space, run) goes to process i mod S) and each share is served by a process of its own: its own Zenoh
-session, core, scheduler and CMA-ES strategies (those of its runs, in that process), on the lease and results keys of
-its session (:mod:`protocol.keys`). The sessions form one coordinator group that workers follow as one coordinator,
-asking its sessions for work in turn. The process that started them (the *leader*) holds the output folder: it
-writes every completed generation the serve processes send it to the one journal, shows the progress bar and writes
-the outputs at the end.
+One serve loop (a Python thread) handles about 10,000 episodes per second with the CMA-ES in its process (18,000 of
+its own CPU with engines); a namespace whose workers deliver more waits for it. With ``serve_processes = S > 1`` the
+experiment's runs are split into S fixed shares (run i of the list of (space, run) goes to process i mod S) and each
+share is served by a process of its own: its own Zenoh session, core, scheduler and CMA-ES strategies (those of its
+runs, in that process), on the lease and results keys of its session (:mod:`protocol.keys`). The sessions form one
+coordinator group that workers follow as one coordinator, asking its sessions for work in turn. The process that
+started them (the *leader*) holds the output folder: it writes every completed generation the serve processes send
+it to the one journal, shows the progress bar and writes the outputs at the end.
 
 The results do not depend on S: a run's candidates depend only on its own rewards, every episode's reward only on its
 weights, and the episodes checked by ``--verify`` only on the experiment's secret, so any S gives the same journal
