@@ -35,6 +35,7 @@ __all__ = [
     "AppendJournal",
     "Closing",
     "Core",
+    "Distrusted",
     "EpisodeRecorded",
     "Evaluate",
     "Evaluated",
@@ -124,6 +125,16 @@ class Evaluated:
     """The result of an :class:`Evaluate` instruction."""
 
     result: Result
+
+
+@dataclass(frozen=True, slots=True)
+class Distrusted:
+    """Another part of the coordinator (a serve process of the same job) stopped trusting worker identity
+    ``worker``: this core stops too.
+    """
+
+    worker: str
+    why: str = "another serve process of this coordinator caught it"
 
 
 @dataclass(frozen=True, slots=True)
@@ -342,7 +353,8 @@ class Core:
         self._handlers = {LeaseRequested: self._on_lease, ResultsArrived: self._on_results,
                           MessageMalformed: self._on_malformed, WorkerAppeared: self._on_appeared,
                           WorkerGone: self._on_gone, TasksReady: self._on_tasks, Evaluated: self._on_evaluated,
-                          Tick: lambda event, now: None, Closing: self._on_closing}
+                          Tick: lambda event, now: None, Closing: self._on_closing,
+                          Distrusted: lambda event, now: self._untrust(event.worker, event.why)}
         self._queue(job.pending_tasks())
 
     @property

@@ -81,6 +81,7 @@ class Server:
     def __init__(self, engine, keyring=None):
         self.engine = engine
         self.keyring = keyring
+        self._inbox: queue.Queue = queue.Queue()
 
     def serve(self, session, keys: Keys, stop, hold_s=1.0, poll_s=0.05, notice=None, group=None):
         """Serve leases and collect results over ``session`` until the job is done or ``stop`` (an Event) is set.
@@ -92,12 +93,12 @@ class Server:
         """
         engine, core = self.engine, self.engine.core
         zid = str(session.zid())
+        inbox = self._inbox  # (events posted before the loop starts wait in it)
         group = zid if group is None else str(group)
         others = self.live_coordinators(session, keys, self.keyring, group=group)
         if others:
             raise NamespaceBusy(f"another coordinator (Zenoh id {others[0]}) is serving namespace "
                                 f"{keys.namespace!r}; choose another --namespace or wait for it to end")
-        inbox = queue.Queue()
         core.hold_s, core.poll_s, core.namespace = float(hold_s), float(poll_s), keys.namespace
         engine.reply, engine.notice = self._reply, notice
         # one thread evaluates what the core asks of the coordinator, in order, while the loop goes on answering
@@ -156,6 +157,10 @@ class Server:
                     entity.undeclare()
                 except Exception:  # already gone with the session
                     pass
+
+    def post(self, event):
+        """Hand the serve loop a core event from another thread (e.g. :class:`coordinator.core.Distrusted`)."""
+        self._inbox.put(("event", event))
 
     @staticmethod
     def _hello(query, key, zid):
@@ -221,6 +226,8 @@ class Server:
             return WorkerAppeared(worker) if item.kind == zenoh.SampleKind.PUT else WorkerGone(worker)
         if kind == "evaluated":
             return Evaluated(item)
+        if kind == "event":
+            return item
         return Tick()
 
     def _decoded(self, query, expect, what, event):

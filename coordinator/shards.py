@@ -12,8 +12,9 @@ it to the one journal, shows the progress bar and writes the outputs at the end.
 The results do not depend on S: a run's candidates depend only on its own rewards, every episode's reward only on its
 weights, and the episodes checked by ``--verify`` only on the experiment's secret, so any S gives the same journal
 records (in another order) and the same outputs; a job is resumed with any S (each process replays the journal
-records of its runs). What is per process: leases, blame and verification (a worker distrusted by one process is
-distrusted by the others once they catch it too) and the counters (summed in ``summary.json``).
+records of its runs). What is per process: leases, blame and verification (but a worker identity one process stops
+trusting, the leader tells the others to stop trusting: :class:`coordinator.core.Distrusted`) and the counters
+(summed in ``summary.json``).
 """
 from __future__ import annotations
 
@@ -103,30 +104,41 @@ class _PipeJournal:
     def report(self):
         core = self.engine.core
         return {"counters": core.summary_counters(), "workers": sorted(core.live_workers)[:10_000],
-                "episodes": core.episodes_this_process, "cpu_s": time.process_time()}
+                "untrusted": sorted(core.untrusted)[:10_000], "episodes": core.episodes_this_process,
+                "cpu_s": time.process_time()}
 
 
 def serve_shard(spec, up, down):
     """The main function of a serve process: serve ``spec``'s runs until they are done or the leader says stop.
 
-    ``up`` carries the messages to the leader: ``("ready", zid)``, ``("record", record, best, report)``, and one
-    last ``("finished", status, report)``, ``("busy", text)``, ``("unsupported", text)`` or ``("failed", text)``;
-    ``down`` the leader's ``"stop"`` (its end, or the leader's death, stops the process too).
+    ``up`` carries the messages to the leader: ``("ready", zid, cpu_s)``, ``("record", record, best, report)``, and
+    one last ``("finished", status, report)``, ``("busy", text)``, ``("unsupported", text)`` or ``("failed", text)``;
+    ``down`` the leader's ``("distrust", identities)`` (caught by another serve process) and ``"stop"`` (its end,
+    or the leader's death, stops the process too).
     """
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # a terminal's Ctrl-C reaches the leader, which stops us
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    box = {}  # the Server, once it exists
 
     def listen():
+        from .core import Distrusted
+
         try:
-            down.recv()
+            while True:
+                message = down.recv()
+                if message == "stop":
+                    break
+                if message[0] == "distrust" and "server" in box:
+                    for identity in message[1]:
+                        box["server"].post(Distrusted(identity))
         except (EOFError, OSError):
             pass
         stop.set()
 
     threading.Thread(target=listen, name="leader", daemon=True).start()
     try:
-        _serve(spec, up, stop)
+        _serve(spec, up, stop, box)
     except BaseException:  # reported, not raised: the leader decides
         try:
             up.send(("failed", traceback.format_exc(limit=8)))
@@ -134,7 +146,7 @@ def serve_shard(spec, up, down):
             pass
 
 
-def _serve(spec, up, stop):
+def _serve(spec, up, stop, box):
     import zenoh
 
     from protocol import Keys
@@ -156,11 +168,12 @@ def _serve(spec, up, stop):
                         verify_secret=spec.verify_secret)
         journal.engine = engine
         keyring = Keyring(spec.cluster_key) if spec.cluster_key is not None else None
+        server = box["server"] = Server(engine, keyring)
         with zenoh.open(zenoh.Config.from_json5(spec.zenoh)) as session:
             up.send(("ready", str(session.zid()), time.process_time()))
             try:
-                status = Server(engine, keyring).serve(session, Keys(spec.namespace), stop, spec.hold_s, spec.poll_s,
-                                                       group=spec.group)
+                status = server.serve(session, Keys(spec.namespace), stop, spec.hold_s, spec.poll_s,
+                                      group=spec.group)
             except NamespaceBusy as exc:
                 up.send(("busy", str(exc)))
                 return
@@ -195,6 +208,8 @@ class ServeProcesses:
         self.sessions = {}  # process index -> the Zenoh id of its session, once it serves
         self.ready_at = None  # time.monotonic() when every serve process had opened its session
         self._ready_cpu = {}  # process index -> its CPU seconds when it started serving
+        self._links = {}  # process index -> the pipe to it
+        self.distrusted = set()  # identities a serve process stopped trusting (told to all the others)
 
     def serving_cpu_s(self):
         """CPU seconds the serve processes spent serving (after their start-up), by their latest reports."""
@@ -250,6 +265,7 @@ class ServeProcesses:
                 up_w.close()
                 down_r.close()
                 links[up_r] = (index, process, down_w)
+                self._links[index] = down_w
                 self.processes.append(process)
             return self._lead(links, stop, notice, NamespaceBusy, ProblemUnsupported, EngineFailed)
         finally:
@@ -335,6 +351,16 @@ class ServeProcesses:
 
     def _report(self, index, report):
         self.reports[index] = report
+        caught = set(report.get("untrusted", ())) - self.distrusted
+        if caught:  # what one serve process caught, the others stop trusting too
+            self.distrusted |= caught
+            self.coord.engine.core.untrusted |= caught
+            for other, down in self._links.items():
+                if other != index:
+                    try:
+                        down.send(("distrust", sorted(caught)))
+                    except OSError:  # it has ended
+                        pass
         workers = set()
         for r in self.reports.values():
             workers.update(r["workers"])

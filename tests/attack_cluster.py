@@ -202,8 +202,10 @@ class _Impostor:
         self.session.close()
 
 
-def run_attack(name, folder, expected, keyed=True, timeout=600.0, episodes=EPISODES):
-    """Run scenario ``name`` in ``folder``; ``expected``: :func:`expected_rewards`. Returns a dict of what it cost."""
+def run_attack(name, folder, expected, keyed=True, timeout=600.0, episodes=EPISODES, serve_processes=1):
+    """Run scenario ``name`` in ``folder`` (against a coordinator with ``serve_processes``); ``expected``:
+    :func:`expected_rewards`. Returns a dict of what it cost.
+    """
     import zenoh
 
     behaviour, verify, max_attempts, n_workers = SCENARIOS[name]
@@ -220,15 +222,16 @@ def run_attack(name, folder, expected, keyed=True, timeout=600.0, episodes=EPISO
             impostor = _Impostor(endpoint, keys)
         procs = start_workers(n_workers, endpoint, namespace, "ERROR", keyring)
         coord = Coordinator(config(max_attempts, episodes), str(folder), progress=False, verify=verify,
-                            scheduler=Scheduler(max_attempts=max_attempts))
+                            scheduler=Scheduler(max_attempts=max_attempts), serve_processes=serve_processes)
         if behaviour not in (None, "fake-coordinator"):
             credential = keyring.credential("compromised") if keyed else None
             hostile = Hostile(endpoint, keys, behaviour, credential).start()
         stopper = threading.Timer(timeout, coord.stop_requested.set)
         stopper.start()
         try:
-            with zenoh.open(zenoh_config("client", [endpoint])) as session:
-                status = coord.serve(session, keys, keyring=keyring)
+            client = zenoh_config("client", [endpoint])
+            with zenoh.open(client) as session:
+                status = coord.serve(session, keys, keyring=keyring, zenoh_config=str(client))
         except NamespaceBusy:
             status = "refused to start"
             coord.abandon()

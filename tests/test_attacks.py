@@ -36,8 +36,9 @@ def expected(tmp_path_factory):
     return attacks.expected_rewards(tmp_path_factory.mktemp("expected"), EPISODES)
 
 
-def _attack(name, tmp_path, expected):
-    got = attacks.run_attack(name, tmp_path / "out", expected, keyed=True, episodes=EPISODES)
+def _attack(name, tmp_path, expected, serve_processes=1):
+    got = attacks.run_attack(name, tmp_path / "out", expected, keyed=True, episodes=EPISODES,
+                             serve_processes=serve_processes)
     assert got["status"] == "done" and got["episodes"] == EPISODES, got
     assert got["kept"] == 0 and got["failed"] == 0, got  # no lie kept, no healthy episode failed
     return got
@@ -49,6 +50,11 @@ def test_a_liar_keeps_no_lie(tmp_path, expected, name):
     got = _attack(name, tmp_path, expected)
     if "1.0" in name:  # every answer of its identity is checked by another identity, whatever names it uses
         assert got["lies"] > 0 and got["untrusted"] == {"compromised"} and got["counters"]["mismatches"] >= 1
+
+
+def test_a_liar_caught_by_one_serve_process_is_distrusted_by_all(tmp_path, expected):
+    got = _attack("liar, a new name every lease, --verify 1.0", tmp_path, expected, serve_processes=2)
+    assert got["lies"] > 0 and got["untrusted"] == {"compromised"} and got["counters"]["mismatches"] >= 1
 
 
 @pytest.mark.parametrize("name", ["errors for every task, --max-attempts 1",

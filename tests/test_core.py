@@ -5,6 +5,7 @@ import protocol
 from coordinator.core import (
     Closing,
     Core,
+    Distrusted,
     Evaluate,
     Evaluated,
     LeaseRequested,
@@ -520,3 +521,22 @@ def test_a_liar_replaying_the_old_verification_draws_is_caught_and_keeps_no_lie(
             carry_out(core.handle(pending.pop(0), now), now)
     assert core.done and lies > 0 and core.untrusted == {"liar"} and core.counters["mismatches"] >= 1
     assert all(r == -i for i, (r, _) in job.rewards.items())  # every lie of the generation was evaluated again
+
+
+def test_an_identity_distrusted_elsewhere_loses_its_results_and_leases_here():
+    # another serve process of the same coordinator caught it: this core drops what it delivered, takes back its
+    # leases and refuses it from then on
+    job = Job(n=4)
+    core = Core(job, Scheduler(batch_size=2))
+    (first,) = _leased(core.handle(LeaseRequested("a", request("liar"), "liar"), 0.0))
+    _answer(core, first.lease, "liar", 0.1)
+    assert core.episodes_done == 2 and len(job.rewards) == 2
+    (held,) = _leased(core.handle(LeaseRequested("b", request("liar"), "liar"), 0.2))
+    core.handle(Distrusted("liar"), 0.3)
+    assert core.untrusted == {"liar"} and core.episodes_done == 0 and not job.rewards  # evaluated again
+    assert core.counters["lost_leases"] == 1 and "liar" not in core.scheduler.workers_with_leases()
+    assert _answer(core, held.lease, "liar", 0.4)[-1].ack.accepted == 0  # its later results count for nothing
+    assert core.handle(LeaseRequested("c", request("liar"), "liar"), 0.5) == [
+        ReplyError("c", "this worker is not trusted by the coordinator")]
+    (again,) = _leased(core.handle(LeaseRequested("d", request("honest"), "honest"), 0.6))
+    assert len(again.lease.tasks) == 2

@@ -172,3 +172,26 @@ def test_the_python_api_runs_with_serve_processes(tmp_path):
     with pytest.raises(ValueError, match="one serve process"):
         small(tmp_path / "y").run(workers=2, serve_processes=2, record=True)
     assert not (tmp_path / "y").exists()
+
+
+def test_the_leader_tells_the_other_serve_processes_whom_one_stopped_trusting():
+    from types import SimpleNamespace
+
+    from coordinator.shards import ServeProcesses
+
+    class Down:
+        def __init__(self):
+            self.sent = []
+
+        def send(self, message):
+            self.sent.append(message)
+
+    coord = SimpleNamespace(engine=SimpleNamespace(core=SimpleNamespace(live_workers=set(), untrusted=set())))
+    leader = ServeProcesses(coord, 3)
+    downs = leader._links = {i: Down() for i in range(3)}
+    report = {"counters": {"accepted": 5}, "workers": ["w0", "liar"], "untrusted": ["liar"], "cpu_s": 1.0}
+    leader._report(0, report)
+    leader._report(1, dict(report, workers=["w1"]))  # caught there too: nobody is told twice
+    assert downs[0].sent == [] and downs[1].sent == downs[2].sent == [("distrust", ["liar"])]
+    assert coord.engine.core.live_workers == {"w0", "w1", "liar"} and leader.counters() == {"accepted": 10}
+    assert coord.engine.core.untrusted == {"liar"}  # (for the summary and the progress bar)
