@@ -162,7 +162,7 @@ def unit_costs(repeats=200):
     """What one generation of CMA-ES and one message cost in this process: {"cma_ms_per_generation": {n: ms},
     "protocol_us": {...}}. CMA-ES: the mean over ``repeats`` generations (it includes the eigendecompositions,
     every 11-12 generations, which a median would leave out); messages: the median of ``repeats``."""
-    from coordinator.strategies import Strategies
+    from coordinator.strategies import Strategies, one_blas_thread
 
     out = {"cma_ms_per_generation": {}, "protocol_us": {}}
     for n in (350, 300):
@@ -171,10 +171,11 @@ def unit_costs(repeats=200):
                             {("s", 0): (np.zeros(n), 1.0)})
             X = st.ask(("s", 0))
             times = []
-            for g in range(repeats):
-                t0 = time.perf_counter()
-                X = st.tell(("s", 0), g, [-float(x @ x) for x in X])
-                times.append(time.perf_counter() - t0)
+            with one_blas_thread():  # as while a job runs
+                for g in range(repeats):
+                    t0 = time.perf_counter()
+                    X = st.tell(("s", 0), g, [-float(x @ x) for x in X])
+                    times.append(time.perf_counter() - t0)
             out["cma_ms_per_generation"][f"{preset} n={n}"] = 1e3 * float(np.mean(times))
     problem_spec = approxik.make_problem("viapoint", "cartesian-approx").spec
     tasks = [protocol.Task("e" * 16, "cartesian-approx", 0, 0, i, 1, problem_spec, "k" * 16, np.zeros(300))
