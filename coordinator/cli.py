@@ -195,6 +195,9 @@ def run_main(args, parser):
 
     if args.workers < 0:
         parser.error(f"--workers must be >= 0, got {args.workers}")
+    if args.workers == 0 and args.serve_processes > 1:
+        parser.error("--serve-processes serves workers: give --workers > 0 with it (--workers 0 evaluates in this "
+                     "process)")
 
     from .launcher import run_embedded
     from .options import prepare, serve_and_finish

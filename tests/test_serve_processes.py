@@ -53,6 +53,10 @@ def test_a_job_of_some_runs_and_bad_options(tmp_path):
                                *ARGS, *extra], cwd=ROOT, capture_output=True, text=True, timeout=120)
         assert proc.returncode == 2 and match in proc.stderr, proc.stderr
     assert not os.path.exists(tmp_path / "c")
+    proc = subprocess.run([sys.executable, "-m", "coordinator", "run", "--workers", "0", "--serve-processes", "2",
+                           "--out", str(tmp_path / "r"), *ARGS], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and "--workers > 0" in proc.stderr, proc.stderr
+    assert not os.path.exists(tmp_path / "r")
 
 
 @pytest.mark.slow
