@@ -246,24 +246,13 @@ class RunState:
         if self.generation + 1 >= self.n_generations:
             self.done = True
 
-    def book(self, rec, best_reward, best_weights, best_episode):
-        """Take a completed generation evaluated elsewhere (a serve process of its own: its journal ``rec`` and
-        the run's best so far after it).
+    def book(self, rec, best_row):
+        """Take a generation completed elsewhere (by a serve process of its own): its journal ``rec`` and
+        ``best_row``, the run's best candidate so far after it (used only when the generation improved on it).
         """
-        expected = self.generation if self.X is not None else self.generation + 1  # (the open one, or the next)
-        if rec["generation"] != expected or len(rec["rewards"]) != self._size(rec["generation"]):
-            raise ValueError(f"Generation {rec['space']}/{rec['run']}/{rec['generation']} is not generation "
-                             f"{expected} of its run")
-        self.generation = rec["generation"]
-        self.rewards = list(rec["rewards"])
-        self.records = list(rec["info"])
-        self.history.extend(self.rewards)
-        self.best_reward = float(best_reward)
-        self.best_weights = None if best_weights is None else np.array(best_weights, dtype=np.float64)
-        self.best_episode = int(best_episode)
-        self.X = None
-        if self.generation + 1 >= self.n_generations:
-            self.done = True
+        if self.X is not None:  # the generation asked here is the one completed elsewhere: close it as a replay
+            self.generation, self.X = self.generation - 1, None
+        self.replay(rec, best_row)
 
     def replay(self, rec, best_row):
         """Re-apply a journal record of the current generation (resume); the pool has replayed the strategy."""

@@ -82,7 +82,9 @@ class ShardSpec:
 
 
 class _PipeJournal:
-    """The journal of a serve process: every completed generation goes to the leader, with its run's best so far."""
+    """The journal of a serve process: every completed generation goes to the leader, with its run's best
+    candidate so far.
+    """
 
     #: Seconds between two reports of the process's counters and live workers.
     REPORT_S = 0.5
@@ -92,8 +94,7 @@ class _PipeJournal:
         self._reported = 0.0
 
     def append(self, record):
-        state = self.job.runs[(record["space"], record["run"])]
-        best = (state.best_reward, state.best_weights, state.best_episode)
+        best = self.job.runs[(record["space"], record["run"])].best_weights
         report = None
         now = time.monotonic()
         if self.engine is not None and now - self._reported >= self.REPORT_S:
@@ -337,7 +338,7 @@ class ServeProcesses:
         job, engine = coord.experiment, coord.engine
         coord.folder.append(record)
         key = (record["space"], record["run"])
-        job.runs[key].book(record, *best)
+        job.runs[key].book(record, best)
         job.generation_records.append(record)
         core = engine.core
         rewards = record["rewards"]

@@ -7,6 +7,7 @@ import signal
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 from conftest import ROOT, client_session, spawn, start_worker, wait_for
 from test_service import rewards_in_process, table
@@ -171,6 +172,8 @@ def test_the_python_api_runs_with_serve_processes(tmp_path):
     served = small(tmp_path / "served").run(workers=2, serve_processes=2, progress=False, record=False)
     assert served.status == "done"
     assert served.table().column("reward").to_pylist() == here.table().column("reward").to_pylist()
+    assert served.best_rewards == here.best_rewards  # the leader booked every run's best as its process found it
+    assert all(np.array_equal(served.best_weights[k], here.best_weights[k]) for k in here.best_weights)
     with pytest.raises(ValueError, match="workers > 0"):
         small(tmp_path / "x").run(workers=0, serve_processes=2)
     with pytest.raises(ValueError, match="one serve process"):
