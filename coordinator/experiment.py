@@ -284,11 +284,11 @@ class ExperimentJob:
         self.problems = {s: approxik.make_problem(config.problem, s, **config.overrides) for s in config.spaces}
         every = [(s, r) for s in config.spaces for r in range(config.runs)]
         if runs is not None:
-            unknown = sorted(set(map(tuple, runs)) - set(every))
+            wanted = set(map(tuple, runs))
+            unknown = sorted(wanted - set(every))
             if unknown:
                 raise ValueError(f"Runs {unknown} are not runs of this experiment (spaces {config.spaces}, "
                                  f"runs 0..{config.runs - 1})")
-            wanted = set(map(tuple, runs))
             every = [k for k in every if k in wanted]
         self.runs = {(s, r): RunState(self.id, config, s, r, self.problems[s]) for s, r in every}
         self.generation_records = []

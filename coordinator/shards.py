@@ -29,6 +29,9 @@ from multiprocessing.connection import wait as wait_for_connections
 
 import numpy as np
 
+from .server import NamespaceBusy, ProblemUnsupported, Server
+from .strategies import EngineFailed, one_blas_thread, start_with_one_blas_thread
+
 __all__ = ["ServeProcesses", "ShardSpec", "partition", "serve_shard"]
 
 log = logging.getLogger("approxik.coordinator")
@@ -156,8 +159,6 @@ def _serve(spec, up, stop, box):
     from .engine import Engine
     from .experiment import ExperimentConfig, ExperimentJob
     from .scheduler import Scheduler
-    from .server import NamespaceBusy, ProblemUnsupported, Server
-    from .strategies import one_blas_thread
 
     config = ExperimentConfig.from_dict(spec.config)
     job = ExperimentJob(config, runs=[tuple(k) for k in spec.runs])
@@ -205,7 +206,6 @@ class ServeProcesses:
         self.coord = coordinator
         self.n = int(n)
         self.reports = {}  # process index -> its latest report
-        self.processes = []
         self.sessions = {}  # process index -> the Zenoh id of its session, once it serves
         self.ready_at = None  # time.monotonic() when every serve process had opened its session
         self._ready_cpu = {}  # process index -> its CPU seconds when it started serving
@@ -230,9 +230,6 @@ class ServeProcesses:
         ``session`` is the leader's (to check that no other coordinator serves the namespace; its Zenoh id names
         the group); ``zenoh_config`` the configuration the serve processes open their sessions with.
         """
-        from .server import NamespaceBusy, ProblemUnsupported, Server
-        from .strategies import EngineFailed, start_with_one_blas_thread
-
         coord = self.coord
         job, engine = coord.experiment, coord.engine
         group = str(session.zid())
@@ -267,12 +264,11 @@ class ServeProcesses:
                 down_r.close()
                 links[up_r] = (index, process, down_w)
                 self._links[index] = down_w
-                self.processes.append(process)
-            return self._lead(links, stop, notice, NamespaceBusy, ProblemUnsupported, EngineFailed)
+            return self._lead(links, stop, notice)
         finally:
             self._stop(links)
 
-    def _lead(self, links, stop, notice, NamespaceBusy, ProblemUnsupported, EngineFailed):
+    def _lead(self, links, stop, notice):
         engine = self.coord.engine
         open_links = dict(links)
         statuses, failure, told = {}, None, False

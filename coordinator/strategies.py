@@ -102,14 +102,7 @@ def one_blas_thread():
     of 65 in two engine processes, and 4 times fewer episodes per second). The earlier setting is restored after.
     """
     global _ONE_THREAD
-    if _ONE_THREAD:
-        _ONE_THREAD += 1
-        try:
-            yield
-        finally:
-            _ONE_THREAD -= 1
-        return
-    with _controller().limit(limits=1, user_api="blas"):
+    with contextlib.nullcontext() if _ONE_THREAD else _controller().limit(limits=1, user_api="blas"):
         _ONE_THREAD += 1
         try:
             yield

@@ -320,8 +320,6 @@ class Worker:
         answers; with one, a reply counts only if it opens (sealed for this very request). Every other reply is
         ignored and counted.
         """
-        if zid is None:
-            return None, "no coordinator"
         nonce = None
         if self.credential is None:
             payload = protocol.encode(message)
