@@ -1,4 +1,5 @@
 """``approxik-router``: a Zenoh router (a Python session in router mode) that coordinator and workers connect to."""
+import faulthandler
 import os
 import sys
 import threading
@@ -24,7 +25,8 @@ DESCRIPTION = "Run a Zenoh router until SIGINT, SIGTERM or SIGHUP."
 
 #: What the router's exit codes mean.
 EXIT_CODES = {ExitCode.OK: "stopped by SIGINT, SIGTERM or SIGHUP", ExitCode.ERROR: "cannot listen (e.g. the port is "
-              "taken)", ExitCode.USAGE: "bad input, named in one line on stderr"}
+              "taken), or stopped while its session would not close (every thread's traceback on stderr)",
+              ExitCode.USAGE: "bad input, named in one line on stderr"}
 
 
 def build_parser():
@@ -73,6 +75,10 @@ def run(args, parser):
         watchdog = threading.Timer(CLOSE_S, os._exit, args=(int(ExitCode.OK),))
         watchdog.daemon = True
         watchdog.start()
+        # and if no Python thread can run then (a close that holds the interpreter), a thread outside the
+        # interpreter ends it a little later, with every thread's traceback on stderr and exit code 1
+        faulthandler.dump_traceback_later(CLOSE_S + 5.0, exit=True)
+    faulthandler.cancel_dump_traceback_later()
     return ExitCode.OK
 
 

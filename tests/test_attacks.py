@@ -36,10 +36,10 @@ def expected(tmp_path_factory):
     return attacks.expected_rewards(tmp_path_factory.mktemp("expected"), EPISODES)
 
 
-def _attack(name, tmp_path, expected, serve_processes=1):
-    got = attacks.run_attack(name, tmp_path / "out", expected, keyed=True, episodes=EPISODES,
+def _attack(name, tmp_path, expected, serve_processes=1, episodes=EPISODES):
+    got = attacks.run_attack(name, tmp_path / "out", expected, keyed=True, episodes=episodes,
                              serve_processes=serve_processes)
-    assert got["status"] == "done" and got["episodes"] == EPISODES, got
+    assert got["status"] == "done" and got["episodes"] == episodes, got
     assert got["kept"] == 0 and got["failed"] == 0, got  # no lie kept, no healthy episode failed
     return got
 
@@ -52,8 +52,13 @@ def test_a_liar_keeps_no_lie(tmp_path, expected, name):
         assert got["lies"] > 0 and got["untrusted"] == {"compromised"} and got["counters"]["mismatches"] >= 1
 
 
-def test_a_liar_caught_by_one_serve_process_is_distrusted_by_all(tmp_path, expected):
-    got = _attack("liar, a new name every lease, --verify 1.0", tmp_path, expected, serve_processes=2)
+def test_a_liar_caught_by_one_serve_process_is_distrusted_by_all(tmp_path):
+    # 30 generations: the serve process starts after the workers, and the liar (a thread of this process, beside
+    # the leader) must get leases before two honest workers are done, however loaded the machine
+    episodes = 10 * EPISODES
+    expected = attacks.expected_rewards(tmp_path / "expected", episodes)
+    got = _attack("liar, a new name every lease, --verify 1.0", tmp_path, expected, serve_processes=2,
+                  episodes=episodes)
     assert got["lies"] > 0 and got["untrusted"] == {"compromised"} and got["counters"]["mismatches"] >= 1
 
 

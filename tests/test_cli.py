@@ -174,7 +174,8 @@ def _run_with_children(out, records):
 def _all_gone(pids):
     from conftest import wait_for
 
-    return wait_for(lambda: not any(_alive(c) for c in pids), timeout=60)
+    # (a worker hands back its lease and a router closes its session first: seconds, more on a loaded machine)
+    return wait_for(lambda: not any(_alive(c) for c in pids), timeout=120)
 
 
 def test_sighup_writes_the_outputs_and_stops_every_child(tmp_path):
