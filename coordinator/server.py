@@ -3,10 +3,10 @@ core's reply instructions into replies.
 
 One thread runs the serve loop. Zenoh callbacks only put queries and liveliness samples into an inbox; the loop
 decodes each into an event of :mod:`coordinator.core`, hands it to the :class:`coordinator.engine.Engine` (which
-gives it to the core and carries out the journal, strategy and observer instructions) and answers the queries as
-the core says. The server holds no state of the job: held lease requests, workers alive, leases and counters are
-the core's. Evaluations the core asks of the coordinator itself (a referee, a second opinion no worker can give)
-run on a thread of their own, so the loop keeps answering meanwhile.
+gives it to the core and carries out the journal, strategy and observer instructions) and hands the replies the
+core says to a thread that sends them (:class:`Replier`). The server holds no state of the job: held lease
+requests, workers alive, leases and counters are the core's. Evaluations the core asks of the coordinator itself (a
+referee, a second opinion no worker can give) run on a thread of their own, so the loop keeps answering meanwhile.
 
 With a :class:`protocol.auth.Keyring` (a cluster key), every request must be sealed by a worker credential: the
 event carries the identity the seal proves, and the reply is sealed for that worker and request. Another
@@ -17,6 +17,7 @@ from __future__ import annotations
 import logging
 import queue
 import secrets
+import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 
@@ -41,7 +42,7 @@ from .core import (
 from .engine import few_collections
 from .strategies import one_blas_thread
 
-__all__ = ["NamespaceBusy", "ProblemUnsupported", "Server"]
+__all__ = ["NamespaceBusy", "ProblemUnsupported", "Replier", "Server"]
 
 log = logging.getLogger("approxik.coordinator")
 
@@ -65,6 +66,37 @@ class _Sealed:
 
     def __init__(self, query, identity, nonce):
         self.query, self.identity, self.nonce = query, identity, nonce
+
+
+class Replier:
+    """Sends replies from a thread of its own, in the order given: ``send(instruction)`` for each :meth:`put`.
+
+    A Zenoh reply returns once its message is in the session's queue, which for a lease of a few hundred KB waits
+    for the router to read when the cores are busy (about a millisecond per lease on 2 cores): the serve loop goes
+    on with the next event meanwhile.
+    """
+
+    def __init__(self, send):
+        self._send = send
+        self._queue: queue.SimpleQueue = queue.SimpleQueue()
+        self._thread = threading.Thread(target=self._run, name="approxik-replies", daemon=True)
+        self._thread.start()
+
+    def put(self, instruction):
+        """Queue ``instruction`` to be sent."""
+        self._queue.put(instruction)
+
+    def close(self, timeout=30.0):
+        """Send what is queued, then end the thread (waits at most ``timeout`` seconds)."""
+        self._queue.put(None)
+        self._thread.join(timeout)
+
+    def _run(self):
+        while True:
+            instruction = self._queue.get()
+            if instruction is None:
+                return
+            self._send(instruction)
 
 
 class Server:
@@ -100,7 +132,8 @@ class Server:
             raise NamespaceBusy(f"another coordinator (Zenoh id {others[0]}) is serving namespace "
                                 f"{keys.namespace!r}; choose another --namespace or wait for it to end")
         core.hold_s, core.poll_s, core.namespace = float(hold_s), float(poll_s), keys.namespace
-        engine.reply, engine.notice = self._reply, notice
+        replier = Replier(self._reply)
+        engine.reply, engine.notice = replier.put, notice
         # one thread evaluates what the core asks of the coordinator, in order, while the loop goes on answering
         aside = ThreadPoolExecutor(max_workers=1, thread_name_prefix="approxik-referee")
 
@@ -147,6 +180,7 @@ class Server:
                         engine.handle(self._event(kind, item))
                 return status
         finally:
+            replier.close()  # after the replies of the loop's last events
             aside.shutdown(wait=False, cancel_futures=True)
             engine.job.set_notify(None)
             engine.reply = engine.notice = engine.evaluate = None

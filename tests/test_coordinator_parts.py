@@ -301,3 +301,23 @@ def test_a_running_job_collects_garbage_less_often_and_restores_the_thresholds()
     with pytest.raises(KeyError), few_collections():
         raise KeyError("an error inside")
     assert gc.get_threshold() == before
+
+
+def test_replies_are_sent_in_order_from_their_own_thread_and_flushed_on_close():
+    from coordinator.server import Replier
+
+    release, sent, threads = threading.Event(), [], set()
+
+    def send(instruction):
+        threads.add(threading.current_thread().name)
+        if instruction == "first":
+            assert release.wait(60)  # a reply that waits for the router: the loop goes on meanwhile
+        sent.append(instruction)
+
+    replier = Replier(send)
+    for instruction in ("first", "second", "third"):
+        replier.put(instruction)  # returns while the first reply still waits
+    assert sent == []
+    release.set()
+    replier.close()
+    assert sent == ["first", "second", "third"] and threads == {"approxik-replies"}
