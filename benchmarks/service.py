@@ -226,7 +226,7 @@ def engine_tier(max_engines, runs, generations=60, repeats=3):
                         pool.tell(key, 0, [-float(v @ v) for v in x])
                         episodes += len(x)
                     while running:
-                        for key, generation, x in pool.collect(timeout=1.0):
+                        for key, generation, x, _ in pool.collect(timeout=1.0):
                             if x is None:
                                 running -= 1
                                 continue

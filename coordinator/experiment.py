@@ -159,6 +159,7 @@ class RunState:
         self.spec_key = spec_key(problem.spec)
         self.generation = -1
         self.X = None
+        self.digest = None
         self.rewards = None
         self.records = None
         self.missing = 0
@@ -175,14 +176,17 @@ class RunState:
     def _size(self, generation):
         return min(self.popsize, self.episodes - generation * self.popsize)
 
-    def receive(self, generation, X):
-        """The pool asked ``generation``'s candidates (None: the run is complete)."""
+    def receive(self, generation, X, digest=None):
+        """The pool asked ``generation``'s candidates (None: the run is complete); ``digest`` is theirs
+        (:func:`coordinator.strategies.candidates_digest`; None: taken when the generation completes).
+        """
         self.generation = generation
         if X is None or generation >= self.n_generations:
             self.done = True
             self.X = None
             return
         self.X = np.asarray(X)
+        self.digest = digest
         n = self._size(generation)
         self.rewards = [None] * n
         self.records = [None] * n
@@ -229,7 +233,8 @@ class RunState:
         """Close the current generation (the run then waits for its successor); returns the journal record."""
         rec = {
             "space": self.space, "run": self.run, "generation": self.generation,
-            "digest": candidates_digest(self.X), "rewards": list(self.rewards), "info": list(self.records),
+            "digest": self.digest or candidates_digest(self.X), "rewards": list(self.rewards),
+            "info": list(self.records),
         }
         self._close(self.X[int(np.argmax(self.rewards))])
         return rec
@@ -358,9 +363,9 @@ class ExperimentJob:
         the first).
         """
         tasks = []
-        for key, generation, X in self.pool.collect(timeout):
+        for key, generation, X, digest in self.pool.collect(timeout):
             state = self.runs[key]
-            state.receive(generation, X)
+            state.receive(generation, X, digest)
             tasks.extend(state.tasks())
         return tasks
 

@@ -215,12 +215,12 @@ class LocalPool:
         """Generation ``generation`` of run ``key`` is complete; its successor becomes available from
         :meth:`collect`.
         """
-        self._ready.append((key, generation + 1, self._strategies.tell(key, generation, rewards)))
+        self._ready.append(_asked(key, generation + 1, self._strategies.tell(key, generation, rewards)))
         if self._notify is not None:
             self._notify()
 
     def collect(self, timeout=0.0):
-        """Asked generations that are ready: a list of (key, generation, X or None)."""
+        """Asked generations that are ready: a list of (key, generation, X or None, digest of X or None)."""
         out = list(self._ready)
         self._ready.clear()
         return out
@@ -231,6 +231,13 @@ class LocalPool:
 
     def close(self):
         """Nothing to release."""
+
+
+def _asked(key, generation, X):
+    """What a pool's :meth:`collect` gives for a run's asked generation: the digest is taken where the strategy runs
+    (an engine process, not the serve loop: the journal record needs it).
+    """
+    return key, generation, X, None if X is None else candidates_digest(X)
 
 
 def _engine_main(conn, config, starts):
@@ -265,7 +272,7 @@ def _engine_loop(conn, strategies):
                     conn.send(("error", str(exc)))
             elif op == "tell":
                 _, key, generation, rewards = msg
-                conn.send(("asked", key, generation + 1, strategies.tell(key, generation, rewards)))
+                conn.send(("asked", *_asked(key, generation + 1, strategies.tell(key, generation, rewards))))
             elif op == "close":
                 return
 
@@ -383,8 +390,8 @@ class ProcessPool:
             raise EngineFailed(f"engine process {self.owner[key]} ended unexpectedly") from None
 
     def collect(self, timeout=0.0):
-        """Asked generations that are ready: a list of (key, generation, X or None); waits up to ``timeout``
-        seconds for the first one. Raises :class:`EngineFailed` when an engine failed.
+        """Asked generations that are ready: a list of (key, generation, X or None, digest of X or None); waits up
+        to ``timeout`` seconds for the first one. Raises :class:`EngineFailed` when an engine failed.
         """
         with self._cond:
             if not self._ready and not self._errors and timeout > 0:

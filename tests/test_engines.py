@@ -7,7 +7,7 @@ import pyarrow.parquet as pq
 import pytest
 from test_experiment import run_in_process, small
 
-from coordinator.strategies import LocalPool, ProcessPool, Strategies, default_engines, make_pool
+from coordinator.strategies import LocalPool, ProcessPool, Strategies, candidates_digest, default_engines, make_pool
 
 pytestmark = pytest.mark.slow  # engine processes are started
 
@@ -29,8 +29,8 @@ def _drive(pool, keys, generations):
             pool.tell(key, g, [-float(x @ x) for x in X])
         got = 0
         while got < len(keys):
-            for key, generation, X in pool.collect(timeout=30.0):
-                assert generation == g + 1
+            for key, generation, X, digest in pool.collect(timeout=30.0):
+                assert generation == g + 1 and digest == candidates_digest(X)  # taken where X was asked
                 asked[key].append(X)
                 got += 1
     return asked
@@ -55,7 +55,7 @@ def test_sharded_strategies_ask_exactly_what_one_process_asks():
     try:
         X = pool.start()[keys[0]]
         pool.tell(keys[0], 0, [0.0] * len(X))
-        assert pool.collect(timeout=30.0) == [(keys[0], 1, None)]
+        assert pool.collect(timeout=30.0) == [(keys[0], 1, None, None)]
     finally:
         pool.close()
 
