@@ -82,10 +82,10 @@ def timed_serve(cfg, session, namespace, pids=(), engines=0, engine_cpu=None, ke
         if serve_processes > 1:
             own += (k1.ru_utime - k0.ru_utime) + (k1.ru_stime - k0.ru_stime)
             if steady is not None:  # from when every serve process serves: (episodes / s, their CPU seconds)
-                start = coord._shards.ready_at
+                start = coord.shards.ready_at
                 end = time.monotonic()
                 steady.append(coord.experiment.total_episodes / (end - start) if start else float("nan"))
-                steady.append(coord._shards.serving_cpu_s())
+                steady.append(coord.shards.serving_cpu_s())
         others = [cpu_seconds(p) - b for p, b in zip(pids, before)]
         if engine_cpu is not None:
             engine_cpu.append(sum(cpu_seconds(p) - b for p, b in zip(engine_pids, engines_before)))

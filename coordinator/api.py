@@ -111,7 +111,7 @@ class Experiment:
             Write the Rerun recording ``recording.rrd``.
         verify, engines, lease_timeout, serve_processes
             As ``--verify``, ``--engines``, ``--lease-timeout``, ``--serve-processes`` (more than one: with
-            ``workers`` > 0 and without a recording).
+            ``workers`` > 0).
 
         Returns
         -------

@@ -39,6 +39,7 @@ __all__ = [
     "EpisodeRecorded",
     "Evaluate",
     "Evaluated",
+    "GenerationBooked",
     "GenerationCompleted",
     "LeaseRequested",
     "MessageMalformed",
@@ -135,6 +136,17 @@ class Distrusted:
 
     worker: str
     why: str = "another serve process of this coordinator caught it"
+
+
+@dataclass(frozen=True, slots=True)
+class GenerationBooked:
+    """A generation completed by another part of the coordinator (a serve process of the same job, which holds the
+    run's strategy) was booked into the job: count its episodes, journal it. ``trajectories`` (candidate index ->
+    trajectory) are what came with it (the recording needs its best one).
+    """
+
+    record: dict
+    trajectories: dict = field(default_factory=dict)
 
 
 @dataclass(frozen=True, slots=True)
@@ -354,7 +366,8 @@ class Core:
                           MessageMalformed: self._on_malformed, WorkerAppeared: self._on_appeared,
                           WorkerGone: self._on_gone, TasksReady: self._on_tasks, Evaluated: self._on_evaluated,
                           Tick: lambda event, now: None, Closing: self._on_closing,
-                          Distrusted: lambda event, now: self._untrust(event.worker, event.why)}
+                          Distrusted: lambda event, now: self._untrust(event.worker, event.why),
+                          GenerationBooked: self._on_booked}
         self._queue(job.pending_tasks())
 
     @property
@@ -553,6 +566,14 @@ class Core:
         else:  # the referee of a mismatch
             self._referee(key, first, second, result)
 
+    def _on_booked(self, event, now):
+        rec = event.record
+        space, run, generation = rec["space"], rec["run"], rec["generation"]
+        for index, reward in enumerate(rec["rewards"]):  # as if recorded here, without a tell
+            self._recorded((space, run, generation, index), reward, event.trajectories.get(index))
+        self._emit(AppendJournal(rec))
+        self._emit(GenerationCompleted(rec))
+
     def _on_closing(self, event, now):
         self.closing = True
         for _, query, _, _ in self._held:
@@ -603,14 +624,17 @@ class Core:
     def _record(self, key, reward, info, trajectory=None):
         space, run, generation, index = key
         rec = self.job.record(space, run, generation, index, reward, info)
-        self.best[(space, run)] = max(self.best[(space, run)], reward)
-        self.episodes_done += 1
-        self._emit(EpisodeRecorded(key, reward, trajectory or {}))
+        self._recorded(key, reward, trajectory)
         if rec is not None:
             self._emit(AppendJournal(rec))
             self._emit(Tell(rec))
             self._told = True
             self._emit(GenerationCompleted(rec))
+
+    def _recorded(self, key, reward, trajectory=None):
+        self.best[key[:2]] = max(self.best[key[:2]], reward)
+        self.episodes_done += 1
+        self._emit(EpisodeRecorded(key, reward, trajectory or {}))
 
     def _apply(self, outcome):
         status = outcome.status

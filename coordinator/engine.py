@@ -28,6 +28,7 @@ from .core import (
     EpisodeRecorded,
     Evaluate,
     Evaluated,
+    GenerationBooked,
     GenerationCompleted,
     LeaseRequested,
     Notice,
@@ -281,6 +282,16 @@ class Engine:
         if tasks:
             self.handle(TasksReady(tuple(tasks)))
         return len(tasks)
+
+    def book(self, record, best_row, trajectories=None):
+        """Take a generation completed elsewhere (by a serve process of this job, which holds the run's strategy):
+        into the job (one with ``book(record, best_row)``, as :class:`coordinator.experiment.ExperimentJob`), the
+        journal and the observers, as if its episodes were recorded here. ``best_row`` is the run's best candidate
+        so far, ``trajectories`` {candidate index: trajectory} what the observers get with those episodes. Raises
+        ValueError for a record that does not follow its run's last generation.
+        """
+        self.job.book(record, best_row)
+        self.handle(GenerationBooked(record, dict(trajectories or {})))
 
     def handle_result(self, result, lease_id=None, token=None):
         """Apply one result (a :class:`protocol.Result`) claimed to answer lease ``lease_id`` with ``token``;

@@ -350,6 +350,11 @@ class ExperimentJob:
             self.generation_records.append(rec)
         return rec
 
+    def book(self, record, best_row):
+        """Take a generation completed by a serve process of its own (see :meth:`RunState.book`)."""
+        self.runs[(record["space"], record["run"])].book(record, best_row)
+        self.generation_records.append(record)
+
     def tell(self, record):
         """Give a completed generation's rewards to its run's strategy (unless the run is complete); the next
         generation's tasks come from :meth:`poll`.

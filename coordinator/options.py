@@ -134,8 +134,7 @@ def add_experiment_arguments(parser, embedded=False):
     s.add_argument("--serve-processes", type=int, default=1, metavar="N",
                    help="processes that serve the namespace, each the leases and the CMA-ES of its share of the "
                         "runs (for a coordinator machine with cores to spare: one serve loop handles about 10,000 "
-                        "episodes per second); results do not depend on it; no recording with more than one "
-                        "(default: 1)")
+                        "episodes per second); results do not depend on it (default: 1)")
     parser.set_defaults(_default_engines=engines)
     s.add_argument("--no-progress", action="store_true", help="no progress bar")
     r = parser.add_argument_group("recording")
@@ -207,9 +206,6 @@ def experiment_config(args):
     if args.engines and args.serve_processes > 1:
         raise ValueError("--serve-processes runs the CMA-ES of each process's runs in that process: give no "
                          "--engines with it")
-    if args.serve_processes > 1 and (args.viewer or args.viewer_url):
-        raise ValueError("a recording needs every episode in one process: --viewer and --viewer-url need "
-                         "--serve-processes 1")
     return cfg
 
 
@@ -221,7 +217,7 @@ def make_coordinator(args, cfg):
     return Coordinator(cfg, out, resume=resume, scheduler=scheduler, progress=not args.no_progress,
                        repair_journal=args.repair_journal, verify=args.verify,
                        engines=args.engines, serve_processes=args.serve_processes,
-                       record=not args.no_recording and args.serve_processes == 1, viewer=args.viewer,
+                       record=not args.no_recording, viewer=args.viewer,
                        viewer_url=args.viewer_url)
 
 

@@ -317,6 +317,15 @@ class Scheduler:
         """Number of tasks waiting for an isolated lease."""
         return len(self._suspects)
 
+    def settings(self):
+        """The constructor arguments this scheduler was made with (but ``trusted``, which its core sets), as plain
+        data: ``Scheduler(**s.settings())`` schedules alike (a serve process builds its own from them).
+        """
+        return {"max_attempts": self.max_attempts, "lease_timeout": self.lease_timeout,
+                "target_lease_seconds": self.target_lease_seconds, "batch_size": self.batch_size,
+                "max_losses": self.max_losses, "min_lease_seconds": self.min_lease_seconds,
+                "speculate": self.speculate, "min_delivered": self.min_delivered}
+
     @property
     def outstanding(self):
         """Number of tasks not yet completed (queued, leased or about to be failed)."""

@@ -55,7 +55,7 @@ class Coordinator:
     serve_processes : int
         Processes that serve the namespace, each the leases of its share of the runs and their CMA-ES (see
         :mod:`coordinator.shards`; 1: the serve loop of this process). Results do not depend on it. More than one
-        needs an experiment (not a sweep), no ``engines`` and no recording.
+        needs an experiment (not a sweep) and no ``engines``.
     """
 
     def __init__(self, config: ExperimentConfig, out_dir, resume=False, scheduler=None, progress=True,
@@ -70,9 +70,6 @@ class Coordinator:
             if engines:
                 raise ValueError("serve_processes > 1 runs the CMA-ES of each process's runs in that process: give "
                                  "no engines with it")
-            if record or viewer or viewer_url:
-                raise ValueError("a recording needs every episode's trajectory in one process: record with one "
-                                 "serve process")
         self.serve_processes = serve_processes
         self._shards = None
         self.config = config
@@ -155,6 +152,13 @@ class Coordinator:
     @property
     def done(self):
         return self.engine.done
+
+    @property
+    def shards(self):
+        """The serve processes of the last :meth:`serve` with ``serve_processes`` > 1
+        (:class:`coordinator.shards.ServeProcesses`: their sessions, when all of them served, their CPU), else None.
+        """
+        return self._shards
 
     # -- running --------------------------------------------------------------------------------------------------
     def handle_result(self, result, lease_id=None, token=None):

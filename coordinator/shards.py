@@ -29,6 +29,7 @@ from multiprocessing.connection import wait as wait_for_connections
 
 import numpy as np
 
+from .engine import Observer
 from .server import NamespaceBusy, ProblemUnsupported, Server
 from .strategies import EngineFailed, one_blas_thread, start_with_one_blas_thread
 
@@ -67,6 +68,8 @@ class ShardSpec:
         :class:`coordinator.scheduler.Scheduler` arguments.
     cluster_key : bytes or None
     hold_s, poll_s : float
+    trajectories : bool
+        Tasks ask for their trajectories (the leader records): each completed generation's best one goes up.
     """
 
     index: int
@@ -82,11 +85,13 @@ class ShardSpec:
     cluster_key: bytes | None = None
     hold_s: float = 1.0
     poll_s: float = 0.05
+    trajectories: bool = False
 
 
-class _PipeJournal:
+class _PipeJournal(Observer):
     """The journal of a serve process: every completed generation goes to the leader, with its run's best
-    candidate so far.
+    candidate so far and, when tasks return trajectories (the leader records), the trajectory of the generation's
+    best candidate.
     """
 
     #: Seconds between two reports of the process's counters and live workers.
@@ -95,15 +100,24 @@ class _PipeJournal:
     def __init__(self, conn, job):
         self.conn, self.job, self.engine = conn, job, None
         self._reported = 0.0
+        self._trajectories = {}  # (space, run) -> {index: trajectory} of the current generation
+
+    def episode(self, engine, key, reward, trajectory):
+        if trajectory:
+            self._trajectories.setdefault(key[:2], {})[key[3]] = trajectory
 
     def append(self, record):
-        best = self.job.runs[(record["space"], record["run"])].best_weights
+        key = (record["space"], record["run"])
+        best = self.job.runs[key].best_weights
+        kept = self._trajectories.pop(key, {})
+        index = int(np.argmax(record["rewards"]))
+        trajectories = {index: kept[index]} if index in kept else {}
         report = None
         now = time.monotonic()
         if self.engine is not None and now - self._reported >= self.REPORT_S:
             self._reported = now
             report = self.report()
-        self.conn.send(("record", record, best, report))
+        self.conn.send(("record", record, best, report, trajectories))
 
     def report(self):
         core = self.engine.core
@@ -115,7 +129,8 @@ class _PipeJournal:
 def serve_shard(spec, up, down):
     """The main function of a serve process: serve ``spec``'s runs until they are done or the leader says stop.
 
-    ``up`` carries the messages to the leader: ``("ready", zid, cpu_s)``, ``("record", record, best, report)``, and
+    ``up`` carries the messages to the leader: ``("ready", zid, cpu_s)``, ``("record", record, best, report,
+    trajectories)``, and
     one last ``("finished", status, report)``, ``("busy", text)``, ``("unsupported", text)`` or ``("failed", text)``;
     ``down`` the leader's ``("distrust", identities)`` (caught by another serve process) and ``"stop"`` (its end,
     or the leader's death, stops the process too).
@@ -167,7 +182,7 @@ def _serve(spec, up, stop, box):
             job.replay(spec.records)
         journal = _PipeJournal(up, job)
         engine = Engine(job, Scheduler(**spec.scheduler), journal=journal, verify=spec.verify,
-                        verify_secret=spec.verify_secret)
+                        verify_secret=spec.verify_secret, trajectories=spec.trajectories, observers=[journal])
         journal.engine = engine
         keyring = Keyring(spec.cluster_key) if spec.cluster_key is not None else None
         server = box["server"] = Server(engine, keyring)
@@ -242,8 +257,7 @@ class ServeProcesses:
         if not shares:
             return "done"
         scheduler = engine.scheduler
-        options = {"max_attempts": scheduler.max_attempts, "lease_timeout": scheduler.lease_timeout,
-                   "batch_size": scheduler.batch_size}
+        options = scheduler.settings()
         records = coord.folder.records
         ctx = multiprocessing.get_context("spawn")
         links = {}  # up connection -> (index, process, down connection)
@@ -254,7 +268,8 @@ class ServeProcesses:
                 spec = ShardSpec(index, job.config.to_dict(), [list(k) for k in share],
                                  [r for r in records if (r["space"], r["run"]) in mine], text, keys.namespace, group,
                                  engine.verify, bytes(self.coord.folder.verify_secret), options,
-                                 None if keyring is None else keyring.cluster_key, hold_s, poll_s)
+                                 None if keyring is None else keyring.cluster_key, hold_s, poll_s,
+                                 engine.core.trajectories)
                 up_r, up_w = ctx.Pipe(duplex=False)
                 down_r, down_w = ctx.Pipe(duplex=False)
                 process = ctx.Process(target=serve_shard, args=(spec, up_w, down_r), daemon=True,
@@ -295,9 +310,9 @@ class ServeProcesses:
                     if len(self.sessions) == len(links):
                         self.ready_at = time.monotonic()
                 elif kind == "record":
-                    _, record, best, report = message
+                    _, record, best, report, trajectories = message
                     try:
-                        self._book(record, best)
+                        engine.book(record, best, trajectories)
                     except Exception as exc:  # a disk error: every serve process stops, the error is raised
                         failure = failure or exc
                     if report is not None:
@@ -327,24 +342,6 @@ class ServeProcesses:
                 raise EngineFailed(f"{failure}; the serve processes stopped") from None
             raise failure
         return "done" if all(s == "done" for s in statuses.values()) and self.coord.experiment.done else "interrupted"
-
-    def _book(self, record, best):
-        """A completed generation of a serve process: into the journal, the leader's job and its observers."""
-        coord = self.coord
-        job, engine = coord.experiment, coord.engine
-        coord.folder.append(record)
-        key = (record["space"], record["run"])
-        job.runs[key].book(record, best)
-        job.generation_records.append(record)
-        core = engine.core
-        rewards = record["rewards"]
-        core.episodes_done += len(rewards)
-        core.best[key] = max(core.best.get(key, -np.inf), max(rewards))
-        for index, reward in enumerate(rewards):
-            for observer in engine.observers:
-                observer.episode(engine, (key[0], key[1], record["generation"], index), reward, {})
-        for observer in engine.observers:
-            observer.generation(engine, record)
 
     def _report(self, index, report):
         self.reports[index] = report

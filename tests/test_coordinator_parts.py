@@ -80,6 +80,29 @@ def test_engine_runs_a_job_in_process_and_tells_its_observers():
     assert events.closed
 
 
+def test_engine_books_a_generation_completed_elsewhere_as_if_recorded_here():
+    # a serve process of the job (holding the run's strategy) completed it: the leader's job, journal, counts and
+    # observers take it as if its episodes were recorded here, and nothing is told to a strategy
+    there = ExperimentJob(small())
+    x = there.runs[("joint", 0)].X.copy()
+    for i, reward in enumerate(-np.arange(21.0)):
+        rec = there.record("joint", 0, 0, i, float(reward), {"status": "ok", "worker": "w"})
+    here = ExperimentJob(small())
+    journal, events = [], Events()
+    engine = Engine(here, Scheduler(), journal=journal, observers=[events])
+    best = x[0]  # reward 0: the best of the generation
+    engine.book(rec, best)
+    assert journal == [rec] == here.generation_records == [g for g in events.generations]
+    assert [k for k, _, _ in events.episodes] == [("joint", 0, 0, i) for i in range(21)]
+    assert engine.episodes_done == 21 and engine.core.best[("joint", 0)] == 0.0
+    state = here.runs[("joint", 0)]
+    assert state.history == list(-np.arange(21.0)) and state.best_reward == 0.0 and state.best_episode == 1
+    np.testing.assert_array_equal(state.best_weights, best)
+    with pytest.raises(ValueError, match="does not follow"):  # the same generation twice
+        engine.book(rec, best)
+    assert len(journal) == 1 and engine.episodes_done == 21
+
+
 def test_engine_stops_when_asked():
     engine = Engine(ExperimentJob(small()), Scheduler())
     stop = threading.Event()

@@ -28,6 +28,17 @@ def tasks(n, run=0, gen=0):
     return [T("joint", run, gen, i) for i in range(n)]
 
 
+def test_settings_are_every_constructor_argument_but_trusted():
+    import inspect
+
+    custom = Scheduler(max_attempts=5, lease_timeout=9.0, target_lease_seconds=0.7, batch_size=11, max_losses=7,
+                       min_lease_seconds=0.5, speculate=False, min_delivered=3, trusted=("me",))
+    settings = custom.settings()
+    assert set(settings) == set(inspect.signature(Scheduler).parameters) - {"trusted"}
+    assert Scheduler(**settings).settings() == settings != Scheduler().settings()
+    assert settings["batch_size"] == 11 and settings["speculate"] is False
+
+
 def test_lease_complete_and_duplicates():
     s = Scheduler(min_delivered=1, batch_size=3)
     s.add(tasks(5))

@@ -42,14 +42,12 @@ def test_a_job_of_some_runs_and_bad_options(tmp_path):
     with pytest.raises(ValueError, match=r"\('joint', 7\)"):
         ExperimentJob(CONFIG, runs=[("joint", 7)])
     for kw, match in (({"serve_processes": 0}, "serve_processes >= 1"),
-                      ({"serve_processes": 2, "engines": 2}, "no engines"),
-                      ({"serve_processes": 2, "record": True}, "one serve process")):
+                      ({"serve_processes": 2, "engines": 2}, "no engines")):
         with pytest.raises(ValueError, match=match):
             Coordinator(CONFIG, str(tmp_path / "o"), progress=False, **kw)
     assert not os.path.exists(tmp_path / "o")
     for extra, match in ((["--serve-processes", "2", "--engines", "1"], "no --engines"),
-                         (["--serve-processes", "0"], "--serve-processes in"),
-                         (["--serve-processes", "2", "--viewer"], "--serve-processes 1")):
+                         (["--serve-processes", "0"], "--serve-processes in")):
         proc = subprocess.run([sys.executable, "-m", "coordinator", "coordinator", "--out", str(tmp_path / "c"),
                                *ARGS, *extra], cwd=ROOT, capture_output=True, text=True, timeout=120)
         assert proc.returncode == 2 and match in proc.stderr, proc.stderr
@@ -168,17 +166,38 @@ def test_the_python_api_runs_with_serve_processes(tmp_path):
     def small(out):
         return Experiment("obstacle", spaces=["joint", "cartesian-exact"], runs=2, episodes=24, popsize=6, out=str(out))
 
-    here = small(tmp_path / "here").run(workers=0, progress=False, record=False)
-    served = small(tmp_path / "served").run(workers=2, serve_processes=2, progress=False, record=False)
+    here = small(tmp_path / "here").run(workers=0, progress=False, record=True)
+    served = small(tmp_path / "served").run(workers=2, serve_processes=2, progress=False, record=True)
     assert served.status == "done"
     assert served.table().column("reward").to_pylist() == here.table().column("reward").to_pylist()
     assert served.best_rewards == here.best_rewards  # the leader booked every run's best as its process found it
     assert all(np.array_equal(served.best_weights[k], here.best_weights[k]) for k in here.best_weights)
+    # the leader's recording: the same learning curves, and each space's best path as its worker evaluated it
+    mine, theirs = _recorded(tmp_path / "here"), _recorded(tmp_path / "served")
+    assert set(mine) == set(theirs) and any(k.startswith("/scene/paths/") for k in mine)
+    for entity, values in mine.items():
+        assert theirs[entity] == values, entity
     with pytest.raises(ValueError, match="workers > 0"):
         small(tmp_path / "x").run(workers=0, serve_processes=2)
-    with pytest.raises(ValueError, match="one serve process"):
-        small(tmp_path / "y").run(workers=2, serve_processes=2, record=True)
-    assert not (tmp_path / "y").exists()
+
+
+def _recorded(out):
+    """{entity: what it shows at the end} of a recording: each run's learning curve {episode: best so far}, each
+    space's last best path (its points)."""
+    from rerun.chunk import RrdReader
+
+    shown = {}
+    for chunk in RrdReader(str(out / "recording.rrd")).stream().collect().stream():
+        path, batch = chunk.entity_path, chunk.to_record_batch()
+        names = batch.schema.names
+        if path.startswith("/learning/") and "/runs/" in path and "episode" in names:
+            values = next(n for n in names if n.endswith("Scalars:scalars"))
+            curve = shown.setdefault(path, {})
+            for t, v in zip(batch.column("episode").to_pylist(), batch.column(values).to_pylist()):
+                curve[t] = v[0]
+        elif path.startswith("/scene/paths/"):
+            shown[path] = batch.column("LineStrips3D:strips").to_pylist()[-1]
+    return shown
 
 
 def test_the_leader_tells_the_other_serve_processes_whom_one_stopped_trusting():
