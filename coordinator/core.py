@@ -252,6 +252,11 @@ class Unsupported:
 _REPLIES = (ReplyLease, ReplyWait, ReplyAck, ReplyError)
 
 
+def _accepted(result, attempts):
+    """The journal's info of an accepted result."""
+    return {"status": "ok", "worker": result.worker, "eval_seconds": result.eval_seconds, "attempts": attempts}
+
+
 def _path(key):
     return "/".join(map(str, key))
 
@@ -499,20 +504,51 @@ class Core:
     def _on_results(self, event, now):
         batch = event.batch
         who = event.identity or batch.worker
-        statuses = []
         for result in batch.results:
             result.worker = who  # the sender's identity: a name in a result is a label anyone can choose
-            try:
-                status = self._result(result, batch.lease_id, batch.token, who, now)
-            except (KeyError, ValueError) as exc:  # a result naming a run or candidate that does not exist
-                self.counters["malformed"] += 1
-                self.warn_once("bad-result", "result %s rejected: %s", result.key, exc)
-                status = "malformed"
-            statuses.append(status)
+        statuses = self._whole_lease(batch, who, now)
+        if statuses is None:
+            statuses = []
+            for result in batch.results:
+                try:
+                    status = self._result(result, batch.lease_id, batch.token, who, now)
+                except (KeyError, ValueError) as exc:  # a result naming a run or candidate that does not exist
+                    status = self._malformed_result(result, exc)
+                statuses.append(status)
         accepted = statuses.count(OutcomeStatus.ACCEPTED)
         duplicates = statuses.count(OutcomeStatus.DUPLICATE) + statuses.count(OutcomeStatus.STALE)
         rejected = statuses.count(OutcomeStatus.REJECTED)
         self._emit(ReplyAck(event.query, Ack(accepted, duplicates, rejected), tuple(statuses)))
+
+    def _whole_lease(self, batch, who, now):
+        """The statuses of a batch of ok results of one lease taken in one step by the scheduler
+        (:meth:`coordinator.scheduler.Scheduler.complete_lease`: every result the first of its task, from the
+        lease's holder, none to verify), as :meth:`_result` would give them one by one, without the per-task calls;
+        None when the batch is not that simple case.
+        """
+        results = batch.results
+        if not results or self.verify or self._second or who in self.untrusted:
+            return None
+        job_id = self.job.id
+        if not all(r.status == STATUS_OK and r.experiment == job_id for r in results):
+            return None
+        taken = self.scheduler.complete_lease([r.key for r in results], batch.lease_id, batch.token, who, now)
+        if taken is None:
+            return None
+        statuses = []
+        for result, (_, attempts) in zip(results, taken):
+            self.counters["accepted"] += 1
+            try:
+                self._record(result.key, result.reward, _accepted(result, attempts), result.trajectory)
+                statuses.append(OutcomeStatus.ACCEPTED)
+            except (KeyError, ValueError) as exc:
+                statuses.append(self._malformed_result(result, exc))
+        return statuses
+
+    def _malformed_result(self, result, exc):
+        self.counters["malformed"] += 1
+        self.warn_once("bad-result", "result %s rejected: %s", result.key, exc)
+        return "malformed"
 
     def _on_malformed(self, event, now):
         self.counters["malformed"] += 1
@@ -649,9 +685,7 @@ class Core:
                 self._second[outcome.key] = (r, outcome.task)
                 self._queue([outcome.task], exclude={r.worker}, front=True)  # a second opinion, elsewhere
             else:
-                self._record(outcome.key, r.reward, {"status": "ok", "worker": r.worker,
-                                                     "eval_seconds": r.eval_seconds, "attempts": outcome.attempts},
-                             r.trajectory)
+                self._record(outcome.key, r.reward, _accepted(r, outcome.attempts), r.trajectory)
         elif status == OutcomeStatus.DUPLICATE:
             self.counters["duplicates"] += 1
         elif status == OutcomeStatus.REJECTED:

@@ -565,15 +565,7 @@ class Scheduler:
             return Outcome(key, OutcomeStatus.REJECTED, result, attempts=st.handouts)
         if ok:
             if now is not None and len(rec.keys) == 1 and key in rec.keys and rec.size:
-                # the lease's time from when its holder could start it: not before it finished the one before;
-                # an answer within OVERDUE_S says nothing against the claim (messages take that long when the
-                # coordinator is busy), a later one measures the holder's pace
-                start = max(rec.issued, self._answered.get(rec.worker, -math.inf))
-                elapsed = max(0.0, now - start)
-                per_task = elapsed / rec.size if elapsed > self.OVERDUE_S else 0.0
-                m = self._measured.get(rec.worker)
-                self._remember(self._measured, rec.worker, per_task if m is None else 0.7 * m + 0.3 * per_task)
-                self._remember(self._answered, rec.worker, now)
+                self._measure(rec, now)
             leased = bool(st.leases)
             self._release(key)
             # a late answer from a lost lease is still the first result: the task leaves the queue
@@ -590,6 +582,46 @@ class Scheduler:
                 return Outcome(key, OutcomeStatus.RETRY, None, list(st.errors), st.handouts)
             self._release(key)
         return self._retry_or_fail(key)
+
+    def complete_lease(self, keys, lease_id, token, worker, now):
+        """Accept ok results for ``keys`` of the active lease ``lease_id`` in one step: what :meth:`complete` does
+        for each of them in turn (the usual case of a lease answered by its holder, taken without a call per task).
+
+        Returns
+        -------
+        list of (task, attempts) or None
+            In the order of ``keys``; None, and nothing changed, unless the keys are distinct, the lease is active
+            with this ``token`` and held by ``worker``, and it holds each key alone (no copy elsewhere): the caller
+            then completes them one by one.
+        """
+        rec = self._leases.get(lease_id)
+        if rec is None or not token or rec.token != token or rec.worker != worker or len(set(keys)) != len(keys):
+            return None
+        held, tasks = rec.keys, self._tasks
+        states = [tasks.get(key) for key in keys]
+        if not all(st is not None and key in held and len(st.leases) == 1 for key, st in zip(keys, states)):
+            return None
+        if len(keys) == len(held) and rec.size:  # the last results of the lease: they measure its holder
+            self._measure(rec, now)
+        for key in keys:
+            del held[key]
+            self._forget(key, queued=False)
+        if not held:
+            self._end_lease(rec)
+        self._remember(self._delivered, worker, self._delivered.get(worker, 0) + len(keys))
+        return [(st.task, st.handouts) for st in states]
+
+    def _measure(self, rec, now):
+        """The holder's time per task from lease ``rec`` answered in full at ``now``: from when its holder could
+        start it (not before it finished the one before); an answer within OVERDUE_S says nothing against its
+        claim (messages take that long when the coordinator is busy), a later one measures the holder's pace.
+        """
+        start = max(rec.issued, self._answered.get(rec.worker, -math.inf))
+        elapsed = max(0.0, now - start)
+        per_task = elapsed / rec.size if elapsed > self.OVERDUE_S else 0.0
+        m = self._measured.get(rec.worker)
+        self._remember(self._measured, rec.worker, per_task if m is None else 0.7 * m + 0.3 * per_task)
+        self._remember(self._answered, rec.worker, now)
 
     def _retry_or_fail(self, key):
         """Queue ``key`` (held by no active lease) again at the front of the ordinary queue, or fail it."""

@@ -540,3 +540,93 @@ def test_an_identity_distrusted_elsewhere_loses_its_results_and_leases_here():
         ReplyError("c", "this worker is not trusted by the coordinator")]
     (again,) = _leased(core.handle(LeaseRequested("d", request("honest"), "honest"), 0.6))
     assert len(again.lease.tasks) == 2
+
+
+def _messy_run(whole_leases, seed):
+    """A small real experiment served to three workers that answer in pieces, late, twice, with errors and forged
+    tokens: every instruction (lease ids and tokens numbered by first appearance: they are random), the outcome,
+    and how many result batches the one-step path took (none unless ``whole_leases``)."""
+    import random
+
+    import numpy as np
+
+    from coordinator.engine import Engine
+    from coordinator.experiment import ExperimentConfig, ExperimentJob
+
+    rng = random.Random(seed)
+    job = ExperimentJob(ExperimentConfig(problem="viapoint", spaces=["joint"], runs=2, episodes=84))
+    engine = Engine(job, Scheduler(lease_timeout=3.0))
+    taken = []  # batches the one-step path took
+    one_step = engine.core._whole_lease
+
+    def whole_lease(batch, who, now):
+        statuses = one_step(batch, who, now) if whole_leases else None
+        taken.append(statuses is not None)
+        return statuses
+
+    engine.core._whole_lease = whole_lease
+    names = {}
+
+    def n(x):
+        return names.setdefault(x, len(names))
+
+    def seen(instructions):
+        out = []
+        for i in instructions:
+            if type(i) is ReplyLease:
+                out.append(("lease", i.query, n(i.lease.lease_id), n(i.lease.token), i.lease.deadline_s,
+                            [(t.key, t.attempt) for t in i.lease.tasks]))
+            elif type(i) is ReplyAck:
+                out.append(("ack", i.query, i.ack, tuple(i.statuses)))
+            elif hasattr(i, "record"):
+                out.append((type(i).__name__, timeless(i.record)))
+            else:
+                out.append(repr(i))
+        return out
+
+    def timeless(record):  # the coordinator's own evaluations take the time they take
+        return {**record, "info": [{k: v for k, v in info.items() if k != "eval_seconds"} for info in record["info"]]}
+
+    log, held, now, step = [], [], 0.0, 0
+    workers = ["a", "b", "c"]
+    while not engine.done and step < 3000:
+        step += 1
+        now += rng.choice([0.01, 0.05, 0.3, 1.0])
+        who = rng.choice(workers)
+        if held and rng.random() < 0.6:  # answer some tasks of a lease, sometimes a forged token or an error
+            worker, lease = held.pop(rng.randrange(len(held)))
+            tasks = list(lease.tasks)
+            if len(tasks) > 1 and rng.random() < 0.3:
+                cut = rng.randrange(1, len(tasks))
+                held.append((worker, protocol.Lease(lease.lease_id, lease.deadline_s, tasks[cut:], lease.token)))
+                tasks = tasks[:cut]
+            results = [protocol.Result(job.id, t.space, t.run, t.generation, t.index, t.attempt,
+                                       "error" if rng.random() < 0.03 else "ok",
+                                       -float(np.dot(t.weights, t.weights)), "", worker, 0.001) for t in tasks]
+            token = lease.token if rng.random() > 0.05 else protocol.new_token()
+            sender = worker if rng.random() > 0.05 else who
+            batch = protocol.ResultBatch(sender, lease.lease_id, results, token)
+            out = engine.handle(ResultsArrived(f"r{step}", batch, sender), now)
+            if rng.random() < 0.1:  # delivered twice
+                out += engine.handle(ResultsArrived(f"d{step}", batch, sender), now)
+        else:
+            out = engine.handle(LeaseRequested(f"q{step}", protocol.WorkRequest(who, rng.choice([1, 5, 64]), 0.01),
+                                               who), now)
+            held += [(who, i.lease) for i in out if type(i) is ReplyLease and rng.random() > 0.05]  # some lost
+        log.append(seen(out))
+    summary = (engine.done, engine.core.summary_counters(), [timeless(r) for r in job.generation_records])
+    job.close()
+    return log, summary, sum(taken)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_whole_leases_taken_in_one_step_change_nothing(seed):
+    # the scheduler's one-step path for a lease's ok results gives every instruction, count and record the
+    # one-by-one path gives, through losses, copies, duplicates, errors and forged tokens
+    one_by_one, whole = _messy_run(False, seed), _messy_run(True, seed)
+    assert whole[1][0], "the experiment completes"
+    assert whole[2] > 10 and one_by_one[2] == 0  # many batches took the one-step path (82-92 of 123-143 acks), the other run none
+    assert len(whole[0]) == len(one_by_one[0])
+    for k, (a, b) in enumerate(zip(one_by_one[0], whole[0])):
+        assert a == b, f"step {k}"
+    assert whole[1] == one_by_one[1]
