@@ -26,6 +26,7 @@ messaging share (CPU time outside rollouts / CPU time).
 """
 import argparse
 import json
+import math
 import os
 import resource
 import signal
@@ -198,6 +199,63 @@ def unit_costs(repeats=200):
     return out
 
 
+def _best_time(fn, repeats):
+    """The fastest of ``repeats`` calls of ``fn`` [s] (the cost of the work, without the machine's noise)."""
+    best = math.inf
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def cmaes_floor(repeats=20):
+    """What the reference CMA-ES's rules cost at this core's own speed, per episode, against what it measures.
+
+    For viapoint's sizes (n = 350 joint, 300 Cartesian), in one BLAS thread: the parts of a generation of 21 as
+    :class:`coordinator.cmaes.ReferenceCMAES` runs them (its ``RandomState`` draws, the sampling product
+    ``(Z D) B^T``, one ``tell`` without a decomposition, the eigendecomposition ``numpy.linalg.eigh`` of C every
+    ``eigen_gap`` generations), each the fastest of ``repeats``; and the machine's rate for a square n x n matrix
+    product (dgemm, 2 n^3 flops), the fastest this core does. ``bound_us_per_episode`` is what the rules would cost
+    if every product and the eigendecomposition ran at that rate (the eigendecomposition counted at its smallest
+    flop count, 10/3 n^3: 4/3 n^3 to reduce C to tridiagonal form and 2 n^3 to transform the eigenvectors back),
+    with the draws as measured (the reference's generator decides them).
+    """
+    from coordinator.strategies import one_blas_thread
+
+    with one_blas_thread():
+        return {str(n): _cmaes_parts(n, repeats) for n in (350, 300)}
+
+
+def _cmaes_parts(n, repeats):
+    from coordinator.cmaes import ReferenceCMAES
+
+    es = ReferenceCMAES(np.zeros(n), 1.0, 21, 0)
+    while es.count_eigen == 0:  # past the first decomposition: sampling uses B and D from then on
+        X = es.ask()
+        es.tell(X, np.sum(X**2, axis=1))
+    tells = []  # generations whose tell did not decompose
+    for _ in range(repeats):
+        X = es.ask()
+        before, t0 = es.count_eigen, time.perf_counter()
+        es.tell(X, np.sum(X**2, axis=1))
+        if es.count_eigen == before:
+            tells.append(time.perf_counter() - t0)
+    rng = np.random.RandomState(1)
+    Z, C = rng.randn(21, n), es.C
+    A, B = np.random.rand(n, n), np.random.rand(n, n)
+    rate = 2 * n**3 / _best_time(lambda: A @ B, repeats)  # flop / s
+    parts = {"randn": _best_time(lambda: rng.randn(21, n), repeats),
+             "sampling": _best_time(lambda: (Z * es.D) @ es.B.T, repeats),
+             "tell": min(tells),
+             "eigh": _best_time(lambda: np.linalg.eigh(C, UPLO="L"), max(3, repeats // 4))}
+    k = es.constants
+    per_generation = parts["randn"] + parts["sampling"] + parts["tell"] + parts["eigh"] / k.eigen_gap
+    bound = parts["randn"] + ((2 * 21 + k.mu + 1) * n**2 + (10 / 3) * n**3 / k.eigen_gap) / rate
+    return {"gflop_per_s": rate / 1e9, "eigen_gap": k.eigen_gap, "part_us": {p: 1e6 * t for p, t in parts.items()},
+            "us_per_episode": 1e6 * per_generation / 21, "bound_us_per_episode": 1e6 * bound / 21}
+
+
 def engine_tier(max_engines, runs, generations=60, repeats=3):
     """Episodes per second of the strategy pool alone (no Zenoh, no workers): this process tells each run its
     rewards (-|x|^2 of its candidates) as soon as the run's next generation arrives, for 0..``max_engines`` engines;
@@ -291,7 +349,7 @@ def capacity(args):
     cfg = ExperimentConfig(problem="viapoint", spaces=spaces, runs=args.runs, episodes=args.episodes)
     warm = ExperimentConfig(problem="viapoint", spaces=spaces, runs=2, episodes=42)
     out = {"capacity": {}, "scaling": {}, "real": {}, "real_joint": {}, "costs": unit_costs(),
-           "engine_tier": engine_tier(args.max_engines, args.runs)}
+           "cmaes_floor": cmaes_floor(), "engine_tier": engine_tier(args.max_engines, args.runs)}
     n_total = len(spaces) * args.runs * args.episodes  # episodes per measurement
     try:
         with zenoh.open(zenoh_config("client", [endpoint])) as session:
@@ -370,6 +428,19 @@ def print_capacity(out):
     print_table(["cost", "time"], [[k, f"{v:.2f} ms"] for k, v in out["costs"]["cma_ms_per_generation"].items()]
                 + [[k, f"{v:.0f} us"] for k, v in out["costs"]["protocol_us"].items()],
                 title="CMA-ES tell + ask of one generation of 21 (mean), and messages (median; one process)")
+    floor = out.get("cmaes_floor", {})  # (figures saved before it was measured have none)
+    if floor:
+        rows = []
+        for n, f in floor.items():
+            us = f["part_us"]
+            rows.append([n, f"{f['gflop_per_s']:.1f} Gflop/s", f"{us['randn']:.0f} us", f"{us['sampling']:.0f} us",
+                         f"{us['tell']:.0f} us", f"{us['eigh'] / 1e3:.2f} ms (k = {f['eigen_gap']})",
+                         f"{f['us_per_episode']:.0f}", f"{f['bound_us_per_episode']:.0f}"])
+        print_table(["n", "dgemm rate", "randn", "sampling", "tell", "eigh (every k generations)",
+                     "CMA-ES us / episode", "at the dgemm rate us / episode"], rows,
+                    title="Reference CMA-ES: the parts of one generation of 21 (fastest of several, one BLAS "
+                          "thread), and their cost if the products and the eigendecomposition (10/3 n^3 flops) ran at "
+                          "this core's n x n dgemm rate")
     tier = out["engine_tier"]
     base = "1" if "1" in tier else next(iter(tier))  # --max-engines 0 measures no engine process
     print_table(["engines (0: in this process)", "episodes / s", f"vs {base} engine(s)", "engines CPU us / episode",

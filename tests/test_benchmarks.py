@@ -34,6 +34,10 @@ def test_capacity_benchmark_prints_its_json_figures(tmp_path):
     out = json.loads(done.stdout)
     assert set(out["capacity"]) == {"0", "1"} and set(out["scaling"]) == {"1", "3"}
     assert set(out["engine_tier"]) == {"0", "1"}
+    for n, floor in out["cmaes_floor"].items():  # the reference CMA-ES's parts at viapoint's sizes
+        assert n in ("350", "300") and floor["gflop_per_s"] > 0 and floor["eigen_gap"] >= 1
+        assert set(floor["part_us"]) == {"randn", "sampling", "tell", "eigh"} and min(floor["part_us"].values()) > 0
+        assert 0 < floor["bound_us_per_episode"] and 0 < floor["us_per_episode"]
     assert all(v > 0 for v in list(out["capacity"].values()) + list(out["scaling"].values()))
     assert set(out["cpu_us_per_episode"]["1"]) == {"serve", "engines", "router", "synthetic workers"}
     assert out["cpu_us_per_episode"]["0"]["engines"] == 0  # no engine processes (CPU is read in clock ticks)
@@ -47,3 +51,4 @@ def test_capacity_benchmark_prints_its_json_figures(tmp_path):
     saved.write_text(done.stdout)
     shown = _benchmark("service", "--from-json", str(saved), timeout=120, cwd=str(tmp_path))
     assert shown.returncode == 0 and "Strategy pool alone" in shown.stdout and "Coordinator capacity" in shown.stdout
+    assert "Reference CMA-ES" in shown.stdout
