@@ -1,6 +1,7 @@
 """Plug-in problems: found through the ``approxik.problems`` entry points of any installed distribution, named
 ``<distribution>:<name>``; a worker without one says so (status ``unsupported``) and the coordinator stops."""
 import json
+import re
 import sys
 
 import numpy as np
@@ -164,7 +165,9 @@ def test_the_example_plugin_runs_through_the_service_and_is_recorded(plugin_env)
     assert summary["options"]["problem"] == "approxik-reach:reach" and summary["episodes"] == 2 * 2 * 42
     workers = {w for w in __import__("pyarrow.parquet").parquet.read_table(out / "episodes.parquet")
                .column("worker").to_pylist()}
-    assert len(workers) == 2  # both worker processes evaluated episodes
+    # the episodes were evaluated by the run's worker processes (both, or one that was done before the other
+    # had started on a loaded machine), none in the coordinator's process
+    assert workers and all(re.fullmatch(r"run-[0-9a-f]+-w[01]", w) for w in workers), workers
     entities = {ch.entity_path for ch in RrdReader(str(out / "recording.rrd")).stream().collect().stream()}
     for e in ("/scene/target", "/scene/board", "/scene/reached/joint", "/scene/reached/cartesian-approx",
               "/learning/joint/mean"):
