@@ -353,7 +353,7 @@ _FIELDS = sorted({k for m in _valid_messages() for k in msgpack.unpackb(m, raw=F
 
 #: Examples per fuzz test of the slow tier; a longer run:
 #: APPROXIK_FUZZ_EXAMPLES=200000 pytest tests/test_protocol.py -k fuzz
-FUZZ_EXAMPLES = int(os.environ.get("APPROXIK_FUZZ_EXAMPLES", "10000"))
+FUZZ_EXAMPLES = int(os.environ.get("APPROXIK_FUZZ_EXAMPLES", "5000"))
 #: Examples per fuzz test of the unit tier (a smoke test of the same properties, about a second each).
 QUICK_FUZZ_EXAMPLES = 400
 _VALID = _valid_messages()

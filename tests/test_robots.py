@@ -206,20 +206,34 @@ _FOUR_JOINTS = """<robot name="planar"><link name="base"/><link name="l1"/><link
     <limit lower="-3" upper="3" effort="1" velocity="1"/></joint></robot>"""
 
 
-@pytest.mark.kernels  # also without the JIT (make test-nojit), where an index past an array's end raises
-def test_an_arm_with_fewer_joints_than_pose_dimensions_runs_in_every_space_and_ik():
-    # 4 joints cannot follow a 6-D pose: the exact IK's pseudo-inverse takes the SVD (J J^T is singular), the
-    # approximate IK returns the closest pose; every IK method gives the same kind of episode
+def _four_joint_episode(space, method, **overrides):
+    """An episode of the viapoint problem on the 4-joint arm: (problem, rollout)."""
     section = {"urdf": _FOUR_JOINTS, "sha256": hashlib.sha256(_FOUR_JOINTS.encode()).hexdigest(),
                "file": "planar.urdf", "base_link": "base", "tip_link": "tip"}
-    overrides = for_robot("viapoint", section)
+    p = make_problem("viapoint", space, approx_method=method, **for_robot("viapoint", section), **overrides)
+    assert p.robot.n_joints == 4 and p.n_weights == (200 if space == "joint" else 300)
+    r = p.rollout(p.initial_weights + np.linspace(-50, 50, p.n_weights))
+    assert np.all(np.isfinite(r.joints)) and np.isfinite(r.reward)
+    return p, r
+
+
+@pytest.mark.kernels  # also without the JIT (make test-nojit), where an index past an array's end raises
+@pytest.mark.parametrize("space, method", [("joint", "lbfgsb"), ("cartesian-approx", "lbfgsb"),
+                                           ("cartesian-approx", "lm"), ("cartesian-exact", "lbfgsb")])
+def test_an_arm_with_fewer_joints_than_pose_dimensions_runs_every_kernel(space, method):
+    # 4 joints cannot follow a 6-D pose: the exact IK's pseudo-inverse takes the SVD (J J^T is singular), the
+    # approximate IK returns the closest pose; one episode per compiled path (21 steps instead of 101: the same
+    # code, a fifth of the time as plain Python)
+    _, r = _four_joint_episode(space, method, dt=0.05)
+    assert r.joints.shape == (21, 4)
+
+
+def test_the_ik_method_of_an_arm_with_fewer_joints_changes_only_cartesian_approx():
     rewards = {}
     for method in ("lbfgsb", "lm", "oracle"):
         for space in approxik.SPACES:
-            p = make_problem("viapoint", space, approx_method=method, **overrides)
-            assert p.robot.n_joints == 4 and p.n_weights == (200 if space == "joint" else 300)
-            r = p.rollout(p.initial_weights + np.linspace(-50, 50, p.n_weights))
-            assert r.joints.shape == (101, 4) and np.all(np.isfinite(r.joints)) and np.isfinite(r.reward)
+            _, r = _four_joint_episode(space, method)
+            assert r.joints.shape == (101, 4)
             rewards[method, space] = r.reward
     # the IK method changes nothing outside cartesian-approx, and there only a little
     for space in ("joint", "cartesian-exact"):

@@ -101,25 +101,32 @@ def test_experiment_through_the_secured_router(cluster, tmp_path):
         worker.wait(30)
 
 
-@pytest.mark.parametrize("name, changes", [
-    ("wrong-password", {"password": "guess"}),
-    ("no-credentials", {"user": None, "password": None}),
-    ("wrong-ca", {"root_ca_certificate": "other.pem"}),
-    ("no-client-certificate", {"connect_certificate": None, "connect_private_key": None, "enable_mtls": None}),
-])
-def test_refused_clients_say_so_and_give_up(cluster, name, changes):
-    if "root_ca_certificate" in changes:
-        changes = dict(changes, root_ca_certificate=os.path.join(cluster["folder"], "other.pem"))
-    config = _variant(cluster, name, **changes)
-    proc = _start(["-m", "worker", "--zenoh-config", config], stderr=subprocess.PIPE)
+_REFUSED = {
+    "wrong-password": {"password": "guess"},
+    "no-credentials": {"user": None, "password": None},
+    "wrong-ca": {"root_ca_certificate": "other.pem"},
+    "no-client-certificate": {"connect_certificate": None, "connect_private_key": None, "enable_mtls": None},
+}
+
+
+def test_refused_clients_say_so_and_give_up(cluster):
+    # each worker gives up after three checks 5 s apart that find the router's port open: all four at once
+    procs = {}
     try:
-        _, err = proc.communicate(timeout=180)
+        for name, changes in _REFUSED.items():
+            if "root_ca_certificate" in changes:
+                changes = dict(changes, root_ca_certificate=os.path.join(cluster["folder"], "other.pem"))
+            config = _variant(cluster, name, **changes)
+            procs[name] = _start(["-m", "worker", "--zenoh-config", config], stderr=subprocess.PIPE)
+        for name, proc in procs.items():
+            _, err = proc.communicate(timeout=180)
+            assert proc.returncode == 2, (name, err)
+            assert "refuses this client" in err and cluster["endpoint"] in err, (name, err)
     finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-    assert proc.returncode == 2, err
-    assert "refuses this client" in err and cluster["endpoint"] in err
+        for proc in procs.values():
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
 
 
 def test_worker_credentials_do_not_make_a_coordinator(cluster):
