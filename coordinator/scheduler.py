@@ -48,6 +48,7 @@ a speed (a hoarder that claims to be fast and never answers).
 from __future__ import annotations
 
 import enum
+import inspect
 import math
 import secrets
 from collections import OrderedDict, deque
@@ -321,10 +322,8 @@ class Scheduler:
         """The constructor arguments this scheduler was made with (but ``trusted``, which its core sets), as plain
         data: ``Scheduler(**s.settings())`` schedules alike (a serve process builds its own from them).
         """
-        return {"max_attempts": self.max_attempts, "lease_timeout": self.lease_timeout,
-                "target_lease_seconds": self.target_lease_seconds, "batch_size": self.batch_size,
-                "max_losses": self.max_losses, "min_lease_seconds": self.min_lease_seconds,
-                "speculate": self.speculate, "min_delivered": self.min_delivered}
+        # every argument is kept under its own name
+        return {name: getattr(self, name) for name in inspect.signature(Scheduler).parameters if name != "trusted"}
 
     @property
     def outstanding(self):
